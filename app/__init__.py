@@ -1,0 +1,1 @@
+"""DFPE Studio: the viser annotation app. It calls dfpe, never the reverse."""

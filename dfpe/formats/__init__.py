@@ -1,0 +1,1 @@
+"""Readers and writers: LabelMe 5.2.1, YOLO pseudo four-keypoint, COCO keypoints."""

@@ -1,0 +1,347 @@
+"""Pose from box + stem + navel (paper Algorithm 2, reconstructed in DESIGN §4).
+
+Everything here is vectorised over N fruits: arrays in, arrays out, no loop per fruit.
+Every output is finite for every input; whether a number means anything is said by
+``status`` (``STATUS_NAMES``), so callers must check it before trusting a value.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .schema import EDGE_TOLERANCE_PX, CameraIntrinsics, Fruit, Orientation
+
+F64 = NDArray[np.float64]
+
+STATUS_NAMES: tuple[str, ...] = (
+    "ok",
+    "keypoint_outside_box",
+    "missing_keypoint",
+    "ill_conditioned",
+    "box_contradicts_axis",
+    "invalid_box",
+)
+OK, KEYPOINT_OUTSIDE_BOX, MISSING_KEYPOINT, ILL_CONDITIONED, BOX_CONTRADICTS_AXIS, INVALID_BOX = range(6)
+
+#: Half-width of the band around θ = ±45° (mod 90°) where the parallel-constraint fit is
+#: ill-conditioned (cos 2θ → 0 leaves only a² + b² = W² + H²).
+ILL_CONDITIONED_BAND_DEG = 3.0
+#: a may fall this far (relative) below b before the box is said to contradict the axis:
+#: near-circular silhouettes (yaw → 90°) sit on that edge through rounding alone.
+AXIS_RATIO_TOLERANCE = 0.02
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """Per-fruit pose; every array has length N (``axis`` is N×3)."""
+
+    roll_deg: F64  #: θ, the SN line's inclination, counter-clockwise as seen, in (-90, 90]
+    direction_deg: F64  #: φ, the full stem→navel direction as seen, in (-180, 180]
+    center: F64  #: N×2 ellipse centre (u, v) = box centre
+    a: F64  #: semi-major axis of the fitted ellipse, pixels
+    b: F64  #: semi-minor axis, pixels
+    ellipse_angle_img_deg: F64  #: major-axis angle in image coordinates (v down), = -θ
+    n: F64  #: |SN| / 2a in [0, 1]
+    yaw_deg: F64  #: signed ψ: positive front (navel toward camera), negative back
+    yaw_abs_lo_deg: F64  #: |ψ| interval from the pixel uncertainty
+    yaw_abs_hi_deg: F64
+    yaw_silhouette_deg: F64  #: keypoint-free ψ from a/b and m, signed like yaw_deg
+    m_estimate: F64  #: this fruit's own estimate of the 3D axis ratio
+    m_estimate_valid: NDArray[np.bool_]
+    axis: F64  #: N×3 unit stem→navel direction, camera frame (x right, y down, z forward)
+    status: NDArray[np.int8]
+
+    def __len__(self) -> int:
+        return int(self.status.shape[0])
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        return self.status == OK
+
+    @property
+    def status_names(self) -> list[str]:
+        return [STATUS_NAMES[s] for s in self.status]
+
+    def row(self, i: int) -> dict[str, object]:
+        """One fruit as plain Python values (for tables, JSON and the app)."""
+        return {
+            "status": STATUS_NAMES[int(self.status[i])],
+            "roll_deg": float(self.roll_deg[i]),
+            "direction_deg": float(self.direction_deg[i]),
+            "yaw_deg": float(self.yaw_deg[i]),
+            "yaw_abs_interval_deg": [float(self.yaw_abs_lo_deg[i]), float(self.yaw_abs_hi_deg[i])],
+            "yaw_silhouette_deg": float(self.yaw_silhouette_deg[i]),
+            "n": float(self.n[i]),
+            "a": float(self.a[i]),
+            "b": float(self.b[i]),
+            "a_over_b": float(self.a[i] / self.b[i]) if self.b[i] > 0 else 0.0,
+            "m_estimate": float(self.m_estimate[i]) if self.m_estimate_valid[i] else None,
+            "center": [float(self.center[i, 0]), float(self.center[i, 1])],
+            "ellipse_angle_img_deg": float(self.ellipse_angle_img_deg[i]),
+            "axis": [float(x) for x in self.axis[i]],
+        }
+
+
+def fruits_to_arrays(fruits: Sequence[Fruit]) -> tuple[F64, F64, F64, NDArray[np.bool_]]:
+    """Boxes N×4, stems N×2, navels N×2 (NaN where absent), front N (bool)."""
+    n = len(fruits)
+    boxes = np.empty((n, 4))
+    kps = np.full((n, 2, 2), np.nan)
+    front = np.empty(n, dtype=bool)
+    for i, f in enumerate(fruits):  # unpacking pydantic objects; the maths below is vectorised
+        boxes[i] = (f.box.x1, f.box.y1, f.box.x2, f.box.y2)
+        if f.stem is not None:
+            kps[i, 0] = (f.stem.x, f.stem.y)
+        if f.navel is not None:
+            kps[i, 1] = (f.navel.x, f.navel.y)
+        front[i] = f.orientation is Orientation.front
+    return boxes, kps[:, 0], kps[:, 1], front
+
+
+def _wrap180(deg: F64) -> F64:
+    """Into (-180, 180]."""
+    out = np.mod(deg + 180.0, 360.0) - 180.0
+    return np.where(out <= -180.0, out + 360.0, out)
+
+
+def _fold90(deg: F64) -> F64:
+    """A line's inclination: into (-90, 90]."""
+    out = np.mod(deg + 90.0, 180.0) - 90.0
+    return np.where(out <= -90.0, out + 180.0, out)
+
+
+def _abs_yaw_rad(n: F64, m: F64) -> F64:
+    """|ψ| = arctan(m·√(1 − n²) / n), 90° at n = 0."""
+    n = np.clip(n, 0.0, 1.0)
+    return np.arctan2(m * np.sqrt(1.0 - n * n), n)
+
+
+def _rotate_to_rays(d: F64, rays: F64) -> F64:
+    """Rotate each d (N×3) by the minimal rotation taking +z onto its unit ray (N×3)."""
+    v = np.stack([-rays[:, 1], rays[:, 0], np.zeros(len(rays))], axis=1)  # z × r
+    c = rays[:, 2:3]
+    vxd = np.cross(v, d)
+    return d + vxd + np.cross(v, vxd) / (1.0 + c)
+
+
+def estimate_pose(
+    boxes: ArrayLike,
+    stems: ArrayLike,
+    navels: ArrayLike,
+    front: ArrayLike,
+    m: ArrayLike = 1.4,
+    *,
+    intrinsics: CameraIntrinsics | None = None,
+    pixel_sigma: ArrayLike = 1.0,
+    tolerance: float = EDGE_TOLERANCE_PX,
+) -> PoseResult:
+    """Roll, yaw, fitted ellipse and 3D axis for N fruits.
+
+    ``boxes`` N×4 (x1, y1, x2, y2); ``stems``/``navels`` N×2 with NaN where absent;
+    ``front`` N booleans; ``m`` the 3D major/minor ratio (scalar or N); ``pixel_sigma``
+    the label uncertainty in pixels, propagated into the yaw interval.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    count = boxes.shape[0]
+    stems = np.asarray(stems, dtype=np.float64).reshape(count, 2)
+    navels = np.asarray(navels, dtype=np.float64).reshape(count, 2)
+    front = np.asarray(front, dtype=bool).reshape(count)
+    m = np.broadcast_to(np.asarray(m, dtype=np.float64), (count,))
+    m = np.where(np.isfinite(m) & (m > 1.0 + 1e-6), m, 1.0 + 1e-6)
+    sigma = np.broadcast_to(np.asarray(pixel_sigma, dtype=np.float64), (count,))
+    sigma = np.where(np.isfinite(sigma) & (sigma >= 0), sigma, 0.0)
+
+    with np.errstate(all="ignore"):
+        centre = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
+        half_w = (boxes[:, 2] - boxes[:, 0]) / 2
+        half_h = (boxes[:, 3] - boxes[:, 1]) / 2
+        scale = np.hypot(half_w, half_h)
+        box_ok = (
+            np.isfinite(boxes).all(axis=1)
+            & np.isfinite(centre).all(axis=1)
+            & (half_w > 0)
+            & (half_h > 0)
+            & np.isfinite(scale)
+            & (scale > 0)
+        )
+        scale = np.where(box_ok, scale, 1.0)
+        # Work in box-normalised units: centred on the box, its half-diagonal = 1. This keeps
+        # squares finite for any finite input and makes every tolerance scale-free.
+        w = np.where(box_ok, half_w / scale, 0.6)
+        h = np.where(box_ok, half_h / scale, 0.8)
+        c0 = np.where(box_ok[:, None], centre, 0.0)
+        s_rel = (stems - c0) / scale[:, None]
+        n_rel = (navels - c0) / scale[:, None]
+        kp_present = np.isfinite(s_rel).all(axis=1) & np.isfinite(n_rel).all(axis=1)
+        s_rel = np.where(kp_present[:, None], s_rel, 0.0)
+        n_rel = np.where(kp_present[:, None], n_rel, 0.0)
+        tol = tolerance / scale
+        inside = (
+            (np.abs(s_rel[:, 0]) <= w + tol)
+            & (np.abs(s_rel[:, 1]) <= h + tol)
+            & (np.abs(n_rel[:, 0]) <= w + tol)
+            & (np.abs(n_rel[:, 1]) <= h + tol)
+        )
+        # Outside the box the normalised coordinates may be huge: clamp so the maths stays
+        # finite (the status already says the number means nothing).
+        s_rel = np.clip(s_rel, -4.0, 4.0)
+        n_rel = np.clip(n_rel, -4.0, 4.0)
+
+        du = n_rel[:, 0] - s_rel[:, 0]
+        dv = n_rel[:, 1] - s_rel[:, 1]
+        length = np.hypot(du, dv)
+        phi_img = np.arctan2(dv, du)  # image direction φ' in (u, v), v down
+        direction = _wrap180(np.degrees(np.arctan2(-dv, du)))
+        roll = _fold90(direction)
+        theta = np.radians(roll)
+
+        c, s = np.cos(theta), np.sin(theta)
+        cos2 = c * c - s * s
+        w2, h2 = w * w, h * h
+        ill = np.abs(cos2) < np.sin(np.radians(2 * ILL_CONDITIONED_BAND_DEG))
+        safe = np.where(ill, 1.0, cos2)
+        a2 = (w2 * c * c - h2 * s * s) / safe
+        b2 = (h2 * c * c - w2 * s * s) / safe
+        near_circle = (a2 < b2) & (np.sqrt(np.maximum(a2, 0)) >= (1 - AXIS_RATIO_TOLERANCE) * np.sqrt(np.maximum(b2, 0)))
+        mean2 = (a2 + b2) / 2
+        a2 = np.where(near_circle, mean2, a2)
+        b2 = np.where(near_circle, mean2, b2)
+        contradicts = ~ill & ((b2 <= 0) | (a2 < b2))
+        # Fallback where the fit says nothing: a² + b² = W² + H² always holds, and the spheroid
+        # model with ratio m gives a² − b² = (|SN|/2)²(1 − 1/m²).
+        total = w2 + h2
+        diff = np.clip((length / 2) ** 2 * (1 - 1 / (m * m)), 0.0, total * (1 - 1e-9))
+        fallback = ill | contradicts | ~kp_present | ~box_ok
+        a2 = np.where(fallback, (total + diff) / 2, a2)
+        b2 = np.where(fallback, (total - diff) / 2, b2)
+        a = np.sqrt(np.maximum(a2, 1e-18))
+        b = np.sqrt(np.maximum(b2, 1e-18))
+
+        n = np.clip(length / (2 * a), 0.0, 1.0)
+        sign = np.where(front, 1.0, -1.0)
+        psi_abs = _abs_yaw_rad(n, m)
+        psi = sign * psi_abs
+
+        # Pixel uncertainty → n interval → |ψ| interval (|ψ| falls as n rises).
+        len_px = np.maximum(length * scale, 1e-9)
+        a_px = np.maximum(a * scale, 1e-9)
+        dn = n * np.sqrt((sigma / len_px) ** 2 + (sigma / (2 * a_px)) ** 2)
+        yaw_lo = np.degrees(_abs_yaw_rad(n + dn, m))
+        yaw_hi = np.degrees(_abs_yaw_rad(n - dn, m))
+
+        ratio = a / b
+        cos2_sil = np.clip((ratio * ratio - 1) / (m * m - 1), 0.0, 1.0)
+        yaw_sil = sign * np.degrees(np.arccos(np.sqrt(cos2_sil)))
+
+        denom = 1 - ratio * ratio * (1 - n * n)
+        m_est_raw = n * ratio / np.sqrt(np.maximum(denom, 1e-18))
+        m_est = np.where(np.isfinite(m_est_raw), m_est_raw, 0.0)
+
+        cos_psi = np.cos(psi)
+        axis = np.stack([cos_psi * np.cos(phi_img), cos_psi * np.sin(phi_img), -np.sin(psi)], axis=1)
+        if intrinsics is not None:
+            rays = np.stack(
+                [
+                    (c0[:, 0] - intrinsics.cx) / intrinsics.fx,
+                    (c0[:, 1] - intrinsics.cy) / intrinsics.fy,
+                    np.ones(count),
+                ],
+                axis=1,
+            )
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            rays = np.where(np.isfinite(rays).all(axis=1, keepdims=True), rays, [0.0, 0.0, 1.0])
+            axis = _rotate_to_rays(axis, rays)
+
+    status = np.full(count, OK, dtype=np.int8)
+    status[contradicts] = BOX_CONTRADICTS_AXIS
+    status[ill] = ILL_CONDITIONED
+    status[~inside] = KEYPOINT_OUTSIDE_BOX
+    status[~kp_present] = MISSING_KEYPOINT
+    status[~box_ok] = INVALID_BOX
+
+    a_out, b_out = a * scale, b * scale
+    outputs = [roll, direction, a_out, b_out, n, psi, yaw_lo, yaw_hi, yaw_sil, m_est]
+    finite = np.isfinite(axis).all(axis=1) & np.isfinite(centre).all(axis=1)
+    for arr in outputs:
+        finite &= np.isfinite(arr)
+    status[~finite & (status == OK)] = INVALID_BOX
+
+    def clean(x: F64) -> F64:
+        return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+    m_valid = (status == OK) & (denom > 1e-6) & (n > 0.05) & (m_est > 1.0) & np.isfinite(m_est_raw)
+    return PoseResult(
+        roll_deg=clean(roll),
+        direction_deg=clean(direction),
+        center=clean(centre),
+        a=clean(a_out),
+        b=clean(b_out),
+        ellipse_angle_img_deg=clean(-roll),
+        n=clean(n),
+        yaw_deg=clean(np.degrees(psi)),
+        yaw_abs_lo_deg=clean(yaw_lo),
+        yaw_abs_hi_deg=clean(yaw_hi),
+        yaw_silhouette_deg=clean(yaw_sil),
+        m_estimate=clean(m_est),
+        m_estimate_valid=m_valid,
+        axis=np.where(np.isfinite(axis), axis, 0.0),
+        status=status,
+    )
+
+
+def pose_of_fruits(
+    fruits: Sequence[Fruit],
+    m: float = 1.4,
+    *,
+    intrinsics: CameraIntrinsics | None = None,
+    pixel_sigma: float = 1.0,
+) -> PoseResult:
+    """``estimate_pose`` on schema objects."""
+    boxes, stems, navels, front = fruits_to_arrays(fruits)
+    return estimate_pose(boxes, stems, navels, front, m, intrinsics=intrinsics, pixel_sigma=pixel_sigma)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    m: float
+    fruits_used: int
+    fruits_total: int
+    spread: float  #: median absolute deviation of the per-fruit estimates used
+
+
+def calibrate_m(result: PoseResult, default: float = 1.4, min_yaw_deg: float = 20.0) -> Calibration:
+    """A robust project-wide m: the median of per-fruit estimates after a 3·MAD cut.
+
+    Fruits seen nearly side-on (|ψ| < ``min_yaw_deg``) carry little information about m
+    (n ≈ 1 makes m ≈ a/b whatever the ratio); they are left out.
+    """
+    use = result.m_estimate_valid & (np.abs(result.yaw_deg) >= min_yaw_deg) & (result.m_estimate < 5.0)
+    est = result.m_estimate[use]
+    if est.size == 0:
+        return Calibration(m=default, fruits_used=0, fruits_total=len(result), spread=0.0)
+    med = float(np.median(est))
+    mad = float(np.median(np.abs(est - med)))
+    keep = np.abs(est - med) <= 3 * 1.4826 * mad if mad > 0 else np.ones(est.size, dtype=bool)
+    kept = est[keep]
+    return Calibration(
+        m=float(np.median(kept)),
+        fruits_used=int(kept.size),
+        fruits_total=len(result),
+        spread=float(np.median(np.abs(kept - np.median(kept)))),
+    )
+
+
+def ellipse_polylines(result: PoseResult, points: int = 64) -> F64:
+    """N×points×2 outline of each fitted ellipse in image pixels, for drawing."""
+    t = np.linspace(0, 2 * np.pi, points, endpoint=False)
+    ang = np.radians(result.ellipse_angle_img_deg)[:, None]
+    ca, sa = np.cos(ang), np.sin(ang)
+    x = result.a[:, None] * np.cos(t)[None]
+    y = result.b[:, None] * np.sin(t)[None]
+    u = result.center[:, 0:1] + x * ca - y * sa
+    v = result.center[:, 1:2] + x * sa + y * ca
+    return np.stack([u, v], axis=2)
