@@ -33,6 +33,8 @@ ILL_CONDITIONED_BAND_DEG = 3.0
 #: a may fall this far (relative) below b before the box is said to contradict the axis:
 #: near-circular silhouettes (yaw → 90°) sit on that edge through rounding alone.
 AXIS_RATIO_TOLERANCE = 0.02
+#: The yaw interval spans n ± K standard deviations (K = 2: about 95 %).
+YAW_INTERVAL_K = 2.0
 
 
 @dataclass(frozen=True)
@@ -226,10 +228,17 @@ def estimate_pose(
         psi_abs = _abs_yaw_rad(n, m)
         psi = sign * psi_abs
 
-        # Pixel uncertainty → n interval → |ψ| interval (|ψ| falls as n rises).
+        # Pixel uncertainty → n interval → |ψ| interval (|ψ| falls as n rises). σ is the
+        # per-coordinate standard deviation of a label: |SN| gets √2·σ, a box half-size σ/√2,
+        # and a inherits the half-sizes through the fit (amplified by 1/cos 2θ near 45°).
         len_px = np.maximum(length * scale, 1e-9)
         a_px = np.maximum(a * scale, 1e-9)
-        dn = n * np.sqrt((sigma / len_px) ** 2 + (sigma / (2 * a_px)) ** 2)
+        cos2_c = np.maximum(np.abs(cos2), np.sin(np.radians(2 * ILL_CONDITIONED_BAND_DEG)))
+        sd_half = sigma / np.sqrt(2.0)
+        sd_a = (
+            np.hypot(w * scale * c * c, h * scale * s * s) * sd_half / (cos2_c * a_px)
+        )
+        dn = YAW_INTERVAL_K * n * np.sqrt((np.sqrt(2.0) * sigma / len_px) ** 2 + (sd_a / a_px) ** 2)
         yaw_lo = np.degrees(_abs_yaw_rad(n + dn, m))
         yaw_hi = np.degrees(_abs_yaw_rad(n - dn, m))
 
