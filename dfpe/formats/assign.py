@@ -1,0 +1,250 @@
+"""Assigning flat keypoints to boxes (LabelMe stores shapes flat, DESIGN §5).
+
+A stem or navel belongs to a box that contains it. Where boxes overlap, a point may lie in
+several; then the whole cluster of overlapping boxes is solved at once, one stem and one
+navel per box at most, minimising
+
+* 10 for every point left unassigned (every point is used if containment allows it), plus
+* per box with both keypoints: |midpoint(stem, navel) − box centre| / box diagonal, and
+* per box with one keypoint: 0.25.
+
+The midpoint cue is the geometry itself: a fruit's silhouette is centred on its box and the
+stem and navel project symmetrically about that centre (DESIGN §4), so the right pairing of
+two overlapping fruits puts each pair's midpoint on its own box's centre, whichever fruit is
+in front. Small clusters are solved exactly (every stem assignment enumerated, the navels
+then by ``scipy.optimize.linear_sum_assignment``); big ones by alternating linear
+assignments from a deterministic start. Every point that lay in more than one box, and every
+close call, is reported.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+UNASSIGNED_COST = 10.0
+SINGLE_COST = 0.25
+#: Alternative assignments within this much total cost of the best are reported as close calls.
+CLOSE_CALL = 0.02
+#: Clusters with more stem assignments than this are solved approximately (and say so).
+MAX_ENUMERATION = 4096
+_FORBIDDEN = 1e6
+
+
+@dataclass
+class Assignment:
+    """Result for B boxes: the index of each box's stem / navel (−1: none), and the notes."""
+
+    stem_of_box: NDArray[np.int64]
+    navel_of_box: NDArray[np.int64]
+    #: (kind, point index, reason, candidate boxes, chosen box or −1) for every point worth a word.
+    notes: list[tuple[str, int, str, tuple[int, ...], int]] = field(default_factory=list)
+    #: Clusters (as box index tuples) whose best assignment had a near-equal alternative.
+    close_calls: list[tuple[tuple[int, ...], float]] = field(default_factory=list)
+    #: Clusters solved by the approximate method.
+    approximate: list[tuple[int, ...]] = field(default_factory=list)
+
+
+def containment(points: NDArray[np.float64], boxes: NDArray[np.float64], tol: float) -> NDArray[np.bool_]:
+    """P×B: does box b (x1, y1, x2, y2) contain point p, within ``tol`` pixels."""
+    if len(points) == 0 or len(boxes) == 0:
+        return np.zeros((len(points), len(boxes)), dtype=bool)
+    x = points[:, 0:1]
+    y = points[:, 1:2]
+    return (
+        (x >= boxes[None, :, 0] - tol)
+        & (x <= boxes[None, :, 2] + tol)
+        & (y >= boxes[None, :, 1] - tol)
+        & (y <= boxes[None, :, 3] + tol)
+    )
+
+
+def _pair_cost(stems: NDArray[np.float64], navels: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """S×N×B midpoint cost (normalised by each box's diagonal)."""
+    centre = (boxes[:, :2] + boxes[:, 2:]) / 2.0
+    diag = np.hypot(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    mid = (stems[:, None, None, :] + navels[None, :, None, :]) / 2.0
+    return np.hypot(*(mid - centre[None, None]).transpose(3, 0, 1, 2)) / diag[None, None, :]
+
+
+class _Cluster:
+    """One connected cluster: local boxes, stems and navels with their costs."""
+
+    def __init__(self, boxes: list[int], stems: list[int], navels: list[int], cs: NDArray[np.bool_],
+                 cn: NDArray[np.bool_], pair: NDArray[np.float64]) -> None:
+        self.boxes, self.stems, self.navels = boxes, stems, navels
+        self.cs = cs[np.ix_(stems, boxes)]  # local S×B containment
+        self.cn = cn[np.ix_(navels, boxes)]
+        self.pair = pair[np.ix_(stems, navels, boxes)] if stems and navels else np.zeros((len(stems), len(navels), len(boxes)))
+
+    def _best_second(self, fixed: NDArray[np.int64], free_c: NDArray[np.bool_],
+                     cost_with: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
+        """Optimal assignment of the free kind given the fixed kind's per-box choice.
+
+        ``fixed[b]`` is the local index of the fixed-kind point in box b or −1;
+        ``cost_with[f, g, b]`` is the pair cost when fixed point f and free point g share box b.
+        Returns (total cost, free point index per box).
+        """
+        from scipy.optimize import linear_sum_assignment
+
+        nb = len(self.boxes)
+        ng = free_c.shape[0]
+        has = fixed >= 0
+        base = SINGLE_COST * int(has.sum())
+        out = np.full(nb, -1, dtype=np.int64)
+        if ng == 0:
+            return base, out
+        c = np.where(has[None, :], 0.0, SINGLE_COST) + np.zeros((ng, nb))
+        if has.any():
+            bi = np.nonzero(has)[0]
+            c[:, bi] = cost_with[fixed[bi], :, bi].T - SINGLE_COST
+        c = np.where(free_c, c, _FORBIDDEN)
+        full = np.concatenate([c, np.full((ng, ng), UNASSIGNED_COST)], axis=1)
+        rows, cols = linear_sum_assignment(full)
+        total = base + float(full[rows, cols].sum())
+        for r, k in zip(rows, cols):
+            if k < nb:
+                out[k] = r
+        return total, out
+
+    def _stem_choices(self) -> list[list[int]]:
+        return [[int(b) for b in np.nonzero(self.cs[i])[0]] + [-1] for i in range(len(self.stems))]
+
+    def solve(self) -> tuple[NDArray[np.int64], NDArray[np.int64], float, float, bool]:
+        """(stem per box, navel per box, best cost, second-best cost or inf, exact?)."""
+        nb = len(self.boxes)
+        choices = self._stem_choices()
+        count = 1
+        for ch in choices:
+            count *= len(ch)
+        if count <= MAX_ENUMERATION:
+            best: tuple[float, NDArray[np.int64], NDArray[np.int64]] | None = None
+            second = np.inf
+            for combo in itertools.product(*choices):
+                used = [b for b in combo if b >= 0]
+                if len(used) != len(set(used)):
+                    continue
+                stem_of = np.full(nb, -1, dtype=np.int64)
+                for i, b in enumerate(combo):
+                    if b >= 0:
+                        stem_of[b] = i
+                unassigned = UNASSIGNED_COST * (len(combo) - len(used))
+                cost, navel_of = self._best_second(stem_of, self.cn, self.pair)
+                cost += unassigned
+                if best is None or cost < best[0] - 1e-12:
+                    if best is not None:
+                        second = min(second, best[0])
+                    best = (cost, stem_of, navel_of)
+                else:
+                    second = min(second, cost)
+            assert best is not None
+            return best[1], best[2], best[0], second, True
+        # Approximate: alternate exact navel-given-stems and stem-given-navels assignments.
+        pair_t = self.pair.transpose(1, 0, 2)
+        _, stem_of = self._best_second(np.full(nb, -1, dtype=np.int64), self.cs, pair_t)
+        navel_of = np.full(nb, -1, dtype=np.int64)
+        prev = None
+        for _ in range(20):
+            _, navel_of = self._best_second(stem_of, self.cn, self.pair)
+            _, stem_of = self._best_second(navel_of, self.cs, pair_t)
+            state = (tuple(stem_of), tuple(navel_of))
+            if state == prev:
+                break
+            prev = state
+        return stem_of, navel_of, self.total(stem_of, navel_of), np.inf, False
+
+    def total(self, stem_of: NDArray[np.int64], navel_of: NDArray[np.int64]) -> float:
+        cost = UNASSIGNED_COST * (len(self.stems) - int((stem_of >= 0).sum()))
+        cost += UNASSIGNED_COST * (len(self.navels) - int((navel_of >= 0).sum()))
+        for b in range(len(self.boxes)):
+            s, n = stem_of[b], navel_of[b]
+            if s >= 0 and n >= 0:
+                cost += float(self.pair[s, n, b])
+            elif s >= 0 or n >= 0:
+                cost += SINGLE_COST
+        return cost
+
+
+def _clusters(cs: NDArray[np.bool_], cn: NDArray[np.bool_]) -> list[tuple[list[int], list[int], list[int]]]:
+    """Connected components of boxes linked by shared points, with their points."""
+    nb = cs.shape[1]
+    parent = list(range(nb))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for c in (cs, cn):
+        for row in c:
+            idx = np.nonzero(row)[0]
+            for j in idx[1:]:
+                a, b = find(int(idx[0])), find(int(j))
+                if a != b:
+                    parent[b] = a
+    groups: dict[int, tuple[list[int], list[int], list[int]]] = {}
+    for b in range(nb):
+        groups.setdefault(find(b), ([], [], []))[0].append(b)
+    for kind, c in ((1, cs), (2, cn)):
+        for p, row in enumerate(c):
+            idx = np.nonzero(row)[0]
+            if len(idx):
+                groups[find(int(idx[0]))][kind].append(p)
+    return list(groups.values())
+
+
+def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], navels: NDArray[np.float64],
+                     tol: float) -> Assignment:
+    """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    stems = np.asarray(stems, dtype=np.float64).reshape(-1, 2)
+    navels = np.asarray(navels, dtype=np.float64).reshape(-1, 2)
+    nb = len(boxes)
+    cs = containment(stems, boxes, tol)
+    cn = containment(navels, boxes, tol)
+    result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
+    for kind, c in (("stem", cs), ("navel", cn)):
+        for p in np.nonzero(~c.any(axis=1))[0]:
+            result.notes.append((kind, int(p), "outside", (), -1))
+    if nb == 0:
+        return result
+    # Fast path: every point in at most one box and no box with two of a kind (the usual file).
+    if (cs.sum(axis=1) <= 1).all() and (cn.sum(axis=1) <= 1).all() and (cs.sum(axis=0) <= 1).all() \
+            and (cn.sum(axis=0) <= 1).all():
+        for p, b in zip(*np.nonzero(cs)):
+            result.stem_of_box[b] = p
+        for p, b in zip(*np.nonzero(cn)):
+            result.navel_of_box[b] = p
+        return result
+    pair = _pair_cost(stems, navels, boxes) if len(stems) and len(navels) else np.zeros((len(stems), len(navels), nb))
+    for bl, sl, nl in _clusters(cs, cn):
+        if not sl and not nl:
+            continue
+        cl = _Cluster(bl, sl, nl, cs, cn, pair)
+        stem_of, navel_of, best, second, exact = cl.solve()
+        key = tuple(bl)
+        if not exact:
+            result.approximate.append(key)
+        if len(bl) > 1 and second - best < CLOSE_CALL:
+            result.close_calls.append((key, float(second - best)))
+        for lb, b in enumerate(bl):
+            if stem_of[lb] >= 0:
+                result.stem_of_box[b] = sl[stem_of[lb]]
+            if navel_of[lb] >= 0:
+                result.navel_of_box[b] = nl[navel_of[lb]]
+    for kind, c, of_box in (("stem", cs, result.stem_of_box), ("navel", cn, result.navel_of_box)):
+        chosen = {int(p): b for b, p in enumerate(of_box) if p >= 0}
+        for p in range(c.shape[0]):
+            cand = tuple(int(b) for b in np.nonzero(c[p])[0])
+            if not cand:
+                continue
+            got = chosen.get(p, -1)
+            if got < 0:
+                result.notes.append((kind, p, "unassigned", cand, -1))
+            elif len(cand) > 1:
+                result.notes.append((kind, p, "ambiguous", cand, got))
+    return result

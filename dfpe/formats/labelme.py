@@ -1,0 +1,386 @@
+"""LabelMe 5.2.1 JSON in the paper's convention (DESIGN §5).
+
+One JSON per image. A fruit is a ``rectangle`` labelled ``dragon_fruit`` with ``group_id``
+0 (front) or 1 (back); ``fruit_front`` / ``fruit_back`` rectangle labels are read too. Its
+keypoints are ``point`` shapes labelled ``stem`` / ``navel`` with ``group_id`` 0 (visible) or
+1 (occluded). Shapes are flat, so keypoints are assigned to boxes by containment and a
+global assignment (:mod:`dfpe.formats.assign`); every ambiguity becomes a warning.
+
+Trust nothing in the file: size, JSON syntax (NaN/Infinity refused), types, magnitudes and
+counts are checked, and ``imagePath`` (relative to the JSON) must resolve — symlinks
+followed — inside one of ``roots``. Default root: the JSON's own folder. Callers that keep
+images elsewhere in a project (``labels/alice/x.json`` → ``../../images/x.jpg``) pass the
+project folder; ``dfpe convert`` passes SRC. When the image exists its real size (after
+EXIF orientation) must equal imageWidth × imageHeight; otherwise an embedded ``imageData``
+gives the size; with neither, the JSON's size is used and a warning says so.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from dfpe.errors import FormatError, ImageError
+from dfpe.formats.assign import assign_keypoints
+from dfpe.fsutil import atomic_write_text
+from dfpe.imageio import image_size, image_size_from_bytes
+from dfpe.schema import EDGE_TOLERANCE_PX, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+
+LABELME_VERSION = "5.2.1"
+FRUIT_LABEL = "dragon_fruit"
+ORIENTATION_LABELS = {"fruit_front": Orientation.front, "fruit_back": Orientation.back}
+KEYPOINT_LABELS = ("stem", "navel")
+
+#: Refuse JSON files bigger than this (an embedded 20 MP JPEG is ~13 MB of base64).
+MAX_JSON_BYTES = 50 * 1024 * 1024
+MAX_SHAPES = 100_000
+#: Largest coordinate or image side accepted (pixels); far beyond any camera.
+MAX_COORD = 1e6
+MAX_PATH_CHARS = 4096
+
+
+@dataclass
+class LabelmeResult:
+    annotation: Annotation
+    #: The image the JSON refers to, absolute and resolved (it may not exist: see ``image_exists``).
+    image_path: Path
+    image_exists: bool
+    #: The embedded base64 image, if any (lets an export materialise a missing image file).
+    image_data: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"non-finite number {name} is not allowed")
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise FormatError(path, "file not found") from None
+    except OSError as exc:
+        raise FormatError(path, f"cannot stat file: {exc.strerror or exc}") from None
+    if not path.is_file():
+        raise FormatError(path, "not a regular file")
+    if st.st_size > MAX_JSON_BYTES:
+        raise FormatError(path, f"file is {st.st_size:,} bytes, more than the {MAX_JSON_BYTES:,} allowed for a LabelMe JSON")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise FormatError(path, f"cannot read file: {exc.strerror or exc}") from None
+    try:
+        return json.loads(raw, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise FormatError(path, f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except RecursionError:
+        raise FormatError(path, "JSON nested too deeply") from None
+    except ValueError as exc:  # NaN/Infinity, or an integer literal too long to convert
+        raise FormatError(path, f"invalid JSON value: {exc}") from None
+
+
+def _number(v: Any, path: Path, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise FormatError(path, f"{where} = {v!r:.60} is not a number")
+    if isinstance(v, int):
+        if abs(v) > MAX_COORD:
+            raise FormatError(path, f"{where} = {v} is out of range (|value| > {MAX_COORD:g})")
+        return float(v)
+    if not math.isfinite(v) or abs(v) > MAX_COORD:
+        raise FormatError(path, f"{where} = {v!r} is out of range or not finite")
+    return v
+
+
+def _points(v: Any, path: Path, where: str) -> list[tuple[float, float]]:
+    if not isinstance(v, list):
+        raise FormatError(path, f"{where}.points is {type(v).__name__}, not a list")
+    out = []
+    for i, p in enumerate(v):
+        if not isinstance(p, list) or len(p) != 2:
+            raise FormatError(path, f"{where}.points[{i}] = {p!r:.60} is not an [x, y] pair")
+        out.append((_number(p[0], path, f"{where}.points[{i}][0]"), _number(p[1], path, f"{where}.points[{i}][1]")))
+    return out
+
+
+def _size_field(doc: dict[str, Any], key: str, path: Path) -> int | None:
+    v = doc.get(key)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int):
+        if isinstance(v, float) and v.is_integer() and 0 < v <= MAX_COORD:
+            return int(v)
+        raise FormatError(path, f"{key} = {v!r:.60} is not a positive integer")
+    if not 0 < v <= MAX_COORD:
+        raise FormatError(path, f"{key} = {v} is out of range")
+    return v
+
+
+def _within(p: Path, roots: Sequence[Path]) -> Path | None:
+    """The deepest root that contains ``p`` (both resolved), or None."""
+    best = None
+    for r in roots:
+        if p == r or p.is_relative_to(r):
+            if best is None or len(r.parts) > len(best.parts):
+                best = r
+    return best
+
+
+def resolve_image_path(json_path: Path, image_path: str, roots: Sequence[Path]) -> tuple[Path, Path]:
+    """(resolved image path, the root containing it); FormatError when it escapes every root."""
+    if not isinstance(image_path, str) or not image_path.strip():
+        raise FormatError(json_path, f"imagePath = {image_path!r:.60} is not a non-empty string")
+    if len(image_path) > MAX_PATH_CHARS or "\x00" in image_path:
+        raise FormatError(json_path, "imagePath is too long or contains a NUL byte")
+    rel = image_path.replace("\\", "/")  # LabelMe on Windows writes backslashes
+    candidate = Path(rel)
+    if not candidate.is_absolute():
+        candidate = json_path.parent / candidate
+    try:
+        resolved = candidate.resolve()  # follows symlinks: a link pointing out is an escape too
+    except (OSError, RuntimeError) as exc:
+        raise FormatError(json_path, f"imagePath {image_path!r} cannot be resolved: {exc}") from None
+    root = _within(resolved, roots)
+    if root is None:
+        shown = ", ".join(str(r) for r in roots)
+        raise FormatError(json_path, f"imagePath {image_path!r} resolves to {resolved}, outside the allowed folder(s) {shown}")
+    return resolved, root
+
+
+def _validation_message(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors()[:5]:
+        loc = ".".join(str(x) for x in err.get("loc", ()))
+        parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+    more = len(exc.errors()) - 5
+    return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
+
+
+def _fmt(x: float, y: float) -> str:
+    return f"({x:.6g}, {y:.6g})"
+
+
+def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",
+                 check_image: bool = True) -> LabelmeResult:
+    """Read one LabelMe JSON into an :class:`Annotation` (see the module docstring).
+
+    ``check_image=False`` trusts imageWidth/imageHeight and never opens the image (faster on
+    huge folders whose images were checked already); the default verifies them.
+    """
+    path = Path(path).absolute()
+    root_list = [Path(r).resolve() for r in roots] if roots else [path.parent.resolve()]
+    doc = _load_json(path)
+    if not isinstance(doc, dict):
+        raise FormatError(path, f"top level is a JSON {type(doc).__name__}, not an object")
+    warnings: list[str] = []
+    version = doc.get("version")
+    if not isinstance(version, str) or not version.startswith("5."):
+        warnings.append(f"{path}: LabelMe version {version!r} is not 5.x; read as {LABELME_VERSION}")
+    if "shapes" not in doc:
+        raise FormatError(path, "missing key 'shapes'")
+    shapes = doc["shapes"]
+    if not isinstance(shapes, list):
+        raise FormatError(path, f"shapes is a {type(shapes).__name__}, not a list")
+    if len(shapes) > MAX_SHAPES:
+        raise FormatError(path, f"{len(shapes):,} shapes, more than the {MAX_SHAPES:,} allowed")
+    if "imagePath" not in doc:
+        raise FormatError(path, "missing key 'imagePath'")
+    image_path, root = resolve_image_path(path, doc["imagePath"], root_list)
+    width_j = _size_field(doc, "imageWidth", path)
+    height_j = _size_field(doc, "imageHeight", path)
+    image_data = doc.get("imageData")
+    if image_data is not None and not isinstance(image_data, str):
+        raise FormatError(path, f"imageData is a {type(image_data).__name__}, not a base64 string or null")
+
+    exists = image_path.is_file()
+    real: tuple[int, int] | None = None
+    source = ""
+    if exists and (check_image or width_j is None or height_j is None):
+        try:
+            real = image_size(image_path)
+        except ImageError as exc:
+            raise ImageError(image_path, f"{exc.reason} (the imagePath of {path})") from None
+        source = f"the image {image_path}"
+    elif not exists and image_data:
+        try:
+            blob = base64.b64decode(image_data, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise FormatError(path, f"imageData is not valid base64: {exc}") from None
+        try:
+            real = image_size_from_bytes(blob, path)
+        except ImageError as exc:
+            raise ImageError(path, f"embedded imageData: {exc.reason}") from None
+        source = "the embedded imageData"
+    elif not exists:
+        warnings.append(f"{path}: image {image_path} not found and no imageData; size taken from imageWidth/imageHeight")
+    if real is not None and width_j is not None and height_j is not None and real != (width_j, height_j):
+        hint = (" — it matches the image before EXIF rotation: the labels were drawn on an unrotated view"
+                if real == (height_j, width_j) else "")
+        raise FormatError(path, f"imageWidth x imageHeight = {width_j}x{height_j} but {source} is "
+                                f"{real[0]}x{real[1]} (after EXIF orientation){hint}")
+    if real is not None:
+        width, height = real
+    elif width_j is not None and height_j is not None:
+        width, height = width_j, height_j
+    else:
+        raise FormatError(path, "missing imageWidth/imageHeight and no image or imageData to take the size from")
+
+    boxes: list[tuple[float, float, float, float]] = []
+    box_orient: list[Orientation] = []
+    box_shape: list[int] = []
+    kps: dict[str, list[tuple[float, float, bool, int]]] = {"stem": [], "navel": []}
+    ignored: Counter[tuple[str, str]] = Counter()
+    for k, shape in enumerate(shapes):
+        where = f"shapes[{k}]"
+        if not isinstance(shape, dict):
+            raise FormatError(path, f"{where} is a {type(shape).__name__}, not an object")
+        label = shape.get("label")
+        stype = shape.get("shape_type", "polygon")
+        if not isinstance(label, str):
+            raise FormatError(path, f"{where}.label = {label!r:.60} is not a string")
+        if not isinstance(stype, str):
+            raise FormatError(path, f"{where}.shape_type = {stype!r:.60} is not a string")
+        gid = shape.get("group_id")
+        if gid is not None and (isinstance(gid, bool) or not isinstance(gid, int)):
+            raise FormatError(path, f"{where}.group_id = {gid!r:.60} is not an integer or null")
+        is_fruit = label == FRUIT_LABEL or label in ORIENTATION_LABELS
+        if is_fruit and stype == "rectangle":
+            pts = _points(shape.get("points"), path, where)
+            if len(pts) not in (2, 4):
+                raise FormatError(path, f"{where}: a rectangle needs 2 (or 4) corner points, got {len(pts)}")
+            xs = [p[0] for p in pts]
+            ys = [p[1] for p in pts]
+            x1, x2, y1, y2 = min(xs), max(xs), min(ys), max(ys)
+            if not (x1 < x2 and y1 < y2):
+                raise FormatError(path, f"{where}: empty rectangle {pts}")
+            if label in ORIENTATION_LABELS:
+                orient = ORIENTATION_LABELS[label]
+            elif gid == 0:
+                orient = Orientation.front
+            elif gid == 1:
+                orient = Orientation.back
+            else:
+                # Dropping the box would teach a detector that this fruit is background.
+                raise FormatError(path, f"{where}: dragon_fruit rectangle has group_id {gid!r}; the convention "
+                                        "needs 0 (fruit_front) or 1 (fruit_back)")
+            boxes.append((x1, y1, x2, y2))
+            box_orient.append(orient)
+            box_shape.append(k)
+        elif label in KEYPOINT_LABELS and stype == "point":
+            pts = _points(shape.get("points"), path, where)
+            if len(pts) != 1:
+                raise FormatError(path, f"{where}: a {label} point needs exactly 1 point, got {len(pts)}")
+            if gid is None:
+                warnings.append(f"{path}: {where} {label} at {_fmt(*pts[0])} has no group_id; taken as visible")
+                visible = True
+            elif gid in (0, 1):
+                visible = gid == 0
+            else:
+                raise FormatError(path, f"{where}: {label} has group_id {gid}; the convention needs 0 (visible) or 1 (occluded)")
+            kps[label].append((pts[0][0], pts[0][1], visible, k))
+        else:
+            ignored[(label, stype)] += 1
+    for (label, stype), n in sorted(ignored.items()):
+        warnings.append(f"{path}: {n} shape(s) labelled {label!r} of type {stype!r} ignored (not part of the convention)")
+
+    stems = np.array([(x, y) for x, y, _, _ in kps["stem"]], dtype=np.float64).reshape(-1, 2)
+    navels = np.array([(x, y) for x, y, _, _ in kps["navel"]], dtype=np.float64).reshape(-1, 2)
+    result = assign_keypoints(np.array(boxes, dtype=np.float64).reshape(-1, 4), stems, navels, EDGE_TOLERANCE_PX)
+    for kind, p, reason, cand, got in result.notes:
+        x, y, _, k = kps[kind][p]
+        pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
+        cands = ", ".join(f"shapes[{box_shape[b]}]" for b in cand)
+        if reason == "outside":
+            warnings.append(f"{path}: {pt} lies in no dragon_fruit box; ignored")
+        elif reason == "unassigned":
+            warnings.append(f"{path}: {pt} not used: every box containing it ({cands}) already has a {kind}")
+        else:
+            warnings.append(f"{path}: {pt} lies in {len(cand)} boxes ({cands}); assigned to shapes[{box_shape[got]}]")
+    for cluster, margin in result.close_calls:
+        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
+        warnings.append(f"{path}: keypoint assignment among overlapping boxes {names} is a close call "
+                        f"(next best differs by {margin:.3f}); check it")
+    for cluster in result.approximate:
+        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
+        warnings.append(f"{path}: {len(cluster)} overlapping boxes ({names}); assignment solved approximately")
+
+    rel = image_path.relative_to(root).as_posix() if image_path != root else image_path.name
+    try:
+        fruits = []
+        for b, (x1, y1, x2, y2) in enumerate(boxes):
+            stem = navel = None
+            if (s := result.stem_of_box[b]) >= 0:
+                x, y, vis, _ = kps["stem"][s]
+                stem = Keypoint(x=x, y=y, visible=vis)
+            if (n := result.navel_of_box[b]) >= 0:
+                x, y, vis, _ = kps["navel"][n]
+                navel = Keypoint(x=x, y=y, visible=vis)
+            fruits.append(Fruit(box=Box(x1=x1, y1=y1, x2=x2, y2=y2), orientation=box_orient[b], stem=stem,
+                                navel=navel, annotator=annotator))
+        annotation = Annotation(image=ImageRecord(path=rel, width=width, height=height), annotator=annotator,
+                                fruits=fruits)
+    except ValidationError as exc:
+        raise FormatError(path, _validation_message(exc)) from None
+    return LabelmeResult(annotation=annotation, image_path=image_path, image_exists=exists,
+                         image_data=image_data if image_data else None, warnings=warnings)
+
+
+def _shape(label: str, points: list[list[float]], group_id: int, shape_type: str) -> dict[str, Any]:
+    return {"label": label, "points": points, "group_id": group_id, "description": "",
+            "shape_type": shape_type, "flags": {}, "mask": None}
+
+
+def to_labelme_dict(annotation: Annotation, image_path: str, image_data: str | None = None) -> dict[str, Any]:
+    """The LabelMe 5.2.1 document for ``annotation`` (floats kept as floats, never rounded)."""
+    shapes: list[dict[str, Any]] = []
+    for f in annotation.fruits:
+        b = f.box
+        shapes.append(_shape(FRUIT_LABEL, [[b.x1, b.y1], [b.x2, b.y2]],
+                             0 if f.orientation == Orientation.front else 1, "rectangle"))
+        for name in KEYPOINT_LABELS:
+            kp: Keypoint | None = getattr(f, name)
+            if kp is not None:
+                shapes.append(_shape(name, [[kp.x, kp.y]], 0 if kp.visible else 1, "point"))
+    return {
+        "version": LABELME_VERSION,
+        "flags": {},
+        "shapes": shapes,
+        "imagePath": image_path,
+        "imageData": image_data,
+        "imageHeight": annotation.image.height,
+        "imageWidth": annotation.image.width,
+    }
+
+
+def write_labelme(path: str | Path, annotation: Annotation, image_path: str, embed_image: bool = False) -> None:
+    """Write ``annotation`` as LabelMe JSON atomically; ``image_path`` is relative to the JSON.
+
+    ``embed_image`` stores the image file's bytes as base64 ``imageData`` (LabelMe's default,
+    but it makes folders slow to browse; off by default).
+    """
+    path = Path(path)
+    data = None
+    if embed_image:
+        src = Path(image_path)
+        src = src if src.is_absolute() else path.parent / src
+        try:
+            data = base64.b64encode(src.read_bytes()).decode("ascii")
+        except OSError as exc:
+            raise ImageError(src, f"cannot embed image: {exc.strerror or exc}") from None
+    text = json.dumps(to_labelme_dict(annotation, image_path, data), indent=2, ensure_ascii=False, allow_nan=False)
+    atomic_write_text(path, text + "\n")
+
+
+__all__ = ["LabelmeResult", "read_labelme", "to_labelme_dict", "write_labelme", "resolve_image_path",
+           "LABELME_VERSION", "FRUIT_LABEL", "MAX_JSON_BYTES", "MAX_SHAPES"]
