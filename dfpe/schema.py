@@ -169,7 +169,11 @@ class ProjectSettings(_Frozen):
     dispute_iou: FiniteFloat = Field(default=0.7, ge=0.0, le=1.0)
     dispute_kp_fraction: FiniteFloat = Field(default=0.05, gt=0.0, le=1.0)
     dispute_droll_deg: FiniteFloat = Field(default=10.0, gt=0.0, le=180.0)
-    dispute_dyaw_deg: FiniteFloat = Field(default=15.0, gt=0.0, le=180.0)
+    #: A yaw difference is a dispute only if the two propagated |yaw| intervals are disjoint
+    #: *and* it exceeds this (DESIGN §4.7: 6° is noise at yaw 5°, a dispute at 60°).
+    dispute_dyaw_deg: FiniteFloat = Field(default=5.0, gt=0.0, le=180.0)
+    #: Two annotators' boxes below this IoU are different fruits (each a missed_fruit dispute).
+    dispute_match_iou: FiniteFloat = Field(default=0.3, gt=0.0, le=1.0)
 
 
 def is_finite(*values: float) -> bool:
