@@ -104,18 +104,6 @@ def fruits_to_arrays(fruits: Sequence[Fruit]) -> tuple[F64, F64, F64, NDArray[np
     return boxes, kps[:, 0], kps[:, 1], front
 
 
-def _wrap180(deg: F64) -> F64:
-    """Into (-180, 180]."""
-    out = np.mod(deg + 180.0, 360.0) - 180.0
-    return np.where(out <= -180.0, out + 360.0, out)
-
-
-def _fold90(deg: F64) -> F64:
-    """A line's inclination: into (-90, 90]."""
-    out = np.mod(deg + 90.0, 180.0) - 90.0
-    return np.where(out <= -90.0, out + 180.0, out)
-
-
 def _abs_yaw_rad(n: F64, m: F64) -> F64:
     """|ψ| = arctan(m·√(1 − n²) / n), 90° at n = 0."""
     n = np.clip(n, 0.0, 1.0)
@@ -128,6 +116,11 @@ def _rotate_to_rays(d: F64, rays: F64) -> F64:
     c = rays[:, 2:3]
     vxd = np.cross(v, d)
     return d + vxd + np.cross(v, vxd) / (1.0 + c)
+
+
+#: Fruits per internal block: the ~60 temporaries of a block stay in cache, which is 2–3×
+#: faster than one pass over a million fruits.
+BLOCK = 32768
 
 
 def estimate_pose(
@@ -145,7 +138,7 @@ def estimate_pose(
 
     ``boxes`` N×4 (x1, y1, x2, y2); ``stems``/``navels`` N×2 with NaN where absent;
     ``front`` N booleans; ``m`` the 3D major/minor ratio (scalar or N); ``pixel_sigma``
-    the label uncertainty in pixels, propagated into the yaw interval.
+    the per-coordinate label uncertainty in pixels, propagated into the yaw interval.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     count = boxes.shape[0]
@@ -153,8 +146,29 @@ def estimate_pose(
     navels = np.asarray(navels, dtype=np.float64).reshape(count, 2)
     front = np.asarray(front, dtype=bool).reshape(count)
     m = np.broadcast_to(np.asarray(m, dtype=np.float64), (count,))
-    m = np.where(np.isfinite(m) & (m > 1.0 + 1e-6), m, 1.0 + 1e-6)
     sigma = np.broadcast_to(np.asarray(pixel_sigma, dtype=np.float64), (count,))
+    if count <= BLOCK:
+        return _estimate_block(boxes, stems, navels, front, m, intrinsics, sigma, tolerance)
+    parts = [
+        _estimate_block(boxes[i : i + BLOCK], stems[i : i + BLOCK], navels[i : i + BLOCK], front[i : i + BLOCK],
+                        m[i : i + BLOCK], intrinsics, sigma[i : i + BLOCK], tolerance)
+        for i in range(0, count, BLOCK)
+    ]
+    return PoseResult(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in PoseResult.__dataclass_fields__})
+
+
+def _estimate_block(
+    boxes: F64,
+    stems: F64,
+    navels: F64,
+    front: NDArray[np.bool_],
+    m: F64,
+    intrinsics: CameraIntrinsics | None,
+    sigma: F64,
+    tolerance: float,
+) -> PoseResult:
+    count = boxes.shape[0]
+    m = np.where(np.isfinite(m) & (m > 1.0 + 1e-6), m, 1.0 + 1e-6)
     sigma = np.where(np.isfinite(sigma) & (sigma >= 0), sigma, 0.0)
 
     with np.errstate(all="ignore"):
@@ -196,18 +210,22 @@ def estimate_pose(
         du = n_rel[:, 0] - s_rel[:, 0]
         dv = n_rel[:, 1] - s_rel[:, 1]
         length = np.hypot(du, dv)
-        phi_img = np.arctan2(dv, du)  # image direction φ' in (u, v), v down
-        direction = _wrap180(np.degrees(np.arctan2(-dv, du)))
-        roll = _fold90(direction)
-        theta = np.radians(roll)
-
-        c, s = np.cos(theta), np.sin(theta)
-        cos2 = c * c - s * s
+        direction = np.degrees(np.arctan2(-dv, du))  # [-180, 180]
+        direction = np.where(direction <= -180.0, direction + 360.0, direction)
+        roll = direction - 180.0 * (direction > 90.0) + 180.0 * (direction <= -90.0)
+        # cos²θ, sin²θ and the image direction φ' straight from SN: no trigonometry (these
+        # transcendental calls were most of the run time). A zero-length SN reads as θ = 0.
+        has_len = length > 0
+        inv_len = 1.0 / np.where(has_len, length, 1.0)
+        cos_phi = np.where(has_len, du * inv_len, 1.0)  # φ' in (u, v), v down
+        sin_phi = dv * inv_len
+        cc, ss = cos_phi * cos_phi, sin_phi * sin_phi
+        cos2 = cc - ss
         w2, h2 = w * w, h * h
         ill = np.abs(cos2) < np.sin(np.radians(2 * ILL_CONDITIONED_BAND_DEG))
         safe = np.where(ill, 1.0, cos2)
-        a2 = (w2 * c * c - h2 * s * s) / safe
-        b2 = (h2 * c * c - w2 * s * s) / safe
+        a2 = (w2 * cc - h2 * ss) / safe
+        b2 = (h2 * cc - w2 * ss) / safe
         near_circle = (a2 < b2) & (np.sqrt(np.maximum(a2, 0)) >= (1 - AXIS_RATIO_TOLERANCE) * np.sqrt(np.maximum(b2, 0)))
         mean2 = (a2 + b2) / 2
         a2 = np.where(near_circle, mean2, a2)
@@ -225,8 +243,12 @@ def estimate_pose(
 
         n = np.clip(length / (2 * a), 0.0, 1.0)
         sign = np.where(front, 1.0, -1.0)
-        psi_abs = _abs_yaw_rad(n, m)
-        psi = sign * psi_abs
+        # cos ψ and sin ψ algebraically from n (tan|ψ| = m·√(1 − n²)/n).
+        root = m * np.sqrt(1.0 - n * n)
+        hyp = np.hypot(n, root)
+        cos_psi = n / hyp
+        sin_psi = sign * root / hyp
+        psi = sign * np.arctan2(root, n)
 
         # Pixel uncertainty → n interval → |ψ| interval (|ψ| falls as n rises). σ is the
         # per-coordinate standard deviation of a label: |SN| gets √2·σ, a box half-size σ/√2,
@@ -236,7 +258,7 @@ def estimate_pose(
         cos2_c = np.maximum(np.abs(cos2), np.sin(np.radians(2 * ILL_CONDITIONED_BAND_DEG)))
         sd_half = sigma / np.sqrt(2.0)
         sd_a = (
-            np.hypot(w * scale * c * c, h * scale * s * s) * sd_half / (cos2_c * a_px)
+            np.hypot(w * scale * cc, h * scale * ss) * sd_half / (cos2_c * a_px)
         )
         dn = YAW_INTERVAL_K * n * np.sqrt((np.sqrt(2.0) * sigma / len_px) ** 2 + (sd_a / a_px) ** 2)
         yaw_lo = np.degrees(_abs_yaw_rad(n + dn, m))
@@ -250,8 +272,7 @@ def estimate_pose(
         m_est_raw = n * ratio / np.sqrt(np.maximum(denom, 1e-18))
         m_est = np.where(np.isfinite(m_est_raw), m_est_raw, 0.0)
 
-        cos_psi = np.cos(psi)
-        axis = np.stack([cos_psi * np.cos(phi_img), cos_psi * np.sin(phi_img), -np.sin(psi)], axis=1)
+        axis = np.stack([cos_psi * cos_phi, cos_psi * sin_phi, -sin_psi], axis=1)
         if intrinsics is not None:
             rays = np.stack(
                 [
@@ -273,33 +294,36 @@ def estimate_pose(
     status[~box_ok] = INVALID_BOX
 
     a_out, b_out = a * scale, b * scale
-    outputs = [roll, direction, a_out, b_out, n, psi, yaw_lo, yaw_hi, yaw_sil, m_est]
-    finite = np.isfinite(axis).all(axis=1) & np.isfinite(centre).all(axis=1)
-    for arr in outputs:
-        finite &= np.isfinite(arr)
-    status[~finite & (status == OK)] = INVALID_BOX
-
-    def clean(x: F64) -> F64:
-        return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
-
     m_valid = (status == OK) & (denom > 1e-6) & (n > 0.05) & (m_est > 1.0) & np.isfinite(m_est_raw)
-    return PoseResult(
-        roll_deg=clean(roll),
-        direction_deg=clean(direction),
-        center=clean(centre),
-        a=clean(a_out),
-        b=clean(b_out),
-        ellipse_angle_img_deg=clean(-roll),
-        n=clean(n),
-        yaw_deg=clean(np.degrees(psi)),
-        yaw_abs_lo_deg=clean(yaw_lo),
-        yaw_abs_hi_deg=clean(yaw_hi),
-        yaw_silhouette_deg=clean(yaw_sil),
-        m_estimate=clean(m_est),
-        m_estimate_valid=m_valid,
-        axis=np.where(np.isfinite(axis), axis, 0.0),
-        status=status,
-    )
+    fields = {
+        "roll_deg": roll,
+        "direction_deg": direction,
+        "center": centre,
+        "a": a_out,
+        "b": b_out,
+        "ellipse_angle_img_deg": -roll,
+        "n": n,
+        "yaw_deg": np.degrees(psi),
+        "yaw_abs_lo_deg": yaw_lo,
+        "yaw_abs_hi_deg": yaw_hi,
+        "yaw_silhouette_deg": yaw_sil,
+        "m_estimate": m_est,
+        "axis": axis,
+    }
+    # The maths above keeps finite inputs finite; this is the guarantee, made cheap: one sum
+    # per array proves it in the common case, a per-row scan runs only when it fails.
+    with np.errstate(all="ignore"):
+        suspect = [k for k, v in fields.items() if not np.isfinite(v.sum())]
+    if suspect:
+        bad = np.zeros(count, dtype=bool)
+        for k in suspect:
+            v = fields[k]
+            row_bad = ~np.isfinite(v) if v.ndim == 1 else ~np.isfinite(v).all(axis=1)
+            bad |= row_bad
+            fields[k] = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+        status[bad & (status == OK)] = INVALID_BOX
+        m_valid &= ~bad
+    return PoseResult(**fields, m_estimate_valid=m_valid, status=status)
 
 
 def pose_of_fruits(
