@@ -22,6 +22,14 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+@app.callback()
+def _root(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages."),
+) -> None:
+    """DFPE Studio: dragon-fruit pose annotation, review, export and pre-annotation."""
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+
 #: Library command modules, in the order their commands are listed in --help.
 COMMAND_MODULES: list[str] = [
     "dfpe.commands.pose",

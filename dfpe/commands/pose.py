@@ -1,0 +1,83 @@
+"""``dfpe pose``: roll, yaw and the fitted ellipse of the fruits in LabelMe files."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def pose(
+    files: Annotated[list[Path], typer.Argument(help="LabelMe JSON files.", exists=False)],
+    m: Annotated[float, typer.Option("--m", help="3D major/minor axis ratio of the variety.")] = 1.4,
+    sigma: Annotated[float, typer.Option(help="Label uncertainty per coordinate (px) for the yaw interval.")] = 1.0,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON document on stdout, for machines.")] = False,
+    root: Annotated[
+        list[Path] | None,
+        typer.Option(help="Folders imagePath may resolve into (default: the current folder and each file's own)."),
+    ] = None,
+) -> None:
+    """Print the pose of every fruit: orientation, roll, yaw (with its interval), n, a/b, m, status."""
+    from dfpe.errors import DfpeError
+    from dfpe.formats.labelme import read_labelme
+    from dfpe.geometry import pose_of_fruits
+
+    if not m > 1.0:
+        raise typer.BadParameter(f"--m = {m} must be > 1 (a prolate fruit)", param_hint="--m")
+    roots = [Path.cwd()] + list(root or [])
+    out: list[dict[str, object]] = []
+    failed = 0
+    for path in files:
+        try:
+            res = read_labelme(path, roots=[*roots, path.absolute().parent], check_image=False)
+        except (DfpeError, OSError) as exc:
+            failed += 1
+            print(f"error: {exc}", file=sys.stderr)
+            continue
+        for w in res.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        fruits = res.annotation.fruits
+        result = pose_of_fruits(fruits, m=m, pixel_sigma=sigma)
+        for i, fruit in enumerate(fruits):
+            row = result.row(i)
+            out.append({"file": str(path), "fruit": i, "orientation": fruit.orientation.value, **row})
+
+    if as_json:
+        json.dump({"m": m, "pixel_sigma": sigma, "fruits": out, "files_failed": failed}, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        _print_table(out)
+    if failed:
+        raise typer.Exit(code=1)
+
+
+def _print_table(rows: list[dict[str, object]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(box=None, header_style="bold")
+    for col in ("file", "#", "orient.", "roll°", "yaw° (interval)", "n", "a/b", "m est.", "status"):
+        table.add_column(col, justify="left" if col in ("file", "orient.", "status") else "right")
+    for r in rows:
+        ok = r["status"] == "ok"
+        lo, hi = r["yaw_abs_interval_deg"]  # type: ignore[misc]
+        m_est = r["m_estimate"]
+        table.add_row(
+            Path(str(r["file"])).name,
+            str(r["fruit"]),
+            str(r["orientation"]),
+            f"{r['roll_deg']:.1f}" if ok else "—",
+            f"{r['yaw_deg']:+.1f} ({lo:.0f}–{hi:.0f})" if ok else "—",
+            f"{r['n']:.3f}" if ok else "—",
+            f"{r['a_over_b']:.3f}" if ok else "—",
+            f"{m_est:.2f}" if ok and m_est is not None else "—",
+            str(r["status"]) if ok else f"[red]{r['status']}[/red]",
+        )
+    Console().print(table)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("pose")(pose)
