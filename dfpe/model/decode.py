@@ -1,0 +1,151 @@
+"""From the head's raw maps to fruits: peaks, their boxes and keypoints, NMS, schema objects."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+from torch.nn import functional as F
+
+from dfpe.schema import Box, Fruit, Keypoint, Orientation, Provenance
+
+from .loss import decode_box, decode_kps
+
+#: A keypoint is "confident" when it is likely within this fraction of the box diagonal.
+KP_CONFIDENCE_RADIUS = 0.05
+
+
+@dataclass
+class Detections:
+    """One image's detections as arrays (length N), in the image's own pixels."""
+
+    boxes: NDArray[np.float64]  #: N×4
+    scores: NDArray[np.float64]  #: N fruit confidence
+    back: NDArray[np.bool_]  #: N orientation (True = back)
+    p_back: NDArray[np.float64]  #: N probability of back
+    kps: NDArray[np.float64]  #: N×2×2 stem, navel
+    kp_visible: NDArray[np.float64]  #: N×2 probability the keypoint is visible
+    kp_confidence: NDArray[np.float64]  #: N×2 probability the point lies within 5 % of the diagonal
+    kp_spread: NDArray[np.float64]  #: N×2 predicted Laplace scale, fraction of the diagonal
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> "Detections":
+        return Detections(**{k: v[keep] for k, v in self.__dict__.items()})
+
+    @classmethod
+    def empty(cls) -> "Detections":
+        z = np.zeros
+        return cls(z((0, 4)), z(0), z(0, bool), z(0), z((0, 2, 2)), z((0, 2)), z((0, 2)), z((0, 2)))
+
+
+def nms(boxes: NDArray[np.float64], scores: NDArray[np.float64], iou: float) -> NDArray[np.int64]:
+    """Greedy NMS; indices kept, best first."""
+    from dfpe.metrics import iou_matrix
+
+    order = np.argsort(-scores, kind="stable")
+    if len(order) == 0:
+        return order
+    m = iou_matrix(boxes[order], boxes[order])
+    keep = np.ones(len(order), dtype=bool)
+    for i in range(len(order)):
+        if keep[i]:
+            keep[i + 1 :] &= m[i, i + 1 :] <= iou
+    return order[keep]
+
+
+def decode_batch(
+    out: dict[str, Tensor],
+    stride: int = 4,
+    *,
+    top_k: int = 100,
+    score_threshold: float = 0.05,
+    nms_iou: float = 0.6,
+    scales: list[float] | None = None,
+    sizes: list[tuple[int, int]] | None = None,
+) -> list[Detections]:
+    """Detections per image. ``scales``: input pixels per image pixel (letterbox factor);
+    ``sizes``: each image's (H, W) to clip to."""
+    heat = torch.sigmoid(out["heat"][:, 0])
+    peaks = heat * (F.max_pool2d(heat[:, None], 3, 1, 1)[:, 0] == heat)
+    b, hh, ww = heat.shape
+    k = min(top_k, hh * ww)
+    scores, idx = peaks.reshape(b, -1).topk(k, dim=1)
+    results: list[Detections] = []
+    for i in range(b):
+        keep = scores[i] >= score_threshold
+        ids = idx[i][keep]
+        sc = scores[i][keep].double().numpy()
+        yy = (ids // ww).double()
+        xx = (ids % ww).double()
+        px = ((xx + 0.5) * stride).numpy()
+        py = ((yy + 0.5) * stride).numpy()
+
+        def gather(name: str) -> NDArray[np.float64]:
+            m = out[name][i].reshape(out[name].shape[1], -1)[:, ids]
+            return m.T.double().numpy()
+
+        ltrb = decode_box(torch.from_numpy(gather("box"))).numpy()
+        kp = decode_kps(torch.from_numpy(gather("kps"))).numpy().reshape(-1, 2, 2)
+        boxes = np.stack([px - ltrb[:, 0], py - ltrb[:, 1], px + ltrb[:, 2], py + ltrb[:, 3]], axis=1)
+        kps = kp + np.stack([px, py], axis=1)[:, None, :]
+        p_back = 1 / (1 + np.exp(-gather("orient")[:, 0]))
+        vis = 1 / (1 + np.exp(-gather("vis")))
+        spread = np.exp(np.clip(gather("kp_logb"), -9, 3))
+        # Laplace per coordinate: P(|e_x| < r)·P(|e_y| < r) = (1 − e^(−r/b))².
+        conf = (1 - np.exp(-KP_CONFIDENCE_RADIUS / spread)) ** 2
+        s = 1.0 if scales is None else scales[i]
+        det = Detections(boxes / s, sc, p_back > 0.5, p_back, kps / s, vis, conf, spread)
+        if sizes is not None:
+            det = clip_to_image(det, sizes[i])
+        det = det.select(np.all(np.isfinite(det.boxes), axis=1))
+        wh_ok = (det.boxes[:, 2] - det.boxes[:, 0] > 1) & (det.boxes[:, 3] - det.boxes[:, 1] > 1)
+        det = det.select(wh_ok)
+        results.append(det.select(nms(det.boxes, det.scores, nms_iou)))
+    return results
+
+
+def clip_to_image(det: Detections, size: tuple[int, int]) -> Detections:
+    """Boxes into the image, keypoints into their box (a fruit's stem and navel lie on it)."""
+    h, w = size
+    boxes = det.boxes.copy()
+    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
+    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
+    kps = det.kps.copy()
+    kps[..., 0] = kps[..., 0].clip(boxes[:, None, 0], boxes[:, None, 2])
+    kps[..., 1] = kps[..., 1].clip(boxes[:, None, 1], boxes[:, None, 3])
+    out = Detections(**det.__dict__)
+    out.boxes, out.kps = boxes, kps
+    return out
+
+
+def to_fruits(det: Detections, annotator: str | None = None) -> list[Fruit]:
+    """Schema fruits with provenance ``model``: visible = P(visible) ≥ 0.5."""
+    fruits = []
+    for i in range(len(det)):  # building pydantic objects; all maths above is vectorised
+        x1, y1, x2, y2 = (float(v) for v in det.boxes[i])
+        kps = [
+            Keypoint(
+                x=float(det.kps[i, k, 0]),
+                y=float(det.kps[i, k, 1]),
+                visible=bool(det.kp_visible[i, k] >= 0.5),
+                confidence=float(np.clip(det.kp_confidence[i, k], 0.0, 1.0)),
+            )
+            for k in range(2)
+        ]
+        fruits.append(
+            Fruit(
+                box=Box(x1=x1, y1=y1, x2=x2, y2=y2),
+                orientation=Orientation.back if det.back[i] else Orientation.front,
+                stem=kps[0],
+                navel=kps[1],
+                provenance=Provenance.model,
+                annotator=annotator,
+                confidence=float(np.clip(det.scores[i], 0.0, 1.0)),
+            )
+        )
+    return fruits

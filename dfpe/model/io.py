@@ -1,0 +1,65 @@
+"""Saving and loading models: a checkpoint is the state dict, the network config and metadata."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dfpe.errors import FormatError
+
+from .network import FruitNet, NetConfig
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.pt"
+FORMAT = "dfpe-fruitnet-1"
+
+
+def resolve(model: str | Path) -> Path:
+    """``default`` means the shipped weights."""
+    if str(model) == "default":
+        if not DEFAULT_WEIGHTS.exists():
+            raise FormatError(DEFAULT_WEIGHTS, "the shipped default weights are missing from this installation")
+        return DEFAULT_WEIGHTS
+    return Path(model)
+
+
+def save_checkpoint(path: Path, model: FruitNet, meta: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+    """Atomic: a crash mid-write leaves the previous checkpoint intact."""
+    blob = {"format": FORMAT, "config": model.config.to_dict(), "model": model.state_dict(), "meta": meta}
+    if extra:
+        blob.update(extra)
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = resolve(path)
+    if not path.is_file():
+        raise FormatError(path, "model file not found")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise FormatError(path, f"not a readable torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise FormatError(path, f"not a DFPE FruitNet checkpoint (expected format {FORMAT!r})")
+    return blob
+
+
+def load_model(path: str | Path) -> tuple[FruitNet, dict[str, Any]]:
+    """The network in eval mode and its metadata."""
+    blob = load_checkpoint(path)
+    try:
+        model = FruitNet(NetConfig.from_dict(blob["config"]))
+        model.load_state_dict(blob["model"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        raise FormatError(resolve(path), f"weights do not fit the network: {exc}") from None
+    model.eval()
+    return model, dict(blob.get("meta", {}))

@@ -1,0 +1,81 @@
+"""Training loss: focal heatmap + GIoU/L1 boxes + L1 keypoints (+ their own Laplace scale).
+
+Box and keypoint errors are divided by the box diagonal, since pose angles depend on
+errors relative to the fruit's size, not on pixels.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from .network import BOX_SCALE_PX, KP_SCALE_PX
+
+#: Loss weights (heat, giou, box L1, keypoint L1, keypoint scale NLL, orientation, visibility).
+WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 10.0, "kp_nll": 0.1, "orient": 1.0, "vis": 0.5}
+
+
+def decode_box(raw: Tensor) -> Tensor:
+    """Raw box channels → positive side distances in pixels."""
+    return torch.exp(raw.clamp(-6.0, 6.0)) * BOX_SCALE_PX
+
+
+def decode_kps(raw: Tensor) -> Tensor:
+    return raw * KP_SCALE_PX
+
+
+def focal_heat(logits: Tensor, target: Tensor) -> Tensor:
+    """CenterNet's penalty-reduced focal loss, summed (normalise by the fruit count)."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).float()
+    neg = 1.0 - pos
+    pos_loss = -torch.log(p) * (1 - p) ** 2 * pos
+    neg_loss = -torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg
+    return (pos_loss + neg_loss).sum()
+
+
+def giou_ltrb(pred: Tensor, gt: Tensor) -> Tensor:
+    """GIoU of boxes given as side distances from the same point (…×4)."""
+    pl, pt, pr, pb = pred.unbind(-1)
+    gl, gt_, gr, gb = gt.unbind(-1)
+    pa = (pl + pr) * (pt + pb)
+    ga = (gl + gr) * (gt_ + gb)
+    iw = torch.minimum(pl, gl) + torch.minimum(pr, gr)
+    ih = torch.minimum(pt, gt_) + torch.minimum(pb, gb)
+    inter = iw.clamp(min=0) * ih.clamp(min=0)
+    union = pa + ga - inter
+    iou = inter / union.clamp(min=1e-6)
+    ew = torch.maximum(pl, gl) + torch.maximum(pr, gr)
+    eh = torch.maximum(pt, gt_) + torch.maximum(pb, gb)
+    enc = (ew * eh).clamp(min=1e-6)
+    return iou - (enc - union) / enc
+
+
+def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    """Total loss and its parts; ``t`` holds the batched ``Targets`` arrays plus ``count``."""
+    nobj = t["count"].sum().clamp(min=1.0)
+    w = t["weight"]  # B×h×w
+    pos = w > 0
+    parts: dict[str, Tensor] = {"heat": focal_heat(out["heat"], t["heat"]) / nobj}
+    wp = w[pos]
+    diag = t["diag"][pos]
+    pb = decode_box(out["box"].permute(0, 2, 3, 1)[pos])
+    gb = t["box"].permute(0, 2, 3, 1)[pos]
+    parts["giou"] = ((1 - giou_ltrb(pb, gb)) * wp).sum() / nobj
+    parts["box_l1"] = ((pb - gb).abs().sum(-1) / diag * wp).sum() / nobj
+    pk = decode_kps(out["kps"].permute(0, 2, 3, 1)[pos]).reshape(-1, 2, 2)
+    gk = t["kps"].permute(0, 2, 3, 1)[pos].reshape(-1, 2, 2)
+    km = t["kp_mask"].permute(0, 2, 3, 1)[pos]  # P×2
+    err = (pk - gk).abs().sum(-1) / diag[:, None]  # P×2, L1 in units of the diagonal
+    parts["kp"] = (err * km * wp[:, None]).sum() / nobj
+    logb = out["kp_logb"].permute(0, 2, 3, 1)[pos].clamp(-9.0, 3.0)
+    nll = err.detach() / torch.exp(logb) / 2 + logb  # Laplace scale per coordinate
+    parts["kp_nll"] = (nll * km * wp[:, None]).sum() / nobj
+    ol = out["orient"][:, 0][pos]
+    parts["orient"] = (F.binary_cross_entropy_with_logits(ol, t["orient"][pos], reduction="none") * wp).sum() / nobj
+    vl = out["vis"].permute(0, 2, 3, 1)[pos]
+    vt = t["vis"].permute(0, 2, 3, 1)[pos]
+    parts["vis"] = (F.binary_cross_entropy_with_logits(vl, vt, reduction="none") * km * wp[:, None]).sum() / nobj
+    total = sum(WEIGHTS[k] * v for k, v in parts.items())
+    return total, {k: float(v.detach()) for k, v in parts.items()}

@@ -1,0 +1,108 @@
+"""Dense training targets at the head's stride (TTFNet-style Gaussian-weighted regression).
+
+Head cell (i, j) covers input pixels [s·j, s·j + s) × [s·i, s·i + s); its centre is at
+(s·j + s/2, s·i + s/2). Each fruit paints an elliptical Gaussian peaked (= 1 exactly) at the
+cell holding its box centre; every cell under that Gaussian and inside the box regresses the
+fruit's box sides and keypoints *relative to itself*, weighted by the Gaussian, so that many
+cells learn from every fruit (faster convergence than one cell per object: that matters on
+a CPU budget). Where fruits overlap, the smaller one owns the cell.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = NDArray[np.float32]
+
+#: Gaussian size relative to the box (σ = ALPHA·w/6), TTFNet's value.
+ALPHA = 0.54
+
+
+@dataclass
+class Targets:
+    heat: F32  #: 1×h×w, 1 at centre cells
+    weight: F32  #: h×w regression weight; sums to 1 per fruit
+    box: F32  #: 4×h×w distances l, t, r, b (pixels) from the cell centre
+    kps: F32  #: 4×h×w stem dx, dy, navel dx, dy (pixels) from the cell centre
+    kp_mask: F32  #: 2×h×w 1 where the keypoint is labelled
+    vis: F32  #: 2×h×w 1 visible, 0 occluded
+    orient: F32  #: h×w 1 back, 0 front
+    diag: F32  #: h×w diagonal of the owning box (pixels), the error scale
+    count: int  #: fruits painted
+
+    def arrays(self) -> dict[str, F32]:
+        return {k: v for k, v in self.__dict__.items() if k != "count"}
+
+
+def encode(
+    boxes: NDArray[np.float64],
+    kps: NDArray[np.float64],
+    kp_state: NDArray[np.int64],
+    back: NDArray[np.bool_],
+    size: tuple[int, int],
+    stride: int = 4,
+) -> Targets:
+    """Targets for one image of ``size`` (H, W).
+
+    ``boxes`` N×4, ``kps`` N×2×2 (stem, navel; NaN where absent), ``kp_state`` N×2 in the
+    YOLO convention (2 visible, 1 occluded, 0 absent), ``back`` N.
+    """
+    hh, ww = size[0] // stride, size[1] // stride
+    heat = np.zeros((1, hh, ww), np.float32)
+    weight = np.zeros((hh, ww), np.float32)
+    box_t = np.zeros((4, hh, ww), np.float32)
+    kps_t = np.zeros((4, hh, ww), np.float32)
+    kp_mask = np.zeros((2, hh, ww), np.float32)
+    vis = np.zeros((2, hh, ww), np.float32)
+    orient = np.zeros((hh, ww), np.float32)
+    diag = np.ones((hh, ww), np.float32)
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    n = 0
+    if len(boxes):
+        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+        order = np.argsort(-area, kind="stable")  # large first: small ones overwrite
+        ys = (np.arange(hh) + 0.5) * stride
+        xs = (np.arange(ww) + 0.5) * stride
+        for i in order:
+            x1, y1, x2, y2 = boxes[i]
+            w, h = x2 - x1, y2 - y1
+            if not (w > 1 and h > 1):
+                continue
+            cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+            ci = min(max(int(cy // stride), 0), hh - 1)
+            cj = min(max(int(cx // stride), 0), ww - 1)
+            sx = max(ALPHA * w / 6 / stride, 0.3)
+            sy = max(ALPHA * h / 6 / stride, 0.3)
+            ri, rj = int(np.ceil(3 * sy)), int(np.ceil(3 * sx))
+            i0, i1 = max(ci - ri, 0), min(ci + ri + 1, hh)
+            j0, j1 = max(cj - rj, 0), min(cj + rj + 1, ww)
+            di = (np.arange(i0, i1) - ci)[:, None]
+            dj = (np.arange(j0, j1) - cj)[None, :]
+            g = np.exp(-(dj**2) / (2 * sx * sx) - di**2 / (2 * sy * sy)).astype(np.float32)
+            heat[0, i0:i1, j0:j1] = np.maximum(heat[0, i0:i1, j0:j1], g)
+            py = ys[i0:i1, None]
+            px = xs[None, j0:j1]
+            inside = (px > x1) & (px < x2) & (py > y1) & (py < y2)
+            inside[ci - i0, cj - j0] = True  # the centre cell always learns
+            gw = np.where(inside, g, 0.0)
+            gw /= gw.sum()
+            own = gw > 0
+            sl = (slice(i0, i1), slice(j0, j1))
+            weight[sl] = np.where(own, gw, weight[sl])
+            for c, val in enumerate((px - x1, py - y1, x2 - px, y2 - py)):
+                box_t[c][sl] = np.where(own, np.maximum(val, 0.5), box_t[c][sl])
+            for k in range(2):
+                labelled = kp_state[i, k] > 0 and np.isfinite(kps[i, k]).all()
+                kp_mask[k][sl] = np.where(own, float(labelled), kp_mask[k][sl])
+                vis[k][sl] = np.where(own, float(kp_state[i, k] == 2), vis[k][sl])
+                if labelled:
+                    kps_t[2 * k][sl] = np.where(own, kps[i, k, 0] - px, kps_t[2 * k][sl])
+                    kps_t[2 * k + 1][sl] = np.where(own, kps[i, k, 1] - py, kps_t[2 * k + 1][sl])
+            orient[sl] = np.where(own, float(back[i]), orient[sl])
+            diag[sl] = np.where(own, float(np.hypot(w, h)), diag[sl])
+            n += 1
+        heat[0][heat[0] > 1 - 1e-6] = 1.0
+    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, n)

@@ -1,0 +1,186 @@
+"""The training loop: AdamW, warm-up + cosine, weight EMA, per-epoch validation, checkpoints.
+
+CPU by default, CUDA when present. Deterministic under ``seed`` on one device: the
+augmentation draws come from ``(seed, epoch, index)`` and torch is seeded before the
+network is built and before every epoch's shuffle.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data import AugmentConfig, Sample, TrainDataset, collate
+from .io import load_checkpoint, save_checkpoint
+from .loss import compute_loss
+from .network import FruitNet, NetConfig
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 30
+    batch: int = 16
+    size: int = 416  #: training crop (pixels, multiple of 32)
+    lr: float = 3e-3
+    weight_decay: float = 5e-4
+    warmup_iters: int = 200
+    ema_decay: float = 0.998
+    seed: int = 0
+    workers: int = 1
+    device: str | None = None  #: None: CUDA if present, else CPU
+    val_size: int = 640
+    val_every: int = 1
+    #: A last phase at a larger crop (e.g. 640 for the last epochs), 0 = none.
+    final_size: int = 0
+    final_epochs: int = 0
+    threads: int | None = None
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    time_limit_s: float | None = None  #: stop cleanly after this much training time
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return d
+
+
+class ModelEMA:
+    """Exponential moving average of weights (with Ultralytics' ramp-up of the decay)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, updates: int = 0) -> None:
+        self.ema = copy.deepcopy(model).eval()
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        self.decay = decay
+        self.updates = updates
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        d = self.decay * (1 - math.exp(-self.updates / 500))
+        msd = model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(msd[k])
+
+
+def _lr_at(it: int, total: int, cfg: TrainConfig) -> float:
+    if it < cfg.warmup_iters:
+        return cfg.lr * (it + 1) / cfg.warmup_iters
+    p = (it - cfg.warmup_iters) / max(total - cfg.warmup_iters, 1)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+def train(
+    train_samples: Sequence[Sample],
+    val_samples: Sequence[Sample],
+    out_dir: Path,
+    cfg: TrainConfig,
+    *,
+    net: NetConfig | None = None,
+    init: str | Path | None = None,
+    resume: bool = False,
+    meta: dict[str, Any] | None = None,
+    validate: Callable[[FruitNet, Sequence[Sample]], dict[str, float]] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train and write ``last.pt`` (every epoch) and ``best.pt`` into ``out_dir``.
+
+    ``init``: weights to start from (fine-tuning); ``resume``: continue ``out_dir/last.pt``.
+    Returns the history (per-epoch losses and validation metrics) and the wall time.
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = FruitNet(net)
+    if init is not None:
+        blob = load_checkpoint(init)
+        model = FruitNet(NetConfig.from_dict(blob["config"]))
+        model.load_state_dict(blob["model"])
+    model.to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = ModelEMA(model, cfg.ema_decay)
+    start_epoch, it, history, best = 0, 0, [], -1.0
+    last = out_dir / "last.pt"
+    if resume:
+        blob = load_checkpoint(last)
+        model.load_state_dict(blob["train_model"])
+        ema.ema.load_state_dict(blob["model"])
+        ema.updates = blob["ema_updates"]
+        opt.load_state_dict(blob["optimizer"])
+        start_epoch, it, history, best = blob["epoch"] + 1, blob["iteration"], blob["history"], blob["best"]
+    total_epochs = cfg.epochs + cfg.final_epochs
+    sizes = [cfg.size] * cfg.epochs + [cfg.final_size or cfg.size] * cfg.final_epochs
+    steps_per_epoch = {s: math.ceil(len(train_samples) / cfg.batch) for s in set(sizes)}
+    total_iters = sum(steps_per_epoch[s] for s in sizes)
+    t_start = time.perf_counter()
+    elapsed_before = float(history[-1]["elapsed_s"]) if history else 0.0
+    stopped_early = False
+    for epoch in range(start_epoch, total_epochs):
+        ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride)
+        ds.epoch = epoch
+        gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+        loader = torch.utils.data.DataLoader(
+            ds, batch_size=cfg.batch, shuffle=True, generator=gen, collate_fn=collate, num_workers=cfg.workers, drop_last=False
+        )
+        model.train()
+        sums: dict[str, float] = {}
+        n = 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs} @{sizes[epoch]}", disable=not progress, leave=True)
+        for batch in bar:
+            batch = {k: v.to(device) for k, v in batch.items()}
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(it, total_iters, cfg)
+            out = model(batch["image"])
+            loss, parts = compute_loss(out, batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            ema.update(model)
+            it += 1
+            n += 1
+            parts["loss"] = float(loss.detach())
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.set_postfix(loss=f"{sums['loss'] / n:.3f}", heat=f"{sums['heat'] / n:.3f}", kp=f"{sums['kp'] / n:.4f}")
+            if cfg.time_limit_s and elapsed_before + time.perf_counter() - t_start > cfg.time_limit_s:
+                stopped_early = True
+                break
+        record: dict[str, Any] = {"epoch": epoch + 1, "size": sizes[epoch], **{k: v / max(n, 1) for k, v in sums.items()}}
+        if validate is not None and val_samples and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == total_epochs or stopped_early):
+            record.update(validate(ema.ema, val_samples))
+        record["elapsed_s"] = elapsed_before + time.perf_counter() - t_start
+        history.append(record)
+        if progress:
+            shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in record.items()}
+            tqdm.write(f"epoch {epoch + 1}: {shown}")
+        score = float(record.get("score", -record["loss"]))
+        info = {**(meta or {}), "train_config": cfg.to_dict(), "history": history}
+        train_state = {
+            "train_model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "ema_updates": ema.updates,
+            "epoch": epoch,
+            "iteration": it,
+            "history": history,
+            "best": max(best, score),
+        }
+        save_checkpoint(last, ema.ema, info, train_state)
+        if score > best:
+            best = score
+            save_checkpoint(out_dir / "best.pt", ema.ema, info)
+        if stopped_early:
+            break
+    return {"history": history, "wall_s": elapsed_before + time.perf_counter() - t_start, "stopped_early": stopped_early}
