@@ -88,9 +88,11 @@ def main(count: int = 1_000_000, reference_count: int = 100_000, repeats: int = 
 
     k = reference_count
     rows = list(zip(s.boxes[:k].tolist(), s.stems[:k].tolist(), s.navels[:k].tolist(), s.front[:k].tolist(), s.m[:k].tolist()))
-    t0 = time.perf_counter()
-    ref = [reference_pose(*row) for row in rows]
-    ref_time = time.perf_counter() - t0
+    ref_time = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ref = [reference_pose(*row) for row in rows]
+        ref_time = min(ref_time, time.perf_counter() - t0)
     ref_rate = k / ref_time
 
     ref_yaw = np.array([x[1][6] if x[1] is not None else np.nan for x in ref])
@@ -105,7 +107,7 @@ Command: `python -m bench.geometry --count {count} --reference-count {reference_
 | path | fruits | fruits/s |
 | --- | ---: | ---: |
 | vectorised `estimate_pose` (best of {repeats}) | {count:,} | {vec_rate:,.0f} |
-| per-fruit Python reference (`math`, same outputs) | {k:,} | {ref_rate:,.0f} |
+| per-fruit Python reference (`math`, same outputs, best of {repeats}) | {k:,} | {ref_rate:,.0f} |
 
 Speed-up, measured side by side in one run: **{ratio:.0f}×** (goal ≥ 50×: {'met' if ratio >= 50 else 'NOT met'});
 vectorised throughput {vec_rate / 1e6:.2f} M fruits/s (goal ≥ 1 M/s: {'met' if vec_rate >= 1e6 else 'NOT met'}).

@@ -172,13 +172,17 @@ def _estimate_block(
     sigma = np.where(np.isfinite(sigma) & (sigma >= 0), sigma, 0.0)
 
     with np.errstate(all="ignore"):
-        centre = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
-        half_w = (boxes[:, 2] - boxes[:, 0]) / 2
-        half_h = (boxes[:, 3] - boxes[:, 1]) / 2
-        scale = np.hypot(half_w, half_h)
+        x1, y1, x2, y2 = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
+        centre = np.empty((count, 2))
+        centre[:, 0] = (x1 + x2) / 2
+        centre[:, 1] = (y1 + y2) / 2
+        half_w = (x2 - x1) / 2
+        half_h = (y2 - y1) / 2
+        # (an overflowing diagonal makes the box invalid: no real box is 1e154 px wide)
+        scale = np.sqrt(half_w * half_w + half_h * half_h)
         box_ok = (
-            np.isfinite(boxes).all(axis=1)
-            & np.isfinite(centre).all(axis=1)
+            np.isfinite(centre[:, 0])
+            & np.isfinite(centre[:, 1])
             & (half_w > 0)
             & (half_h > 0)
             & np.isfinite(scale)
@@ -192,7 +196,9 @@ def _estimate_block(
         c0 = np.where(box_ok[:, None], centre, 0.0)
         s_rel = (stems - c0) / scale[:, None]
         n_rel = (navels - c0) / scale[:, None]
-        kp_present = np.isfinite(s_rel).all(axis=1) & np.isfinite(n_rel).all(axis=1)
+        kp_present = (
+            np.isfinite(s_rel[:, 0]) & np.isfinite(s_rel[:, 1]) & np.isfinite(n_rel[:, 0]) & np.isfinite(n_rel[:, 1])
+        )
         s_rel = np.where(kp_present[:, None], s_rel, 0.0)
         n_rel = np.where(kp_present[:, None], n_rel, 0.0)
         tol = tolerance / scale
@@ -209,7 +215,7 @@ def _estimate_block(
 
         du = n_rel[:, 0] - s_rel[:, 0]
         dv = n_rel[:, 1] - s_rel[:, 1]
-        length = np.hypot(du, dv)
+        length = np.sqrt(du * du + dv * dv)  # |du|, |dv| ≤ 8 after the clamp
         direction = np.degrees(np.arctan2(-dv, du))  # [-180, 180]
         direction = np.where(direction <= -180.0, direction + 360.0, direction)
         roll = direction - 180.0 * (direction > 90.0) + 180.0 * (direction <= -90.0)
@@ -226,7 +232,7 @@ def _estimate_block(
         safe = np.where(ill, 1.0, cos2)
         a2 = (w2 * cc - h2 * ss) / safe
         b2 = (h2 * cc - w2 * ss) / safe
-        near_circle = (a2 < b2) & (np.sqrt(np.maximum(a2, 0)) >= (1 - AXIS_RATIO_TOLERANCE) * np.sqrt(np.maximum(b2, 0)))
+        near_circle = (a2 < b2) & (a2 >= (1 - AXIS_RATIO_TOLERANCE) ** 2 * b2) & (a2 > 0)
         mean2 = (a2 + b2) / 2
         a2 = np.where(near_circle, mean2, a2)
         b2 = np.where(near_circle, mean2, b2)
@@ -242,10 +248,10 @@ def _estimate_block(
         b = np.sqrt(np.maximum(b2, 1e-18))
 
         n = np.clip(length / (2 * a), 0.0, 1.0)
-        sign = np.where(front, 1.0, -1.0)
+        sign = front * 2.0 - 1.0
         # cos ψ and sin ψ algebraically from n (tan|ψ| = m·√(1 − n²)/n).
         root = m * np.sqrt(1.0 - n * n)
-        hyp = np.hypot(n, root)
+        hyp = np.sqrt(n * n + root * root)
         cos_psi = n / hyp
         sin_psi = sign * root / hyp
         psi = sign * np.arctan2(root, n)
@@ -258,21 +264,25 @@ def _estimate_block(
         cos2_c = np.maximum(np.abs(cos2), np.sin(np.radians(2 * ILL_CONDITIONED_BAND_DEG)))
         sd_half = sigma / np.sqrt(2.0)
         sd_a = (
-            np.hypot(w * scale * cc, h * scale * ss) * sd_half / (cos2_c * a_px)
+            np.sqrt((w * cc) ** 2 + (h * ss) ** 2) * scale * sd_half / (cos2_c * a_px)
         )
         dn = YAW_INTERVAL_K * n * np.sqrt((np.sqrt(2.0) * sigma / len_px) ** 2 + (sd_a / a_px) ** 2)
         yaw_lo = np.degrees(_abs_yaw_rad(n + dn, m))
         yaw_hi = np.degrees(_abs_yaw_rad(n - dn, m))
 
         ratio = a / b
-        cos2_sil = np.clip((ratio * ratio - 1) / (m * m - 1), 0.0, 1.0)
+        ratio2 = ratio * ratio
+        cos2_sil = np.clip((ratio2 - 1) / (m * m - 1), 0.0, 1.0)
         yaw_sil = sign * np.degrees(np.arccos(np.sqrt(cos2_sil)))
 
-        denom = 1 - ratio * ratio * (1 - n * n)
+        denom = 1 - ratio2 * (1 - n * n)
         m_est_raw = n * ratio / np.sqrt(np.maximum(denom, 1e-18))
         m_est = np.where(np.isfinite(m_est_raw), m_est_raw, 0.0)
 
-        axis = np.stack([cos_psi * cos_phi, cos_psi * sin_phi, -sin_psi], axis=1)
+        axis = np.empty((count, 3))
+        axis[:, 0] = cos_psi * cos_phi
+        axis[:, 1] = cos_psi * sin_phi
+        axis[:, 2] = -sin_psi
         if intrinsics is not None:
             rays = np.stack(
                 [
