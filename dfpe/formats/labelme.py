@@ -65,6 +65,11 @@ def _reject_constant(name: str) -> Any:
 
 
 def _load_json(path: Path) -> Any:
+    return _load_json_limited(path, MAX_JSON_BYTES)
+
+
+def _load_json_limited(path: Path, limit: int) -> Any:
+    """Parse a JSON file that may be hostile: size-capped, NaN/Infinity refused, errors named."""
     try:
         st = path.stat()
     except FileNotFoundError:
@@ -73,8 +78,8 @@ def _load_json(path: Path) -> Any:
         raise FormatError(path, f"cannot stat file: {exc.strerror or exc}") from None
     if not path.is_file():
         raise FormatError(path, "not a regular file")
-    if st.st_size > MAX_JSON_BYTES:
-        raise FormatError(path, f"file is {st.st_size:,} bytes, more than the {MAX_JSON_BYTES:,} allowed for a LabelMe JSON")
+    if st.st_size > limit:
+        raise FormatError(path, f"file is {st.st_size:,} bytes, more than the {limit:,} allowed")
     try:
         raw = path.read_bytes()
     except OSError as exc:
