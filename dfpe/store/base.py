@@ -1,0 +1,90 @@
+"""What every part of the Project API shares: the database, the root, the audit log, row mapping."""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from dfpe.errors import DfpeError
+from dfpe.store.db import Database
+from dfpe.store.models import ImageRow, Revision
+
+IMAGE_COLS = "id, path, width, height, sha256, grp, state, integrity, second_pass"
+REVISION_COLS = "id, image_id, annotator, created_at, provenance, payload, parent_id, comment, author, n_fruits"
+
+
+class NotFoundError(DfpeError):
+    """An image, revision or dispute id that the project does not have."""
+
+
+def now() -> str:
+    """UTC timestamp, ISO 8601 with microseconds (sorts as text)."""
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds")
+
+
+def audit(
+    conn: sqlite3.Connection,
+    action: str,
+    *,
+    actor: str | None = None,
+    image_id: int | None = None,
+    revision_id: int | None = None,
+    detail: dict[str, Any] | None = None,
+) -> None:
+    """Append one entry to the audit log (inside the caller's write transaction)."""
+    conn.execute(
+        "INSERT INTO audit (at, actor, action, image_id, revision_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
+        (now(), actor, action, image_id, revision_id, json.dumps(detail, default=str) if detail else None),
+    )
+
+
+class StoreBase:
+    """State shared by the mixins that make up :class:`dfpe.store.Project`."""
+
+    db: Database
+    root: Path
+
+    def _image_row(self, row: tuple) -> ImageRow:
+        id_, path, w, h, sha, grp, state, integrity, second_pass = row
+        return ImageRow(
+            id=id_,
+            path=path,
+            abs_path=Path(os.path.normpath(self.root / path)),
+            width=w,
+            height=h,
+            sha256=sha,
+            group=grp,
+            state=state,
+            integrity=integrity,
+            second_pass=bool(second_pass),
+        )
+
+    @staticmethod
+    def _revision_row(row: tuple | None) -> Revision | None:
+        return None if row is None else Revision(*row)
+
+    def _require_image(self, conn: sqlite3.Connection, image_id: int) -> tuple[int, int]:
+        row = conn.execute("SELECT width, height FROM images WHERE id = ?", (int(image_id),)).fetchone()
+        if row is None:
+            raise NotFoundError(f"{self.root}: no image with id {image_id}")
+        return row
+
+    def audit_log(self, image_id: int | None = None, limit: int = 1000, offset: int = 0) -> list[dict[str, Any]]:
+        """Audit entries (oldest first), for one image or the whole project."""
+        where, args = ("WHERE image_id = ?", [int(image_id)]) if image_id is not None else ("", [])
+        rows = self.db.conn.execute(
+            f"SELECT id, at, actor, action, image_id, revision_id, detail FROM audit {where} "
+            "ORDER BY id LIMIT ? OFFSET ?",
+            (*args, int(limit), int(offset)),
+        ).fetchall()
+        keys = ("id", "at", "actor", "action", "image_id", "revision_id", "detail")
+        out = []
+        for r in rows:
+            entry = dict(zip(keys, r))
+            entry["detail"] = json.loads(entry["detail"]) if entry["detail"] else {}
+            out.append(entry)
+        return out

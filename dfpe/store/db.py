@@ -1,0 +1,270 @@
+"""The SQLite connection layer: WAL, durability, busy timeout, migrations, transactions.
+
+Durability decision: WAL with ``synchronous=FULL``. With ``NORMAL`` a committed transaction
+survives a killed *process* (the WAL frames are already in the OS page cache) but the last
+commits may be lost on power failure or a kernel crash. An annotation edit is acknowledged
+only after its commit returns, and we promise that an acknowledged edit is never lost, so
+every commit fsyncs the WAL (about a millisecond on an SSD, negligible next to a human edit).
+Bulk work (imports, registering images) is one transaction, so it pays one fsync.
+
+Threads: one connection per thread (``threading.local``); the viser app serves many
+clients from many threads. Writes use ``BEGIN IMMEDIATE`` so that two writers queue on
+SQLite's lock (``busy_timeout``) instead of failing on a read-to-write upgrade.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from dfpe.errors import DfpeError
+
+#: How long (ms) a connection waits for another writer before giving up.
+BUSY_TIMEOUT_MS = 60_000
+
+SCHEMA_VERSION = 1
+
+# Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
+_V1 = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+
+CREATE TABLE images (
+    id          INTEGER PRIMARY KEY,
+    path        TEXT NOT NULL UNIQUE,      -- POSIX, relative to the project root (may start ../)
+    sha256      TEXT NOT NULL,
+    width       INTEGER NOT NULL,          -- after EXIF orientation
+    height      INTEGER NOT NULL,
+    grp         TEXT,                      -- split group: source sub-folder, NULL = the image itself
+    file_size   INTEGER,
+    file_mtime  INTEGER,                   -- ns; a cheap "maybe changed" signal before re-hashing
+    added_at    TEXT NOT NULL,
+    integrity   TEXT NOT NULL DEFAULT 'ok' CHECK (integrity IN ('ok', 'missing', 'changed')),
+    second_pass INTEGER NOT NULL DEFAULT 0, -- selected for a second pass
+    n_labelled  INTEGER NOT NULL DEFAULT 0, -- human annotators whose head holds a revision
+    consensus   INTEGER NOT NULL DEFAULT 0, -- a consensus head exists
+    reviewed    INTEGER NOT NULL DEFAULT 0, -- verdicts cover a labelled head
+    n_open      INTEGER NOT NULL DEFAULT 0, -- open disputes
+    state       TEXT NOT NULL DEFAULT 'unlabelled'
+);
+CREATE INDEX images_sha ON images(sha256);
+CREATE INDEX images_state ON images(state, id);
+CREATE INDEX images_integrity ON images(integrity, id);
+
+CREATE TABLE revisions (
+    id          INTEGER PRIMARY KEY,
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    annotator   TEXT NOT NULL,
+    author      TEXT NOT NULL,             -- who wrote it (for consensus: who decided)
+    created_at  TEXT NOT NULL,
+    provenance  TEXT NOT NULL CHECK (provenance IN ('manual', 'model', 'consensus')),
+    parent_id   INTEGER REFERENCES revisions(id),
+    n_fruits    INTEGER NOT NULL,
+    payload     TEXT NOT NULL,             -- JSON list of dfpe.schema.Fruit
+    comment     TEXT
+);
+CREATE INDEX revisions_image ON revisions(image_id, annotator, id);
+CREATE INDEX revisions_parent ON revisions(parent_id);
+CREATE TRIGGER revisions_no_update BEFORE UPDATE ON revisions
+    BEGIN SELECT RAISE(ABORT, 'revisions are append-only'); END;
+CREATE TRIGGER revisions_no_delete BEFORE DELETE ON revisions
+    BEGIN SELECT RAISE(ABORT, 'revisions are append-only'); END;
+
+-- The revision an annotator currently sees for an image; NULL = undone back to nothing.
+CREATE TABLE heads (
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    annotator   TEXT NOT NULL,
+    revision_id INTEGER REFERENCES revisions(id),
+    PRIMARY KEY (image_id, annotator)
+) WITHOUT ROWID;
+CREATE INDEX heads_annotator ON heads(annotator, image_id, revision_id);  -- covering: 'mine', counts
+
+CREATE TABLE proposals (
+    id          INTEGER PRIMARY KEY,
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    model_name  TEXT NOT NULL,
+    created_at  TEXT NOT NULL,
+    payload     TEXT NOT NULL
+);
+CREATE INDEX proposals_image ON proposals(image_id, model_name, id);
+
+CREATE TABLE verdicts (
+    id          INTEGER PRIMARY KEY,
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    reviewer    TEXT NOT NULL,
+    revision_id INTEGER NOT NULL REFERENCES revisions(id),
+    fruit_index INTEGER,                   -- NULL: a verdict on the whole revision
+    verdict     TEXT NOT NULL CHECK (verdict IN ('agreed', 'disputed')),
+    proposal    TEXT,                      -- JSON Fruit, the reviewer's edit
+    comment     TEXT,
+    created_at  TEXT NOT NULL
+);
+CREATE INDEX verdicts_image ON verdicts(image_id, id);
+CREATE INDEX verdicts_revision ON verdicts(revision_id);
+
+CREATE TABLE disputes (
+    id            INTEGER PRIMARY KEY,
+    image_id      INTEGER NOT NULL REFERENCES images(id),
+    cause         TEXT NOT NULL,
+    detail        TEXT NOT NULL,           -- JSON object
+    a_revision_id INTEGER REFERENCES revisions(id),
+    b_revision_id INTEGER REFERENCES revisions(id),
+    priority      INTEGER NOT NULL DEFAULT 0,  -- higher first
+    status        TEXT NOT NULL DEFAULT 'open' CHECK (status IN ('open', 'resolved')),
+    created_at    TEXT NOT NULL,
+    created_by    TEXT,
+    resolved_at   TEXT,
+    resolved_by   TEXT,
+    resolution_revision_id INTEGER REFERENCES revisions(id),
+    resolution_comment TEXT
+);
+CREATE INDEX disputes_queue ON disputes(status, priority DESC, image_id, id);
+CREATE INDEX disputes_image ON disputes(image_id, status);
+
+CREATE TABLE audit (
+    id          INTEGER PRIMARY KEY,
+    at          TEXT NOT NULL,
+    actor       TEXT,
+    action      TEXT NOT NULL,
+    image_id    INTEGER,
+    revision_id INTEGER,
+    detail      TEXT                       -- JSON
+);
+CREATE INDEX audit_image ON audit(image_id, id);
+CREATE TRIGGER audit_no_update BEFORE UPDATE ON audit
+    BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
+    BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+"""
+
+#: MIGRATIONS[v] takes a database from version v to v + 1.
+MIGRATIONS: dict[int, str] = {0: _V1}
+
+
+class StoreError(DfpeError):
+    """The project database cannot be opened or is not a DFPE project."""
+
+
+class Database:
+    """A SQLite file shared by many threads (one connection each) and processes."""
+
+    def __init__(self, path: Path, *, create: bool = False) -> None:
+        self.path = Path(path)
+        if not create and not self.path.exists():
+            raise StoreError(f"{self.path}: no project database here")
+        self._local = threading.local()
+        self._all: list[sqlite3.Connection] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self._migrate()
+
+    # -- connections -------------------------------------------------------------------
+    def _connect(self) -> sqlite3.Connection:
+        try:
+            conn = sqlite3.connect(
+                self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None, check_same_thread=False
+            )
+            conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if mode.lower() != "wal":
+                raise StoreError(f"{self.path}: cannot switch to WAL mode (got {mode!r})")
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute("PRAGMA cache_size = -16000")  # 16 MB per connection
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not a usable SQLite database ({exc})") from exc
+        return conn
+
+    @property
+    def conn(self) -> sqlite3.Connection:
+        """This thread's connection (created on first use)."""
+        if self._closed:
+            raise StoreError(f"{self.path}: the project is closed")
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._connect()
+            self._local.conn = conn
+            with self._lock:
+                self._all.append(conn)
+        return conn
+
+    def close(self) -> None:
+        """Close every thread's connection (checkpointing the WAL when we are the last)."""
+        with self._lock:
+            conns, self._all = self._all, []
+        self._closed = True
+        for conn in conns:
+            try:
+                conn.close()
+            except sqlite3.Error:
+                pass
+
+    # -- transactions ------------------------------------------------------------------
+    @contextmanager
+    def write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction: everything inside commits together or not at all."""
+        conn = self.conn
+        if conn.in_transaction:  # nested: join the outer transaction
+            yield conn
+            return
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    @contextmanager
+    def read(self) -> Iterator[sqlite3.Connection]:
+        """A consistent snapshot across several SELECTs."""
+        conn = self.conn
+        if conn.in_transaction:
+            yield conn
+            return
+        conn.execute("BEGIN")
+        try:
+            yield conn
+        finally:
+            conn.execute("COMMIT")
+
+    # -- schema ------------------------------------------------------------------------
+    def _migrate(self) -> None:
+        conn = self.conn
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version == SCHEMA_VERSION:
+            return
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: database schema version {version} is newer than this dfpe ({SCHEMA_VERSION})"
+            )
+        with self.write() as c:
+            version = c.execute("PRAGMA user_version").fetchone()[0]  # another process may have won
+            if version == 0 and c.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
+                raise StoreError(f"{self.path}: an SQLite file, but not a DFPE project")
+            while version < SCHEMA_VERSION:
+                for stmt in _split_sql(MIGRATIONS[version]):
+                    c.execute(stmt)
+                version += 1
+                c.execute(f"PRAGMA user_version = {version}")
+
+    def integrity_check(self) -> str:
+        return "; ".join(r[0] for r in self.conn.execute("PRAGMA integrity_check").fetchall())
+
+
+def _split_sql(script: str) -> list[str]:
+    """Statements of a script (``executescript`` would commit our transaction)."""
+    out: list[str] = []
+    buf = ""
+    for line in script.splitlines(keepends=True):
+        if line.strip().startswith("--"):
+            continue
+        buf += line
+        if sqlite3.complete_statement(buf):
+            out.append(buf.strip())
+            buf = ""
+    if buf.strip():
+        out.append(buf.strip())
+    return out

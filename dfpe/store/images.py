@@ -1,0 +1,454 @@
+"""Registering images, finding them (filters, paging, next/previous), and checking they are intact.
+
+Images stay where they are; the store keeps their path relative to the project root, their
+SHA-256, their size after EXIF orientation and their split group (the sub-folder of the
+folder they were added from; NULL for images directly in it, which makes each such image
+its own group). Every listing is an indexed SQL query: nothing is loaded wholesale.
+Order is registration order (each ``add_images`` batch sorted by path).
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dfpe.errors import DfpeError
+from dfpe.store.base import IMAGE_COLS, NotFoundError, StoreBase, audit, now
+from dfpe.store.models import CONSENSUS, ImageRow
+from dfpe.store.state import second_pass_selected
+
+IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
+
+#: Filters for ``page``/``neighbour``/``index_of``.
+FILTERS = ("all", "unlabelled", "labelled", "mine", "needs_second_pass", "disputed", "done", "problems")
+
+
+@dataclass
+class AddSummary:
+    """What ``add_images`` did, file by file where it was not a plain addition."""
+
+    added: int = 0
+    unchanged: int = 0
+    #: (old path, new path): a registered image whose file vanished, found again by hash.
+    moved: list[tuple[str, str]] = field(default_factory=list)
+    #: (path, path already registered with the same bytes): not registered twice.
+    duplicates: list[tuple[str, str]] = field(default_factory=list)
+    #: Registered paths whose bytes no longer match the stored hash (flagged 'changed').
+    changed: list[str] = field(default_factory=list)
+    #: (path, reason): not an image, corrupt, unreadable.
+    rejected: list[tuple[str, str]] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        return (
+            f"{self.added} added, {self.unchanged} already registered, {len(self.moved)} moved, "
+            f"{len(self.duplicates)} duplicates skipped, {len(self.changed)} changed on disk, "
+            f"{len(self.rejected)} rejected"
+        )
+
+
+@dataclass
+class IntegrityReport:
+    checked: int = 0
+    missing: list[str] = field(default_factory=list)
+    changed: list[str] = field(default_factory=list)
+    #: Paths flagged before that are fine again.
+    restored: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.missing and not self.changed
+
+    def __str__(self) -> str:
+        return (
+            f"{self.checked} checked: {len(self.missing)} missing, {len(self.changed)} changed, "
+            f"{len(self.restored)} restored"
+        )
+
+
+@dataclass(frozen=True)
+class NewImage:
+    """An image to register without touching the disk (bulk loads, tests, benchmarks)."""
+
+    path: str
+    width: int
+    height: int
+    sha256: str
+    group: str | None = None
+    file_size: int | None = None
+    file_mtime: int | None = None
+
+
+def iter_image_files(folder: Path) -> Iterator[Path]:
+    """Image files under ``folder`` (any depth, hidden folders skipped), sorted."""
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            if not name.startswith(".") and os.path.splitext(name)[1].lower() in IMAGE_EXTENSIONS:
+                yield Path(dirpath) / name
+
+
+def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any], str]:
+    """(FROM, WHERE, args, the id column to order by) for a filter."""
+    human_head = "SELECT 1 FROM heads h WHERE h.image_id = i.id AND h.annotator = ? AND h.revision_id IS NOT NULL"
+    if filter == "all":
+        return "images i", "1", [], "i.id"
+    if filter in ("unlabelled", "labelled", "disputed", "done"):
+        return "images i", "i.state = ?", [filter], "i.id"
+    if filter == "needs_second_pass":
+        if annotator:  # waiting for *this* person: somebody else labelled it
+            return "images i", f"i.state = 'second_pass' AND NOT EXISTS ({human_head})", [annotator], "i.id"
+        return "images i", "i.state = 'second_pass'", [], "i.id"
+    if filter == "mine":
+        if not annotator:
+            raise DfpeError("filter 'mine' needs an annotator")
+        return (
+            "heads h JOIN images i ON i.id = h.image_id",
+            "h.annotator = ? AND h.revision_id IS NOT NULL",
+            [annotator],
+            "h.image_id",
+        )
+    if filter == "problems":
+        return "images i", "i.integrity != 'ok'", [], "i.id"
+    raise DfpeError(f"unknown filter {filter!r}; expected one of {', '.join(FILTERS)}")
+
+
+def _cols(alias: str) -> str:
+    return ", ".join(f"{alias}.{c.strip()}" for c in IMAGE_COLS.split(","))
+
+
+class ImagesMixin(StoreBase):
+    # -- registering -------------------------------------------------------------------
+    def add_images(self, dirs: Sequence[str | Path], progress: bool = True, actor: str | None = None) -> AddSummary:
+        """Register every image under ``dirs`` (hash and EXIF size read here), in one transaction.
+
+        Already registered paths are checked against their hash; a file whose registered
+        twin vanished is recorded as moved; the same bytes under a second path are reported
+        as a duplicate and not registered twice; unreadable files are rejected with reasons.
+        """
+        from dfpe.errors import ImageError
+        from dfpe.imageio import image_size, sha256_of
+
+        files: list[tuple[Path, str | None]] = []
+        for d in dirs:
+            folder = Path(d).resolve()
+            if not folder.is_dir():
+                raise DfpeError(f"{d}: not a folder")
+            for f in iter_image_files(folder):
+                rel_parent = f.parent.relative_to(folder).as_posix()
+                files.append((f, None if rel_parent == "." else rel_parent))
+        summary = AddSummary()
+        records: list[NewImage] = []
+        for f, group in _progress(files, progress, "hashing images"):
+            try:
+                st = f.stat()
+                w, h = image_size(f)
+                sha = sha256_of(f)
+            except ImageError as exc:
+                summary.rejected.append((str(f), exc.reason))
+                continue
+            except OSError as exc:
+                summary.rejected.append((str(f), str(exc)))
+                continue
+            records.append(NewImage(self._relpath(f), w, h, sha, group, st.st_size, st.st_mtime_ns))
+        self._register(records, summary, actor, check_disk=True)
+        return summary
+
+    def register_images(self, images: Iterable[NewImage], actor: str | None = None) -> AddSummary:
+        """Register images from known metadata without reading files (bulk loads, benchmarks)."""
+        summary = AddSummary()
+        self._register(list(images), summary, actor, check_disk=False)
+        return summary
+
+    def _relpath(self, path: Path) -> str:
+        return Path(os.path.relpath(path, self.root)).as_posix()
+
+    def _register(self, records: list[NewImage], summary: AddSummary, actor: str | None, check_disk: bool) -> None:
+        settings = self.settings  # type: ignore[attr-defined]
+        frac, seed = settings.second_pass_fraction, settings.second_pass_seed
+        stamp = now()
+        with self.db.write() as conn:
+            for r in records:
+                row = conn.execute("SELECT id, sha256, integrity FROM images WHERE path = ?", (r.path,)).fetchone()
+                if row is not None:
+                    if row[1] == r.sha256:
+                        summary.unchanged += 1
+                        if row[2] != "ok":
+                            conn.execute("UPDATE images SET integrity = 'ok' WHERE id = ?", (row[0],))
+                            audit(conn, "integrity_ok", actor=actor, image_id=row[0], detail={"path": r.path})
+                    else:
+                        summary.changed.append(r.path)
+                        if row[2] != "changed":
+                            conn.execute("UPDATE images SET integrity = 'changed' WHERE id = ?", (row[0],))
+                            audit(conn, "integrity_changed", actor=actor, image_id=row[0],
+                                  detail={"path": r.path, "sha256": r.sha256, "registered": row[1]})
+                    continue
+                twins = conn.execute("SELECT id, path, integrity FROM images WHERE sha256 = ?", (r.sha256,)).fetchall()
+                gone = [t for t in twins if t[2] == "missing" or (check_disk and not (self.root / t[1]).exists())]
+                if gone:
+                    old_id, old_path = gone[0][0], gone[0][1]
+                    conn.execute(
+                        "UPDATE images SET path = ?, integrity = 'ok', file_size = ?, file_mtime = ? WHERE id = ?",
+                        (r.path, r.file_size, r.file_mtime, old_id),
+                    )
+                    audit(conn, "image_moved", actor=actor, image_id=old_id, detail={"from": old_path, "to": r.path})
+                    summary.moved.append((old_path, r.path))
+                    continue
+                if twins:
+                    summary.duplicates.append((r.path, twins[0][1]))
+                    continue
+                conn.execute(
+                    "INSERT INTO images (path, sha256, width, height, grp, file_size, file_mtime, added_at, second_pass) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (r.path, r.sha256, r.width, r.height, r.group, r.file_size, r.file_mtime, stamp,
+                     int(second_pass_selected(r.sha256, frac, seed))),
+                )
+                summary.added += 1
+            audit(conn, "add_images", actor=actor, detail={
+                "added": summary.added, "unchanged": summary.unchanged, "moved": len(summary.moved),
+                "duplicates": len(summary.duplicates), "changed": len(summary.changed),
+                "rejected": len(summary.rejected)})
+
+    # -- looking up --------------------------------------------------------------------
+    def image_count(self, filter: str = "all", annotator: str | None = None) -> int:
+        src, where, args, _ = _filter_sql(filter, annotator)
+        return self.db.conn.execute(f"SELECT count(*) FROM {src} WHERE {where}", args).fetchone()[0]
+
+    def image(self, image_id: int) -> ImageRow:
+        row = self.db.conn.execute(f"SELECT {IMAGE_COLS} FROM images WHERE id = ?", (int(image_id),)).fetchone()
+        if row is None:
+            raise NotFoundError(f"{self.root}: no image with id {image_id}")
+        return self._image_row(row)
+
+    def image_by_path(self, path: str) -> ImageRow | None:
+        """The image registered under this path (relative to the project, POSIX) or None."""
+        row = self.db.conn.execute(f"SELECT {IMAGE_COLS} FROM images WHERE path = ?", (path,)).fetchone()
+        return None if row is None else self._image_row(row)
+
+    def image_by_sha256(self, sha256: str) -> ImageRow | None:
+        row = self.db.conn.execute(f"SELECT {IMAGE_COLS} FROM images WHERE sha256 = ? ORDER BY id LIMIT 1", (sha256,)).fetchone()
+        return None if row is None else self._image_row(row)
+
+    def image_path(self, image_id: int) -> Path:
+        """Absolute path of the image file (it may be missing: see ``verify_image``)."""
+        return self.image(image_id).abs_path
+
+    def page(self, filter: str = "all", annotator: str | None = None, offset: int = 0, limit: int = 100) -> list[ImageRow]:
+        """Images matching ``filter`` in project order, ``limit`` of them from ``offset``."""
+        src, where, args, idc = _filter_sql(filter, annotator)
+        rows = self.db.conn.execute(
+            f"SELECT {_cols('i')} FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?",
+            (*args, int(limit), int(offset)),
+        ).fetchall()
+        return [self._image_row(r) for r in rows]
+
+    def neighbour(self, image_id: int | None, step: int = 1, filter: str = "all", annotator: str | None = None) -> ImageRow | None:
+        """The next (``step`` > 0) or previous image after ``image_id`` that matches ``filter``.
+
+        ``image_id`` None starts from the beginning (or, for step < 0, the end). The current
+        image need not match the filter itself. Returns None at the end of the list.
+        """
+        src, where, args, idc = _filter_sql(filter, annotator)
+        n = max(1, abs(int(step)))
+        if image_id is None:
+            cmp, cargs = "1", []
+        else:
+            cmp, cargs = (f"{idc} > ?" if step > 0 else f"{idc} < ?"), [int(image_id)]
+        order = "ASC" if step > 0 else "DESC"
+        row = self.db.conn.execute(
+            f"SELECT {_cols('i')} FROM {src} WHERE {where} AND {cmp} ORDER BY {idc} {order} LIMIT 1 OFFSET ?",
+            (*args, *cargs, n - 1),
+        ).fetchone()
+        return None if row is None else self._image_row(row)
+
+    def index_of(self, image_id: int, filter: str = "all", annotator: str | None = None) -> int | None:
+        """Position (0-based) of the image in ``filter``'s list, None if it is not in it."""
+        src, where, args, idc = _filter_sql(filter, annotator)
+        conn = self.db.conn
+        present = conn.execute(f"SELECT 1 FROM {src} WHERE {where} AND {idc} = ?", (*args, int(image_id))).fetchone()
+        if present is None:
+            return None
+        return conn.execute(f"SELECT count(*) FROM {src} WHERE {where} AND {idc} < ?", (*args, int(image_id))).fetchone()[0]
+
+    def find(self, name_substring: str, limit: int = 50) -> list[ImageRow]:
+        """Images whose path contains the text (case-insensitive), in project order."""
+        pattern = "%" + name_substring.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+        rows = self.db.conn.execute(
+            f"SELECT {IMAGE_COLS} FROM images WHERE path LIKE ? ESCAPE '\\' ORDER BY id LIMIT ?", (pattern, int(limit))
+        ).fetchall()
+        return [self._image_row(r) for r in rows]
+
+    def iter_images(self, batch: int = 2000) -> Iterator[ImageRow]:
+        """Every image in project order, fetched in batches (constant memory)."""
+        last = 0
+        while True:
+            rows = self.db.conn.execute(
+                f"SELECT {IMAGE_COLS} FROM images WHERE id > ? ORDER BY id LIMIT ?", (last, batch)
+            ).fetchall()
+            if not rows:
+                return
+            for r in rows:
+                yield self._image_row(r)
+            last = rows[-1][0]
+
+    # -- status ------------------------------------------------------------------------
+    def status_counts(self) -> dict[str, Any]:
+        """Project counts in a handful of aggregate queries (no per-image Python work)."""
+        with self.db.read() as conn:
+            states = {s: 0 for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
+            images = double = consensus = problems = selected = 0
+            for state, n, d, c, p, s in conn.execute(
+                "SELECT state, count(*), sum(n_labelled >= 2), sum(consensus), sum(integrity != 'ok'), "
+                "sum(second_pass) FROM images GROUP BY state"
+            ):
+                states[state] = n
+                images += n
+                double += d
+                consensus += c
+                problems += p
+                selected += s
+            labelled_by = dict(
+                conn.execute(
+                    "SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL "
+                    f"AND annotator != '{CONSENSUS}' GROUP BY annotator ORDER BY annotator"
+                ).fetchall()
+            )
+            integrity = dict(conn.execute("SELECT integrity, count(*) FROM images GROUP BY integrity").fetchall())
+            open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
+            revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
+        return {
+            "images": images,
+            "states": states,
+            "labelled": images - states["unlabelled"],
+            "labelled_by": labelled_by,
+            "double_annotated": double,
+            "disputed": states["disputed"],
+            "open_disputes": open_disputes,
+            "consensus": consensus,
+            "second_pass_selected": selected,
+            "missing": integrity.get("missing", 0),
+            "changed": integrity.get("changed", 0),
+            "revisions": revisions,
+        }
+
+    # -- integrity ---------------------------------------------------------------------
+    def verify_image(self, image_id: int) -> ImageRow:
+        """Check one image on disk (stat, and re-hash if size or mtime moved) and update its flag."""
+        from dfpe.errors import ImageError
+        from dfpe.imageio import sha256_of
+
+        conn = self.db.conn
+        row = conn.execute(
+            "SELECT path, sha256, file_size, file_mtime, integrity FROM images WHERE id = ?", (int(image_id),)
+        ).fetchone()
+        if row is None:
+            raise NotFoundError(f"{self.root}: no image with id {image_id}")
+        path, sha, size, mtime, flag = row
+        new_flag, new_stat = _check_file(self.root / path, sha, size, mtime, False, sha256_of, ImageError)
+        if new_flag != flag or new_stat is not None:
+            with self.db.write() as c:
+                _apply_flag(c, int(image_id), path, flag, new_flag, new_stat)
+        return self.image(image_id)
+
+    def check_integrity(self, rehash: bool = False, progress: bool = True) -> IntegrityReport:
+        """Stat every image (re-hash those whose size/mtime moved, or all with ``rehash``); update flags."""
+        from dfpe.errors import ImageError
+        from dfpe.imageio import sha256_of
+
+        report = IntegrityReport()
+        updates: list[tuple[int, str, str, str, tuple[int, int] | None]] = []
+        total = self.image_count()
+        last = 0
+        bar = _bar(total, progress, "checking images")
+        while True:
+            rows = self.db.conn.execute(
+                "SELECT id, path, sha256, file_size, file_mtime, integrity FROM images WHERE id > ? ORDER BY id LIMIT 2000",
+                (last,),
+            ).fetchall()
+            if not rows:
+                break
+            for id_, path, sha, size, mtime, flag in rows:
+                new_flag, new_stat = _check_file(self.root / path, sha, size, mtime, rehash, sha256_of, ImageError)
+                report.checked += 1
+                if new_flag == "missing":
+                    report.missing.append(path)
+                elif new_flag == "changed":
+                    report.changed.append(path)
+                elif flag != "ok":
+                    report.restored.append(path)
+                if new_flag != flag or new_stat is not None:
+                    updates.append((id_, path, flag, new_flag, new_stat))
+            last = rows[-1][0]
+            if bar is not None:
+                bar.update(len(rows))
+        if bar is not None:
+            bar.close()
+        if updates:
+            with self.db.write() as conn:
+                for u in updates:
+                    _apply_flag(conn, *u)
+        return report
+
+    def accept_image_change(self, image_id: int, actor: str | None = None) -> ImageRow:
+        """Take the file's current bytes as the image (re-hash, re-read size); audited."""
+        from dfpe.imageio import image_size, sha256_of
+
+        img = self.image(image_id)
+        w, h = image_size(img.abs_path)
+        sha = sha256_of(img.abs_path)
+        st = img.abs_path.stat()
+        with self.db.write() as conn:
+            conn.execute(
+                "UPDATE images SET sha256 = ?, width = ?, height = ?, file_size = ?, file_mtime = ?, integrity = 'ok' "
+                "WHERE id = ?",
+                (sha, w, h, st.st_size, st.st_mtime_ns, img.id),
+            )
+            audit(conn, "image_change_accepted", actor=actor, image_id=img.id,
+                  detail={"old_sha256": img.sha256, "sha256": sha, "size": [w, h]})
+        return self.image(image_id)
+
+
+def _check_file(path: Path, sha: str, size: int | None, mtime: int | None, rehash: bool, sha256_of, ImageError):
+    """(flag, (size, mtime) to store or None)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return "missing", None
+    if not path.is_file():
+        return "missing", None
+    if not rehash and st.st_size == size and st.st_mtime_ns == mtime:
+        return "ok", None
+    try:
+        actual = sha256_of(path)
+    except (ImageError, OSError):
+        return "missing", None
+    if actual != sha:
+        return "changed", None
+    return "ok", (st.st_size, st.st_mtime_ns)
+
+
+def _apply_flag(conn: sqlite3.Connection, image_id: int, path: str, old: str, new: str, stat: tuple[int, int] | None) -> None:
+    if stat is not None:
+        conn.execute("UPDATE images SET file_size = ?, file_mtime = ? WHERE id = ?", (*stat, image_id))
+    if new != old:
+        conn.execute("UPDATE images SET integrity = ? WHERE id = ?", (new, image_id))
+        audit(conn, f"integrity_{new}", image_id=image_id, detail={"path": path, "was": old})
+
+
+def _progress(items: list, enabled: bool, desc: str):
+    if not enabled or not items:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="file")
+
+
+def _bar(total: int, enabled: bool, desc: str):
+    if not enabled or not total:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="image")

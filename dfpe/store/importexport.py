@@ -1,0 +1,397 @@
+"""Import annotations into the store and export them out, through the format modules.
+
+Imports are atomic per batch: every file is read and validated first, then all accepted
+files land in ONE transaction (each as a new revision of that annotator on top of their
+current head, so nothing earlier is lost) or, if anything fails while writing, none do.
+Rejected files are listed with reasons; ``strict`` imports nothing when any file is bad.
+
+Exports stream images in batches (constant memory in the number of images). Which
+revision is exported per image (``which``):
+
+- ``"consensus"`` (default): the consensus head where it exists, otherwise the latest
+  human head (the head whose revision was written last) — so an export before any review
+  still has every labelled image;
+- ``"latest"``: the latest human head, consensus ignored;
+- an annotator's name: that annotator's head.
+
+Images without a revision for the chosen rule are not exported (counted as unlabelled):
+an empty label file would teach a detector that the image holds no fruit.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dfpe.errors import DfpeError, FormatError
+from dfpe.store.base import StoreBase, audit
+from dfpe.store.models import CONSENSUS, fruits_from_json, fruits_to_json
+from dfpe.store.revisions import _head_id, insert_revision
+from dfpe.store.state import refresh
+
+
+@dataclass
+class ImportReport:
+    source: str
+    annotator: str
+    imported: int = 0
+    #: Files whose fruits equal the annotator's current head (no new revision).
+    unchanged: int = 0
+    rejected: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    strict: bool = False
+    #: False when ``strict`` refused the batch.
+    applied: bool = True
+
+    def __str__(self) -> str:
+        head = f"{self.source} → {self.annotator}: "
+        if not self.applied:
+            return head + f"nothing imported (strict: {len(self.rejected)} bad file(s))"
+        return head + f"{self.imported} imported, {self.unchanged} unchanged, {len(self.rejected)} rejected"
+
+
+@dataclass
+class ExportReport:
+    out: str
+    to: str
+    which: str
+    exported: int = 0
+    fruits: int = 0
+    unlabelled: int = 0
+    from_consensus: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        s = (f"{self.exported} images ({self.fruits} fruits) exported as {self.to} to {self.out} "
+             f"[{self.which}]; {self.unlabelled} unlabelled not exported")
+        if self.which == "consensus":
+            s += f"; {self.from_consensus} from consensus"
+        if self.skipped:
+            s += f"; {len(self.skipped)} skipped"
+        return s
+
+
+@dataclass
+class _Accepted:
+    image_id: int
+    payload: str
+    n_fruits: int
+    source: str
+
+
+@dataclass
+class ExportItem:
+    """One image to export: its record, absolute file path, and the chosen fruits."""
+
+    image_id: int
+    path: str
+    abs_path: Path
+    width: int
+    height: int
+    sha256: str
+    group: str | None
+    annotator: str
+    provenance: str
+    payload: str
+
+    @property
+    def fruits(self):
+        return fruits_from_json(self.payload)
+
+    def annotation(self):
+        from dfpe.schema import Annotation, ImageRecord
+
+        return Annotation(
+            image=ImageRecord(path=safe_relpath(self.path), width=self.width, height=self.height,
+                              sha256=self.sha256, group=self.group if self.group is not None else self.path),
+            annotator=self.annotator, fruits=self.fruits, provenance=self.provenance,
+        )
+
+
+def safe_relpath(path: str) -> str:
+    """A project path without ``..`` parts (images outside the project keep their tail)."""
+    parts = [p for p in path.split("/") if p not in ("..", ".", "")]
+    return "/".join(parts) or "image"
+
+
+class ImportExportMixin(StoreBase):
+    # -- import ------------------------------------------------------------------------
+    def _apply_import(self, report: ImportReport, accepted: list[_Accepted], action: str) -> ImportReport:
+        if report.strict and report.rejected:
+            report.applied = False
+            return report
+        # Two files for one image in a batch: ambiguous, keep the first, reject the rest.
+        seen: dict[int, str] = {}
+        unique = []
+        for a in accepted:
+            if a.image_id in seen:
+                report.rejected.append((a.source, f"second file for the same image (first: {seen[a.image_id]})"))
+                continue
+            seen[a.image_id] = a.source
+            unique.append(a)
+        if report.strict and report.rejected:
+            report.applied = False
+            return report
+        with self.db.write() as conn:
+            for a in unique:
+                head = _head_id(conn, a.image_id, report.annotator)
+                rid = insert_revision(conn, a.image_id, report.annotator, a.payload, a.n_fruits, head, "manual",
+                                      None, report.annotator, action)
+                if rid == head:
+                    report.unchanged += 1
+                else:
+                    report.imported += 1
+            refresh(conn, seen)
+            audit(conn, f"{action}_batch", actor=report.annotator,
+                  detail={"source": report.source, "imported": report.imported, "unchanged": report.unchanged,
+                          "rejected": len(report.rejected)})
+        return report
+
+    def _match_image(self, image_path: Path) -> int:
+        """The registered image a label file refers to: by path, else by content hash."""
+        rel = Path(os.path.relpath(image_path, self.root)).as_posix()
+        row = self.db.conn.execute("SELECT id FROM images WHERE path = ?", (rel,)).fetchone()
+        if row is not None:
+            return row[0]
+        if image_path.is_file():
+            from dfpe.imageio import sha256_of
+
+            row = self.db.conn.execute(
+                "SELECT id FROM images WHERE sha256 = ? ORDER BY id LIMIT 1", (sha256_of(image_path),)
+            ).fetchone()
+            if row is not None:
+                return row[0]
+        raise FormatError(image_path, "image is not registered in the project (run `dfpe add-images` first)")
+
+    def _check_size(self, image_id: int, width: int, height: int, source: Path) -> None:
+        w, h = self.db.conn.execute("SELECT width, height FROM images WHERE id = ?", (image_id,)).fetchone()
+        if (w, h) != (width, height):
+            raise FormatError(source, f"labelled for a {width}x{height} image, but the registered image is {w}x{h}")
+
+    def import_labelme(self, dir: str | Path, annotator: str, strict: bool = False, progress: bool = True) -> ImportReport:
+        """Import every LabelMe JSON under ``dir`` as ``annotator``'s revisions (one transaction)."""
+        from dfpe.formats.labelme import read_labelme
+
+        folder = Path(dir)
+        if not folder.is_dir():
+            raise DfpeError(f"{dir}: not a folder")
+        report = ImportReport(str(folder), annotator, strict=strict)
+        files = sorted(p for p in folder.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(folder).parts))
+        roots = [self.root, folder.resolve()]
+        accepted: list[_Accepted] = []
+        for f in _progress(files, progress, f"reading {folder.name}"):
+            try:
+                res = read_labelme(f, roots=roots, annotator=annotator)
+                image_id = self._match_image(res.image_path)
+                self._check_size(image_id, res.annotation.image.width, res.annotation.image.height, f)
+            except FormatError as exc:
+                report.rejected.append((str(f), exc.reason))
+                continue
+            report.warnings.extend(res.warnings)
+            fruits = res.annotation.fruits
+            accepted.append(_Accepted(image_id, fruits_to_json(fruits), len(fruits), str(f)))
+        return self._apply_import(report, accepted, "import_labelme")
+
+    def import_yolo(self, dir: str | Path, annotator: str, strict: bool = False, progress: bool = True) -> ImportReport:
+        """Import a YOLO pseudo-four-keypoint dataset (``data.yaml`` layout) as ``annotator``'s revisions."""
+        from dfpe.formats import yolo
+
+        folder = Path(dir)
+        report = ImportReport(str(folder), annotator, strict=strict)
+        accepted: list[_Accepted] = []
+        for item in _progress(_yolo_items(yolo, folder, report), progress, f"reading {folder.name}"):
+            path, image_path, annotation = item
+            try:
+                image_id = self._match_image(Path(image_path))
+                self._check_size(image_id, annotation.image.width, annotation.image.height, Path(path))
+            except FormatError as exc:
+                report.rejected.append((str(path), exc.reason))
+                continue
+            fruits = [f.model_copy(update={"annotator": annotator}) for f in annotation.fruits]
+            accepted.append(_Accepted(image_id, fruits_to_json(fruits), len(fruits), str(path)))
+        return self._apply_import(report, accepted, "import_yolo")
+
+    def import_coco(self, path: str | Path, annotator: str, strict: bool = False, progress: bool = True,
+                    images_dir: str | Path | None = None) -> ImportReport:
+        """Import a COCO keypoints JSON as ``annotator``'s revisions; image file names are
+        resolved against ``images_dir`` (default: the JSON's folder), then matched by path or hash."""
+        from dfpe.formats import coco
+
+        src = Path(path)
+        report = ImportReport(str(src), annotator, strict=strict)
+        base = Path(images_dir) if images_dir is not None else src.parent
+        accepted: list[_Accepted] = []
+        for item in _progress(_coco_items(coco, src, base, report), progress, f"reading {src.name}"):
+            name, image_path, annotation = item
+            try:
+                image_id = self._match_image(Path(image_path))
+                self._check_size(image_id, annotation.image.width, annotation.image.height, Path(image_path))
+            except FormatError as exc:
+                report.rejected.append((f"{src}:{name}", exc.reason))
+                continue
+            fruits = [f.model_copy(update={"annotator": annotator}) for f in annotation.fruits]
+            accepted.append(_Accepted(image_id, fruits_to_json(fruits), len(fruits), f"{src}:{name}"))
+        return self._apply_import(report, accepted, "import_coco")
+
+    # -- export ------------------------------------------------------------------------
+    def export_items(self, which: str = "consensus", report: ExportReport | None = None,
+                     batch: int = 2000) -> Iterator[ExportItem]:
+        """Each labelled image with the revision ``which`` chooses, in project order, streamed."""
+        if which == "consensus":
+            pick = (f"COALESCE((SELECT revision_id FROM heads WHERE image_id = i.id AND annotator = '{CONSENSUS}'), "
+                    f"(SELECT max(revision_id) FROM heads WHERE image_id = i.id AND annotator != '{CONSENSUS}'))")
+            args: list[Any] = []
+        elif which == "latest":
+            pick = f"(SELECT max(revision_id) FROM heads WHERE image_id = i.id AND annotator != '{CONSENSUS}')"
+            args = []
+        else:
+            pick = "(SELECT revision_id FROM heads WHERE image_id = i.id AND annotator = ?)"
+            args = [which]
+        last = 0
+        conn = self.db.conn
+        while True:
+            rows = conn.execute(
+                f"SELECT i.id, i.path, i.width, i.height, i.sha256, i.grp, {pick} AS rid FROM images i "
+                f"WHERE i.id > ? ORDER BY i.id LIMIT ?",
+                (*args, last, batch),
+            ).fetchall()
+            if not rows:
+                return
+            last = rows[-1][0]
+            rids = [r[6] for r in rows if r[6] is not None]
+            revs = {}
+            for k in range(0, len(rids), 900):
+                chunk = rids[k:k + 900]
+                q = ",".join("?" * len(chunk))
+                for rid, ann, prov, payload, n in conn.execute(
+                    f"SELECT id, annotator, provenance, payload, n_fruits FROM revisions WHERE id IN ({q})", chunk
+                ):
+                    revs[rid] = (ann, prov, payload, n)
+            for id_, path, w, h, sha, grp, rid in rows:
+                if rid is None:
+                    if report is not None:
+                        report.unlabelled += 1
+                    continue
+                ann, prov, payload, n = revs[rid]
+                if report is not None:
+                    report.fruits += n
+                    report.from_consensus += ann == CONSENSUS
+                yield ExportItem(id_, path, Path(os.path.normpath(self.root / path)), w, h, sha, grp, ann, prov, payload)
+
+    def export(self, to: str, out: str | Path, which: str = "consensus", progress: bool = True,
+               **options: Any) -> ExportReport:
+        """Write the project's annotations as ``to`` = "yolo" | "labelme" | "coco" under ``out``.
+
+        Options: yolo — ``val_fraction`` (0.2), ``single_class`` (False), ``images``
+        ("link" | "copy"); labelme — ``embed_image`` (False); coco — ``file_name``
+        ("annotations.json").
+        """
+        if to not in ("yolo", "labelme", "coco"):
+            raise DfpeError(f"export: unknown format {to!r}; expected yolo, labelme or coco")
+        if which not in ("consensus", "latest"):
+            known = self.db.conn.execute("SELECT 1 FROM heads WHERE annotator = ? LIMIT 1", (which,)).fetchone()
+            if known is None:
+                raise DfpeError(f"export: no annotator {which!r} in {self.root} (known: {', '.join(self.annotators())})")
+        out = Path(out)
+        report = ExportReport(str(out), to, which)
+        total = self.image_count()
+        items = _progress_iter(self.export_items(which, report), progress, total, f"exporting {to}")
+        if to == "labelme":
+            _export_labelme(items, out, report, bool(options.pop("embed_image", False)))
+        elif to == "yolo":
+            _export_yolo(items, out, report, options)
+        else:
+            _export_coco(items, out, report, options)
+        with self.db.write() as conn:
+            audit(conn, "export", detail={"to": to, "out": str(out), "which": which, "exported": report.exported})
+        return report
+
+
+# -- format adapters -------------------------------------------------------------------
+def _export_labelme(items, out: Path, report: ExportReport, embed: bool) -> None:
+    from dfpe.errors import ImageError
+    from dfpe.formats.labelme import write_labelme
+
+    for it in items:
+        json_path = out / (os.path.splitext(safe_relpath(it.path))[0] + ".json")
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        rel_image = os.path.relpath(it.abs_path, json_path.parent).replace(os.sep, "/")
+        try:
+            write_labelme(json_path, it.annotation(), rel_image, embed_image=embed)
+        except ImageError as exc:
+            report.skipped.append((it.path, exc.reason))
+            continue
+        report.exported += 1
+
+
+def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any]) -> None:
+    from dfpe.formats.yolo import export_yolo_dataset
+
+    pairs = ((it.annotation(), it.abs_path) for it in items)
+    result = export_yolo_dataset(
+        _counting(pairs, report),
+        out,
+        val_fraction=float(options.pop("val_fraction", 0.2)),
+        single_class=bool(options.pop("single_class", False)),
+        images=options.pop("images", "link"),
+        **options,
+    )
+    report.extra["result"] = result
+    for attr in ("skipped", "rejected"):
+        for entry in getattr(result, attr, None) or []:
+            report.skipped.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
+    report.exported -= len(report.skipped)
+
+
+def _export_coco(items, out: Path, report: ExportReport, options: dict[str, Any]) -> None:
+    from dfpe.formats.coco import write_coco
+
+    out.mkdir(parents=True, exist_ok=True)
+    name = options.pop("file_name", "annotations.json")
+    pairs = [(it.annotation(), it.abs_path) for it in items]
+    report.exported = len(pairs)
+    write_coco(out / name, pairs, **options)
+
+
+def _counting(pairs, report: ExportReport):
+    for p in pairs:
+        report.exported += 1
+        yield p
+
+
+def _yolo_items(yolo, folder: Path, report: ImportReport):
+    """(label file, image path, Annotation) from the YOLO reader, rejects recorded in ``report``."""
+    result = yolo.read_yolo_dataset(folder)
+    for entry in getattr(result, "rejected", None) or getattr(result, "skipped", None) or []:
+        report.rejected.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
+    report.warnings.extend(getattr(result, "warnings", None) or [])
+    for item in getattr(result, "items", result):
+        yield item
+
+
+def _coco_items(coco, src: Path, base: Path, report: ImportReport):
+    result = coco.read_coco(src)
+    for entry in getattr(result, "rejected", None) or getattr(result, "skipped", None) or []:
+        report.rejected.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
+    for annotation in getattr(result, "annotations", result):
+        yield annotation.image.path, base / annotation.image.path, annotation
+
+
+def _progress(items, enabled: bool, desc: str):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="file")
+
+
+def _progress_iter(items, enabled: bool, total: int, desc: str):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="image", total=total)

@@ -1,0 +1,132 @@
+"""Plain, immutable rows the store hands out (no SQL, no connection behind them)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from pydantic import TypeAdapter
+
+from dfpe.schema import Fruit
+
+#: Image states, in workflow order (see ``dfpe.store.state`` for the rule).
+STATES = ("unlabelled", "labelled", "second_pass", "disputed", "done")
+
+#: The annotator name consensus revisions are written under.
+CONSENSUS = "consensus"
+
+_FRUITS = TypeAdapter(list[Fruit])
+_FRUIT = TypeAdapter(Fruit)
+
+
+def fruits_to_json(fruits: list[Fruit]) -> str:
+    return _FRUITS.dump_json(fruits, exclude_none=True).decode()
+
+
+def fruits_from_json(text: str) -> list[Fruit]:
+    return _FRUITS.validate_json(text)
+
+
+def fruit_to_json(fruit: Fruit | None) -> str | None:
+    return None if fruit is None else _FRUIT.dump_json(fruit, exclude_none=True).decode()
+
+
+def fruit_from_json(text: str | None) -> Fruit | None:
+    return None if text is None else _FRUIT.validate_json(text)
+
+
+@dataclass(frozen=True)
+class ImageRow:
+    """One registered image. ``path`` is POSIX, relative to the project root."""
+
+    id: int
+    path: str
+    abs_path: Path
+    width: int
+    height: int
+    sha256: str
+    group: str | None
+    state: str
+    #: 'ok', 'missing' (file not where it was) or 'changed' (bytes differ from the hash).
+    integrity: str = "ok"
+    second_pass: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.path.rsplit("/", 1)[-1]
+
+
+@dataclass(frozen=True)
+class Revision:
+    """One annotator's complete set of fruits for one image, as saved at one moment."""
+
+    id: int
+    image_id: int
+    annotator: str
+    created_at: str
+    provenance: str
+    payload: str = field(repr=False)
+    parent_id: int | None
+    comment: str | None
+    #: Who wrote it; differs from ``annotator`` for consensus (who decided) and imports.
+    author: str
+    n_fruits: int
+
+    @cached_property
+    def fruits(self) -> list[Fruit]:
+        return fruits_from_json(self.payload)
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A model's predictions for an image, kept apart from any annotator's work."""
+
+    id: int
+    image_id: int
+    model_name: str
+    created_at: str
+    payload: str = field(repr=False)
+
+    @cached_property
+    def fruits(self) -> list[Fruit]:
+        return fruits_from_json(self.payload)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    id: int
+    image_id: int
+    reviewer: str
+    revision_id: int
+    fruit_index: int | None
+    verdict: str
+    proposal: Fruit | None
+    comment: str | None
+    created_at: str
+
+
+@dataclass(frozen=True)
+class Dispute:
+    id: int
+    image_id: int
+    cause: str
+    detail: dict[str, Any]
+    a_revision_id: int | None
+    b_revision_id: int | None
+    priority: int
+    status: str
+    created_at: str
+    created_by: str | None
+    resolved_at: str | None
+    resolved_by: str | None
+    resolution_revision_id: int | None
+    resolution_comment: str | None
+
+    @classmethod
+    def from_row(cls, row: tuple) -> "Dispute":
+        values = list(row)
+        values[3] = json.loads(values[3]) if values[3] else {}
+        return cls(*values)

@@ -1,0 +1,158 @@
+"""The Project: one folder, one SQLite database, the only door to annotations.
+
+Layout: ``PROJECT/.dfpe/project.sqlite`` (plus its ``-wal``/``-shm`` files) and
+``PROJECT/.dfpe/.gitignore`` so the database never lands in git. Images are referenced
+relative to ``PROJECT``. A plain folder laid out like ``sample_data/`` (``images/``,
+``labels/<annotator>/*.json``) becomes a project on first open (``dfpe.store.folder``).
+
+Thread-safe: each thread gets its own connection; several processes may open the same
+project (writes queue on SQLite's lock for up to ``db.BUSY_TIMEOUT_MS``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dfpe.schema import ProjectSettings
+from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.db import Database, StoreError
+from dfpe.store.images import AddSummary, ImagesMixin
+from dfpe.store.importexport import ImportExportMixin
+from dfpe.store.proposals import ProposalsMixin
+from dfpe.store.review import ReviewMixin
+from dfpe.store.revisions import RevisionsMixin
+from dfpe.store.state import refresh_all_states, second_pass_selected
+
+DB_DIR = ".dfpe"
+DB_NAME = "project.sqlite"
+
+
+def db_path_of(root: Path) -> Path:
+    return Path(root) / DB_DIR / DB_NAME
+
+
+class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, StoreBase):
+    """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
+
+    def __init__(self, root: Path, db: Database) -> None:
+        self.root = Path(root).resolve()
+        self.db = db
+
+    # -- opening -----------------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | Path, create_if_folder: bool = True, progress: bool = False) -> "Project":
+        """Open a project folder (or its ``.sqlite`` file).
+
+        A folder without a database but with an ``images/`` sub-folder is built into a
+        project first (images registered, ``labels/<annotator>/`` imported) when
+        ``create_if_folder``; after that the database is the source of truth.
+        """
+        p = Path(path)
+        if p.is_file() and p.suffix == ".sqlite":
+            root = p.parent.parent if p.parent.name == DB_DIR else p.parent
+            return cls(root, Database(p))
+        if not p.is_dir():
+            raise StoreError(f"{p}: no such project folder")
+        dbp = db_path_of(p)
+        if dbp.exists():
+            return cls(p, Database(dbp))
+        from dfpe.store.folder import build_from_folder, is_plain_folder
+
+        if create_if_folder and is_plain_folder(p):
+            build_from_folder(p, progress=progress)
+            return cls(p, Database(dbp))
+        raise StoreError(
+            f"{p}: not a DFPE project (no {DB_DIR}/{DB_NAME}, and no images/ folder to build one from); "
+            f"create one with: dfpe init {p} --images DIR"
+        )
+
+    @classmethod
+    def init(
+        cls,
+        path: str | Path,
+        image_dirs: Sequence[str | Path] = (),
+        settings: ProjectSettings | None = None,
+        progress: bool = True,
+        db_file: Path | None = None,
+    ) -> "Project":
+        """Create a new project at ``path`` and register the images under ``image_dirs``."""
+        root = Path(path)
+        root.mkdir(parents=True, exist_ok=True)
+        dbp = db_file or db_path_of(root)
+        if db_path_of(root).exists():
+            raise StoreError(f"{root}: already a DFPE project ({DB_DIR}/{DB_NAME} exists)")
+        dbp.parent.mkdir(parents=True, exist_ok=True)
+        gi = root / DB_DIR / ".gitignore"
+        if not gi.exists():
+            gi.write_text("# the project database: rebuilt from files or shared by copying, never committed\n*\n")
+        project = cls(root, Database(dbp, create=True))
+        with project.db.write() as conn:
+            conn.execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES ('settings', ?)",
+                ((settings or ProjectSettings()).model_dump_json(),),
+            )
+            conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('created_at', ?)", (now(),))
+            audit(conn, "init", detail={"root": str(root)})
+        #: What registering ``image_dirs`` did (None without them).
+        project.last_add: AddSummary | None = None
+        if image_dirs:
+            project.last_add = project.add_images(image_dirs, progress=progress)
+        return project
+
+    def close(self) -> None:
+        self.db.close()
+
+    def __enter__(self) -> "Project":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Project({str(self.root)!r})"
+
+    @property
+    def db_path(self) -> Path:
+        return self.db.path
+
+    # -- settings ----------------------------------------------------------------------
+    @property
+    def settings(self) -> ProjectSettings:
+        """The project's settings, read fresh (another process may have changed them)."""
+        row = self.db.conn.execute("SELECT value FROM meta WHERE key = 'settings'").fetchone()
+        return ProjectSettings() if row is None else ProjectSettings.model_validate_json(row[0])
+
+    def update_settings(self, actor: str | None = None, **changes: Any) -> ProjectSettings:
+        """Validate and store changed settings; re-selects the second-pass sample when asked."""
+        with self.db.write() as conn:
+            old = self.settings
+            new = ProjectSettings.model_validate({**old.model_dump(), **changes})
+            conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('settings', ?)", (new.model_dump_json(),))
+            diff = {k: [getattr(old, k), getattr(new, k)] for k in changes if getattr(old, k) != getattr(new, k)}
+            audit(conn, "settings", actor=actor, detail=json.loads(json.dumps(diff, default=str)))
+            if "second_pass_fraction" in diff or "second_pass_seed" in diff:
+                frac, seed = new.second_pass_fraction, new.second_pass_seed
+                rows = conn.execute("SELECT id, sha256, second_pass FROM images").fetchall()
+                upd = [(int(sel), i) for i, sha, cur in rows if (sel := second_pass_selected(sha, frac, seed)) != bool(cur)]
+                conn.executemany("UPDATE images SET second_pass = ? WHERE id = ?", upd)
+                refresh_all_states(conn)
+        return new
+
+    def set_second_pass(self, image_ids: Sequence[int], selected: bool = True, actor: str | None = None) -> None:
+        """Select (or deselect) images for a second pass by hand, overriding the sample."""
+        from dfpe.store.state import refresh
+
+        with self.db.write() as conn:
+            conn.executemany("UPDATE images SET second_pass = ? WHERE id = ?", [(int(selected), int(i)) for i in image_ids])
+            refresh(conn, image_ids)
+            audit(conn, "second_pass", actor=actor, detail={"images": len(image_ids), "selected": selected})
+
+    def integrity_check(self) -> str:
+        """SQLite's own consistency check of the database file ('ok' when sound)."""
+        return self.db.integrity_check()
+
+
+__all__ = ["Project", "StoreError", "AddSummary", "db_path_of"]

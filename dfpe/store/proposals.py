@@ -1,0 +1,64 @@
+"""Model predictions, kept apart from every annotator's work until somebody accepts them.
+
+An accepted proposal becomes part of the annotator's own revision (``save`` with provenance
+``model``); the proposal rows themselves are never edited. ``put_proposals`` appends a new
+set; ``proposals`` returns the newest set of each model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+from dfpe.schema import Fruit
+from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.models import Proposal, fruits_to_json
+from dfpe.store.revisions import validate_fruits
+
+_COLS = "id, image_id, model_name, created_at, payload"
+
+
+class ProposalsMixin(StoreBase):
+    def put_proposals(self, image_id: int, model_name: str, fruits: Sequence[Fruit | dict]) -> Proposal:
+        """Store a model's predictions for an image (an empty list clears them)."""
+        return self.put_proposals_many([(image_id, fruits)], model_name)[0]
+
+    def put_proposals_many(self, items: Iterable[tuple[int, Sequence[Fruit | dict]]], model_name: str) -> list[Proposal]:
+        """Many images' predictions in one transaction (pre-annotating a whole folder)."""
+        out = []
+        stamp = now()
+        with self.db.write() as conn:
+            ids = []
+            for image_id, fruits in items:
+                w, h = self._require_image(conn, image_id)
+                payload = fruits_to_json(validate_fruits(fruits, w, h, model_name))
+                cur = conn.execute(
+                    "INSERT INTO proposals (image_id, model_name, created_at, payload) VALUES (?, ?, ?, ?)",
+                    (int(image_id), model_name, stamp, payload),
+                )
+                ids.append(cur.lastrowid)
+                out.append(Proposal(cur.lastrowid, int(image_id), model_name, stamp, payload))
+            audit(conn, "proposals", actor=model_name, image_id=out[0].image_id if len(out) == 1 else None,
+                  detail={"model": model_name, "images": len(out)})
+        return out
+
+    def proposals(self, image_id: int, model_name: str | None = None) -> list[Proposal]:
+        """The newest proposal set of each model for the image (or of one model)."""
+        args: list = [int(image_id)]
+        extra = ""
+        if model_name is not None:
+            extra = " AND model_name = ?"
+            args.append(model_name)
+        rows = self.db.conn.execute(
+            f"SELECT {_COLS} FROM proposals WHERE id IN (SELECT max(id) FROM proposals WHERE image_id = ?{extra} "
+            "GROUP BY model_name) ORDER BY model_name",
+            args,
+        ).fetchall()
+        return [Proposal(*r) for r in rows]
+
+    def images_with_proposals(self, model_name: str | None = None) -> int:
+        """How many images have at least one proposal set."""
+        if model_name is None:
+            return self.db.conn.execute("SELECT count(DISTINCT image_id) FROM proposals").fetchone()[0]
+        return self.db.conn.execute(
+            "SELECT count(DISTINCT image_id) FROM proposals WHERE model_name = ?", (model_name,)
+        ).fetchone()[0]

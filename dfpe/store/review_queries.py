@@ -1,0 +1,126 @@
+"""Bulk, read-mostly queries behind the review workflow and the agreement report.
+
+They sit beside the store's own API (``dfpe.store.review``) because they serve one
+consumer, ``dfpe.review``: whole-project scans that must not go through one call per
+image (the report over 10⁵ images), and the audit record of a blind comparison. Every
+query is a single indexed SELECT; payloads come back as JSON text for the caller to parse.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from typing import Any
+
+from dfpe.store.base import audit
+from dfpe.store.models import CONSENSUS
+from dfpe.store.project import Project
+
+#: The audit action a blind comparison leaves, so it is never run twice on the same revisions.
+COMPARE_ACTION = "blind_compare"
+
+
+@dataclass(frozen=True)
+class HeadRow:
+    image_id: int
+    path: str
+    annotator: str
+    revision_id: int
+    #: The annotator's first revision on the image: who came first is annotator A.
+    first_revision_id: int
+    payload: str
+
+
+def double_annotated_heads(project: Project) -> list[HeadRow]:
+    """The human heads of every image that two or more annotators labelled, by image."""
+    rows = project.db.conn.execute(
+        "SELECT i.id, i.path, h.annotator, r.id, "
+        "  (SELECT min(r2.id) FROM revisions r2 WHERE r2.image_id = i.id AND r2.annotator = h.annotator), "
+        "  r.payload "
+        "FROM images i JOIN heads h ON h.image_id = i.id JOIN revisions r ON r.id = h.revision_id "
+        f"WHERE i.n_labelled >= 2 AND h.annotator != '{CONSENSUS}' ORDER BY i.id, 5",
+    ).fetchall()
+    return [HeadRow(*r) for r in rows]
+
+
+@dataclass(frozen=True)
+class VerdictRow:
+    image_id: int
+    path: str
+    reviewer: str
+    annotator: str
+    revision_id: int
+    fruit_index: int | None
+    verdict: str
+    proposal: str | None
+    payload: str
+
+
+def latest_verdicts(project: Project) -> list[VerdictRow]:
+    """Each reviewer's last word on each fruit of each revision (a reviewer may change their mind)."""
+    rows = project.db.conn.execute(
+        "SELECT v.image_id, i.path, v.reviewer, r.annotator, v.revision_id, v.fruit_index, v.verdict, "
+        "       v.proposal, r.payload "
+        "FROM verdicts v JOIN revisions r ON r.id = v.revision_id JOIN images i ON i.id = v.image_id "
+        "WHERE v.id IN (SELECT max(id) FROM verdicts GROUP BY revision_id, reviewer, coalesce(fruit_index, -1)) "
+        "ORDER BY v.image_id, v.id"
+    ).fetchall()
+    return [VerdictRow(*r) for r in rows]
+
+
+def dispute_cause_counts(project: Project) -> list[dict[str, Any]]:
+    """Disputes counted by (mode, annotator pair, status, cause) — every cause a dispute
+    carries, not only its most urgent one — plus ``primary`` for the queue's own cause."""
+    conn = project.db.conn
+    out: list[dict[str, Any]] = []
+    for mode, a, b, status, cause, n in conn.execute(
+        "SELECT json_extract(d.detail, '$.mode'), json_extract(d.detail, '$.a_annotator'), "
+        "       json_extract(d.detail, '$.b_annotator'), d.status, c.value, count(*) "
+        "FROM disputes d, json_each(CASE WHEN json_type(d.detail, '$.causes') = 'array' "
+        "                           THEN json_extract(d.detail, '$.causes') ELSE json_array(d.cause) END) c "
+        "GROUP BY 1, 2, 3, 4, 5"
+    ):
+        out.append({"mode": mode, "a": a, "b": b, "status": status, "cause": cause, "count": n, "primary": False})
+    for mode, a, b, status, cause, n in conn.execute(
+        "SELECT json_extract(detail, '$.mode'), json_extract(detail, '$.a_annotator'), "
+        "       json_extract(detail, '$.b_annotator'), status, cause, count(*) FROM disputes GROUP BY 1, 2, 3, 4, 5"
+    ):
+        out.append({"mode": mode, "a": a, "b": b, "status": status, "cause": cause, "count": n, "primary": True})
+    return out
+
+
+def awaiting_second_pass(project: Project, limit: int = 200) -> tuple[int, list[str], dict[str, int]]:
+    """(count, the first ``limit`` paths, count by the annotator who labelled them) of the
+    images selected for a second pass that only one person has labelled."""
+    conn = project.db.conn
+    n = conn.execute("SELECT count(*) FROM images WHERE state = 'second_pass'").fetchone()[0]
+    paths = [r[0] for r in conn.execute(
+        "SELECT path FROM images WHERE state = 'second_pass' ORDER BY id LIMIT ?", (int(limit),))]
+    by = dict(conn.execute(
+        "SELECT h.annotator, count(*) FROM images i JOIN heads h ON h.image_id = i.id "
+        f"WHERE i.state = 'second_pass' AND h.annotator != '{CONSENSUS}' AND h.revision_id IS NOT NULL "
+        "GROUP BY h.annotator ORDER BY h.annotator").fetchall())
+    return n, paths, by
+
+
+def comparison_recorded(conn: sqlite3.Connection, image_id: int, a_revision_id: int, b_revision_id: int) -> bool:
+    row = conn.execute(
+        "SELECT 1 FROM audit WHERE image_id = ? AND action = ? AND json_extract(detail, '$.a') = ? "
+        "AND json_extract(detail, '$.b') = ? LIMIT 1",
+        (int(image_id), COMPARE_ACTION, int(a_revision_id), int(b_revision_id)),
+    ).fetchone()
+    return row is not None
+
+
+def record_comparison(
+    conn: sqlite3.Connection, image_id: int, a_revision_id: int, b_revision_id: int, actor: str | None, detail: dict[str, Any]
+) -> None:
+    """Log a blind comparison (inside the caller's write transaction)."""
+    audit(conn, COMPARE_ACTION, actor=actor, image_id=int(image_id), revision_id=int(b_revision_id),
+          detail={"a": int(a_revision_id), "b": int(b_revision_id), **json.loads(json.dumps(detail, default=str))})
+
+
+def image_ids_to_compare(project: Project) -> list[int]:
+    """Images with two or more human heads (candidates for a blind comparison)."""
+    return [r[0] for r in project.db.conn.execute("SELECT id FROM images WHERE n_labelled >= 2 ORDER BY id")]

@@ -1,0 +1,254 @@
+"""Per-(image, annotator) revisions: save with optimistic concurrency, undo/redo, history.
+
+Model: revisions form a tree per (image, annotator); every save appends a revision whose
+parent is the head it was based on, and a head pointer says which revision the annotator
+currently sees. Undo moves the head to the parent, redo to the newest child of the head
+(the one undo came from, or the latest edit after it). Nothing is ever deleted or
+rewritten: an undone revision stays in the history, and every head move is in the audit
+log, so "what did the annotator see at time t" can always be reconstructed.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Sequence
+from typing import Any
+
+from dfpe.errors import ConflictError, DfpeError
+from dfpe.schema import Annotation, Fruit, ImageRecord, Provenance
+from dfpe.store.base import REVISION_COLS, NotFoundError, StoreBase, audit, now
+from dfpe.store.models import CONSENSUS, Revision, fruits_to_json
+from dfpe.store.state import refresh
+
+#: Marker for "no base revision given" (distinct from None = "no revision yet").
+_UNSET: Any = object()
+
+
+def validate_fruits(fruits: Sequence[Fruit | dict], width: int, height: int, annotator: str) -> list[Fruit]:
+    """Fruits as validated models, inside the image (the schema's own rules, with its errors);
+    a fruit without an author gets ``annotator``."""
+    ann = Annotation(
+        image=ImageRecord(path="image", width=width, height=height), annotator=annotator, fruits=list(fruits)
+    )
+    return [f if f.annotator else f.model_copy(update={"annotator": annotator}) for f in ann.fruits]
+
+
+class RevisionsMixin(StoreBase):
+    # -- reading -----------------------------------------------------------------------
+    def head(self, image_id: int, annotator: str) -> Revision | None:
+        """The revision this annotator currently sees for the image (None: nothing yet, or undone to nothing)."""
+        row = self.db.conn.execute(
+            f"SELECT {_prefixed('r')} FROM heads h JOIN revisions r ON r.id = h.revision_id "
+            "WHERE h.image_id = ? AND h.annotator = ?",
+            (int(image_id), annotator),
+        ).fetchone()
+        return self._revision_row(row)
+
+    def heads(self, image_id: int) -> dict[str, Revision]:
+        """Every annotator's current revision for the image (consensus included)."""
+        rows = self.db.conn.execute(
+            f"SELECT {_prefixed('r')} FROM heads h JOIN revisions r ON r.id = h.revision_id "
+            "WHERE h.image_id = ? ORDER BY h.annotator",
+            (int(image_id),),
+        ).fetchall()
+        return {r[2]: Revision(*r) for r in rows}
+
+    def revision(self, revision_id: int) -> Revision:
+        row = self.db.conn.execute(f"SELECT {REVISION_COLS} FROM revisions WHERE id = ?", (int(revision_id),)).fetchone()
+        if row is None:
+            raise NotFoundError(f"{self.root}: no revision with id {revision_id}")
+        return Revision(*row)
+
+    def history(self, image_id: int, annotator: str | None = None) -> list[Revision]:
+        """Every revision of the image (or of one annotator's work on it), oldest first."""
+        if annotator is None:
+            rows = self.db.conn.execute(
+                f"SELECT {REVISION_COLS} FROM revisions WHERE image_id = ? ORDER BY id", (int(image_id),)
+            ).fetchall()
+        else:
+            rows = self.db.conn.execute(
+                f"SELECT {REVISION_COLS} FROM revisions WHERE image_id = ? AND annotator = ? ORDER BY id",
+                (int(image_id), annotator),
+            ).fetchall()
+        return [Revision(*r) for r in rows]
+
+    def latest(self, image_id: int) -> Revision | None:
+        """The most recently written head among human annotators (what "latest" exports use)."""
+        row = self.db.conn.execute(
+            f"SELECT {_prefixed('r')} FROM heads h JOIN revisions r ON r.id = h.revision_id "
+            f"WHERE h.image_id = ? AND h.annotator != '{CONSENSUS}' ORDER BY r.id DESC LIMIT 1",
+            (int(image_id),),
+        ).fetchone()
+        return self._revision_row(row)
+
+    def annotators(self) -> list[str]:
+        """Everyone who has a head on some image (``consensus`` included when present)."""
+        rows = self.db.conn.execute("SELECT DISTINCT annotator FROM heads ORDER BY annotator").fetchall()
+        return [r[0] for r in rows]
+
+    def can_undo(self, image_id: int, annotator: str) -> bool:
+        return self.head(image_id, annotator) is not None
+
+    def can_redo(self, image_id: int, annotator: str) -> bool:
+        conn = self.db.conn
+        return _newest_child(conn, int(image_id), annotator, _head_id(conn, int(image_id), annotator)) is not None
+
+    # -- writing -----------------------------------------------------------------------
+    def save(
+        self,
+        image_id: int,
+        annotator: str,
+        fruits: Sequence[Fruit | dict],
+        base_revision_id: int | None = _UNSET,
+        provenance: str | Provenance = "manual",
+        comment: str | None = None,
+        author: str | None = None,
+    ) -> Revision:
+        """Append a revision and make it the annotator's head.
+
+        ``base_revision_id`` is the head the caller's edit started from (None for the first
+        revision). If another write moved the head since, :class:`dfpe.errors.ConflictError`
+        is raised and nothing is written. Saving fruits identical to the head writes nothing
+        and returns the head. Pass ``base_revision_id`` explicitly; omitting it is refused.
+        """
+        if base_revision_id is _UNSET:
+            raise TypeError("save() needs base_revision_id (None for an annotator's first revision)")
+        if not annotator:
+            raise DfpeError("save(): the annotator name must not be empty")
+        prov = Provenance(provenance).value
+        with self.db.write() as conn:
+            rev = _save(conn, self, int(image_id), annotator, fruits, base_revision_id, prov, comment, author)
+        return rev
+
+    def undo(self, image_id: int, annotator: str, base_revision_id: int | None = _UNSET) -> Revision | None:
+        """Move the head to its parent; returns the new head (None: back to nothing, or nothing to undo).
+
+        With ``base_revision_id`` the undo is refused (ConflictError) unless the head is still that.
+        """
+        with self.db.write() as conn:
+            image_id = int(image_id)
+            head_id = _head_id(conn, image_id, annotator)
+            _check_base(image_id, annotator, base_revision_id, head_id)
+            if head_id is None:
+                return None
+            parent = conn.execute("SELECT parent_id FROM revisions WHERE id = ?", (head_id,)).fetchone()[0]
+            _set_head(conn, image_id, annotator, parent)
+            audit(conn, "undo", actor=annotator, image_id=image_id, revision_id=parent, detail={"from": head_id})
+            refresh(conn, [image_id])
+            return self._revision_row(_fetch(conn, parent))
+
+    def redo(self, image_id: int, annotator: str, base_revision_id: int | None = _UNSET) -> Revision | None:
+        """Move the head to its newest child; returns the new head, or None when there is nothing to redo."""
+        with self.db.write() as conn:
+            image_id = int(image_id)
+            head_id = _head_id(conn, image_id, annotator)
+            _check_base(image_id, annotator, base_revision_id, head_id)
+            child = _newest_child(conn, image_id, annotator, head_id)
+            if child is None:
+                return None
+            _set_head(conn, image_id, annotator, child)
+            audit(conn, "redo", actor=annotator, image_id=image_id, revision_id=child, detail={"from": head_id})
+            refresh(conn, [image_id])
+            return self._revision_row(_fetch(conn, child))
+
+
+def _prefixed(alias: str) -> str:
+    return ", ".join(f"{alias}.{c.strip()}" for c in REVISION_COLS.split(","))
+
+
+def _fetch(conn: sqlite3.Connection, revision_id: int | None) -> tuple | None:
+    if revision_id is None:
+        return None
+    return conn.execute(f"SELECT {REVISION_COLS} FROM revisions WHERE id = ?", (revision_id,)).fetchone()
+
+
+def _head_id(conn: sqlite3.Connection, image_id: int, annotator: str) -> int | None:
+    row = conn.execute(
+        "SELECT revision_id FROM heads WHERE image_id = ? AND annotator = ?", (image_id, annotator)
+    ).fetchone()
+    return None if row is None else row[0]
+
+
+def _check_base(image_id: int, annotator: str, base: Any, head_id: int | None) -> None:
+    if base is not _UNSET and (None if base is None else int(base)) != head_id:
+        raise ConflictError(image_id, annotator, base, head_id)
+
+
+def _set_head(conn: sqlite3.Connection, image_id: int, annotator: str, revision_id: int | None) -> None:
+    conn.execute(
+        "INSERT INTO heads (image_id, annotator, revision_id) VALUES (?, ?, ?) "
+        "ON CONFLICT (image_id, annotator) DO UPDATE SET revision_id = excluded.revision_id",
+        (image_id, annotator, revision_id),
+    )
+
+
+def _newest_child(conn: sqlite3.Connection, image_id: int, annotator: str, head_id: int | None) -> int | None:
+    if head_id is None:
+        row = conn.execute(
+            "SELECT max(id) FROM revisions WHERE image_id = ? AND annotator = ? AND parent_id IS NULL",
+            (image_id, annotator),
+        ).fetchone()
+    else:
+        row = conn.execute("SELECT max(id) FROM revisions WHERE parent_id = ?", (head_id,)).fetchone()
+    return row[0]
+
+
+def _save(
+    conn: sqlite3.Connection,
+    store: StoreBase,
+    image_id: int,
+    annotator: str,
+    fruits: Sequence[Fruit | dict],
+    base: int | None,
+    provenance: str,
+    comment: str | None,
+    author: str | None,
+    action: str = "save",
+    refresh_state: bool = True,
+) -> Revision:
+    """One save inside the caller's write transaction (imports batch many of these)."""
+    width, height = store._require_image(conn, image_id)
+    valid = validate_fruits(fruits, width, height, annotator)
+    head_id = _head_id(conn, image_id, annotator)
+    _check_base(image_id, annotator, base, head_id)
+    rev_id = insert_revision(conn, image_id, annotator, fruits_to_json(valid), len(valid), head_id, provenance,
+                             comment, author, action)
+    if refresh_state:
+        refresh(conn, [image_id])
+    return Revision(*_fetch(conn, rev_id))
+
+
+def insert_revision(
+    conn: sqlite3.Connection,
+    image_id: int,
+    annotator: str,
+    payload: str,
+    n_fruits: int,
+    head_id: int | None,
+    provenance: str,
+    comment: str | None,
+    author: str | None,
+    action: str,
+) -> int:
+    """Append an already validated payload on top of ``head_id`` (checked by the caller) and
+    move the head; returns the new revision id, or the head's when nothing changed."""
+    if head_id is not None:
+        head = conn.execute("SELECT payload, provenance FROM revisions WHERE id = ?", (head_id,)).fetchone()
+        if head[0] == payload and head[1] == provenance and comment is None:
+            return head_id
+    cur = conn.execute(
+        "INSERT INTO revisions (image_id, annotator, author, created_at, provenance, parent_id, n_fruits, payload, comment) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        (image_id, annotator, author or annotator, now(), provenance, head_id, n_fruits, payload, comment),
+    )
+    rev_id = cur.lastrowid
+    _set_head(conn, image_id, annotator, rev_id)
+    audit(
+        conn,
+        action,
+        actor=author or annotator,
+        image_id=image_id,
+        revision_id=rev_id,
+        detail={"annotator": annotator, "parent": head_id, "provenance": provenance, "n_fruits": n_fruits},
+    )
+    return rev_id

@@ -1,0 +1,77 @@
+"""The workflow state of an image, derived from heads, verdicts and disputes.
+
+The rule, first match wins:
+
+1. ``disputed``    — an open dispute exists for the image;
+2. ``done``        — a consensus revision is the consensus head;
+3. ``unlabelled``  — no human annotator's head holds a revision (``consensus`` is not human);
+4. ``done``        — the second pass happened and left no open dispute: two or more human
+                     annotators have labelled it (blind double annotation), or a reviewer
+                     other than the author gave verdicts on a labelled head covering all of
+                     its fruits (or one whole-revision verdict, ``fruit_index`` NULL);
+5. ``second_pass`` — labelled once, and the image is selected for a second pass
+                     (``ProjectSettings.second_pass_fraction``/``second_pass_seed``);
+6. ``labelled``    — labelled once, no second pass asked for (the final state for it).
+
+The state and its inputs are cached in ``images`` columns, recomputed inside the same
+transaction as every write that can change them, so filters are one indexed query.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sqlite3
+from collections.abc import Iterable
+
+from dfpe.store.models import CONSENSUS
+
+_REFRESH = f"""
+UPDATE images SET
+    n_labelled = (SELECT count(*) FROM heads h
+                  WHERE h.image_id = images.id AND h.annotator != '{CONSENSUS}' AND h.revision_id IS NOT NULL),
+    consensus = EXISTS (SELECT 1 FROM heads h
+                        WHERE h.image_id = images.id AND h.annotator = '{CONSENSUS}' AND h.revision_id IS NOT NULL),
+    n_open = (SELECT count(*) FROM disputes d WHERE d.image_id = images.id AND d.status = 'open'),
+    reviewed = EXISTS (
+        SELECT 1 FROM heads h JOIN revisions r ON r.id = h.revision_id
+        WHERE h.image_id = images.id AND h.annotator != '{CONSENSUS}' AND (
+            EXISTS (SELECT 1 FROM verdicts v WHERE v.revision_id = r.id
+                    AND v.reviewer != h.annotator AND v.fruit_index IS NULL)
+            OR (r.n_fruits > 0 AND r.n_fruits <= (
+                SELECT count(DISTINCT v.fruit_index) FROM verdicts v
+                WHERE v.revision_id = r.id AND v.reviewer != h.annotator AND v.fruit_index IS NOT NULL))))
+WHERE id = ?
+"""
+
+_STATE = """
+UPDATE images SET state = CASE
+    WHEN n_open > 0 THEN 'disputed'
+    WHEN consensus THEN 'done'
+    WHEN n_labelled = 0 THEN 'unlabelled'
+    WHEN n_labelled >= 2 OR reviewed THEN 'done'
+    WHEN second_pass THEN 'second_pass'
+    ELSE 'labelled' END
+WHERE id = ?
+"""
+
+
+def refresh(conn: sqlite3.Connection, image_ids: Iterable[int]) -> None:
+    """Recompute the cached state of these images (call inside the write transaction)."""
+    ids = [(int(i),) for i in set(image_ids)]
+    conn.executemany(_REFRESH, ids)
+    conn.executemany(_STATE, ids)
+
+
+def refresh_all_states(conn: sqlite3.Connection) -> None:
+    """Re-derive only the state column (after the second-pass selection changed)."""
+    conn.execute(_STATE.replace("WHERE id = ?", ""))
+
+
+def second_pass_selected(sha256: str, fraction: float, seed: int) -> bool:
+    """Reproducible sampling by content: the same image gets the same answer anywhere."""
+    if fraction >= 1.0:
+        return True
+    if fraction <= 0.0:
+        return False
+    h = hashlib.sha256(f"{seed}:{sha256}".encode()).digest()
+    return int.from_bytes(h[:8], "big") / 2.0**64 < fraction
