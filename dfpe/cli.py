@@ -33,6 +33,7 @@ def _root(
 #: Library command modules, in the order their commands are listed in --help.
 COMMAND_MODULES: list[str] = [
     "dfpe.commands.pose",
+    "dfpe.commands.convert",
     "dfpe.commands.project",
 ]
 
