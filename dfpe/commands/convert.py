@@ -1,0 +1,70 @@
+"""``dfpe convert``: LabelMe / YOLO pseudo four-keypoint / COCO, folder to folder."""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+class Fmt(str, Enum):
+    labelme = "labelme"
+    yolo = "yolo"
+    coco = "coco"
+
+
+def convert(
+    src: Annotated[Path, typer.Argument(help="Source: a LabelMe folder, a YOLO dataset folder (data.yaml) or a COCO JSON.")],
+    dst: Annotated[Path, typer.Argument(help="Destination folder (or .json file for COCO).")],
+    to: Annotated[Fmt, typer.Option("--to", help="Target format.", case_sensitive=False)],
+    from_: Annotated[Fmt | None, typer.Option("--from", help="Source format (default: detected).",
+                                              case_sensitive=False)] = None,
+    val_fraction: Annotated[float, typer.Option(help="YOLO: fraction of images in the val split (by a hash of "
+                                                     "the image, so stable across exports).", min=0.0, max=1.0)] = 0.2,
+    single_class: Annotated[bool, typer.Option(help="YOLO: one class (dragon_fruit), orientation by slot pair; "
+                                                    "COCO: one category with an orientation attribute.")] = False,
+    copy_images: Annotated[bool, typer.Option(help="Copy images instead of linking (YOLO) or referencing them.")] = False,
+    skip_invalid: Annotated[bool, typer.Option(help="Exit 0 even when some files were skipped.")] = False,
+    root: Annotated[list[Path] | None, typer.Option(help="Extra folders imagePath / file_name may resolve into.")] = None,
+    images: Annotated[Path | None, typer.Option(help="COCO source: the folder file_name is relative to "
+                                                     "(default: the COCO file's folder).")] = None,
+    annotator: Annotated[str, typer.Option(help="Annotator name recorded for imported labels.")] = "imported",
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: the first 20).")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Convert annotations between formats; prints a summary and exits 1 if any file was skipped."""
+    from dfpe.errors import DfpeError
+    from dfpe.formats.convert import convert as run
+
+    try:
+        s = run(src, dst, to.value, from_.value if from_ else None, val_fraction=val_fraction,
+                single_class=single_class, copy_images=copy_images, roots=list(root or []), images_root=images,
+                annotator=annotator, progress=not quiet)
+    except (DfpeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise typer.Exit(code=2) from None
+    shown = s.warnings if verbose else s.warnings[:20]
+    for w in shown:
+        print(f"warning: {w}", file=sys.stderr)
+    if len(s.warnings) > len(shown):
+        print(f"warning: … {len(s.warnings) - len(shown)} more (use --verbose)", file=sys.stderr)
+    print(f"converted {s.converted} image(s), {s.fruits} fruit(s) → {', '.join(s.outputs)}")
+    for n in s.notes:
+        print(f"  {n}")
+    if s.skipped:
+        print(f"skipped {len(s.skipped)} file(s):")
+        for origin, reason in s.skipped:
+            print(f"  {origin}: {reason}")
+    else:
+        print("skipped 0 files")
+    if s.warnings:
+        print(f"{len(s.warnings)} warning(s)")
+    if s.skipped and not skip_invalid:
+        raise typer.Exit(code=1)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("convert")(convert)

@@ -1,0 +1,293 @@
+"""Folder-to-folder conversion between LabelMe, YOLO pseudo four-keypoint and COCO.
+
+Sources are read one file at a time (a huge folder never sits in memory as JSON) and every
+file that cannot be read is skipped with its reason; what is written is all-or-nothing
+per output file (LabelMe: one atomic JSON per image; COCO: one atomic file; YOLO: the whole
+dataset folder built aside and renamed into place).
+
+Where images live:
+
+* LabelMe → anything: ``imagePath`` must resolve inside SRC (or an extra ``roots`` folder).
+* COCO: ``file_name`` is relative to the image folder (``images_root``, default the COCO
+  file's folder), and written relative to SRC's root — the usual COCO split of an
+  annotation file and an image folder.
+* YOLO: the dataset's own ``images/`` folders.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from dfpe.errors import DfpeError, FormatError
+from dfpe.schema import Annotation
+
+Format = Literal["labelme", "yolo", "coco"]
+
+
+@dataclass
+class Source:
+    """One readable input image: its annotation and where its pixels are."""
+
+    origin: str  # the file it came from (for messages)
+    annotation: Annotation
+    image_path: Path  # absolute
+    image_bytes: bytes | None = None  # embedded pixels when there is no file
+
+
+@dataclass
+class ConvertSummary:
+    converted: int = 0
+    fruits: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def detect_format(src: Path) -> Format:
+    """yolo: a folder with data.yaml (or the yaml itself); coco: a JSON file with images and
+    categories; labelme: any other JSON file or folder."""
+    if src.is_dir():
+        return "yolo" if (src / "data.yaml").is_file() else "labelme"
+    if src.suffix.lower() in (".yaml", ".yml"):
+        return "yolo"
+    if src.suffix.lower() == ".json":
+        try:
+            with open(src, "rb") as fh:
+                head = fh.read(1 << 16)
+        except OSError as exc:
+            raise FormatError(src, f"cannot read: {exc.strerror or exc}") from None
+        if b'"categories"' in head or (b'"images"' in head and b'"annotations"' in head):
+            return "coco"
+        return "labelme"
+    raise FormatError(src, "cannot tell the format (expected a folder, a .json or a data.yaml)")
+
+
+class _Sized:
+    """An iterator with a length, so that tqdm can show a total."""
+
+    def __init__(self, it: Iterator[Source], n: int) -> None:
+        self._it, self._n = it, n
+
+    def __iter__(self) -> Iterator[Source]:
+        return self._it
+
+    def __len__(self) -> int:
+        return self._n
+
+
+def _labelme_files(src: Path) -> list[Path]:
+    if src.is_file():
+        return [src]
+    return sorted(p for p in src.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(src).parts))
+
+
+def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (), annotator: str = "imported",
+                 check_image: bool = True) -> _Sized:
+    from dfpe.formats.labelme import read_labelme
+
+    files = _labelme_files(src)
+    base = src if src.is_dir() else src.parent
+    allowed = [base, *roots]
+
+    def gen() -> Iterator[Source]:
+        for f in files:
+            try:
+                r = read_labelme(f, roots=allowed, annotator=annotator, check_image=check_image)
+                blob = None
+                if not r.image_exists and r.image_data:
+                    try:
+                        blob = base64.b64decode(r.image_data, validate=True)
+                    except (binascii.Error, ValueError):
+                        blob = None
+            except DfpeError as exc:
+                summary.skipped.append((str(f), getattr(exc, "reason", str(exc))))
+                continue
+            summary.warnings.extend(r.warnings)
+            yield Source(str(f), r.annotation, r.image_path, blob)
+
+    return _Sized(gen(), len(files))
+
+
+def iter_yolo(src: Path, summary: ConvertSummary, annotator: str = "imported") -> Iterator[Source]:
+    from dfpe.formats.yolo import read_yolo_dataset
+
+    errors: list[tuple[str, str]] = []
+    for ann, img in read_yolo_dataset(src, errors=errors, annotator=annotator):
+        summary.skipped.extend(errors)
+        errors.clear()
+        yield Source(str(img), ann, img)
+    summary.skipped.extend(errors)
+
+
+def iter_coco(src: Path, summary: ConvertSummary, images_root: Path | None = None, roots: Sequence[Path] = (),
+              annotator: str = "imported") -> Iterator[Source]:
+    from dfpe.formats.coco import read_coco
+    from dfpe.formats.labelme import resolve_image_path
+    from dfpe.imageio import image_size
+
+    base = (images_root or src.parent).absolute()
+    errors: list[tuple[str, str]] = []
+    items = read_coco(src, errors=errors, warnings=summary.warnings, annotator=annotator)
+    summary.skipped.extend(errors)
+    allowed = [base.resolve(), *(Path(r).resolve() for r in roots)]
+    for ann, name in items:
+        origin = f"{src}#{name}"
+        try:
+            img, _ = resolve_image_path(base / "_", name, allowed)
+            if img.is_file():
+                real = image_size(img)
+                if real != (ann.image.width, ann.image.height):
+                    raise FormatError(origin, f"width x height = {ann.image.width}x{ann.image.height} but the image "
+                                              f"{img} is {real[0]}x{real[1]} (after EXIF orientation)")
+        except DfpeError as exc:
+            summary.skipped.append((origin, getattr(exc, "reason", str(exc))))
+            continue
+        yield Source(origin, ann, img)
+
+
+def _copy_atomic(src: Path | bytes, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        if isinstance(src, bytes):
+            Path(tmp).write_bytes(src)
+        else:
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_labelme_folder(sources: _Sized | Iterator[Source], dst: Path, summary: ConvertSummary,
+                         copy_images: bool, progress: bool) -> None:
+    from tqdm import tqdm
+
+    from dfpe.formats.labelme import write_labelme
+
+    dst.mkdir(parents=True, exist_ok=True)
+    total = len(sources) if isinstance(sources, _Sized) else None
+    done: set[Path] = set()
+    for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="labelme"):
+        out = (dst / s.annotation.image.path).with_suffix(".json")
+        if out in done:
+            summary.skipped.append((s.origin, f"{out} already written from another source (same image path)"))
+            continue
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            if copy_images or (s.image_bytes is not None):
+                img = out.with_name(Path(s.annotation.image.path).name)
+                if s.image_bytes is None and not s.image_path.is_file():
+                    raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
+                if s.image_bytes is not None or img.resolve() != s.image_path.resolve():
+                    _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, img)
+                rel = img.name
+            else:
+                rel = Path(os.path.relpath(s.image_path, out.parent)).as_posix()
+            write_labelme(out, s.annotation, rel)
+        except (DfpeError, OSError) as exc:
+            summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
+            continue
+        done.add(out)
+        summary.converted += 1
+        summary.fruits += len(s.annotation.fruits)
+    summary.outputs.append(str(dst))
+
+
+def write_coco_file(sources: _Sized | Iterator[Source], dst: Path, summary: ConvertSummary, copy_images: bool,
+                    single_category: bool, progress: bool) -> None:
+    from tqdm import tqdm
+
+    from dfpe.formats.coco import write_coco
+
+    out = dst if dst.suffix.lower() == ".json" else dst / "annotations.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    total = len(sources) if isinstance(sources, _Sized) else None
+    items: list[tuple[Annotation, str]] = []
+    names: set[str] = set()
+    for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="coco"):
+        name = s.annotation.image.path
+        if name in names:
+            summary.skipped.append((s.origin, f"image {name} already exported from another source"))
+            continue
+        try:
+            if copy_images or s.image_bytes is not None:
+                if s.image_bytes is None and not s.image_path.is_file():
+                    raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
+                target = out.parent / name
+                if s.image_bytes is not None or target.resolve() != s.image_path.resolve():
+                    _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, target)
+        except (DfpeError, OSError) as exc:
+            summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
+            continue
+        names.add(name)
+        items.append((s.annotation, name))
+        summary.fruits += len(s.annotation.fruits)
+    write_coco(out, items, single_category=single_category)
+    summary.converted = len(items)
+    summary.outputs.append(str(out))
+    if not copy_images:
+        summary.notes.append(f"file_name values are relative to the source image root; pass it as the image "
+                             f"folder when reading {out.name}")
+
+
+def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format | None = None, *,
+            val_fraction: float = 0.2, single_class: bool = False, copy_images: bool = False,
+            roots: Sequence[Path] = (), images_root: Path | None = None, annotator: str = "imported",
+            progress: bool = True) -> ConvertSummary:
+    """Convert SRC (folder or file) into DST in format ``to``; never raises for a bad file."""
+    src, dst = Path(src).absolute(), Path(dst).absolute()
+    if not src.exists():
+        raise FormatError(src, "does not exist")
+    fmt = source_format or detect_format(src)
+    summary = ConvertSummary()
+    sources: _Sized | Iterator[Source]
+    if fmt == "labelme":
+        sources = iter_labelme(src, summary, roots, annotator)
+    elif fmt == "yolo":
+        sources = iter_yolo(src, summary, annotator)
+    elif fmt == "coco":
+        if src.is_dir():
+            raise FormatError(src, "a COCO source is one JSON file, not a folder")
+        sources = iter_coco(src, summary, images_root, roots, annotator)
+    else:
+        raise ValueError(f"unknown source format {fmt!r}")
+
+    if to == "yolo":
+        from dfpe.formats.yolo import export_yolo_dataset
+
+        items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
+        total = len(sources) if isinstance(sources, _Sized) else None
+        sized = _Sized(items, total) if total is not None else items  # type: ignore[arg-type]
+        res = export_yolo_dataset(sized, dst, val_fraction=val_fraction, single_class=single_class,
+                                  images="copy" if copy_images else "link", progress=progress)
+        summary.converted = res.exported
+        summary.fruits = res.fruits
+        summary.skipped.extend(res.skipped)
+        summary.warnings.extend(res.warnings)
+        summary.outputs.append(str(dst))
+        summary.notes.append(f"train {res.train} / val {res.val} images; train with "
+                             f"`yolo pose train data={dst / 'data.yaml'} model=yolo11n-pose.yaml`")
+    elif to == "coco":
+        write_coco_file(sources, dst, summary, copy_images, single_class, progress)
+    elif to == "labelme":
+        write_labelme_folder(sources, dst, summary, copy_images, progress)
+    else:
+        raise ValueError(f"unknown target format {to!r}")
+    return summary
+
+
+def summary_json(s: ConvertSummary) -> str:
+    return json.dumps({"converted": s.converted, "fruits": s.fruits, "skipped": [list(x) for x in s.skipped],
+                       "warnings": s.warnings, "outputs": s.outputs}, indent=1)
