@@ -35,6 +35,8 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.pose",
     "dfpe.commands.convert",
     "dfpe.commands.project",
+    "dfpe.commands.synth",
+    "dfpe.commands.validate_pose",
 ]
 
 

@@ -1,0 +1,55 @@
+"""``dfpe synth`` (render a synthetic orchard data set) and ``dfpe synth-sample``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder: images/, labels/, truth/, manifest.json.")],
+    count: Annotated[int, typer.Option("--count", "-n", min=0, help="Number of images.")] = 100,
+    seed: Annotated[int, typer.Option("--seed", "-s", help="Seed: the same seed gives the same files.")] = 0,
+    size: Annotated[str, typer.Option(help="WxH (640x640, 1920x1080, ...) or 'mixed' (either, per image).")] = "640x640",
+    camera: Annotated[str, typer.Option(help="'ortho' (orthographic) or 'pinhole'.")] = "ortho",
+    fov: Annotated[float, typer.Option("--fov", help="Pinhole horizontal field of view, degrees.")] = 60.0,
+    workers: Annotated[int, typer.Option(min=1, help="Render processes (images are independent).")] = 1,
+    quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality.")] = 90,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Render dragon fruit in orchard scenes with LabelMe labels and ground-truth 3D pose."""
+    from dfpe.synth.dataset import parse_size, write_dataset
+
+    try:
+        parsed = parse_size(size)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--size") from None
+    if camera not in ("ortho", "pinhole"):
+        raise typer.BadParameter(f"{camera!r} is not 'ortho' or 'pinhole'", param_hint="--camera")
+    if not 1.0 <= fov <= 170.0:
+        raise typer.BadParameter(f"{fov} must lie in [1, 170]", param_hint="--fov")
+    manifest = write_dataset(out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality)
+    print(
+        f"{manifest['count']} images, {manifest['labelled_fruits']} labelled fruits, "
+        f"{manifest['ignored_fruits']} ignored (> 50 % occluded) in {out}",
+        file=sys.stderr,
+    )
+
+
+def synth_sample(
+    out: Annotated[Path, typer.Argument(help="Folder to (re)create, e.g. sample_data.")] = Path("sample_data"),
+    seed: Annotated[int, typer.Option("--seed", "-s")] = 7,
+) -> None:
+    """Make the ready sample project: images, alice's and bob's LabelMe labels, ground truth."""
+    from dfpe.synth.sample import make_sample_project
+
+    report = make_sample_project(out, seed=seed)
+    print(report, file=sys.stderr)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("synth")(synth)
+    app.command("synth-sample")(synth_sample)

@@ -1,0 +1,146 @@
+"""Write a folder of renders: images/, labels/ (LabelMe 5.2.1), truth/, then manifest.json.
+
+Every file is written atomically (temp file + rename) and the manifest comes last, so an
+interrupted run leaves only whole files and no manifest: a folder with a manifest is
+complete. Images are independent (one generator per (seed, index)), so they may be
+rendered by several processes in any order with the same result.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..fsutil import atomic_write_bytes, atomic_write_text
+from .render import SynthSample, render_sample, sample_name
+
+SIZES = {"640x640": (640, 640), "1920x1080": (1920, 1080)}
+MANIFEST = "manifest.json"
+
+
+def parse_size(text: str) -> tuple[int, int] | str:
+    """'WxH' → (W, H); 'mixed' stays 'mixed' (640×640 or 1920×1080, drawn per image)."""
+    if text == "mixed":
+        return "mixed"
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size = {text!r} is not WxH (e.g. 640x640, 1920x1080) or 'mixed'") from None
+    if not (64 <= w <= 8192 and 64 <= h <= 8192):
+        raise ValueError(f"size = {text!r}: each side must lie in [64, 8192]")
+    return (w, h)
+
+
+def size_for(size: tuple[int, int] | str, seed: int, index: int) -> tuple[int, int]:
+    if size != "mixed":
+        return size  # type: ignore[return-value]
+    pick = np.random.default_rng([int(seed), int(index), 7]).random()
+    return SIZES["640x640"] if pick < 0.5 else SIZES["1920x1080"]
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def label_image_path(levels_up: int, name: str) -> str:
+    return "../" * levels_up + f"images/{name}.jpg"
+
+
+def write_sample(out: Path, sample: SynthSample, quality: int = 90, label_dir: str = "labels", truth: bool = True) -> None:
+    """One render's JPEG, truth and label files (label last: a label always has its image)."""
+    from ..formats.labelme import write_labelme
+
+    atomic_write_bytes(out / "images" / f"{sample.name}.jpg", encode_jpeg(sample.image, quality), fsync=False)
+    if truth:
+        atomic_write_text(out / "truth" / f"{sample.name}.json", sample.truth.dumps(), fsync=False)
+    depth = len(Path(label_dir).parts)
+    write_labelme(out / label_dir / f"{sample.name}.json", sample.annotation, label_image_path(depth, sample.name))
+
+
+@dataclass(frozen=True)
+class _Job:
+    out: str
+    seed: int
+    size: tuple[int, int] | str
+    camera: str
+    fov_deg: float
+    quality: int
+
+
+def _one(job: _Job, index: int) -> tuple[str, int, int]:
+    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg)
+    write_sample(Path(job.out), sample, job.quality)
+    ignored = sum(1 for f in sample.truth.fruits if f.ignored)
+    return sample.name, len(sample.annotation.fruits), ignored
+
+
+def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int]]:
+    if workers <= 1:
+        for i in range(count):
+            yield _one(job, i)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        yield from pool.map(_one, [job] * count, range(count), chunksize=4)
+
+
+def write_dataset(
+    out: str | Path,
+    count: int,
+    seed: int,
+    size: tuple[int, int] | str = (640, 640),
+    camera: str = "ortho",
+    fov_deg: float = 60.0,
+    progress: bool = True,
+    workers: int = 1,
+    quality: int = 90,
+) -> dict:
+    """Render ``count`` images into ``out``; returns the manifest (also written last)."""
+    from tqdm import tqdm
+
+    if count < 0:
+        raise ValueError(f"count = {count} must be ≥ 0")
+    if isinstance(size, str):
+        size = parse_size(size)
+    from .camera import Camera
+
+    Camera.make(camera, 640, 640, fov_deg)  # a bad camera or fov fails before anything is written
+    out = Path(out)
+    for sub in ("images", "labels", "truth"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    stale = out / MANIFEST
+    if stale.exists():
+        stale.unlink()  # the folder is incomplete until this run's manifest lands
+    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality))
+    names: list[str] = []
+    labelled = ignored = 0
+    bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
+    for name, n_lab, n_ign in bar:
+        names.append(name)
+        labelled += n_lab
+        ignored += n_ign
+    manifest = {
+        "generator": "dfpe.synth",
+        "seed": int(seed),
+        "count": int(count),
+        "size": size if isinstance(size, str) else f"{size[0]}x{size[1]}",
+        "camera": camera,
+        "fov_deg": float(fov_deg) if camera == "pinhole" else None,
+        "jpeg_quality": int(quality),
+        "labelled_fruits": labelled,
+        "ignored_fruits": ignored,
+        "images": names,
+    }
+    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
+    return manifest
+
+
+__all__ = ["write_dataset", "write_sample", "parse_size", "size_for", "encode_jpeg", "sample_name", "MANIFEST"]

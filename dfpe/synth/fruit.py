@@ -1,0 +1,203 @@
+"""One dragon fruit: a prolate spheroid, ray-traced inside its silhouette's rectangle.
+
+The fruit's surface is parametrised like the spheroid itself,
+``X = C + A·cos η·d + B·sin η·(cos α·e1 + sin α·e2)``, with ``d`` the unit stem→navel axis:
+η = 0 is the navel pole, η = π the stem pole. Bracts, the green stem cap and the dark navel
+cavity are painted in (η, α), so they stay glued to the 3D pose and a detector can learn
+where the stem and the navel are from the texture, not only from the outline.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .camera import Camera
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+#: Polar extent (fraction of π) of the navel zone (cavity + converging bract tips) and of
+#: the stem cap. A keypoint counts as visible only if what is seen at its pixel lies within
+#: its zone (see ``pole_self_visible``).
+NAVEL_ZONE = 0.12
+NAVEL_CAVITY = 0.05
+STEM_ZONE = 0.12
+
+
+@dataclass(frozen=True)
+class Light:
+    direction: str  #: front | side | back
+    strength: str  #: weak | moderate | strong
+    vector: tuple[float, float, float]  #: unit vector toward the light, camera frame
+    ambient: float
+    diffuse: float
+    specular: float
+    rim: float
+
+
+@dataclass(frozen=True)
+class FruitSpec:
+    centre: tuple[float, float, float]
+    axis: tuple[float, float, float]  #: unit stem→navel direction, camera frame
+    A: float  #: semi-major axis (world units: pixels for ortho, metres for pinhole)
+    m: float  #: A / B
+    skin: tuple[float, float, float]  #: RGB in [0, 1]
+    bract: tuple[float, float, float]
+    tip: tuple[float, float, float]
+    rows: int  #: bract rows from navel to stem
+    cols: int  #: bracts per row
+    phase: float
+    twist: float
+
+    @property
+    def B(self) -> float:
+        return self.A / self.m
+
+    def basis(self) -> tuple[F64, F64, F64]:
+        d = np.asarray(self.axis, dtype=np.float64)
+        helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        e1 = np.cross(d, helper)
+        e1 /= np.linalg.norm(e1)
+        return d, e1, np.cross(d, e1)
+
+    def shape_matrix(self) -> F64:
+        """M with (X−C)ᵀ M⁻¹ (X−C) = 1 on the surface: A²ddᵀ + B²(I − ddᵀ)."""
+        d = np.asarray(self.axis, dtype=np.float64)
+        dd = np.outer(d, d)
+        return self.A**2 * dd + self.B**2 * (np.eye(3) - dd)
+
+    def poles(self) -> tuple[F64, F64]:
+        """Stem and navel poles, camera frame."""
+        c = np.asarray(self.centre)
+        d = np.asarray(self.axis)
+        return c - self.A * d, c + self.A * d
+
+
+def intersect(spec: FruitSpec, origin: tuple, direction: tuple) -> tuple[NDArray[np.bool_], F32, tuple]:
+    """Nearest hit of rays (per-component, broadcastable; ``direction[2]`` a scalar) with
+    the spheroid.
+
+    Each ray is first advanced to the plane z = C_z, so the quadratic is solved about the
+    fruit and float32 keeps sub-pixel accuracy. Returns the hit mask, the hit's camera depth
+    z and the hit point relative to the centre (per component).
+    """
+    c = spec.centre
+    d = spec.axis
+    ib2 = 1.0 / spec.B**2
+    k = 1.0 / spec.A**2 - ib2
+    t0 = (c[2] - origin[2]) / direction[2]
+    px, py, pz = (np.asarray(origin[i] + t0 * direction[i] - c[i], dtype=np.float32) for i in range(3))
+    dx, dy, dz = (np.asarray(x, dtype=np.float32) for x in direction)
+    pd = px * d[0] + py * d[1] + pz * d[2]
+    dd = dx * d[0] + dy * d[1] + dz * d[2]
+    qa = (dx * dx + dy * dy + dz * dz) * ib2 + k * dd * dd
+    qb = (px * dx + py * dy + pz * dz) * ib2 + k * pd * dd  # half of b
+    qc = (px * px + py * py + pz * pz) * ib2 + k * pd * pd - 1.0
+    disc = qb * qb - qa * qc
+    hit = disc >= 0
+    t = (-qb - np.sqrt(np.maximum(disc, 0))) / qa
+    depth = np.float32(c[2]) + t * dz
+    rel = (px + t * dx, py + t * dy, pz + t * dz)
+    return np.asarray(hit), np.asarray(depth, dtype=np.float32), rel
+
+
+def surface_coords(spec: FruitSpec, rel: tuple) -> tuple[F32, F32, F32]:
+    """(s, α, t): s = η/π in [0, 1] (0 navel, 1 stem), α azimuth, t = cos η."""
+    d, e1, e2 = spec.basis()
+    x, y, z = rel
+    t = np.clip((x * d[0] + y * d[1] + z * d[2]) / spec.A, -1.0, 1.0)
+    r1 = x * e1[0] + y * e1[1] + z * e1[2]
+    r2 = x * e2[0] + y * e2[1] + z * e2[2]
+    s = np.arccos(t) * np.float32(1.0 / math.pi)
+    alpha = np.arctan2(r2, r1)
+    return s.astype(np.float32), alpha.astype(np.float32), t.astype(np.float32)
+
+
+def _smooth(e0: float, e1: float, x: F32) -> F32:
+    y = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    return y * y * (3 - 2 * y)
+
+
+def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
+    """RGB in [0, 1] (n×3) for hit points ``rel`` (each an n-vector) under ``light``."""
+    s, alpha, _ = surface_coords(spec, rel)
+    d = spec.axis
+    x, y, z = rel
+    ib2 = 1.0 / spec.B**2
+    k = 1.0 / spec.A**2 - ib2
+    yd = x * d[0] + y * d[1] + z * d[2]
+    nx, ny, nz = x * ib2 + k * yd * d[0], y * ib2 + k * yd * d[1], z * ib2 + k * yd * d[2]
+    inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
+    nx, ny, nz = nx * inv, ny * inv, nz * inv
+    L = light.vector
+    lam = np.clip(nx * L[0] + ny * L[1] + nz * L[2], 0.0, 1.0)
+    V = -view
+    H = np.asarray(L) + V
+    H /= np.linalg.norm(H) + 1e-9
+    nh = np.clip(nx * H[0] + ny * H[1] + nz * H[2], 0.0, 1.0)
+    nv = np.abs(nx * V[0] + ny * V[1] + nz * V[2])
+
+    # Bract lattice between the navel zone and the stem cap.
+    s0, s1 = NAVEL_ZONE, 1.0 - STEM_ZONE
+    rowc = (s - s0) / (s1 - s0) * spec.rows
+    row = np.floor(rowc)
+    fv = rowc - row  # 0 on the navel side of a bract row, 1 on the stem side
+    colc = alpha * np.float32(spec.cols / (2 * math.pi)) + 0.5 * row + spec.twist * rowc + spec.phase
+    fu = colc - np.floor(colc)
+    width = 0.5 * np.clip(fv / 0.8, 0.0, 1.0) ** 0.6 * 0.96
+    edge = width - np.abs(fu - 0.5)  # > 0 inside the bract
+    in_bract = edge > 0
+    tipness = _smooth(0.35, 0.9, 1.0 - fv) * in_bract
+    skin = np.asarray(spec.skin, dtype=np.float32)
+    bract = np.asarray(spec.bract, dtype=np.float32)
+    tip = np.asarray(spec.tip, dtype=np.float32)
+    albedo = np.where(in_bract[:, None], bract[None] * (1 - tipness[:, None]) + tip[None] * tipness[:, None], skin[None])
+    relief = np.where(in_bract, 0.92 + 0.2 * fv - 0.35 * _smooth(0.05, 0.0, edge), 0.78 + 0.1 * fv)
+
+    # Navel: a ring of converging green bract tips around a dark cavity.
+    navel = s < s0
+    ring = navel & (s >= NAVEL_CAVITY)
+    ring_mix = _smooth(NAVEL_CAVITY, s0, s)[:, None]
+    ring_col = tip[None] * (1 - ring_mix) * 0.8 + bract[None] * ring_mix
+    albedo = np.where(ring[:, None], ring_col, albedo)
+    cavity = s < NAVEL_CAVITY
+    albedo = np.where(cavity[:, None], np.array([0.30, 0.07, 0.10], np.float32)[None], albedo)
+    relief = np.where(cavity, 0.35 + 0.4 * _smooth(0.0, NAVEL_CAVITY, s), np.where(ring, 0.8 + 0.2 * np.cos(alpha * 7), relief))
+    # Stem cap: skin turns green toward the pedicel, whose scar is a darker disc.
+    cap = s > s1
+    cap_mix = _smooth(s1, s1 + 0.06, s)[:, None]
+    stem_green = np.array([0.33, 0.50, 0.16], np.float32)
+    albedo = np.where(cap[:, None], albedo * (1 - cap_mix) + stem_green[None] * cap_mix, albedo)
+    scar = s > 0.965
+    albedo = np.where(scar[:, None], np.array([0.22, 0.34, 0.10], np.float32)[None], albedo)
+    relief = np.where(cap, 0.9 + 0.1 * np.cos(alpha * 5), relief)
+
+    intensity = (light.ambient + light.diffuse * lam) * relief
+    rgb = albedo * intensity[:, None]
+    rgb += (light.specular * nh**24 * (1.0 - 0.6 * cavity))[:, None]
+    rgb += (light.rim * (1.0 - nv) ** 3)[:, None] * np.array([1.0, 0.9, 0.8], np.float32)[None]
+    return np.clip(rgb, 0.0, 1.0).astype(np.float32)
+
+
+def pole_self_visible(spec: FruitSpec, camera: Camera) -> tuple[bool, bool]:
+    """Whether the stem and the navel are seen at their own pixels (not hidden by the body).
+
+    A pole counts as visible when the first surface point the ray through its projection
+    meets lies within the pole's zone (stem cap or navel zone, ``STEM_ZONE``/``NAVEL_ZONE``
+    of π): the near pole always is; the far pole only while it is close to the limb.
+    """
+    out = []
+    for pole, zone_ok in zip(spec.poles(), (lambda s: s >= 1.0 - STEM_ZONE, lambda s: s <= NAVEL_ZONE)):
+        uv = camera.project(pole[None])[0]
+        o, dvec = camera.ray_grid(np.float64(uv[0]), np.float64(uv[1]))
+        hit, _, rel = intersect(spec, o, dvec)
+        if not bool(hit):
+            out.append(True)  # exactly on the limb
+            continue
+        s, _, _ = surface_coords(spec, tuple(np.atleast_1d(x) for x in rel))
+        out.append(bool(zone_ok(float(s[0]))))
+    return out[0], out[1]

@@ -1,0 +1,272 @@
+"""Compose a scene into an RGB image, an instance mask, labels and ground truth.
+
+Layers, back to front: backdrop and far branches (defocused), the branch each fruit hangs
+from, the fruits (z-buffered against each other), the pedicel of fruits whose stem faces
+the camera, then leaves and branches in front. The mask says, per pixel, which fruit is
+seen (k + 1 for truth fruit k), ``OCCLUDER`` for a front leaf or branch, 0 for background.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from ..schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation, Provenance
+from . import backdrop
+from .camera import Camera
+from .fruit import intersect, pole_self_visible, shade
+from .scene import Scene, rotate_to_z, sample_scene
+from .truth import CameraTruth, FruitTruth, ImageTruth, KeypointTruth, LightTruth
+
+U8 = NDArray[np.uint8]
+OCCLUDER = -1
+#: Fruits hidden more than this are not labelled (the paper's annotation rule).
+MAX_OCCLUSION = 0.5
+ANNOTATOR = "synth"
+#: Labels carry a fixed timestamp so that the same seed gives byte-identical files.
+CREATED_AT = datetime(2026, 1, 1, tzinfo=timezone.utc)
+LABEL_DECIMALS = 2
+
+
+@dataclass(frozen=True)
+class SynthSample:
+    name: str
+    image: U8  #: H×W×3 RGB
+    annotation: Annotation  #: the labelled fruits (not the ignored ones)
+    truth: ImageTruth
+    mask: NDArray[np.int16]  #: H×W: 0 background, k+1 fruit k of truth.fruits, -1 occluder
+
+
+def sample_name(seed: int, index: int) -> str:
+    return f"synth_s{seed}_{index:06d}"
+
+
+@lru_cache(maxsize=1)
+def _noise_tile() -> NDArray[np.int16]:
+    return np.random.default_rng(12345).normal(0.0, 1.0, (256, 256, 3)).astype(np.float32)
+
+
+def _add_noise(img: U8, amp: float, rng: np.random.Generator) -> U8:
+    tile = _noise_tile()
+    h, w = img.shape[:2]
+    reps = (h // 256 + 2, w // 256 + 2, 1)
+    oy, ox = int(rng.integers(256)), int(rng.integers(256))
+    noise = np.tile(tile, reps)[oy : oy + h, ox : ox + w] * amp
+    return cv2.add(img.astype(np.float32), noise).clip(0, 255).astype(np.uint8)
+
+
+def _wrap180(x: float) -> float:
+    x = (x + 180.0) % 360.0 - 180.0
+    return x + 360.0 if x <= -180.0 else x
+
+
+def _fold90(x: float) -> float:
+    x = (x + 90.0) % 180.0 - 90.0
+    return x + 180.0 if x <= -90.0 else x
+
+
+def _angles(d: NDArray) -> tuple[float, float, float]:
+    direction = _wrap180(math.degrees(math.atan2(-d[1], d[0])))
+    yaw = math.degrees(math.asin(max(-1.0, min(1.0, -d[2]))))
+    return direction, _fold90(direction), yaw
+
+
+def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int16], U8]:
+    """The image, the instance mask and the occluder map (0 none, 1 leaf, 2 branch)."""
+    cam = scene.camera
+    w, h = cam.width, cam.height
+    hw, hh = max(2, w // 2), max(2, h // 2)
+    small = backdrop.background(rng, scene.background, hh, hw, scene.bg_brightness)
+    far_gain = scene.bg_brightness * (0.75 if scene.light.direction == "back" else 0.95)
+    for br in scene.far_branches:
+        backdrop.draw_branch(small, br.centre * (hw / w), br.width * (hw / w), br.colour, far_gain * 0.8, br.scallops)
+    small = cv2.GaussianBlur(small, (0, 0), 1.2)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+    lit = scene.light.ambient + scene.light.diffuse * 0.55
+    for pf in scene.fruits:
+        br = pf.attach
+        backdrop.draw_branch(img, br.centre, br.width, br.colour, lit, br.scallops)
+
+    mask = np.zeros((h, w), np.int16)
+    zbuf = np.full((h, w), np.inf, np.float32)
+    for k, pf in enumerate(scene.fruits):
+        x0, y0 = max(0, int(math.floor(pf.box[0]))), max(0, int(math.floor(pf.box[1])))
+        x1, y1 = min(w, int(math.ceil(pf.box[2]))), min(h, int(math.ceil(pf.box[3])))
+        u = (np.arange(x0, x1, dtype=np.float64) + 0.5)[None, :]
+        v = (np.arange(y0, y1, dtype=np.float64) + 0.5)[:, None]
+        origin, direction = cam.ray_grid(u, v)
+        hit, depth, rel = intersect(pf.spec, origin, direction)
+        hit = np.broadcast_to(hit, (y1 - y0, x1 - x0))
+        zpatch = zbuf[y0:y1, x0:x1]
+        upd = hit & (depth < zpatch)
+        rows, cols = np.nonzero(upd)
+        rel_hits = tuple(np.broadcast_to(c, upd.shape)[rows, cols] for c in rel)
+        view = cam.ray(float(pf.centre_px[0]), float(pf.centre_px[1]))
+        rgb = shade(pf.spec, rel_hits, scene.light, view)
+        img[y0 + rows, x0 + cols] = (rgb * 255.0 + 0.5).astype(np.uint8)
+        zpatch[rows, cols] = depth[rows, cols] if depth.ndim == 2 else depth
+        mask[y0 + rows, x0 + cols] = k + 1
+
+    # Pedicels of fruits whose stem faces the camera, over their own fruit only.
+    for k, pf in enumerate(scene.fruits):
+        stem_self, _ = pole_self_visible(pf.spec, cam)
+        if not stem_self:
+            continue
+        start = pf.stem_px
+        end = start + pf.stub_dir * pf.length_px * 0.45
+        bx0 = max(0, int(min(start[0], end[0]) - pf.length_px * 0.2))
+        by0 = max(0, int(min(start[1], end[1]) - pf.length_px * 0.2))
+        bx1 = min(w, int(max(start[0], end[0]) + pf.length_px * 0.2) + 1)
+        by1 = min(h, int(max(start[1], end[1]) + pf.length_px * 0.2) + 1)
+        if bx1 <= bx0 or by1 <= by0:
+            continue
+        crop = img[by0:by1, bx0:bx1].copy()
+        off = np.array([bx0, by0], float)
+        backdrop.draw_stub(crop, start - off, end - off, pf.length_px * 0.05, pf.length_px * 0.12, pf.attach.colour, lit)
+        allowed = (mask[by0:by1, bx0:bx1] == k + 1) | (mask[by0:by1, bx0:bx1] == 0)
+        region = img[by0:by1, bx0:bx1]
+        region[allowed] = crop[allowed]
+
+    occ_kind = np.zeros((h, w), np.uint8)  # 0 none, 1 leaf, 2 branch
+    for oc in scene.occluders:
+        code = 1 if oc.kind == "leaf" else 2
+        if oc.kind == "leaf":
+            backdrop.draw_leaf(img, oc.centre, oc.length, oc.width, oc.angle, oc.colour, lit, occ_kind, code)
+        else:
+            br = oc.branch
+            backdrop.draw_branch(img, br.centre, br.width, br.colour, lit, br.scallops, occ_kind, code)
+    mask[occ_kind > 0] = OCCLUDER
+    if scene.blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), scene.blur_sigma)
+    img = cv2.convertScaleAbs(img, alpha=scene.gain)
+    img = _add_noise(img, scene.noise, rng)
+    return img, mask, occ_kind
+
+
+def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, index: int, image_rel: str) -> SynthSample:
+    cam = scene.camera
+    img, mask, kind_map = _compose(scene, rng)
+    h, w = mask.shape
+    fruits_truth: list[FruitTruth] = []
+    labelled: list[Fruit] = []
+    for k, pf in enumerate(scene.fruits):
+        spec = pf.spec
+        d = np.asarray(spec.axis)
+        ray = cam.ray(float(pf.centre_px[0]), float(pf.centre_px[1]))
+        d_ray = rotate_to_z(d, ray)
+        direction, roll, yaw = _angles(d)
+        direction_r, roll_r, yaw_r = _angles(d_ray)
+        front = yaw_r > 0 or (yaw_r == 0 and direction_r >= 0)
+        # occlusion: share of the silhouette's pixels where this fruit is not what is seen
+        x0, y0 = max(0, int(math.floor(pf.box[0]))), max(0, int(math.floor(pf.box[1])))
+        x1, y1 = min(w, int(math.ceil(pf.box[2]))), min(h, int(math.ceil(pf.box[3])))
+        u = (np.arange(x0, x1, dtype=np.float64) + 0.5)[None, :]
+        v = (np.arange(y0, y1, dtype=np.float64) + 0.5)[:, None]
+        hit, _, _ = intersect(spec, *cam.ray_grid(u, v))
+        hit = np.broadcast_to(hit, (y1 - y0, x1 - x0))
+        full = int(hit.sum())
+        seen = int((hit & (mask[y0:y1, x0:x1] == k + 1)).sum())
+        occlusion = 1.0 - seen / full if full else 1.0
+        self_vis = pole_self_visible(spec, cam)
+        kps = []
+        for uv, sv in zip((pf.stem_px, pf.navel_px), self_vis):
+            px, py = min(w - 1, max(0, int(math.floor(uv[0])))), min(h - 1, max(0, int(math.floor(uv[1]))))
+            mval = int(mask[py, px])
+            cover = None
+            if mval == OCCLUDER:
+                cover = "leaf" if kind_map[py, px] == 1 else "branch"
+            elif mval > 0 and mval != k + 1:
+                cover = "fruit"
+            kps.append(KeypointTruth(x=float(uv[0]), y=float(uv[1]), visible=bool(sv and cover is None), self_hidden=not sv, covered_by=cover))
+        ignored = occlusion > MAX_OCCLUSION
+        label_index = None if ignored else len(labelled)
+        if not ignored:
+            r = LABEL_DECIMALS
+            labelled.append(
+                Fruit(
+                    box=Box(x1=round(pf.box[0], r), y1=round(pf.box[1], r), x2=round(pf.box[2], r), y2=round(pf.box[3], r)),
+                    orientation=Orientation.front if front else Orientation.back,
+                    stem=Keypoint(x=round(kps[0].x, r), y=round(kps[0].y, r), visible=kps[0].visible),
+                    navel=Keypoint(x=round(kps[1].x, r), y=round(kps[1].y, r), visible=kps[1].visible),
+                    provenance=Provenance.manual,
+                    annotator=ANNOTATOR,
+                )
+            )
+        fruits_truth.append(
+            FruitTruth(
+                index=k,
+                label_index=label_index,
+                ignored=ignored,
+                ignored_reason=f"{occlusion:.0%} occluded (> {MAX_OCCLUSION:.0%})" if ignored else None,
+                orientation=Orientation.front if front else Orientation.back,
+                m=spec.m,
+                semi_axes=(spec.A, spec.B),
+                centre=spec.centre,
+                axis=spec.axis,
+                direction_deg=direction,
+                roll_deg=roll,
+                yaw_deg=yaw,
+                direction_ray_deg=direction_r,
+                roll_ray_deg=roll_r,
+                yaw_ray_deg=yaw_r,
+                box=pf.box,
+                stem=kps[0],
+                navel=kps[1],
+                length_px=pf.length_px,
+                occlusion=min(1.0, max(0.0, occlusion)),
+            )
+        )
+    intr = cam.intrinsics()
+    camera_truth = CameraTruth(
+        model=cam.kind,
+        width=w,
+        height=h,
+        fx=intr.fx if intr else None,
+        fy=intr.fy if intr else None,
+        cx=intr.cx if intr else None,
+        cy=intr.cy if intr else None,
+        hfov_deg=cam.hfov_deg if intr else None,
+        units="px" if cam.ortho else "m",
+    )
+    lt = scene.light
+    truth = ImageTruth(
+        name=name,
+        seed=seed,
+        index=index,
+        image=image_rel,
+        camera=camera_truth,
+        light=LightTruth(direction=lt.direction, strength=lt.strength, vector=lt.vector),
+        background=scene.background,
+        fruits=fruits_truth,
+    )
+    annotation = Annotation(
+        image=ImageRecord(path=f"images/{name}.jpg", width=w, height=h),
+        annotator=ANNOTATOR,
+        fruits=labelled,
+        provenance=Provenance.manual,
+        created_at=CREATED_AT,
+    )
+    return SynthSample(name=name, image=img, annotation=annotation, truth=truth, mask=mask)
+
+
+def render_sample(seed: int, index: int, size: tuple[int, int] = (640, 640), camera: str = "ortho", fov_deg: float = 60.0) -> SynthSample:
+    """Image ``index`` of the set made with ``seed``: a pure function of its arguments.
+
+    ``size`` is (width, height). Each image has its own generator, seeded from
+    (seed, index), so images are independent and may be rendered in any order.
+    """
+    width, height = int(size[0]), int(size[1])
+    if width < 64 or height < 64:
+        raise ValueError(f"size = {width}x{height} is too small (at least 64x64)")
+    cam = Camera.make(camera, width, height, fov_deg)
+    rng = np.random.default_rng([int(seed), int(index)])
+    scene = sample_scene(cam, rng)
+    name = sample_name(seed, index)
+    return render_scene(scene, rng, name, seed, index, f"../images/{name}.jpg")

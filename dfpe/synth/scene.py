@@ -1,0 +1,256 @@
+"""Random orchard scenes: fruits, their branches, occluders, light and backdrop.
+
+Every random choice is drawn here, from one generator per image, so that rendering is a
+pure function of the scene. Sizes are sampled in pixels (fruit length L) and turned into
+3D: for the orthographic camera world units are pixels; for the pinhole camera a fruit
+9–12 cm long is placed at the distance that makes it L pixels long.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .camera import Camera
+from .fruit import FruitSpec, Light
+
+F64 = NDArray[np.float64]
+
+YAW_MAX_DEG = 80.0
+M_RANGE = (1.25, 1.6)
+#: The pinhole camera never comes nearer a fruit's centre than this (metres).
+PINHOLE_MIN_DISTANCE = 0.25
+BACKGROUNDS = ("sky", "soil", "canopy")
+
+
+@dataclass(frozen=True)
+class Branch:
+    centre: F64  #: n×2 centreline, pixels
+    width: F64  #: n full widths
+    colour: tuple[float, float, float]
+    scallops: float
+
+
+@dataclass(frozen=True)
+class Occluder:
+    kind: str  #: leaf | branch
+    colour: tuple[float, float, float]
+    centre: F64 | None = None  #: leaf centre
+    length: float = 0.0
+    width: float = 0.0
+    angle: float = 0.0
+    branch: Branch | None = None
+    target: int | None = None  #: the fruit it was placed on, if any
+
+
+@dataclass(frozen=True)
+class PlacedFruit:
+    spec: FruitSpec
+    box: tuple[float, float, float, float]
+    stem_px: F64
+    navel_px: F64
+    centre_px: F64
+    length_px: float
+    attach: Branch  #: the branch the stem hangs from, drawn behind the fruit
+    stub_dir: F64  #: image direction of the pedicel (unit)
+
+
+@dataclass
+class Scene:
+    camera: Camera
+    background: str
+    bg_brightness: float
+    light: Light
+    far_branches: list[Branch] = field(default_factory=list)
+    fruits: list[PlacedFruit] = field(default_factory=list)
+    occluders: list[Occluder] = field(default_factory=list)
+    blur_sigma: float = 0.6
+    noise: float = 3.0
+    gain: float = 1.0
+
+
+def unit_axis(direction_deg: float, yaw_deg: float) -> F64:
+    """Stem→navel axis for a seen direction φ and signed yaw ψ (DESIGN §4.5, v down)."""
+    p, y = math.radians(direction_deg), math.radians(yaw_deg)
+    return np.array([math.cos(y) * math.cos(p), -math.cos(y) * math.sin(p), -math.sin(y)])
+
+
+def rotate_z_to(vec: F64, ray: F64) -> F64:
+    """The minimal rotation taking +z onto the unit ``ray``, applied to ``vec``."""
+    v = np.array([-ray[1], ray[0], 0.0])
+    c = ray[2]
+    vx = np.cross(v, vec)
+    return vec + vx + np.cross(v, vx) / (1.0 + c)
+
+
+def rotate_to_z(vec: F64, ray: F64) -> F64:
+    """The inverse of ``rotate_z_to``: the minimal rotation taking ``ray`` onto +z."""
+    v = np.array([ray[1], -ray[0], 0.0])
+    c = ray[2]
+    vx = np.cross(v, vec)
+    return vec + vx + np.cross(v, vx) / (1.0 + c)
+
+
+def sample_light(rng: np.random.Generator) -> Light:
+    direction = ("front", "side", "back")[rng.integers(3)]
+    strength = ("weak", "moderate", "strong")[rng.integers(3)]
+    if direction == "front":
+        vec = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.5, 0.1), -1.0])
+    elif direction == "side":
+        vec = np.array([rng.choice([-1.0, 1.0]), rng.uniform(-0.5, 0.2), rng.uniform(-0.3, 0.3)])
+    else:
+        vec = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.6, 0.0), 1.0])
+    vec /= np.linalg.norm(vec)
+    ambient, diffuse, specular = {"weak": (0.42, 0.38, 0.04), "moderate": (0.32, 0.78, 0.12), "strong": (0.22, 1.15, 0.25)}[strength]
+    rim = {"weak": 0.12, "moderate": 0.25, "strong": 0.4}[strength] if direction == "back" else 0.0
+    if direction == "back":
+        ambient += 0.08
+    return Light(direction, strength, (float(vec[0]), float(vec[1]), float(vec[2])), ambient, diffuse, specular, rim)
+
+
+def _green(rng: np.random.Generator) -> tuple[float, float, float]:
+    g = rng.uniform(0.42, 0.62)
+    return (rng.uniform(0.18, 0.36), g, rng.uniform(0.10, 0.24))
+
+
+def sample_branch(rng: np.random.Generator, start: F64, direction: F64, length: float, width: float) -> Branch:
+    d = direction / (np.linalg.norm(direction) + 1e-9)
+    end = start + d * length
+    sag = np.array([0.0, 1.0]) * length * rng.uniform(-0.1, 0.35)  # branches droop
+    ctrl = (start + end) / 2 + sag + np.array([-d[1], d[0]]) * length * rng.uniform(-0.2, 0.2)
+    from .backdrop import bezier
+
+    centre = bezier(start, ctrl, end, n=max(8, min(40, int(length / 12))))
+    taper = np.linspace(1.0, rng.uniform(0.6, 1.0), len(centre))
+    return Branch(centre, width * taper, _green(rng), float(rng.uniform(1.5, 5.0) * length / max(width, 1) / 2))
+
+
+def _fruit_appearance(rng: np.random.Generator) -> dict:
+    skin = np.array([0.80, 0.12, 0.42]) + rng.uniform(-0.07, 0.07, 3)
+    if rng.random() < 0.15:  # not quite ripe: redder, greener tips
+        skin = skin * np.array([1.0, 1.4, 0.75])
+    bract = np.clip(skin * 1.08 + np.array([0.06, 0.10, 0.06]), 0, 1)
+    tip = np.array([0.48, 0.66, 0.22]) + rng.uniform(-0.08, 0.08, 3)
+    return {
+        "skin": tuple(float(x) for x in np.clip(skin, 0, 1)),
+        "bract": tuple(float(x) for x in bract),
+        "tip": tuple(float(x) for x in np.clip(tip, 0, 1)),
+        "rows": int(rng.integers(4, 7)),
+        "cols": int(rng.integers(5, 8)),
+        "phase": float(rng.random()),
+        "twist": float(rng.uniform(-0.3, 0.3)),
+    }
+
+
+def _sizes(camera: Camera, rng: np.random.Generator) -> tuple[int, float, float]:
+    """Fruit count and the range of fruit length L (pixels) for this frame."""
+    w, h = camera.width, camera.height
+    if max(w, h) >= 1280:  # field frames: several small, distant fruits
+        return int(rng.integers(3, 13)), 40.0, min(w, h) * 0.3
+    # close-ups
+    return int(rng.choice([1, 1, 2, 2, 3, 4, 5])), 40.0, min(w, h) * 0.85
+
+
+def _overlap(a: tuple, b: tuple) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return ix * iy / small if small > 0 else 0.0
+
+
+def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) -> PlacedFruit | None:
+    """One fruit with a random pose, wholly inside the frame, or None if it did not fit."""
+    w, h = camera.width, camera.height
+    L = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    m = float(rng.uniform(*M_RANGE))
+    phi = float(rng.uniform(-180.0, 180.0))
+    psi = float(rng.uniform(-YAW_MAX_DEG, YAW_MAX_DEG))
+    margin = L / 2 + 2
+    if w <= 2 * margin or h <= 2 * margin:
+        return None
+    u0, v0 = float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin))
+    d_ray = unit_axis(phi, psi)
+    if camera.ortho:
+        A = L / 2
+        centre = np.array([u0, v0, 400.0 + 1.0e5 / L])
+        axis = d_ray
+    else:
+        A = float(rng.uniform(0.045, 0.06))
+        L = min(L, camera.f * 2 * A / PINHOLE_MIN_DISTANCE)
+        depth = camera.f * 2 * A / L
+        centre = camera.unproject_centre(u0, v0, depth)
+        axis = rotate_z_to(d_ray, centre / np.linalg.norm(centre))
+    spec = FruitSpec(tuple(float(x) for x in centre), tuple(float(x) for x in axis / np.linalg.norm(axis)), float(A), m, **_fruit_appearance(rng))
+    box = camera.ellipsoid_bbox(np.asarray(spec.centre), spec.shape_matrix())
+    if box[0] < 1 or box[1] < 1 or box[2] > w - 1 or box[3] > h - 1:
+        return None
+    stem, navel = camera.project(np.stack(spec.poles()))
+    centre_px = camera.project(np.asarray(spec.centre)[None])[0]
+    seen = navel - stem
+    if np.linalg.norm(seen) < 1e-6:
+        seen = np.array([math.cos(math.radians(phi)), -math.sin(math.radians(phi))])
+    away = -seen / np.linalg.norm(seen)
+    turn = math.radians(rng.uniform(-70, 70))
+    c, s = math.cos(turn), math.sin(turn)
+    bdir = np.array([c * away[0] - s * away[1], s * away[0] + c * away[1]])
+    minor_px = (box[2] - box[0] + box[3] - box[1]) / 2 / m
+    attach = sample_branch(rng, stem - away * 0.1 * L, bdir, L * rng.uniform(1.5, 4.0), max(4.0, minor_px * rng.uniform(0.35, 0.6)))
+    return PlacedFruit(spec, box, stem, navel, centre_px, L, attach, away)
+
+
+def sample_scene(camera: Camera, rng: np.random.Generator) -> Scene:
+    light = sample_light(rng)
+    kind = BACKGROUNDS[rng.integers(len(BACKGROUNDS))]
+    bright = {"weak": 0.7, "moderate": 0.95, "strong": 1.12}[light.strength] * (1.1 if light.direction == "back" else 1.0)
+    scene = Scene(camera, kind, bright, light)
+    w, h = camera.width, camera.height
+    for _ in range(int(rng.integers(2, 9))):
+        start = np.array([rng.uniform(0, w), rng.uniform(-0.1 * h, h)])
+        ang = rng.uniform(0, 2 * math.pi)
+        scene.far_branches.append(sample_branch(rng, start, np.array([math.cos(ang), math.sin(ang)]), rng.uniform(0.3, 1.0) * max(w, h), rng.uniform(0.03, 0.08) * min(w, h)))
+
+    count, lo, hi = _sizes(camera, rng)
+    tries = 0
+    while len(scene.fruits) < count and tries < count * 12:
+        tries += 1
+        pf = place_fruit(camera, rng, lo, hi)
+        if pf is None:
+            continue
+        ok = True
+        for other in scene.fruits:
+            ov = _overlap(pf.box, other.box)
+            if ov <= 0:
+                continue
+            gap = abs(pf.spec.centre[2] - other.spec.centre[2]) - (pf.spec.A + other.spec.A) * 1.05
+            if ov > 0.6 or gap < 0:
+                ok = False
+                break
+        if ok:
+            scene.fruits.append(pf)
+
+    # Occluders: some aimed at a fruit's stem or navel, a few anywhere.
+    for i, pf in enumerate(scene.fruits):
+        if rng.random() >= 0.35:
+            continue
+        target = pf.stem_px if rng.random() < 0.5 else pf.navel_px
+        length = pf.length_px * rng.uniform(0.35, 0.9)
+        ang = rng.uniform(0, math.pi)
+        along = np.array([math.cos(ang), math.sin(ang)])
+        centre = target + along * length * rng.uniform(-0.3, 0.3)
+        if rng.random() < 0.3:
+            br = sample_branch(rng, centre - along * length, along, 2 * length, pf.length_px * rng.uniform(0.15, 0.3))
+            scene.occluders.append(Occluder("branch", br.colour, branch=br, target=i))
+        else:
+            scene.occluders.append(Occluder("leaf", _green(rng), centre, length, length * rng.uniform(0.2, 0.4), ang, target=i))
+    for _ in range(int(rng.poisson(1.0 if max(w, h) < 1280 else 3.0))):
+        length = rng.uniform(0.08, 0.3) * min(w, h)
+        scene.occluders.append(
+            Occluder("leaf", _green(rng), np.array([rng.uniform(0, w), rng.uniform(0, h)]), length, length * rng.uniform(0.2, 0.4), rng.uniform(0, math.pi))
+        )
+    scene.blur_sigma = float(rng.uniform(0.4, 1.0))
+    scene.noise = float(rng.uniform(1.0, 5.0))
+    scene.gain = float(rng.uniform(0.9, 1.1))
+    return scene
