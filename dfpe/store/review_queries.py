@@ -124,3 +124,10 @@ def record_comparison(
 def image_ids_to_compare(project: Project) -> list[int]:
     """Images with two or more human heads (candidates for a blind comparison)."""
     return [r[0] for r in project.db.conn.execute("SELECT id FROM images WHERE n_labelled >= 2 ORDER BY id")]
+
+
+def first_revision_ids(project: Project, image_id: int) -> dict[str, int]:
+    """Each human annotator's first revision id on the image (who labelled it first)."""
+    return dict(project.db.conn.execute(
+        f"SELECT annotator, min(id) FROM revisions WHERE image_id = ? AND annotator != '{CONSENSUS}' "
+        "GROUP BY annotator", (int(image_id),)).fetchall())

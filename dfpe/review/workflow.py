@@ -1,0 +1,274 @@
+"""The review workflow on a project store (DESIGN §7): blind comparison, cross-verification
+verdicts, and resolving disputes into consensus.
+
+Everything a person decides goes through the store's review API (verdicts, disputes,
+consensus revisions), so it lands in the append-only audit log. Each step is one write
+transaction: a comparison opens all of its disputes or none, and a resolution reads the
+consensus draft and writes the new consensus under the same lock, so two people resolving
+disputes of one image at once cannot lose each other's decision.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from dfpe.metrics import iou_matrix
+from dfpe.schema import Fruit, Provenance
+from dfpe.store import CONSENSUS, Dispute, Project, Revision, Verdict
+from dfpe.store import review_queries as rq
+
+from .causes import Cause, cause_names, primary_cause, priorities
+from .compare import Comparison, Thresholds, compare_fruits
+from .sampling import ReviewError, check_reviewer
+
+Choice = Literal["a", "b", "edit"]
+BLIND, CROSS = "blind", "cross"
+
+
+def _fruit_json(f: Fruit | None) -> dict[str, Any] | None:
+    return None if f is None else f.model_dump(mode="json", exclude_none=True)
+
+
+def _fruit(d: dict[str, Any] | None) -> Fruit | None:
+    return None if d is None else Fruit.model_validate(d)
+
+
+# -- blind double annotation ---------------------------------------------------------------
+@dataclass(frozen=True)
+class BlindOutcome:
+    image_id: int
+    a: Revision
+    b: Revision
+    comparison: Comparison | None
+    dispute_ids: list[int] = field(default_factory=list)
+    #: True when these two revisions had been compared before (nothing new was opened).
+    already_compared: bool = False
+
+
+def annotators_in_order(project: Project, image_id: int) -> list[str]:
+    """Human annotators of the image with a current head, first labeller first."""
+    heads = project.heads(image_id)
+    first = rq.first_revision_ids(project, image_id)
+    humans = [a for a in heads if a != CONSENSUS]
+    return sorted(humans, key=lambda a: first.get(a, heads[a].id))
+
+
+def blind_compare(
+    project: Project, image_id: int, a: str | None = None, b: str | None = None, actor: str | None = None
+) -> BlindOutcome:
+    """Compare two independent annotations of one image and open a dispute per disagreement.
+
+    Without names, A is whoever labelled the image first and B the second. Running it again
+    on the same two revisions opens nothing new; after either side edits, it compares anew.
+    """
+    order = annotators_in_order(project, image_id)
+    a = a or (order[0] if order else None)
+    b = b or next((x for x in order if x != a), None)
+    if a is None or b is None or a == b:
+        raise ReviewError(f"image {image_id}: a blind comparison needs two annotators' work (have: {', '.join(order) or 'none'})")
+    settings = project.settings
+    th = Thresholds.from_settings(settings)
+    with project.db.write() as conn:
+        ra, rb = project.head(image_id, a), project.head(image_id, b)
+        if ra is None or rb is None:
+            raise ReviewError(f"image {image_id}: {a if ra is None else b!r} has no annotation to compare")
+        if rq.comparison_recorded(conn, image_id, ra.id, rb.id):
+            return BlindOutcome(image_id, ra, rb, None, already_compared=True)
+        fa, fb = ra.fruits, rb.fruits
+        comp = compare_fruits(fa, fb, th)
+        ids = []
+        for spec in comp.disputes():
+            detail = {
+                "mode": BLIND,
+                "a_annotator": a,
+                "b_annotator": b,
+                "a_index": spec.a_index,
+                "b_index": spec.b_index,
+                "a_fruit": _fruit_json(fa[spec.a_index]) if spec.a_index is not None else None,
+                "b_fruit": _fruit_json(fb[spec.b_index]) if spec.b_index is not None else None,
+                **spec.detail,
+                "causes": spec.causes,
+            }
+            ids.append(project.open_dispute(image_id, spec.cause, detail, ra.id, rb.id, spec.priority,
+                                            created_by=actor or f"blind:{a}/{b}"))
+        rq.record_comparison(conn, image_id, ra.id, rb.id, actor, {
+            "a_annotator": a, "b_annotator": b, "pairs": len(comp.pairs), "disputes": ids})
+    return BlindOutcome(image_id, ra, rb, comp, ids)
+
+
+def blind_compare_all(project: Project, actor: str | None = None, progress: bool = False) -> list[BlindOutcome]:
+    """Blind-compare every image two people have labelled (skipping pairs compared before)."""
+    from tqdm import tqdm
+
+    ids = rq.image_ids_to_compare(project)
+    return [blind_compare(project, i, actor=actor) for i in tqdm(ids, disable=not progress, desc="comparing", unit="img")]
+
+
+# -- cross-verification --------------------------------------------------------------------
+def cross_verify(
+    project: Project,
+    image_id: int,
+    reviewer: str,
+    revision_id: int,
+    fruit_index: int | None,
+    verdict: Literal["agreed", "disputed"],
+    proposal: Fruit | None = None,
+    comment: str | None = None,
+) -> tuple[Verdict, int | None]:
+    """The reviewer's verdict on fruit ``fruit_index`` of the revision they were shown.
+
+    ``disputed`` with a ``proposal``: the reviewer's edited fruit; without one: the fruit
+    should not be there. ``fruit_index`` None with a proposal: a fruit the first annotator
+    missed. A disputed verdict opens a dispute (returned id) in the same transaction.
+    """
+    rev = project.revision(revision_id)
+    if rev.image_id != int(image_id):
+        raise ReviewError(f"revision {revision_id} belongs to image {rev.image_id}, not {image_id}")
+    if rev.annotator == CONSENSUS:
+        raise ReviewError(f"revision {revision_id} is a consensus; cross-verification reviews an annotator's work")
+    settings = project.settings
+    check_reviewer(settings, reviewer, rev.annotator)
+    if verdict == "agreed" and proposal is not None:
+        raise ReviewError("an 'agreed' verdict carries no proposal; dispute the fruit to propose a change")
+    if verdict == "disputed" and fruit_index is None and proposal is None and not comment:
+        raise ReviewError("disputing a whole annotation needs a comment saying what is wrong")
+    fruits = rev.fruits
+    a_fruit = fruits[fruit_index] if fruit_index is not None and 0 <= fruit_index < len(fruits) else None
+    with project.db.write():
+        v = project.add_verdict(image_id, reviewer, revision_id, fruit_index, verdict, proposal, comment)
+        if verdict == "agreed":
+            return v, None
+        mask, metrics, only_in = _cross_causes(a_fruit, v.proposal, Thresholds.from_settings(settings))
+        occluded = any(kp is not None and not kp.visible
+                       for f in (a_fruit, v.proposal) if f is not None for kp in (f.stem, f.navel))
+        prio = int(priorities(np.array([mask]), np.array([occluded]))[0])
+        detail = {
+            "mode": CROSS,
+            "a_annotator": rev.annotator,
+            "b_annotator": reviewer,
+            "a_index": fruit_index,
+            "b_index": None,
+            "a_fruit": _fruit_json(a_fruit),
+            "b_fruit": _fruit_json(v.proposal),
+            "verdict_id": v.id,
+            "comment": comment,
+            **metrics,
+            "causes": cause_names(mask),
+        }
+        if only_in:
+            detail["only_in"] = only_in
+        did = project.open_dispute(image_id, primary_cause(mask), detail, rev.id, None, prio, created_by=reviewer)
+    return v, did
+
+
+def _cross_causes(a: Fruit | None, b: Fruit | None, th: Thresholds) -> tuple[int, dict[str, Any], str | None]:
+    if a is None and b is None:
+        return int(Cause.other), {}, None
+    if a is None or b is None:
+        return int(Cause.missed_fruit), {}, "b" if a is None else "a"
+    forced = Thresholds(**{**th.__dict__, "match_iou": 0.0})  # the reviewer says these are one fruit
+    comp = compare_fruits([a], [b], forced)
+    mask = int(comp.pairs.causes[0]) or int(Cause.other)
+    return mask, comp.pairs.row(0), None
+
+
+# -- resolution ----------------------------------------------------------------------------
+def _same_geometry(f: Fruit, g: Fruit) -> bool:
+    return (f.box, f.orientation, f.stem, f.navel) == (g.box, g.orientation, g.stem, g.navel)
+
+
+def _slot(draft: Sequence[Fruit], fruit: Fruit | None, min_iou: float, by_iou: bool) -> int | None:
+    if fruit is None or not draft:
+        return None
+    for i, f in enumerate(draft):
+        if _same_geometry(f, fruit):
+            return i
+    if not by_iou:
+        return None
+    iou = iou_matrix([fruit.box.as_tuple()], [f.box.as_tuple() for f in draft])[0]
+    best = int(np.argmax(iou))
+    return best if iou[best] >= min_iou else None
+
+
+def consensus_draft(project: Project, dispute: Dispute) -> list[Fruit]:
+    """What a resolution edits: the consensus so far, else annotator A's revision."""
+    head = project.head(dispute.image_id, CONSENSUS)
+    if head is not None:
+        return list(head.fruits)
+    if dispute.a_revision_id is not None:
+        return list(project.revision(dispute.a_revision_id).fruits)
+    return []
+
+
+def resolve(
+    project: Project,
+    dispute_id: int,
+    decided_by: str,
+    choice: Choice,
+    comment: str,
+    edited: Fruit | None = None,
+) -> Revision:
+    """Settle one dispute: take A's fruit, B's, or an edit (``edited`` None: no fruit).
+
+    The consensus draft (``consensus_draft``) gets this fruit replaced, added or removed,
+    and is written as the new consensus revision, author ``decided_by``, ``comment`` the
+    reason. The other fruits stay as they are (A's until their own disputes are settled).
+    """
+    if choice not in ("a", "b", "edit"):
+        raise ReviewError(f"choice = {choice!r}: take 'a', take 'b', or 'edit'")
+    if not comment or not comment.strip():
+        raise ReviewError("a resolution needs a comment: why this version (it goes into the audit log)")
+    th = Thresholds.from_settings(project.settings)
+    with project.db.write():
+        d = project.dispute(dispute_id)
+        if d.status != "open":
+            raise ReviewError(f"dispute {dispute_id} is already {d.status}")
+        _check_decider(project, d, decided_by)
+        a_fruit, b_fruit = _fruit(d.detail.get("a_fruit")), _fruit(d.detail.get("b_fruit"))
+        chosen = {"a": a_fruit, "b": b_fruit, "edit": edited}[choice]
+        draft = consensus_draft(project, d)
+        slot = _slot(draft, a_fruit, th.match_iou, by_iou=True)
+        if slot is None:
+            slot = _slot(draft, b_fruit, th.match_iou, by_iou=False)
+        if chosen is not None:
+            chosen = chosen.model_copy(update={"provenance": Provenance.consensus})
+        if slot is None:
+            if chosen is not None:
+                draft.append(chosen)
+        elif chosen is None:
+            del draft[slot]
+        else:
+            draft[slot] = chosen
+        why = f"dispute {dispute_id} ({d.cause}): took {'an edit' if choice == 'edit' else choice.upper()} — {comment.strip()}"
+        return project.resolve_dispute(dispute_id, decided_by, draft, why)
+
+
+def resolve_image(project: Project, image_id: int, decided_by: str, side: Literal["a", "b"], comment: str) -> Revision:
+    """Settle every open dispute of an image at once by taking one side's whole annotation."""
+    if not comment or not comment.strip():
+        raise ReviewError("a resolution needs a comment: why this version (it goes into the audit log)")
+    with project.db.write():
+        open_ = project.disputes("open", image_id=image_id, limit=1)
+        if not open_:
+            raise ReviewError(f"image {image_id} has no open dispute")
+        d = open_[0]
+        _check_decider(project, d, decided_by)
+        rid = d.a_revision_id if side == "a" else d.b_revision_id
+        if rid is None:
+            raise ReviewError(f"dispute {d.id} has no revision {side.upper()} to take (cross-verification: resolve per fruit)")
+        fruits = [f.model_copy(update={"provenance": Provenance.consensus}) for f in project.revision(rid).fruits]
+        why = f"image {image_id}: took {side.upper()}'s whole annotation — {comment.strip()}"
+        return project.resolve_dispute(d.id, decided_by, fruits, why, close_image_disputes=True)
+
+
+def _check_decider(project: Project, d: Dispute, decided_by: str) -> None:
+    if not decided_by:
+        raise ReviewError("a resolution must say who decided")
+    reviewers = project.settings.reviewers
+    parties = {d.detail.get("a_annotator"), d.detail.get("b_annotator")}
+    if reviewers and decided_by not in reviewers and decided_by not in parties:
+        raise ReviewError(f"{decided_by!r} may not settle disputes here (reviewers: {', '.join(reviewers)})")

@@ -1,0 +1,224 @@
+"""The review workflow end to end on a real project store in tmp_path: blind comparison
+opens disputes, the queue orders them, resolutions write consensus, the YOLO export holds
+the consensus, and every step is in the audit log."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from dfpe.formats.yolo import parse_yolo_labels
+from dfpe.review import ReviewError
+from dfpe.review.workflow import blind_compare, blind_compare_all, cross_verify, resolve, resolve_image
+from dfpe.schema import Orientation, ProjectSettings
+from dfpe.store import CONSENSUS, Project
+
+from .review_fixtures import moved, spheroid_fruit
+
+W, H = 960, 640
+
+
+@pytest.fixture()
+def project(tmp_path: Path) -> Project:
+    img_dir = tmp_path / "proj" / "images"
+    img_dir.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (H, W, 3), dtype=np.uint8)).save(img_dir / f"img_{i}.png")
+    p = Project.init(tmp_path / "proj", [img_dir], settings=ProjectSettings(second_pass_fraction=1.0), progress=False)
+    yield p
+    p.close()
+
+
+def _scene() -> list:
+    return [
+        spheroid_fruit(200, 200, 150, 40, 90, navel_visible=False),
+        spheroid_fruit(500, 300, 180, -30, 100),
+        spheroid_fruit(780, 420, 160, 20, 60),
+    ]
+
+
+def _ids(project: Project) -> list[int]:
+    return [r.id for r in project.page("all")]
+
+
+def _yolo_fruits(out: Path, image_name: str) -> list:
+    (label,) = list(out.glob(f"labels/*/{Path(image_name).stem}.txt"))
+    return parse_yolo_labels(label.read_text(), W, H, label)
+
+
+def test_blind_comparison_disputes_resolution_and_export(project: Project, tmp_path: Path) -> None:
+    img = _ids(project)[0]
+    a_fruits = _scene()
+    b_fruits = [moved(a_fruits[0], "navel", 15.0, 0.0), a_fruits[1]]  # navel 15 px off, third fruit missed
+    ra = project.save(img, "alice", a_fruits, None)
+    assert project.image(img).state == "second_pass"
+    rb = project.save(img, "bob", b_fruits, None)
+
+    out = blind_compare(project, img, actor="carol")
+    assert (out.a.annotator, out.b.annotator) == ("alice", "bob")
+    assert len(out.dispute_ids) == 2
+    assert project.image(img).state == "disputed"
+    queue = project.disputes("open")
+    assert [d.cause for d in queue] == ["occluded_keypoint_position", "missed_fruit"]
+    occl, missed = queue
+    assert occl.priority > missed.priority
+    assert (occl.a_revision_id, occl.b_revision_id) == (ra.id, rb.id)
+    assert occl.detail["keypoints"]["navel"]["distance_px"] == pytest.approx(15.0)
+    assert occl.detail["a_annotator"] == "alice" and occl.detail["mode"] == "blind"
+    assert missed.detail["only_in"] == "a" and missed.detail["a_index"] == 2
+
+    # comparing the same revisions again opens nothing new
+    again = blind_compare(project, img)
+    assert again.already_compared and project.dispute_count("open") == 2
+    assert blind_compare_all(project)[0].already_compared
+
+    with pytest.raises(ReviewError, match="comment"):
+        resolve(project, occl.id, "carol", "b", "  ")
+    c1 = resolve(project, occl.id, "carol", "b", "the navel shows through the leaves at the right")
+    assert c1.annotator == CONSENSUS and c1.author == "carol" and c1.provenance == "consensus"
+    assert "took B" in c1.comment and "leaves" in c1.comment
+    assert project.image(img).state == "disputed"  # one still open
+    c2 = resolve(project, missed.id, "carol", "a", "there is a third fruit behind the branch")
+    assert c2.parent_id == c1.id
+    assert project.image(img).state == "done"
+    assert project.dispute(occl.id).resolved_by == "carol" and project.dispute(occl.id).resolution_revision_id == c1.id
+    with pytest.raises(ReviewError, match="already resolved"):
+        resolve(project, occl.id, "carol", "a", "again")
+
+    consensus = project.head(img, CONSENSUS).fruits
+    assert len(consensus) == 3
+    assert consensus[0].navel == b_fruits[0].navel and consensus[0].navel.visible is False
+    assert consensus[1].box == a_fruits[1].box and consensus[2].box == a_fruits[2].box
+
+    actions = [e["action"] for e in project.audit_log(img)]
+    for needed in ("save", "blind_compare", "dispute_open", "consensus", "dispute_resolve"):
+        assert needed in actions, needed
+
+    # exports default to consensus: the YOLO label holds bob's navel, marked occluded (v=1)
+    rep = project.export("yolo", tmp_path / "yolo", progress=False)
+    assert rep.from_consensus == 1
+    got = _yolo_fruits(tmp_path / "yolo", project.image(img).path)
+    assert len(got) == 3
+    nav = got[0].navel
+    assert (nav.x, nav.y) == pytest.approx((b_fruits[0].navel.x, b_fruits[0].navel.y), abs=1e-3)
+    assert nav.visible is False
+    assert (nav.x, nav.y) != pytest.approx((a_fruits[0].navel.x, a_fruits[0].navel.y), abs=1.0)
+
+
+def test_identical_blind_annotations_open_nothing(project: Project) -> None:
+    img = _ids(project)[1]
+    project.save(img, "alice", _scene(), None)
+    project.save(img, "bob", list(reversed(_scene())), None)
+    out = blind_compare(project, img)
+    assert out.dispute_ids == [] and out.comparison is not None and len(out.comparison.pairs) == 3
+    assert project.image(img).state == "done" and project.dispute_count("open") == 0
+    # after bob edits, the new revision is compared anew
+    rb = project.head(img, "bob")
+    project.save(img, "bob", [moved(_scene()[1], "stem", 0, 0, visible=False)], rb.id)
+    out2 = blind_compare(project, img)
+    assert not out2.already_compared
+    causes = sorted(project.dispute(i).cause for i in out2.dispute_ids)
+    assert causes == ["missed_fruit", "missed_fruit", "visibility"]
+
+
+def test_cross_verification(project: Project, tmp_path: Path) -> None:
+    img = _ids(project)[2]
+    fruits = _scene()
+    rev = project.save(img, "alice", fruits, None)
+    with pytest.raises(ReviewError, match="own annotation"):
+        cross_verify(project, img, "alice", rev.id, 0, "agreed")
+    with pytest.raises(ReviewError, match="no proposal"):
+        cross_verify(project, img, "bob", rev.id, 0, "agreed", proposal=fruits[0])
+
+    v0, d0 = cross_verify(project, img, "bob", rev.id, 0, "disputed", moved(fruits[0], "navel", 15.0, 0.0),
+                          "the hidden navel sits further right")
+    v1, d1 = cross_verify(project, img, "bob", rev.id, 1, "agreed")
+    v2, d2 = cross_verify(project, img, "bob", rev.id, 2, "disputed", None, "this is a leaf, not a fruit")
+    extra = spheroid_fruit(700, 150, 120, 30, 80)
+    v3, d3 = cross_verify(project, img, "bob", rev.id, None, "disputed", extra, "a fruit was missed")
+    assert d1 is None and None not in (d0, d2, d3)
+    assert [v.verdict for v in project.verdicts(img)] == ["disputed", "agreed", "disputed", "disputed"]
+    queue = project.disputes("open")
+    assert queue[0].id == d0 and queue[0].cause == "occluded_keypoint_position"
+    assert queue[0].detail["comment"] == "the hidden navel sits further right" and queue[0].detail["mode"] == "cross"
+    assert project.dispute(d2).cause == "missed_fruit" and project.dispute(d2).detail["only_in"] == "a"
+    assert project.dispute(d3).detail["only_in"] == "b"
+
+    resolve(project, d0, "bob", "b", "agreed in discussion with alice")
+    resolve(project, d2, "alice", "b", "yes, a leaf")  # take the reviewer's side: no fruit
+    final = resolve(project, d3, "alice", "b", "missed it")
+    cons = final.fruits
+    assert len(cons) == 3
+    assert cons[0].navel.x == pytest.approx(fruits[0].navel.x + 15.0)
+    assert cons[1].box == fruits[1].box and cons[2].box == extra.box
+    assert project.image(img).state == "done"
+
+    rep = project.export("yolo", tmp_path / "yolo", progress=False)
+    assert rep.from_consensus == 1
+    got = _yolo_fruits(tmp_path / "yolo", project.image(img).path)
+    assert got[0].navel.x == pytest.approx(fruits[0].navel.x + 15.0, abs=1e-3)
+    assert len(got) == 3
+
+
+def test_reviewer_list_and_edit_resolution(project: Project) -> None:
+    project.update_settings(reviewers=["bob"])
+    img = _ids(project)[0]
+    fruits = _scene()
+    rev = project.save(img, "alice", fruits, None)
+    with pytest.raises(ReviewError, match="not a reviewer"):
+        cross_verify(project, img, "carol", rev.id, 0, "agreed")
+    _, did = cross_verify(project, img, "bob", rev.id, 1, "disputed", fruits[1].model_copy(update={"orientation": Orientation.front}),
+                          "navel faces us")
+    assert project.dispute(did).cause == "orientation"
+    with pytest.raises(ReviewError, match="may not settle"):
+        resolve(project, did, "mallory", "a", "mine")
+    edited = moved(fruits[1], "stem", 3.0, 0.0)
+    cons = resolve(project, did, "bob", "edit", "neither: the stem is a bit to the right", edited=edited).fruits
+    assert cons[1].stem == edited.stem and cons[1].orientation.value == "back"
+
+
+def test_resolve_image_takes_one_side(project: Project) -> None:
+    img = _ids(project)[1]
+    project.save(img, "alice", _scene(), None)
+    project.save(img, "bob", _scene()[:1], None)
+    out = blind_compare(project, img)
+    assert len(out.dispute_ids) == 2
+    cons = resolve_image(project, img, "carol", "b", "bob is right: only one fruit is ripe enough to label")
+    assert len(cons.fruits) == 1 and project.dispute_count("open") == 0
+    assert {project.dispute(i).resolution_revision_id for i in out.dispute_ids} == {cons.id}
+
+
+def test_two_people_resolving_one_image_at_once_lose_nothing(project: Project) -> None:
+    img = _ids(project)[0]
+    a = _scene()
+    b = [moved(a[0], "navel", 15.0, 0.0), moved(a[1], "stem", 20.0, 0.0), moved(a[2], "stem", -20.0, 0.0)]
+    project.save(img, "alice", a, None)
+    project.save(img, "bob", b, None)
+    ids = blind_compare(project, img).dispute_ids
+    assert len(ids) == 3
+    errors: list[BaseException] = []
+
+    def settle(did: int, who: str) -> None:
+        try:
+            other = Project.open(project.root)
+            try:
+                resolve(other, did, who, "b", f"{who} checked it")
+            finally:
+                other.close()
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=settle, args=(d, f"r{k}")) for k, d in enumerate(ids)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    cons = project.head(img, CONSENSUS).fruits
+    assert [f.stem for f in cons] == [f.stem for f in b] and cons[0].navel == b[0].navel
+    assert len(project.history(img, CONSENSUS)) == 3
