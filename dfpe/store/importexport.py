@@ -107,7 +107,7 @@ class ExportItem:
 
         return Annotation(
             image=ImageRecord(path=safe_relpath(self.path), width=self.width, height=self.height,
-                              sha256=self.sha256, group=self.group if self.group is not None else self.path),
+                              sha256=self.sha256, group=self.group),
             annotator=self.annotator, fruits=self.fruits, provenance=self.provenance,
         )
 
@@ -203,7 +203,7 @@ class ImportExportMixin(StoreBase):
         folder = Path(dir)
         report = ImportReport(str(folder), annotator, strict=strict)
         accepted: list[_Accepted] = []
-        for item in _progress(_yolo_items(yolo, folder, report), progress, f"reading {folder.name}"):
+        for item in _progress(_yolo_items(yolo, folder, annotator, report), progress, f"reading {folder.name}"):
             path, image_path, annotation = item
             try:
                 image_id = self._match_image(Path(image_path))
@@ -225,7 +225,7 @@ class ImportExportMixin(StoreBase):
         report = ImportReport(str(src), annotator, strict=strict)
         base = Path(images_dir) if images_dir is not None else src.parent
         accepted: list[_Accepted] = []
-        for item in _progress(_coco_items(coco, src, base, report), progress, f"reading {src.name}"):
+        for item in _progress(_coco_items(coco, src, base, annotator, report), progress, f"reading {src.name}"):
             name, image_path, annotation = item
             try:
                 image_id = self._match_image(Path(image_path))
@@ -287,8 +287,9 @@ class ImportExportMixin(StoreBase):
         """Write the project's annotations as ``to`` = "yolo" | "labelme" | "coco" under ``out``.
 
         Options: yolo — ``val_fraction`` (0.2), ``single_class`` (False), ``images``
-        ("link" | "copy"); labelme — ``embed_image`` (False); coco — ``file_name``
-        ("annotations.json").
+        ("link" | "copy"); labelme — ``embed_image`` (False), one JSON per image mirroring
+        the image's project path; coco — ``file_name`` ("annotations.json"),
+        ``single_category`` (False), image file names relative to ``out``.
         """
         if to not in ("yolo", "labelme", "coco"):
             raise DfpeError(f"export: unknown format {to!r}; expected yolo, labelme or coco")
@@ -296,16 +297,22 @@ class ImportExportMixin(StoreBase):
             known = self.db.conn.execute("SELECT 1 FROM heads WHERE annotator = ? LIMIT 1", (which,)).fetchone()
             if known is None:
                 raise DfpeError(f"export: no annotator {which!r} in {self.root} (known: {', '.join(self.annotators())})")
+        allowed = {"yolo": {"val_fraction", "single_class", "images"}, "labelme": {"embed_image"},
+                   "coco": {"file_name", "single_category"}}[to]
+        if set(options) - allowed:
+            raise DfpeError(f"export to {to}: unknown option(s) {', '.join(sorted(set(options) - allowed))}")
         out = Path(out)
         report = ExportReport(str(out), to, which)
         total = self.image_count()
-        items = _progress_iter(self.export_items(which, report), progress, total, f"exporting {to}")
-        if to == "labelme":
-            _export_labelme(items, out, report, bool(options.pop("embed_image", False)))
-        elif to == "yolo":
-            _export_yolo(items, out, report, options)
+        items = self.export_items(which, report)
+        if to == "yolo":  # the YOLO writer shows its own progress
+            _export_yolo(items, out, report, options, progress)
         else:
-            _export_coco(items, out, report, options)
+            items = _progress_iter(items, progress, total, f"exporting {to}")
+            if to == "labelme":
+                _export_labelme(items, out, report, bool(options.pop("embed_image", False)))
+            else:
+                _export_coco(items, out, report, options)
         with self.db.write() as conn:
             audit(conn, "export", detail={"to": to, "out": str(out), "which": which, "exported": report.exported})
         return report
@@ -328,57 +335,52 @@ def _export_labelme(items, out: Path, report: ExportReport, embed: bool) -> None
         report.exported += 1
 
 
-def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any]) -> None:
+def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any], progress: bool) -> None:
     from dfpe.formats.yolo import export_yolo_dataset
 
-    pairs = ((it.annotation(), it.abs_path) for it in items)
     result = export_yolo_dataset(
-        _counting(pairs, report),
+        ((it.annotation(), it.abs_path) for it in items),
         out,
         val_fraction=float(options.pop("val_fraction", 0.2)),
         single_class=bool(options.pop("single_class", False)),
         images=options.pop("images", "link"),
-        **options,
+        progress=progress,
     )
-    report.extra["result"] = result
-    for attr in ("skipped", "rejected"):
-        for entry in getattr(result, attr, None) or []:
-            report.skipped.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
-    report.exported -= len(report.skipped)
+    report.exported = result.exported
+    report.skipped.extend(result.skipped)
+    report.extra.update({"train": result.train, "val": result.val, "warnings": result.warnings})
 
 
 def _export_coco(items, out: Path, report: ExportReport, options: dict[str, Any]) -> None:
+    """``annotations.json`` in ``out``; each file_name is the image's path relative to ``out``."""
     from dfpe.formats.coco import write_coco
 
     out.mkdir(parents=True, exist_ok=True)
     name = options.pop("file_name", "annotations.json")
-    pairs = [(it.annotation(), it.abs_path) for it in items]
+    pairs = [(it.annotation(), os.path.relpath(it.abs_path, out.absolute()).replace(os.sep, "/")) for it in items]
+    write_coco(out / name, pairs, single_category=bool(options.pop("single_category", False)))
     report.exported = len(pairs)
-    write_coco(out / name, pairs, **options)
 
 
-def _counting(pairs, report: ExportReport):
-    for p in pairs:
-        report.exported += 1
-        yield p
+def _yolo_items(yolo, folder: Path, annotator: str, report: ImportReport):
+    """(label file, image path, Annotation) from the YOLO reader; bad files land in ``report``."""
+    errors: list[tuple[str, str]] = []
+    try:
+        for ann, img in yolo.read_yolo_dataset(folder, errors=errors, annotator=annotator):
+            label = img
+            yield str(label), img, ann
+    finally:
+        report.rejected.extend((str(p), r) for p, r in errors)
 
 
-def _yolo_items(yolo, folder: Path, report: ImportReport):
-    """(label file, image path, Annotation) from the YOLO reader, rejects recorded in ``report``."""
-    result = yolo.read_yolo_dataset(folder)
-    for entry in getattr(result, "rejected", None) or getattr(result, "skipped", None) or []:
-        report.rejected.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
-    report.warnings.extend(getattr(result, "warnings", None) or [])
-    for item in getattr(result, "items", result):
-        yield item
-
-
-def _coco_items(coco, src: Path, base: Path, report: ImportReport):
-    result = coco.read_coco(src)
-    for entry in getattr(result, "rejected", None) or getattr(result, "skipped", None) or []:
-        report.rejected.append(tuple(entry) if isinstance(entry, (list, tuple)) else (str(entry), ""))
-    for annotation in getattr(result, "annotations", result):
-        yield annotation.image.path, base / annotation.image.path, annotation
+def _coco_items(coco, src: Path, base: Path, annotator: str, report: ImportReport):
+    errors: list[tuple[str, str]] = []
+    warnings: list[str] = []
+    pairs = coco.read_coco(src, errors=errors, warnings=warnings, annotator=annotator)
+    report.rejected.extend((str(p), r) for p, r in errors)
+    report.warnings.extend(warnings)
+    for annotation, file_name in pairs:
+        yield file_name, base / file_name, annotation
 
 
 def _progress(items, enabled: bool, desc: str):
