@@ -37,6 +37,7 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.project",
     "dfpe.commands.synth",
     "dfpe.commands.validate_pose",
+    "dfpe.commands.review",
 ]
 
 
