@@ -151,6 +151,11 @@ class ImportExportMixin(StoreBase):
                           "rejected": len(report.rejected)})
         return report
 
+    def _image_dirs(self) -> list[Path]:
+        """The folders holding registered images: where a label file's imagePath may point."""
+        rows = self.db.conn.execute("SELECT DISTINCT rtrim(path, replace(path, '/', '')) FROM images").fetchall()
+        return sorted({Path(os.path.normpath(self.root / (r[0] or "."))) for r in rows})
+
     def _match_image(self, image_path: Path) -> int:
         """The registered image a label file refers to: by path, else by content hash."""
         rel = Path(os.path.relpath(image_path, self.root)).as_posix()
@@ -181,7 +186,7 @@ class ImportExportMixin(StoreBase):
             raise DfpeError(f"{dir}: not a folder")
         report = ImportReport(str(folder), annotator, strict=strict)
         files = sorted(p for p in folder.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(folder).parts))
-        roots = [self.root, folder.resolve()]
+        roots = [self.root, folder.resolve(), *self._image_dirs()]
         accepted: list[_Accepted] = []
         for f in _progress(files, progress, f"reading {folder.name}"):
             try:
@@ -218,15 +223,17 @@ class ImportExportMixin(StoreBase):
     def import_coco(self, path: str | Path, annotator: str, strict: bool = False, progress: bool = True,
                     images_dir: str | Path | None = None) -> ImportReport:
         """Import a COCO keypoints JSON as ``annotator``'s revisions; image file names are
-        resolved against ``images_dir`` (default: the JSON's folder), then matched by path or hash."""
+        resolved against ``images_dir`` (default: the JSON's folder, then the project root,
+        where our own COCO export points), then matched by path or hash."""
         from dfpe.formats import coco
 
         src = Path(path)
         report = ImportReport(str(src), annotator, strict=strict)
-        base = Path(images_dir) if images_dir is not None else src.parent
+        bases = [Path(images_dir)] if images_dir is not None else [src.parent, self.root]
         accepted: list[_Accepted] = []
-        for item in _progress(_coco_items(coco, src, base, annotator, report), progress, f"reading {src.name}"):
-            name, image_path, annotation = item
+        for item in _progress(_coco_items(coco, src, annotator, report), progress, f"reading {src.name}"):
+            name, annotation = item
+            image_path = next((b / name for b in bases if (b / name).is_file()), bases[0] / name)
             try:
                 image_id = self._match_image(Path(image_path))
                 self._check_size(image_id, annotation.image.width, annotation.image.height, Path(image_path))
@@ -289,7 +296,7 @@ class ImportExportMixin(StoreBase):
         Options: yolo — ``val_fraction`` (0.2), ``single_class`` (False), ``images``
         ("link" | "copy"); labelme — ``embed_image`` (False), one JSON per image mirroring
         the image's project path; coco — ``file_name`` ("annotations.json"),
-        ``single_category`` (False), image file names relative to ``out``.
+        ``single_category`` (False), image file names relative to the project root.
         """
         if to not in ("yolo", "labelme", "coco"):
             raise DfpeError(f"export: unknown format {to!r}; expected yolo, labelme or coco")
@@ -352,12 +359,13 @@ def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any]
 
 
 def _export_coco(items, out: Path, report: ExportReport, options: dict[str, Any]) -> None:
-    """``annotations.json`` in ``out``; each file_name is the image's path relative to ``out``."""
+    """``annotations.json`` in ``out``; each file_name is the image's path relative to the
+    project root (``..`` parts dropped), the usual COCO "relative to the image root"."""
     from dfpe.formats.coco import write_coco
 
     out.mkdir(parents=True, exist_ok=True)
     name = options.pop("file_name", "annotations.json")
-    pairs = [(it.annotation(), os.path.relpath(it.abs_path, out.absolute()).replace(os.sep, "/")) for it in items]
+    pairs = [(it.annotation(), safe_relpath(it.path)) for it in items]
     write_coco(out / name, pairs, single_category=bool(options.pop("single_category", False)))
     report.exported = len(pairs)
 
@@ -373,14 +381,14 @@ def _yolo_items(yolo, folder: Path, annotator: str, report: ImportReport):
         report.rejected.extend((str(p), r) for p, r in errors)
 
 
-def _coco_items(coco, src: Path, base: Path, annotator: str, report: ImportReport):
+def _coco_items(coco, src: Path, annotator: str, report: ImportReport):
     errors: list[tuple[str, str]] = []
     warnings: list[str] = []
     pairs = coco.read_coco(src, errors=errors, warnings=warnings, annotator=annotator)
     report.rejected.extend((str(p), r) for p, r in errors)
     report.warnings.extend(warnings)
     for annotation, file_name in pairs:
-        yield file_name, base / file_name, annotation
+        yield file_name, annotation
 
 
 def _progress(items, enabled: bool, desc: str):

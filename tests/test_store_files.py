@@ -1,0 +1,255 @@
+"""The store and files: folder projects, import atomicity, export, image integrity, the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dfpe.formats.labelme import read_labelme
+from dfpe.store import Project
+
+from .store_fixtures import fruit, make_folder, write_image, write_labelme_for
+
+
+def _xs(rev) -> list[float]:
+    return [f.box.x1 for f in rev.fruits]
+
+
+def test_plain_folder_opens_as_project(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=6)
+    (folder / "truth").mkdir()
+    (folder / "truth" / "img_000.json").write_text("{}")  # ground truth is not an annotation
+    with Project.open(folder) as p:
+        assert p.image_count() == 6
+        assert p.annotators() == ["alice", "bob"]
+        rows = p.page()
+        assert rows[0].path == "images/img_000.jpg" and rows[0].group is None
+        assert rows[-1].path == "images/orchard_b/img_005.jpg" and rows[-1].group == "orchard_b"
+        alice = p.head(rows[0].id, "alice")
+        assert _xs(alice) == [10, 150] and alice.fruits[1].navel.visible is False
+        assert p.head(rows[1].id, "bob") is None and p.head(rows[2].id, "bob") is not None
+        c = p.status_counts()
+        assert c["labelled_by"] == {"alice": 6, "bob": 3} and c["double_annotated"] == 3
+        # the DB is now the source of truth: an edit stays, the files are not re-read
+        p.save(rows[0].id, "alice", [fruit(12)], alice.id)
+    assert (folder / ".dfpe" / "project.sqlite").is_file()
+    assert not list((folder / ".dfpe").glob("*.building-*"))
+    with Project.open(folder) as p:
+        assert _xs(p.head(p.page()[0].id, "alice")) == [12]
+        assert sum(1 for e in p.audit_log() if e["action"] == "init") == 1
+
+
+def test_folder_built_once_by_concurrent_openers(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=4)
+    code = "import sys; from dfpe.store import Project; p = Project.open(sys.argv[1]); print(p.image_count(), len(p.history(1)))"
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    assert {o[0].strip() for o in outs} == {"4 2"}
+    with Project.open(folder) as p:
+        assert sum(1 for e in p.audit_log() if e["action"] == "init") == 1
+        assert len(p.history(1)) == 2
+
+
+def _labelled_batch(tmp_path: Path) -> tuple[Project, Path]:
+    imgs = tmp_path / "images"
+    for i in range(6):
+        write_image(imgs / f"im{i}.jpg", 320, 240, seed=i)
+    p = Project.init(tmp_path, [imgs], progress=False)
+    labels = tmp_path / "labels" / "carol"
+    for i in range(6):
+        write_labelme_for(labels / f"im{i}.json", imgs / f"im{i}.jpg", 320, 240, [fruit(10 + i)])
+    (labels / "im4.json").write_text('{"version": "5.2.1", "shapes": [')  # truncated JSON
+    doc = json.loads((labels / "im5.json").read_text())
+    doc["shapes"][0]["points"] = [[10, 10], [900, 50]]  # box outside the 320x240 image
+    (labels / "im5.json").write_text(json.dumps(doc))
+    (labels / "stray.json").write_text(json.dumps({**doc, "imagePath": "../../../etc/passwd"}))  # escapes
+    return p, labels
+
+
+def test_import_accepts_good_files_in_one_batch_and_lists_bad(tmp_path: Path) -> None:
+    p, labels = _labelled_batch(tmp_path)
+    r = p.import_labelme(labels, "carol", progress=False)
+    assert r.applied and r.imported == 4
+    bad = {Path(path).name: reason for path, reason in r.rejected}
+    assert set(bad) == {"im4.json", "im5.json", "stray.json"}
+    assert "outside" in bad["im5.json"] and "outside" in bad["stray.json"]
+    assert [e["action"] for e in p.audit_log()].count("import_labelme_batch") == 1
+    ids = [row.id for row in p.page()]
+    assert [_xs(p.head(i, "carol")) if p.head(i, "carol") else None for i in ids] == [[10], [11], [12], [13], None, None]
+    # importing the same files again changes nothing and loses nothing
+    r2 = p.import_labelme(labels, "carol", progress=False)
+    assert r2.imported == 0 and r2.unchanged == 4
+    assert len(p.history(ids[0], "carol")) == 1
+    p.close()
+
+
+def test_import_strict_imports_nothing(tmp_path: Path) -> None:
+    p, labels = _labelled_batch(tmp_path)
+    r = p.import_labelme(labels, "carol", strict=True, progress=False)
+    assert not r.applied and r.imported == 0 and len(r.rejected) == 3
+    assert p.annotators() == [] and p.status_counts()["revisions"] == 0
+    p.close()
+
+
+def test_import_failure_mid_write_rolls_back_everything(tmp_path: Path, monkeypatch) -> None:
+    import dfpe.store.importexport as ie
+
+    p, labels = _labelled_batch(tmp_path)
+    real = ie.insert_revision
+    calls = []
+
+    def failing(*args, **kwargs):  # a real failure inside the transaction (disk full, …)
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError("disk full")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ie, "insert_revision", failing)
+    with pytest.raises(OSError):
+        p.import_labelme(labels, "carol", progress=False)
+    assert p.status_counts()["revisions"] == 0 and p.annotators() == []
+    p.close()
+
+
+def test_import_on_top_keeps_history(tmp_path: Path) -> None:
+    p, labels = _labelled_batch(tmp_path)
+    iid = p.page()[0].id
+    mine = p.save(iid, "carol", [fruit(50)], None)
+    p.import_labelme(labels, "carol", progress=False)
+    hist = p.history(iid, "carol")
+    assert [h.id for h in hist][0] == mine.id and _xs(hist[-1]) == [10] and hist[-1].parent_id == mine.id
+    assert _xs(p.undo(iid, "carol")) == [50]
+    p.close()
+
+
+def test_export_labelme_round_trip_and_which(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=4)
+    with Project.open(folder) as p:
+        ids = [r.id for r in p.page()]
+        d = p.open_dispute(ids[0], "iou", {}, p.head(ids[0], "alice").id, p.head(ids[0], "bob").id)
+        p.resolve_dispute(d, "dave", [fruit(77)], "agreed at the meeting")
+        out = tmp_path / "out"
+        r = p.export("labelme", out, which="consensus", progress=False)
+        assert r.exported == 4 and r.from_consensus == 1 and not r.skipped
+        back = read_labelme(out / "images" / "img_000.json", roots=[folder])
+        assert [f.box.x1 for f in back.annotation.fruits] == [77]
+        assert back.image_path == (folder / "images" / "img_000.jpg").resolve()
+        # latest ignores consensus; an annotator's name picks that annotator
+        r = p.export("labelme", tmp_path / "bob", which="bob", progress=False)
+        assert r.exported == 2 and r.unlabelled == 2
+        back = read_labelme(tmp_path / "bob" / "images" / "img_000.json", roots=[folder])
+        assert [f.box.x1 for f in back.annotation.fruits] == [15, 150]
+        with pytest.raises(Exception, match="no annotator"):
+            p.export("labelme", tmp_path / "x", which="nobody", progress=False)
+
+
+def test_export_yolo_and_coco(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=4)
+    with Project.open(folder) as p:
+        r = p.export("yolo", tmp_path / "yolo", which="alice", progress=False, val_fraction=0.5)
+        assert r.exported == 4 and not r.skipped
+        labels = sorted((tmp_path / "yolo" / "labels").rglob("*.txt"))
+        assert len(labels) == 4 and all(len(f.read_text().splitlines()) == 2 for f in labels)
+        assert (tmp_path / "yolo" / "data.yaml").is_file()
+        r = p.export("coco", tmp_path / "coco", progress=False)
+        doc = json.loads((tmp_path / "coco" / "annotations.json").read_text())
+        assert len(doc["images"]) == 4 and len(doc["annotations"]) == 8
+        assert (folder / doc["images"][0]["file_name"]).is_file()  # relative to the project root
+        # and back in: the YOLO dataset imports as another annotator, matched by hash
+        r = p.import_yolo(tmp_path / "yolo", "yolo_in", progress=False)
+        assert r.imported == 4 and not r.rejected, r.rejected
+        iid = p.page()[0].id
+        a, y = p.head(iid, "alice").fruits, p.head(iid, "yolo_in").fruits
+        assert [round(f.box.x1, 4) for f in y] == [round(f.box.x1, 4) for f in a]
+        r = p.import_coco(tmp_path / "coco" / "annotations.json", "coco_in", progress=False)
+        assert r.imported == 4 and not r.rejected, r.rejected
+
+
+def test_integrity_moved_changed_duplicate(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=4, nested=False)
+    with Project.open(folder) as p:
+        ids = [r.id for r in p.page()]
+        before = p.head(ids[0], "alice")
+        # moved: the file goes elsewhere; the project still opens and says so
+        (folder / "images" / "moved").mkdir()
+        os.replace(folder / "images" / "img_000.jpg", folder / "images" / "moved" / "img_000.jpg")
+        # changed: new bytes under an old name
+        write_image(folder / "images" / "img_001.jpg", 328, 240, seed=99)
+    with Project.open(folder) as p:
+        rep = p.check_integrity(progress=False)
+        assert rep.missing == ["images/img_000.jpg"] and rep.changed == ["images/img_001.jpg"]
+        c = p.status_counts()
+        assert c["missing"] == 1 and c["changed"] == 1
+        assert [r.id for r in p.page("problems")] == ids[:2]
+        # re-adding finds the moved file by hash; annotations follow it
+        shutil.copy(folder / "images" / "img_002.jpg", folder / "images" / "copy_of_2.jpg")
+        s = p.add_images([folder / "images"], progress=False)
+        assert s.moved == [("images/img_000.jpg", "images/moved/img_000.jpg")]
+        assert s.duplicates == [("images/copy_of_2.jpg", "images/img_002.jpg")]
+        assert s.changed == ["images/img_001.jpg"] and s.added == 0
+        img = p.image(ids[0])
+        assert img.path == "images/moved/img_000.jpg" and img.integrity == "ok"
+        assert p.head(ids[0], "alice").id == before.id
+        assert p.image(ids[1]).integrity == "changed"
+        p.accept_image_change(ids[1], actor="alice")
+        assert p.image(ids[1]).integrity == "ok"
+        assert p.check_integrity(rehash=True, progress=False).ok
+        # vanish and restore: verify_image flips the flag both ways
+        data = (folder / "images" / "img_003.jpg").read_bytes()
+        (folder / "images" / "img_003.jpg").unlink()
+        assert p.verify_image(ids[3]).integrity == "missing"
+        (folder / "images" / "img_003.jpg").write_bytes(data)
+        assert p.verify_image(ids[3]).integrity == "ok"
+
+
+def test_add_rejects_corrupt_images(tmp_path: Path) -> None:
+    imgs = tmp_path / "imgs"
+    write_image(imgs / "good.jpg")
+    (imgs / "bad.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
+    p = Project.init(tmp_path / "p", [imgs], progress=False)
+    assert p.image_count() == 1
+    assert [Path(x).name for x, _ in p.last_add.rejected] == ["bad.jpg"]
+    p.close()
+
+
+def _dfpe(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).parent / "dfpe"
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def test_cli_init_status_import_export(tmp_path: Path) -> None:
+    imgs = tmp_path / "photos"
+    for i in range(3):
+        write_image(imgs / f"p{i}.jpg", 320, 240, seed=i)
+    proj = tmp_path / "proj"
+    r = _dfpe("init", str(proj), "--images", str(imgs), "-q")
+    assert r.returncode == 0, r.stderr
+    assert "3 images registered" in r.stdout
+    labels = tmp_path / "lab"
+    for i in range(3):
+        write_labelme_for(labels / f"p{i}.json", imgs / f"p{i}.jpg", 320, 240, [fruit(10)])
+    (labels / "p9.json").write_text("{")
+    r = _dfpe("import", str(proj), "--labelme", str(labels), "--annotator", "eve", "--strict", "-q")
+    assert r.returncode == 1 and "nothing imported" in r.stdout and "p9.json" in r.stdout
+    r = _dfpe("import", str(proj), "--labelme", str(labels), "--annotator", "eve", "-q")
+    assert r.returncode == 1 and "3 imported" in r.stdout
+    r = _dfpe("status", str(proj), "--json")
+    c = json.loads(r.stdout)
+    assert c["labelled_by"] == {"eve": 3} and c["images"] == 3
+    r = _dfpe("status", str(proj))
+    assert r.returncode == 0 and "labelled by: eve 3" in r.stdout
+    r = _dfpe("export", str(proj), str(tmp_path / "y"), "--to", "yolo", "-q")
+    assert r.returncode == 0, r.stderr + r.stdout
+    assert "3 images" in r.stdout and (tmp_path / "y" / "data.yaml").is_file()
+    r = _dfpe("add-images", str(proj), str(imgs), "-q")
+    assert r.returncode == 0 and "3 already registered" in r.stdout
+    r = _dfpe("status", str(tmp_path / "nothing"))
+    assert r.returncode == 2 and "no such project" in r.stderr
