@@ -1,0 +1,159 @@
+"""Review commands: ``dfpe review-compare``, ``dfpe disputes``, ``dfpe resolve``,
+``dfpe review-report`` (DESIGN §7). The store and numpy are imported inside each command."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+ProjectArg = Annotated[Path, typer.Argument(help="Project folder (or a sample_data-like folder).")]
+
+
+def _open(path: Path):
+    from dfpe.store import Project, StoreError
+
+    try:
+        return Project.open(path, progress=False)
+    except StoreError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise typer.Exit(code=2) from None
+
+
+def _fail(exc: Exception) -> None:
+    print(f"error: {exc}", file=sys.stderr)
+    raise typer.Exit(code=1)
+
+
+def review_compare(
+    project: ProjectArg,
+    actor: Annotated[str | None, typer.Option("--by", help="Who ran the comparison (audit log).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Blind-compare every image two people labelled; open a dispute per disagreement.
+
+    Images whose current two revisions were compared before are skipped.
+    """
+    from dfpe.errors import DfpeError
+    from dfpe.review.workflow import blind_compare_all
+
+    p = _open(project)
+    try:
+        outcomes = blind_compare_all(p, actor=actor, progress=not quiet)
+    except DfpeError as exc:
+        _fail(exc)
+    finally:
+        p.close()
+    new = [o for o in outcomes if not o.already_compared]
+    opened = sum(len(o.dispute_ids) for o in new)
+    print(f"{project}: {len(outcomes)} double-annotated images, {len(new)} compared now "
+          f"({len(outcomes) - len(new)} unchanged since their last comparison), {opened} disputes opened")
+
+
+def disputes(
+    project: ProjectArg,
+    status: Annotated[str, typer.Option(help="open | resolved | all")] = "open",
+    limit: Annotated[int, typer.Option(help="At most this many.")] = 50,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable.")] = False,
+) -> None:
+    """The dispute queue, occluded-keypoint disputes first."""
+    import json
+
+    if status not in ("open", "resolved", "all"):
+        raise typer.BadParameter("status must be open, resolved or all")
+    p = _open(project)
+    try:
+        rows = p.disputes(None if status == "all" else status, limit=limit)
+        paths = {d.image_id: p.image(d.image_id).path for d in rows}
+    finally:
+        p.close()
+    if as_json:
+        print(json.dumps([{**d.__dict__, "path": paths[d.image_id]} for d in rows], indent=1, default=str))
+        return
+    if not rows:
+        print(f"{project}: no {status} disputes")
+        return
+    for d in rows:
+        det = d.detail
+        who = f"{det.get('a_annotator', '?')} vs {det.get('b_annotator', '?')} ({det.get('mode', '?')})"
+        causes = ", ".join(det.get("causes", [d.cause]))
+        fruit = f"A#{det.get('a_index')}" if det.get("a_index") is not None else f"B#{det.get('b_index')}"
+        line = f"#{d.id:<5} p{d.priority:<4} {d.status:<8} {paths[d.image_id]}  {fruit}  {who}: {causes}"
+        if d.status == "resolved":
+            line += f"  — {d.resolved_by}: {d.resolution_comment}"
+        print(line)
+
+
+def resolve(
+    project: ProjectArg,
+    dispute_id: Annotated[int, typer.Argument(help="Dispute id (see `dfpe disputes`).")],
+    take: Annotated[str, typer.Option("--take", help="a | b: whose version becomes consensus.")],
+    by: Annotated[str, typer.Option("--by", help="Who decided.")],
+    comment: Annotated[str, typer.Option("--comment", "-m", help="Why (kept in the audit log).")],
+    whole_image: Annotated[bool, typer.Option("--whole-image", help="Take that side's whole annotation, settling every open dispute of the image.")] = False,
+) -> None:
+    """Settle a dispute by taking A's or B's version (edits are made in the app)."""
+    from dfpe.errors import DfpeError
+    from dfpe.review.workflow import resolve as do_resolve, resolve_image
+
+    if take not in ("a", "b"):
+        raise typer.BadParameter("--take must be a or b")
+    p = _open(project)
+    try:
+        if whole_image:
+            rev = resolve_image(p, p.dispute(dispute_id).image_id, by, take, comment)  # type: ignore[arg-type]
+        else:
+            rev = do_resolve(p, dispute_id, by, take, comment)  # type: ignore[arg-type]
+    except DfpeError as exc:
+        _fail(exc)
+    finally:
+        p.close()
+    print(f"dispute {dispute_id} resolved by {by}: consensus revision {rev.id} ({rev.n_fruits} fruits)")
+
+
+def review_report(
+    project: ProjectArg,
+    out: Annotated[Path, typer.Option("--out", help="Folder for index.html, PNG plots, JSON and CSV.")],
+    compare: Annotated[bool, typer.Option("--compare/--no-compare", help="Open disputes for new blind pairs first.")] = False,
+) -> None:
+    """Agreement report: κ for orientation and visibility, IoU/OKS/keypoint/Δroll/Δyaw
+    distributions per annotator pair, disputes by cause, images awaiting a second pass."""
+    import time
+
+    from dfpe.errors import DfpeError
+    from dfpe.review.report import write_report
+    from dfpe.review.summary import agreement_summary
+    from dfpe.review.workflow import blind_compare_all
+    from dfpe.store import review_queries as rq
+
+    t0 = time.perf_counter()
+    p = _open(project)
+    try:
+        if compare:
+            blind_compare_all(p)
+        s = agreement_summary(p)
+        waiting = rq.awaiting_second_pass(p, limit=-1)[1]
+        files = write_report(s, out, waiting)
+    except DfpeError as exc:
+        _fail(exc)
+    finally:
+        p.close()
+    print(f"{project}: agreement report in {out}/index.html ({len(files)} files, {time.perf_counter() - t0:.2f} s)")
+    for ps in s.pairs:
+        ko = "n/a" if ps.kappa_orientation is None else f"{ps.kappa_orientation:.3f}"
+        kv = "n/a" if ps.kappa_visibility is None else f"{ps.kappa_visibility:.3f}"
+        iou = ps.stats["iou"]["median"]
+        print(f"  {ps.label}: {ps.matched} fruit pairs on {ps.images} images, κ orientation {ko}, "
+              f"κ visibility {kv}, median IoU {iou}, {ps.disputed_pairs} disputed pairs, "
+              f"{ps.only_a + ps.only_b} unmatched")
+    print(f"  disputes: {s.disputes['open']} open, {s.disputes['resolved']} resolved; "
+          f"{s.awaiting_second_pass} images awaiting a second pass")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("review-compare")(review_compare)
+    app.command("disputes")(disputes)
+    app.command("resolve")(resolve)
+    app.command("review-report")(review_report)

@@ -1,0 +1,344 @@
+"""The agreement summary of a project (DESIGN §7): per annotator pair, Cohen's κ for
+orientation and visibility, distributions of IoU, OKS, keypoint distance, Δroll and Δyaw,
+disputes by cause, and the images still waiting for their second pass.
+
+Two sources of pairs, kept apart because they mean different things:
+
+- ``blind``: two people labelled the image independently; fruits are matched (Hungarian on
+  IoU) and every measure is a true inter-annotator agreement;
+- ``cross``: a reviewer walked the first annotator's fruits (cross-verification); an
+  agreed fruit counts as identical, a disputed one is compared with the reviewer's
+  proposal. The reviewer saw A's work, so these figures are biased towards agreement.
+
+Built from a handful of bulk queries and one vectorised comparison over the whole project.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dfpe.store import Project
+from dfpe.store import review_queries as rq
+
+from .agreement import confusion, kappa_from_confusion
+from .arrays import KEYPOINTS, FruitArrays
+from .causes import CAUSE_NAMES, Cause, cause_names
+from .compare import Comparison, Thresholds, compare_batch, offsets_of
+from .matching import REVIEW_SIGMAS
+
+F64 = NDArray[np.float64]
+#: The distributions reported per pair: (key, label, unit).
+MEASURES: tuple[tuple[str, str, str], ...] = (
+    ("iou", "box IoU", ""),
+    ("oks", "OKS", ""),
+    ("kp_dist_px", "keypoint distance", "px"),
+    ("kp_dist_frac", "keypoint distance / box diagonal", ""),
+    ("droll", "|Δroll|", "°"),
+    ("dyaw", "Δyaw (B − A, same orientation)", "°"),
+)
+
+
+def describe(x: F64) -> dict[str, float | int | None]:
+    """n, mean, min, p5, median, p95, max of the finite values."""
+    x = np.asarray(x, np.float64).ravel()
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"n": 0, "mean": None, "min": None, "p5": None, "median": None, "p95": None, "max": None}
+    p5, med, p95 = np.percentile(x, [5, 50, 95])
+    r = lambda v: round(float(v), 4)  # noqa: E731
+    return {"n": int(x.size), "mean": r(x.mean()), "min": r(x.min()), "p5": r(p5), "median": r(med), "p95": r(p95), "max": r(x.max())}
+
+
+def _nan_none(v: float) -> float | None:
+    return None if not np.isfinite(v) else round(float(v), 4)
+
+
+@dataclass
+class PairSummary:
+    """One (mode, annotator A, annotator B) group."""
+
+    mode: str
+    a: str
+    b: str
+    images: int
+    fruits_a: int
+    fruits_b: int
+    matched: int
+    only_a: int
+    only_b: int
+    disputed_pairs: int
+    kappa_orientation: float | None
+    kappa_visibility: float | None
+    agreement_orientation: float | None
+    agreement_visibility: float | None
+    confusion_orientation: list[list[int]]
+    confusion_visibility: list[list[int]]
+    stats: dict[str, dict[str, Any]]
+    causes: dict[str, int]
+    #: Raw per-pair values for the plots (not in the JSON).
+    values: dict[str, F64] = field(default_factory=dict, repr=False)
+
+    @property
+    def label(self) -> str:
+        return f"{self.a} vs {self.b} ({self.mode})"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k != "values"}
+        d["label"] = self.label
+        return d
+
+
+@dataclass
+class AgreementSummary:
+    project: str
+    generated_at: str
+    thresholds: dict[str, float]
+    oks_sigmas: list[float]
+    images: int
+    second_pass_selected: int
+    awaiting_second_pass: int
+    awaiting_paths: list[str]
+    awaiting_by_annotator: dict[str, int]
+    pairs: list[PairSummary]
+    disputes: dict[str, Any]
+    verdicts: dict[str, dict[str, int]]
+    #: Per matched pair rows (blind and cross) for the CSV.
+    rows: list[dict[str, Any]] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k not in ("pairs", "rows")}
+        d["pairs"] = [p.to_dict() for p in self.pairs]
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, default=str)
+
+
+@dataclass
+class _Side:
+    dicts: list[dict[str, Any]] = field(default_factory=list)
+    counts: list[int] = field(default_factory=list)
+
+    def add(self, fruits: list[dict[str, Any]]) -> None:
+        self.dicts.extend(fruits)
+        self.counts.append(len(fruits))
+
+    def arrays(self) -> tuple[FruitArrays, NDArray[np.intp]]:
+        return FruitArrays.from_dicts(self.dicts), offsets_of(self.counts)
+
+
+def _blind_items(project: Project) -> tuple[list[tuple[str, str, str]], list[int], list[str], _Side, _Side]:
+    """Every (image, annotator pair) with two independent human annotations."""
+    heads = rq.double_annotated_heads(project)
+    by_image: dict[int, list[rq.HeadRow]] = defaultdict(list)
+    for h in heads:
+        by_image[h.image_id].append(h)
+    groups: list[tuple[str, str, str]] = []
+    item_group: list[int] = []
+    item_path: list[str] = []
+    gindex: dict[tuple[str, str, str], int] = {}
+    a, b = _Side(), _Side()
+    for rows in by_image.values():
+        rows.sort(key=lambda r: r.first_revision_id)  # who labelled first is A
+        parsed = [json.loads(r.payload) for r in rows]
+        for i in range(len(rows)):
+            for j in range(i + 1, len(rows)):
+                key = ("blind", rows[i].annotator, rows[j].annotator)
+                g = gindex.setdefault(key, len(gindex))
+                if g == len(groups):
+                    groups.append(key)
+                item_group.append(g)
+                item_path.append(rows[i].path)
+                a.add(parsed[i])
+                b.add(parsed[j])
+    return groups, item_group, item_path, a, b
+
+
+def _cross_items(project: Project):
+    """Verdict pairs: (A's fruit, the reviewer's version) per reviewed fruit."""
+    verdicts = rq.latest_verdicts(project)
+    payloads: dict[int, list[dict[str, Any]]] = {}
+    groups: list[tuple[str, str, str]] = []
+    gindex: dict[tuple[str, str, str], int] = {}
+    item_group: list[int] = []
+    item_path: list[str] = []
+    a, b = _Side(), _Side()
+    only_a: dict[int, int] = defaultdict(int)
+    only_b: dict[int, int] = defaultdict(int)
+    images: dict[int, set[int]] = defaultdict(set)
+    counts: dict[str, dict[str, int]] = defaultdict(lambda: {"agreed": 0, "disputed": 0})
+    for v in verdicts:
+        counts[v.reviewer][v.verdict] += 1
+        key = ("cross", v.annotator, v.reviewer)
+        g = gindex.setdefault(key, len(gindex))
+        if g == len(groups):
+            groups.append(key)
+        images[g].add(v.image_id)
+        fruits = payloads.setdefault(v.revision_id, json.loads(v.payload))
+        fa = fruits[v.fruit_index] if v.fruit_index is not None and v.fruit_index < len(fruits) else None
+        fb = fa if v.verdict == "agreed" else (json.loads(v.proposal) if v.proposal else None)
+        if fa is None and fb is None:
+            continue  # a whole-revision verdict without a proposal: no fruit to compare
+        if fa is None:
+            only_b[g] += 1
+        elif fb is None:
+            only_a[g] += 1
+        else:
+            item_group.append(g)
+            item_path.append(v.path)
+            a.add([fa])
+            b.add([fb])
+    return groups, item_group, item_path, a, b, only_a, only_b, images, dict(counts)
+
+
+def _pair_rows(mode_groups: list[tuple[str, str, str]], comp: Comparison, item_group: NDArray[np.intp], item_path: list[str]) -> list[dict[str, Any]]:
+    pm = comp.pairs
+    rows = []
+    g = item_group[pm.image] if len(pm) else np.empty(0, np.intp)
+    for p in range(len(pm)):
+        mode, a, b = mode_groups[int(g[p])]
+        img = int(pm.image[p])
+        rows.append({
+            "mode": mode, "a": a, "b": b, "image": item_path[img],
+            "a_index": int(pm.a[p] - comp.a_offsets[img]), "b_index": int(pm.b[p] - comp.b_offsets[img]),
+            "iou": _nan_none(pm.iou[p]), "oks": _nan_none(pm.oks[p]),
+            **{f"{k}_dist_px": _nan_none(pm.kp_dist_px[p, i]) for i, k in enumerate(KEYPOINTS)},
+            **{f"{k}_dist_frac": _nan_none(pm.kp_dist_frac[p, i]) for i, k in enumerate(KEYPOINTS)},
+            "orientation_a": "front" if comp.a_fruits.front[pm.a[p]] else "back",
+            "orientation_b": "front" if comp.b_fruits.front[pm.b[p]] else "back",
+            **{f"{k}_vis_a": int(pm.vis_a[p, i]) for i, k in enumerate(KEYPOINTS)},
+            **{f"{k}_vis_b": int(pm.vis_b[p, i]) for i, k in enumerate(KEYPOINTS)},
+            "roll_a": _nan_none(pm.roll_a[p]), "roll_b": _nan_none(pm.roll_b[p]), "droll": _nan_none(pm.droll[p]),
+            "yaw_a": _nan_none(pm.yaw_a[p]), "yaw_b": _nan_none(pm.yaw_b[p]), "dyaw": _nan_none(pm.dyaw[p]),
+            "causes": ";".join(cause_names(int(pm.causes[p]))),
+        })
+    return rows
+
+
+def _summarise(
+    groups: list[tuple[str, str, str]],
+    comp: Comparison,
+    item_group: NDArray[np.intp],
+    only_a: NDArray[np.int64],
+    only_b: NDArray[np.int64],
+    images: NDArray[np.int64],
+    fruits_a: NDArray[np.int64],
+    fruits_b: NDArray[np.int64],
+) -> list[PairSummary]:
+    """Per-group κ and distributions, vectorised over groups with bincount."""
+    pm = comp.pairs
+    ng = len(groups)
+    g = item_group[pm.image] if len(pm) else np.empty(0, np.intp)
+    cm_o = confusion(~comp.a_fruits.front[pm.a], ~comp.b_fruits.front[pm.b], 2, g, ng)  # 0 front, 1 back
+    cm_v = confusion(pm.vis_a, pm.vis_b, 3, np.repeat(g, 2), ng)
+    k_o, k_v = kappa_from_confusion(cm_o), kappa_from_confusion(cm_v)
+    disputed = np.bincount(g[pm.disputed], minlength=ng)
+    same = pm.orientation_agree
+    out = []
+    for k, (mode, a, b) in enumerate(groups):
+        sel = g == k
+        vals = {
+            "iou": pm.iou[sel],
+            "oks": pm.oks[sel],
+            "kp_dist_px": pm.kp_dist_px[sel].ravel(),
+            "kp_dist_frac": pm.kp_dist_frac[sel].ravel(),
+            "droll": pm.droll[sel],
+            "dyaw": pm.dyaw[sel & same],
+        }
+        masks = pm.causes[sel]
+        causes = {name: int(((masks & int(Cause[name])) != 0).sum()) for name in CAUSE_NAMES}
+        causes["missed_fruit"] += int(only_a[k] + only_b[k])
+        n_o, n_v = cm_o[k].sum(), cm_v[k].sum()
+        out.append(PairSummary(
+            mode=mode, a=a, b=b, images=int(images[k]), fruits_a=int(fruits_a[k]), fruits_b=int(fruits_b[k]),
+            matched=int(sel.sum()), only_a=int(only_a[k]), only_b=int(only_b[k]),
+            disputed_pairs=int(disputed[k]),
+            kappa_orientation=_nan_none(k_o[k]), kappa_visibility=_nan_none(k_v[k]),
+            agreement_orientation=_nan_none(np.trace(cm_o[k]) / n_o) if n_o else None,
+            agreement_visibility=_nan_none(np.trace(cm_v[k]) / n_v) if n_v else None,
+            confusion_orientation=cm_o[k].tolist(), confusion_visibility=cm_v[k].tolist(),
+            stats={key: describe(v) for key, v in vals.items()},
+            causes=causes, values=vals,
+        ))
+    return out
+
+
+def _disputes_summary(project: Project) -> dict[str, Any]:
+    counts = rq.dispute_cause_counts(project)
+    by_cause: dict[str, dict[str, int]] = {c: {"open": 0, "resolved": 0} for c in CAUSE_NAMES}
+    primary: dict[str, dict[str, int]] = {c: {"open": 0, "resolved": 0} for c in CAUSE_NAMES}
+    by_pair: dict[str, dict[str, int]] = defaultdict(lambda: {"open": 0, "resolved": 0})
+    for r in counts:
+        table = primary if r["primary"] else by_cause
+        table.setdefault(r["cause"], {"open": 0, "resolved": 0})[r["status"]] += r["count"]
+        if r["primary"]:
+            label = f"{r['a']} vs {r['b']} ({r['mode']})" if r["a"] else "other"
+            by_pair[label][r["status"]] += r["count"]
+    total_open = sum(v["open"] for v in primary.values())
+    total_resolved = sum(v["resolved"] for v in primary.values())
+    return {"open": total_open, "resolved": total_resolved, "by_cause": by_cause, "by_primary_cause": primary,
+            "by_pair": dict(by_pair)}
+
+
+def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementSummary:
+    """The whole project's agreement, as one object the CLI report and the app panel share."""
+    settings = project.settings
+    th = Thresholds.from_settings(settings)
+    counts = project.status_counts()
+
+    groups_b, ig_b, paths_b, a_b, b_b = _blind_items(project)
+    fa, oa = a_b.arrays()
+    fb, ob = b_b.arrays()
+    comp_b = compare_batch(fa, oa, fb, ob, th)
+    ig_b_arr = np.asarray(ig_b, np.intp)
+    nb = len(groups_b)
+    mt = comp_b.matching
+    pairs = _summarise(
+        groups_b, comp_b, ig_b_arr,
+        np.bincount(ig_b_arr[mt.a_only_image], minlength=nb), np.bincount(ig_b_arr[mt.b_only_image], minlength=nb),
+        np.bincount(ig_b_arr, minlength=nb),
+        np.bincount(ig_b_arr, weights=np.diff(oa), minlength=nb).astype(np.int64),
+        np.bincount(ig_b_arr, weights=np.diff(ob), minlength=nb).astype(np.int64),
+    )
+    rows = _pair_rows(groups_b, comp_b, ig_b_arr, paths_b)
+
+    groups_c, ig_c, paths_c, a_c, b_c, only_a, only_b, images_c, verdicts = _cross_items(project)
+    if groups_c:
+        forced = Thresholds(**{**th.__dict__, "match_iou": 0.0})  # a verdict names its fruit
+        ca, oca = a_c.arrays()
+        cb, ocb = b_c.arrays()
+        comp_c = compare_batch(ca, oca, cb, ocb, forced)
+        ig_c_arr = np.asarray(ig_c, np.intp)
+        nc = len(groups_c)
+        fruits_a = np.bincount(ig_c_arr, minlength=nc) + np.array([only_a[k] for k in range(nc)], np.int64)
+        fruits_b = np.bincount(ig_c_arr, minlength=nc) + np.array([only_b[k] for k in range(nc)], np.int64)
+        pairs += _summarise(
+            groups_c, comp_c, ig_c_arr,
+            np.array([only_a[k] for k in range(nc)], np.int64), np.array([only_b[k] for k in range(nc)], np.int64),
+            np.array([len(images_c[k]) for k in range(nc)], np.int64), fruits_a, fruits_b,
+        )
+        rows += _pair_rows(groups_c, comp_c, ig_c_arr, paths_c)
+
+    n_wait, wait_paths, wait_by = rq.awaiting_second_pass(project, awaiting_limit)
+    return AgreementSummary(
+        project=str(project.root),
+        generated_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        thresholds={k: float(v) for k, v in th.__dict__.items()},
+        oks_sigmas=[float(s) for s in REVIEW_SIGMAS],
+        images=int(counts["images"]),
+        second_pass_selected=int(counts["second_pass_selected"]),
+        awaiting_second_pass=int(n_wait),
+        awaiting_paths=wait_paths,
+        awaiting_by_annotator=wait_by,
+        pairs=pairs,
+        disputes=_disputes_summary(project),
+        verdicts=verdicts,
+        rows=rows,
+    )
