@@ -384,6 +384,7 @@ def write_labelme(path: str | Path, annotation: Annotation, image_path: str, emb
         except OSError as exc:
             raise ImageError(src, f"cannot embed image: {exc.strerror or exc}") from None
     text = json.dumps(to_labelme_dict(annotation, image_path, data), indent=2, ensure_ascii=False, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, text + "\n")
 
 

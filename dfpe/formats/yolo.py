@@ -154,6 +154,13 @@ def validate_yolo_labels(text: str, nc: int, path: str | Path = "<labels>") -> l
     return problems
 
 
+def _as_line(problem: str, path: str | Path) -> str:
+    """'path:3: msg' → 'line 3: msg' (the error already names the file)."""
+    rest = problem.removeprefix(f"{path}:")
+    head, sep, tail = rest.partition(": ")
+    return f"line {head}: {tail}" if sep and head.isdigit() else rest.strip()
+
+
 def _is_float(s: str) -> bool:
     try:
         float(s)
@@ -170,7 +177,7 @@ def parse_yolo_labels(text: str, width: int, height: int, path: str | Path = "<l
     """
     problems = validate_yolo_labels(text, nc, path)
     if problems:
-        raise FormatError(path, "; ".join(p.removeprefix(f"{path}:") for p in problems[:5])
+        raise FormatError(path, "; ".join(_as_line(p, path) for p in problems[:5])
                           + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else ""))
     fruits: list[Fruit] = []
     size = np.array([width, height], dtype=np.float64)
@@ -354,7 +361,7 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             setattr(summary, split, getattr(summary, split) + 1)
             summary.fruits += len(unique)
         train, val = "images/train", "images/val"
-        if summary.val == 0 and summary.train > 0 and val_fraction > 0:
+        if summary.val == 0 and summary.train > 0:
             val = train
             summary.warnings.append("no image fell in the val split; data.yaml validates on images/train")
         elif summary.train == 0 and summary.val > 0:
