@@ -24,13 +24,17 @@ def _fix(pts: F64) -> NDArray[np.int32]:
 
 
 def _rgb(c: tuple[float, float, float] | NDArray, gain: float = 1.0) -> tuple[int, int, int]:
-    return tuple(int(np.clip(v * gain * 255.0, 0, 255)) for v in c)  # type: ignore[return-value]
+    return tuple(min(255, max(0, int(v * gain * 255.0))) for v in c)  # type: ignore[return-value]
 
 
 def smooth_noise(rng: np.random.Generator, h: int, w: int, cell: int) -> NDArray[np.float32]:
     """Value noise in [0, 1] with features about ``cell`` pixels across."""
     small = rng.random((max(2, h // cell + 2), max(2, w // cell + 2)), dtype=np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+
+
+def _soft(x: NDArray[np.float32], lo: float, hi: float) -> NDArray[np.float32]:
+    return np.clip((x - lo) * (1.0 / (hi - lo)), 0.0, 1.0)
 
 
 def background(rng: np.random.Generator, kind: str, h: int, w: int, brightness: float) -> U8:
@@ -53,12 +57,14 @@ def background(rng: np.random.Generator, kind: str, h: int, w: int, brightness: 
         img = np.where(yy < horizon, sky, np.where(t < 1.0, band, ground))
     elif kind == "soil":
         grass = np.array([0.30, 0.45, 0.18], np.float32) * (0.7 + 0.5 * n2)
-        img = np.where(n1 > 0.62, grass, soil_img)
+        cover = _soft(n1 * 0.6 + n2 * 0.4, 0.55, 0.7)
+        img = soil_img * (1 - cover) + grass * cover
     else:  # canopy
         green = np.array([0.12, 0.26, 0.10], np.float32) * rng.uniform(0.7, 1.2)
         img = green * (0.55 + 0.8 * n1 + 0.4 * (n2 - 0.5))
         gaps = np.array([0.75, 0.82, 0.88], np.float32)
-        img = np.where(n2 * n1 > 0.45, gaps, img)  # sky through the canopy
+        hole = _soft(n1 * 0.7 + n2 * 0.3, 0.62, 0.75)  # sky through the canopy
+        img = img * (1 - hole) + gaps * hole
     return (np.clip(img * brightness, 0, 1) * 255).astype(np.uint8)
 
 

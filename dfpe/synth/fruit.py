@@ -118,69 +118,86 @@ def surface_coords(spec: FruitSpec, rel: tuple) -> tuple[F32, F32, F32]:
 
 
 def _smooth(e0: float, e1: float, x: F32) -> F32:
-    y = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    y = np.clip((x - e0) * np.float32(1.0 / (e1 - e0)), 0.0, 1.0)
     return y * y * (3 - 2 * y)
 
 
+CAVITY_RGB = (0.30, 0.07, 0.10)
+STEM_RGB = (0.33, 0.50, 0.16)
+SCAR_RGB = (0.22, 0.34, 0.10)
+
+
 def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
-    """RGB in [0, 1] (n×3) for hit points ``rel`` (each an n-vector) under ``light``."""
+    """RGB in [0, 1] (n×3) for hit points ``rel`` (each an n-vector) under ``light``.
+
+    Per channel on flat arrays, the navel and stem zones only on their own (few) pixels:
+    this is the renderer's inner loop.
+    """
     s, alpha, _ = surface_coords(spec, rel)
     d = spec.axis
     x, y, z = rel
-    ib2 = 1.0 / spec.B**2
-    k = 1.0 / spec.A**2 - ib2
-    yd = x * d[0] + y * d[1] + z * d[2]
-    nx, ny, nz = x * ib2 + k * yd * d[0], y * ib2 + k * yd * d[1], z * ib2 + k * yd * d[2]
+    ib2 = np.float32(1.0 / spec.B**2)
+    k = np.float32(1.0 / spec.A**2) - ib2
+    yd = k * (x * d[0] + y * d[1] + z * d[2])
+    nx, ny, nz = x * ib2 + yd * d[0], y * ib2 + yd * d[1], z * ib2 + yd * d[2]
     inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
-    nx, ny, nz = nx * inv, ny * inv, nz * inv
+    nx *= inv
+    ny *= inv
+    nz *= inv
     L = light.vector
-    lam = np.clip(nx * L[0] + ny * L[1] + nz * L[2], 0.0, 1.0)
-    V = -view
+    V = -np.asarray(view, dtype=np.float64)
     H = np.asarray(L) + V
     H /= np.linalg.norm(H) + 1e-9
+    lam = np.clip(nx * L[0] + ny * L[1] + nz * L[2], 0.0, 1.0)
     nh = np.clip(nx * H[0] + ny * H[1] + nz * H[2], 0.0, 1.0)
     nv = np.abs(nx * V[0] + ny * V[1] + nz * V[2])
 
-    # Bract lattice between the navel zone and the stem cap.
+    # Bract lattice between the navel zone and the stem cap; tips point to the navel.
     s0, s1 = NAVEL_ZONE, 1.0 - STEM_ZONE
-    rowc = (s - s0) / (s1 - s0) * spec.rows
+    rowc = (s - s0) * np.float32(spec.rows / (s1 - s0))
     row = np.floor(rowc)
-    fv = rowc - row  # 0 on the navel side of a bract row, 1 on the stem side
-    colc = alpha * np.float32(spec.cols / (2 * math.pi)) + 0.5 * row + spec.twist * rowc + spec.phase
+    fv = rowc - row  # 0 at a bract's tip (navel side), 1 at its base (stem side)
+    colc = alpha * np.float32(spec.cols / (2 * math.pi)) + 0.5 * row + np.float32(spec.twist) * rowc + np.float32(spec.phase)
     fu = colc - np.floor(colc)
-    width = 0.5 * np.clip(fv / 0.8, 0.0, 1.0) ** 0.6 * 0.96
+    fvc = np.clip(fv, 0.0, 1.0)
+    width = 0.46 * fvc * (1.35 - 0.35 * fvc)  # a pointed tip, a broad base
     edge = width - np.abs(fu - 0.5)  # > 0 inside the bract
-    in_bract = edge > 0
-    tipness = _smooth(0.35, 0.9, 1.0 - fv) * in_bract
-    skin = np.asarray(spec.skin, dtype=np.float32)
-    bract = np.asarray(spec.bract, dtype=np.float32)
-    tip = np.asarray(spec.tip, dtype=np.float32)
-    albedo = np.where(in_bract[:, None], bract[None] * (1 - tipness[:, None]) + tip[None] * tipness[:, None], skin[None])
-    relief = np.where(in_bract, 0.92 + 0.2 * fv - 0.35 * _smooth(0.05, 0.0, edge), 0.78 + 0.1 * fv)
-
+    in_b = edge > 0
+    tipness = _smooth(0.45, 0.8, 1.0 - fv) * in_b
+    relief = np.where(in_b, 0.9 + 0.22 * fv - 0.25 * _smooth(0.04, 0.0, edge), 0.86 - 0.22 * _smooth(-0.05, 0.0, edge))
+    mottle = 1.0 + 0.05 * np.cos(alpha * 3 + s * 11)
+    intensity = (light.ambient + light.diffuse * lam) * relief * mottle
+    gloss = light.specular * nh**24
+    rim = light.rim * (1.0 - nv) ** 3
+    chans = []
+    for c in range(3):
+        a = np.where(in_b, spec.bract[c] + (spec.tip[c] - spec.bract[c]) * tipness, spec.skin[c])
+        chans.append(a)
     # Navel: a ring of converging green bract tips around a dark cavity.
-    navel = s < s0
-    ring = navel & (s >= NAVEL_CAVITY)
-    ring_mix = _smooth(NAVEL_CAVITY, s0, s)[:, None]
-    ring_col = tip[None] * (1 - ring_mix) * 0.8 + bract[None] * ring_mix
-    albedo = np.where(ring[:, None], ring_col, albedo)
-    cavity = s < NAVEL_CAVITY
-    albedo = np.where(cavity[:, None], np.array([0.30, 0.07, 0.10], np.float32)[None], albedo)
-    relief = np.where(cavity, 0.35 + 0.4 * _smooth(0.0, NAVEL_CAVITY, s), np.where(ring, 0.8 + 0.2 * np.cos(alpha * 7), relief))
-    # Stem cap: skin turns green toward the pedicel, whose scar is a darker disc.
-    cap = s > s1
-    cap_mix = _smooth(s1, s1 + 0.06, s)[:, None]
-    stem_green = np.array([0.33, 0.50, 0.16], np.float32)
-    albedo = np.where(cap[:, None], albedo * (1 - cap_mix) + stem_green[None] * cap_mix, albedo)
-    scar = s > 0.965
-    albedo = np.where(scar[:, None], np.array([0.22, 0.34, 0.10], np.float32)[None], albedo)
-    relief = np.where(cap, 0.9 + 0.1 * np.cos(alpha * 5), relief)
-
-    intensity = (light.ambient + light.diffuse * lam) * relief
-    rgb = albedo * intensity[:, None]
-    rgb += (light.specular * nh**24 * (1.0 - 0.6 * cavity))[:, None]
-    rgb += (light.rim * (1.0 - nv) ** 3)[:, None] * np.array([1.0, 0.9, 0.8], np.float32)[None]
-    return np.clip(rgb, 0.0, 1.0).astype(np.float32)
+    nav = np.flatnonzero(s < s0)
+    if nav.size:
+        sn = s[nav]
+        ring_mix = _smooth(NAVEL_CAVITY, s0, sn)
+        cav = sn < NAVEL_CAVITY
+        for c in range(3):
+            ring = spec.tip[c] * 0.8 * (1 - ring_mix) + spec.bract[c] * ring_mix
+            chans[c][nav] = np.where(cav, CAVITY_RGB[c], ring)
+        intensity[nav] *= np.where(cav, 0.35 + 0.4 * _smooth(0.0, NAVEL_CAVITY, sn), (0.8 + 0.2 * np.cos(alpha[nav] * 7)) / relief[nav])
+        gloss[nav] *= np.where(cav, 0.3, 1.0)
+    # Stem cap: the skin turns green toward the pedicel, whose scar is a darker disc.
+    cap = np.flatnonzero(s > s1)
+    if cap.size:
+        sc = s[cap]
+        mix = _smooth(s1, s1 + 0.06, sc)
+        scar = sc > 0.965
+        for c in range(3):
+            chans[c][cap] = np.where(scar, SCAR_RGB[c], chans[c][cap] * (1 - mix) + STEM_RGB[c] * mix)
+        intensity[cap] *= (0.9 + 0.1 * np.cos(alpha[cap] * 5)) / relief[cap]
+    rim_col = (1.0, 0.9, 0.8)
+    out = np.empty((s.shape[0], 3), np.float32)
+    for c in range(3):
+        out[:, c] = chans[c] * intensity + gloss + rim * rim_col[c]
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
 def pole_self_visible(spec: FruitSpec, camera: Camera) -> tuple[bool, bool]:

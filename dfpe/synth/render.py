@@ -47,18 +47,19 @@ def sample_name(seed: int, index: int) -> str:
     return f"synth_s{seed}_{index:06d}"
 
 
-@lru_cache(maxsize=1)
-def _noise_tile() -> NDArray[np.int16]:
-    return np.random.default_rng(12345).normal(0.0, 1.0, (256, 256, 3)).astype(np.float32)
+@lru_cache(maxsize=4)
+def _noise_field(h: int, w: int) -> NDArray[np.int16]:
+    """Unit-σ sensor noise ×16 for one frame size (plus a margin for random offsets)."""
+    g = np.random.default_rng(20260101).standard_normal((h + 32, w + 32, 3), dtype=np.float32)
+    return np.clip(g * 16.0, -127, 127).astype(np.int16)
 
 
 def _add_noise(img: U8, amp: float, rng: np.random.Generator) -> U8:
-    tile = _noise_tile()
+    """Sensor noise of σ = ``amp`` grey levels: a shifted crop of a fixed field."""
     h, w = img.shape[:2]
-    reps = (h // 256 + 2, w // 256 + 2, 1)
-    oy, ox = int(rng.integers(256)), int(rng.integers(256))
-    noise = np.tile(tile, reps)[oy : oy + h, ox : ox + w] * amp
-    return cv2.add(img.astype(np.float32), noise).clip(0, 255).astype(np.uint8)
+    oy, ox = (int(x) for x in rng.integers(0, 32, 2))
+    crop = _noise_field(h, w)[oy : oy + h, ox : ox + w]
+    return cv2.addWeighted(img.astype(np.int16), 1.0, crop, float(amp) / 16.0, 0.0, dtype=cv2.CV_8U)
 
 
 def _wrap180(x: float) -> float:

@@ -138,8 +138,8 @@ def _fruit_appearance(rng: np.random.Generator) -> dict:
         "skin": tuple(float(x) for x in np.clip(skin, 0, 1)),
         "bract": tuple(float(x) for x in bract),
         "tip": tuple(float(x) for x in np.clip(tip, 0, 1)),
-        "rows": int(rng.integers(4, 7)),
-        "cols": int(rng.integers(5, 8)),
+        "rows": int(rng.integers(3, 6)),
+        "cols": int(rng.integers(4, 7)),
         "phase": float(rng.random()),
         "twist": float(rng.uniform(-0.3, 0.3)),
     }
