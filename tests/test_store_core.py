@@ -359,3 +359,29 @@ def test_threads_use_their_own_connections(project: Project) -> None:
     for t in ts:
         t.join()
     assert len(set(seen)) == 4
+
+
+def test_migration_from_v1(tmp_path: Path) -> None:
+    from dfpe.store import db as dbmod
+
+    path = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(path, isolation_level=None)
+    for stmt in dbmod._split_sql(dbmod.MIGRATIONS[0]):
+        conn.execute(stmt)
+    conn.execute("PRAGMA user_version = 1")
+    conn.execute("INSERT INTO images (path, sha256, width, height, added_at, n_labelled, state) "
+                 "VALUES ('a.jpg', 'x', 10, 10, 'now', 1, 'second_pass')")
+    conn.execute("INSERT INTO revisions (image_id, annotator, author, created_at, provenance, n_fruits, payload) "
+                 "VALUES (1, 'alice', 'alice', 'now', 'manual', 0, '[]')")
+    conn.execute("INSERT INTO heads VALUES (1, 'alice', 1)")
+    conn.close()
+    d = dbmod.Database(path)
+    assert d.conn.execute("PRAGMA user_version").fetchone()[0] == dbmod.SCHEMA_VERSION
+    assert d.conn.execute("SELECT sole_annotator FROM images").fetchone()[0] == "alice"
+    assert d.integrity_check() == "ok"
+    d.close()
+    newer = sqlite3.connect(path)
+    newer.execute(f"PRAGMA user_version = {dbmod.SCHEMA_VERSION + 1}")
+    newer.close()
+    with pytest.raises(StoreError, match="newer"):
+        dbmod.Database(path)

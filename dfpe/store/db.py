@@ -25,7 +25,7 @@ from dfpe.errors import DfpeError
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -139,8 +139,19 @@ CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
     BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
 """
 
+# Version 2: the sole labeller of a once-labelled image, so that "waiting for MY second
+# pass" is a covering-index scan instead of a per-row lookup in heads.
+_V2 = f"""
+ALTER TABLE images ADD COLUMN sole_annotator TEXT;
+DROP INDEX images_state;
+CREATE INDEX images_state ON images(state, id, sole_annotator);
+UPDATE images SET sole_annotator = (
+    SELECT h.annotator FROM heads h WHERE h.image_id = images.id AND h.annotator != 'consensus'
+    AND h.revision_id IS NOT NULL LIMIT 1) WHERE n_labelled = 1;
+"""
+
 #: MIGRATIONS[v] takes a database from version v to v + 1.
-MIGRATIONS: dict[int, str] = {0: _V1}
+MIGRATIONS: dict[int, str] = {0: _V1, 1: _V2}
 
 
 class StoreError(DfpeError):

@@ -92,32 +92,26 @@ def iter_image_files(folder: Path) -> Iterator[Path]:
 
 
 def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any], str]:
-    """(FROM, WHERE, args, the id column to order by) for a filter."""
-    human_head = "SELECT 1 FROM heads h WHERE h.image_id = i.id AND h.annotator = ? AND h.revision_id IS NOT NULL"
+    """(FROM, WHERE, args, the image-id column to order by) for a filter.
+
+    Every filter is answered from one index alone (images_state, images_integrity or
+    heads_annotator), so paging and next/previous never touch the table rows they skip.
+    """
     if filter == "all":
         return "images i", "1", [], "i.id"
     if filter in ("unlabelled", "labelled", "disputed", "done"):
         return "images i", "i.state = ?", [filter], "i.id"
     if filter == "needs_second_pass":
-        if annotator:  # waiting for *this* person: somebody else labelled it
-            return "images i", f"i.state = 'second_pass' AND NOT EXISTS ({human_head})", [annotator], "i.id"
+        if annotator:  # waiting for *this* person: somebody else is its one labeller
+            return "images i", "i.state = 'second_pass' AND i.sole_annotator != ?", [annotator], "i.id"
         return "images i", "i.state = 'second_pass'", [], "i.id"
     if filter == "mine":
         if not annotator:
             raise DfpeError("filter 'mine' needs an annotator")
-        return (
-            "heads h JOIN images i ON i.id = h.image_id",
-            "h.annotator = ? AND h.revision_id IS NOT NULL",
-            [annotator],
-            "h.image_id",
-        )
+        return "heads h", "h.annotator = ? AND h.revision_id IS NOT NULL", [annotator], "h.image_id"
     if filter == "problems":
         return "images i", "i.integrity != 'ok'", [], "i.id"
     raise DfpeError(f"unknown filter {filter!r}; expected one of {', '.join(FILTERS)}")
-
-
-def _cols(alias: str) -> str:
-    return ", ".join(f"{alias}.{c.strip()}" for c in IMAGE_COLS.split(","))
 
 
 class ImagesMixin(StoreBase):
@@ -236,14 +230,24 @@ class ImagesMixin(StoreBase):
         """Absolute path of the image file (it may be missing: see ``verify_image``)."""
         return self.image(image_id).abs_path
 
+    def _rows_by_id(self, ids: list[int]) -> list[ImageRow]:
+        rows: dict[int, tuple] = {}
+        for k in range(0, len(ids), 900):
+            chunk = ids[k:k + 900]
+            q = ",".join("?" * len(chunk))
+            rows.update((r[0], r) for r in self.db.conn.execute(f"SELECT {IMAGE_COLS} FROM images WHERE id IN ({q})", chunk))
+        return [self._image_row(rows[i]) for i in ids if i in rows]
+
     def page(self, filter: str = "all", annotator: str | None = None, offset: int = 0, limit: int = 100) -> list[ImageRow]:
         """Images matching ``filter`` in project order, ``limit`` of them from ``offset``."""
         src, where, args, idc = _filter_sql(filter, annotator)
-        rows = self.db.conn.execute(
-            f"SELECT {_cols('i')} FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?",
-            (*args, int(limit), int(offset)),
-        ).fetchall()
-        return [self._image_row(r) for r in rows]
+        limit = max(0, int(limit))
+        with self.db.read() as conn:
+            ids = [r[0] for r in conn.execute(
+                f"SELECT {idc} FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?",
+                (*args, limit, max(0, int(offset))),
+            )]
+            return self._rows_by_id(ids)
 
     def neighbour(self, image_id: int | None, step: int = 1, filter: str = "all", annotator: str | None = None) -> ImageRow | None:
         """The next (``step`` > 0) or previous image after ``image_id`` that matches ``filter``.
@@ -258,11 +262,12 @@ class ImagesMixin(StoreBase):
         else:
             cmp, cargs = (f"{idc} > ?" if step > 0 else f"{idc} < ?"), [int(image_id)]
         order = "ASC" if step > 0 else "DESC"
-        row = self.db.conn.execute(
-            f"SELECT {_cols('i')} FROM {src} WHERE {where} AND {cmp} ORDER BY {idc} {order} LIMIT 1 OFFSET ?",
-            (*args, *cargs, n - 1),
-        ).fetchone()
-        return None if row is None else self._image_row(row)
+        with self.db.read() as conn:
+            row = conn.execute(
+                f"SELECT {idc} FROM {src} WHERE {where} AND {cmp} ORDER BY {idc} {order} LIMIT 1 OFFSET ?",
+                (*args, *cargs, n - 1),
+            ).fetchone()
+            return None if row is None else self._rows_by_id([row[0]])[0]
 
     def index_of(self, image_id: int, filter: str = "all", annotator: str | None = None) -> int | None:
         """Position (0-based) of the image in ``filter``'s list, None if it is not in it."""

@@ -103,13 +103,14 @@ class ExportItem:
         return fruits_from_json(self.payload)
 
     def annotation(self):
-        from dfpe.schema import Annotation, ImageRecord
+        """The export's Annotation. The payload was validated against this image when it was
+        saved, so the whole-annotation checks are not run again (the fruits still are)."""
+        from dfpe.schema import Annotation, ImageRecord, Provenance
 
-        return Annotation(
-            image=ImageRecord(path=safe_relpath(self.path), width=self.width, height=self.height,
-                              sha256=self.sha256, group=self.group),
-            annotator=self.annotator, fruits=self.fruits, provenance=self.provenance,
-        )
+        image = ImageRecord.model_construct(path=safe_relpath(self.path), width=self.width, height=self.height,
+                                            sha256=self.sha256, group=self.group)
+        return Annotation.model_construct(image=image, annotator=self.annotator, fruits=self.fruits,
+                                          provenance=Provenance(self.provenance))
 
 
 def safe_relpath(path: str) -> str:

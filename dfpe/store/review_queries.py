@@ -131,3 +131,10 @@ def first_revision_ids(project: Project, image_id: int) -> dict[str, int]:
     return dict(project.db.conn.execute(
         f"SELECT annotator, min(id) FROM revisions WHERE image_id = ? AND annotator != '{CONSENSUS}' "
         "GROUP BY annotator", (int(image_id),)).fetchall())
+
+
+def compared_revision_pairs(project: Project) -> set[tuple[int, int]]:
+    """(A revision, B revision) of every blind comparison ever logged."""
+    return {(int(a), int(b)) for a, b in project.db.conn.execute(
+        "SELECT json_extract(detail, '$.a'), json_extract(detail, '$.b') FROM audit WHERE action = ?",
+        (COMPARE_ACTION,))}

@@ -43,8 +43,12 @@ UPDATE images SET
 WHERE id = ?
 """
 
-_STATE = """
-UPDATE images SET state = CASE
+_STATE = f"""
+UPDATE images SET
+  sole_annotator = CASE WHEN n_labelled = 1 THEN (
+      SELECT h.annotator FROM heads h WHERE h.image_id = images.id AND h.annotator != '{CONSENSUS}'
+      AND h.revision_id IS NOT NULL LIMIT 1) END,
+  state = CASE
     WHEN n_open > 0 THEN 'disputed'
     WHEN consensus THEN 'done'
     WHEN n_labelled = 0 THEN 'unlabelled'
