@@ -1,0 +1,41 @@
+"""``dfpe annotate``: the viser app, plugged into the ``dfpe`` CLI through an entry point."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import typer
+
+LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("annotate")
+    def annotate(
+        project: Path = typer.Argument(..., help="Project folder (a plain folder like sample_data/ works)."),
+        port: int = typer.Option(8080, "--port", "-p", help="Port to serve on."),
+        host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback is reachable by others."),
+    ) -> None:
+        """Open the annotation app in the browser (label, edit, pre-annotate, see the pose)."""
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        from dfpe.errors import DfpeError
+
+        from app.server import AnnotateApp
+
+        if host not in LOOPBACK:
+            typer.secho(
+                f"WARNING: serving on {host}: anyone who can reach this address can read and edit the "
+                "project. There is no login.", fg=typer.colors.YELLOW, err=True,
+            )
+        try:
+            server = AnnotateApp(project, host=host, port=port).start()
+        except DfpeError as exc:
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            typer.secho(f"error: cannot serve on {host}:{port}: {exc}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"DFPE Studio: {server.project.image_count()} images in {server.project.root}")
+        typer.echo(f"Open {server.url} in a browser (Ctrl+C to stop).")
+        server.serve_forever()

@@ -1,0 +1,253 @@
+"""Drawing one image's fruits, proposals and poses into one client's 3D scene.
+
+Only drawing lives here: numbers come from ``dfpe.geometry`` (``PoseResult``,
+``ellipse_polylines``), positions follow ``app.view``'s mapping (scene = photo camera frame,
+1 unit = 1 px). Drag gestures on keypoints and box handles are handed to ``on_drag`` with a
+target key; this module never edits fruits itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dfpe.geometry import PoseResult, ellipse_polylines
+from dfpe.schema import Fruit, Orientation
+
+from .labels import pose_line
+from .view import OVERLAY_Z, image_node_position
+
+FRONT = (60, 220, 90)
+BACK = (255, 150, 40)
+SELECTED = (255, 235, 60)
+PROPOSAL = (220, 80, 255)
+STEM = (235, 40, 40)
+NAVEL = (40, 120, 255)
+HANDLE = (250, 250, 250)
+WARN = (255, 60, 60)
+
+#: A drag target: ("kp", fruit, "stem"|"navel"), ("corner", fruit, 0..3) or ("centre", fruit, 0).
+Target = tuple[str, int, Any]
+DragCallback = Callable[[Target, Any], None]
+
+
+@dataclass
+class DrawOptions:
+    selected: int | None = None
+    pose_all: bool = False
+    visible: bool = True
+    #: Screen pixels per image pixel, so handles keep a constant size on screen.
+    screen_scale: float = 1.0
+    m: float = 1.4
+
+
+def _rect_segments(x1: float, y1: float, x2: float, y2: float, z: float = OVERLAY_Z) -> np.ndarray:
+    c = np.array([[x1, y1], [x2, y1], [x2, y2], [x1, y2]], dtype=np.float32)
+    seg = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+    return np.concatenate([seg, np.full((4, 2, 1), z, np.float32)], axis=2)
+
+
+def _loop_segments(points: np.ndarray, z: float = OVERLAY_Z) -> np.ndarray:
+    p = np.concatenate([points, np.full((len(points), 1), z)], axis=1).astype(np.float32)
+    return np.stack([p, np.roll(p, -1, axis=0)], axis=1)
+
+
+def _rotation_x_to(d: np.ndarray) -> np.ndarray:
+    """wxyz of a rotation taking the x axis onto the unit vector d (for the spheroid)."""
+    from viser import transforms as tf
+
+    d = d / (np.linalg.norm(d) or 1.0)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    y = np.cross(helper, d)
+    y /= np.linalg.norm(y)
+    z = np.cross(d, y)
+    return tf.SO3.from_matrix(np.stack([d, y, z], axis=1)).wxyz
+
+
+class Overlay:
+    def __init__(self, client: Any, on_drag: DragCallback) -> None:
+        self.client = client
+        self.scene = client.scene
+        self.on_drag = on_drag
+        self._image_handle: Any = None
+
+    # -- the image -------------------------------------------------------------------------
+    def show_image(self, rgb: np.ndarray, width: int, height: int, jpeg_quality: int = 88) -> None:
+        """The photo spans ``width × height`` scene units whatever the texture's own size."""
+        w, h = width, height
+        self._image_handle = self.scene.add_image(
+            "/image",
+            rgb,
+            render_width=float(w),
+            render_height=float(h),
+            format="jpeg",
+            jpeg_quality=jpeg_quality,
+            position=image_node_position(w, h),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+
+    def clear_image(self) -> None:
+        self.scene.remove_by_name("/image")
+        self._image_handle = None
+
+    def clear(self) -> None:
+        self.scene.remove_by_name("/fruits")
+        self.scene.remove_by_name("/proposals")
+
+    # -- fruits ----------------------------------------------------------------------------
+    def draw(
+        self,
+        fruits: Sequence[Fruit],
+        pose: PoseResult | None,
+        opts: DrawOptions,
+        proposals: Sequence[Fruit] = (),
+        threshold: float = 0.0,
+        selected_proposal: int | None = None,
+    ) -> None:
+        """Redraw everything (one batch, so the browser never shows half an update)."""
+        with self.client.atomic():
+            self.clear()
+            if not opts.visible:
+                return
+            for i, fruit in enumerate(fruits):
+                self._draw_fruit(i, fruit, pose, opts)
+            for j, prop in enumerate(proposals):
+                conf = prop.confidence if prop.confidence is not None else 1.0
+                if conf >= threshold:
+                    self._draw_proposal(j, prop, j == selected_proposal)
+
+    def _radius(self, opts: DrawOptions, px: float = 6.0) -> float:
+        return px / max(opts.screen_scale, 1e-3)
+
+    def _draw_fruit(self, i: int, fruit: Fruit, pose: PoseResult | None, opts: DrawOptions) -> None:
+        sel = opts.selected == i
+        b = fruit.box
+        base = f"/fruits/{i}"
+        colour = SELECTED if sel else (FRONT if fruit.orientation is Orientation.front else BACK)
+        self.scene.add_line_segments(
+            f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), colour,
+            thickness=3.0 if sel else 2.0, thickness_units="screen",
+        )
+        for which, col in (("stem", STEM), ("navel", NAVEL)):
+            kp = getattr(fruit, which)
+            if kp is None:
+                continue
+            h = self.scene.add_icosphere(
+                f"{base}/{which}", radius=self._radius(opts, 7.0 if sel else 5.0), color=col,
+                subdivisions=2, opacity=None if kp.visible else 0.45, wireframe=not kp.visible,
+                position=(kp.x, kp.y, 2 * OVERLAY_Z), cast_shadow=False, receive_shadow=False,
+            )
+            self._bind_drag(h, ("kp", i, which))
+        if sel:
+            corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
+            for k, (x, y) in enumerate(corners):
+                h = self.scene.add_box(
+                    f"{base}/corner{k}", color=HANDLE, dimensions=(1.0, 1.0, 1.0),
+                    scale=self._radius(opts, 9.0), position=(x, y, 2 * OVERLAY_Z),
+                    cast_shadow=False, receive_shadow=False,
+                )
+                self._bind_drag(h, ("corner", i, k))
+            cx, cy = (b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2
+            h = self.scene.add_box(
+                f"{base}/centre", color=HANDLE, dimensions=(1.0, 1.0, 0.2), wireframe=True,
+                scale=self._radius(opts, 14.0), position=(cx, cy, 2 * OVERLAY_Z),
+                cast_shadow=False, receive_shadow=False,
+            )
+            self._bind_drag(h, ("centre", i, 0))
+        if pose is not None and i < len(pose) and (sel or opts.pose_all):
+            self._draw_pose(base, i, fruit, pose, opts)
+        elif pose is not None and i < len(pose) and pose.status_names[i] not in ("ok", "missing_keypoint"):
+            self.scene.add_label(f"{base}/label", f"#{i + 1} ⚠ {pose.status_names[i]}",
+                                 position=(b.x1, b.y1, OVERLAY_Z), anchor="bottom-left")
+
+    def _draw_pose(self, base: str, i: int, fruit: Fruit, pose: PoseResult, opts: DrawOptions, k: int | None = None) -> None:
+        """Fruit ``i``'s pose; ``k`` is its row in ``pose`` when that is not ``i``."""
+        label_i, i = i, (i if k is None else k)
+        status = pose.status_names[i]
+        b = fruit.box
+        self.scene.add_label(f"{base}/label", f"#{label_i + 1} {pose_line(pose, i)}",
+                             position=(b.x1, b.y1, OVERLAY_Z), anchor="bottom-left")
+        if status == "missing_keypoint":
+            return
+        ring = ellipse_polylines(_one(pose, i), points=72)[0]
+        self.scene.add_line_segments(f"{base}/pose/ellipse", _loop_segments(ring),
+                                     WARN if status != "ok" else (255, 255, 255), thickness=1.5,
+                                     thickness_units="screen")
+        s, n = fruit.stem, fruit.navel
+        if s is not None and n is not None:
+            seg = np.array([[[s.x, s.y, OVERLAY_Z], [n.x, n.y, OVERLAY_Z]]], dtype=np.float32)
+            self.scene.add_line_segments(f"{base}/pose/sn", seg, (255, 255, 255), thickness=2.0,
+                                         thickness_units="screen")
+        centre = np.array([pose.center[i, 0], pose.center[i, 1], 0.0])
+        d = np.asarray(pose.axis[i], dtype=np.float64)
+        semi_minor = float(pose.b[i])
+        semi_major = opts.m * semi_minor  # the 3D spheroid: B = b (silhouette minor), A = m·B
+        if semi_minor <= 0 or not np.isfinite(d).all() or np.linalg.norm(d) < 1e-9:
+            return
+        colour = FRONT if fruit.orientation is Orientation.front else BACK
+        ends = np.stack([centre - semi_major * d, centre + 1.25 * semi_major * d])[None].astype(np.float32)
+        self.scene.add_arrows(f"{base}/pose/axis", ends, (255, 255, 255),
+                              shaft_radius=max(1.0, 0.03 * semi_minor), head_radius=max(2.5, 0.08 * semi_minor),
+                              head_length=max(6.0, 0.2 * semi_minor))
+        self.scene.add_icosphere(
+            f"{base}/pose/spheroid", radius=1.0, color=colour, subdivisions=3, opacity=0.22,
+            scale=(semi_major, semi_minor, semi_minor), wxyz=_rotation_x_to(d),
+            position=tuple(centre), cast_shadow=False, receive_shadow=False,
+        )
+
+    def _draw_proposal(self, j: int, fruit: Fruit, selected: bool) -> None:
+        b = fruit.box
+        base = f"/proposals/{j}"
+        self.scene.add_line_segments(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2, 1.5 * OVERLAY_Z),
+                                     PROPOSAL, thickness=3.0 if selected else 1.5, thickness_units="screen")
+        conf = "" if fruit.confidence is None else f" {fruit.confidence:.2f}"
+        self.scene.add_label(f"{base}/label", f"proposal {j + 1}{conf} {fruit.orientation.value}",
+                             position=(b.x1, b.y2, OVERLAY_Z), anchor="top-left")
+        for which in ("stem", "navel"):
+            kp = getattr(fruit, which)
+            if kp is not None:
+                self.scene.add_icosphere(f"{base}/{which}", radius=3.0, color=PROPOSAL, subdivisions=1,
+                                         position=(kp.x, kp.y, 1.5 * OVERLAY_Z), cast_shadow=False,
+                                         receive_shadow=False)
+
+    # -- live drag feedback (no rebuild: the dragged node must survive the gesture) -------------
+    def preview(self, i: int, fruit: Fruit, pose: PoseResult | None, opts: DrawOptions) -> None:
+        """Move fruit ``i``'s handles in place while it is dragged; ``pose`` is its 1-row pose."""
+        with self.client.atomic():
+            base = f"/fruits/{i}"
+            b = fruit.box
+            self.scene.add_line_segments(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), SELECTED,
+                                         thickness=3.0, thickness_units="screen")
+            for which in ("stem", "navel"):
+                kp = getattr(fruit, which)
+                h = self.scene.get_handle_by_name(f"{base}/{which}")
+                if kp is not None and h is not None:
+                    h.position = (kp.x, kp.y, 2 * OVERLAY_Z)
+            corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
+            for k, (x, y) in enumerate(corners):
+                h = self.scene.get_handle_by_name(f"{base}/corner{k}")
+                if h is not None:
+                    h.position = (x, y, 2 * OVERLAY_Z)
+            h = self.scene.get_handle_by_name(f"{base}/centre")
+            if h is not None:
+                h.position = ((b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2, 2 * OVERLAY_Z)
+            self.scene.remove_by_name(f"{base}/pose")
+            self.scene.remove_by_name(f"{base}/label")
+            if pose is not None and len(pose) == 1:
+                self._draw_pose(base, i, fruit, pose, opts, k=0)
+
+    def _bind_drag(self, handle: Any, target: Target) -> None:
+        async def _drag(event: Any) -> None:  # async: runs in order on the loop, only posts
+            self.on_drag(target, event)
+
+        handle.on_drag("left")(_drag)
+
+
+def _one(pose: PoseResult, i: int) -> PoseResult:
+    """A one-fruit view of a PoseResult (ellipse_polylines works on whole results)."""
+    fields = {k: getattr(pose, k)[i : i + 1] for k in pose.__dataclass_fields__}
+    return PoseResult(**fields)

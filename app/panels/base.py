@@ -1,0 +1,38 @@
+"""What a panel is: a folder of GUI elements for one client, told when things change."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from app.session import Session
+
+
+class Panel:
+    title: str = ""
+    order: int = 100
+    expand: bool = True
+
+    def __init__(self, session: "Session") -> None:
+        self.s = session
+        self.gui = session.client.gui
+        with self.gui.add_folder(self.title, order=self.order, expand_by_default=self.expand) as folder:
+            self.folder = folder
+            self.build()
+
+    def build(self) -> None:
+        """Add the elements (inside the panel's folder)."""
+
+    def button(self, label: str, fn: Callable[[], Any], **kw: Any) -> Any:
+        b = self.gui.add_button(label, **kw)
+        b.on_click(self.s.handler(lambda _e: fn()))
+        return b
+
+    # Hooks, all run on the client's worker.
+    def on_image(self) -> None: ...
+    def on_fruits(self) -> None: ...
+    def on_identity(self) -> None: ...
+    def on_progress(self) -> None: ...
+    def on_tool(self) -> None: ...
+    def on_close(self) -> None: ...

@@ -1,0 +1,68 @@
+"""Export from the app through the store's exporters (YOLO pseudo four-keypoint, LabelMe, COCO)."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from app.panels.base import Panel
+
+FORMATS = ("yolo", "labelme", "coco")
+
+
+class ExportPanel(Panel):
+    title = "Export"
+    order = 60
+    expand = False
+
+    def build(self) -> None:
+        s = self.s
+        self.fmt = self.gui.add_dropdown("Format", FORMATS, initial_value="yolo")
+        self.which = self.gui.add_dropdown("Annotations", ("consensus", "latest", "mine"), initial_value="consensus",
+                                           hint="consensus (else the newest head), the newest head, or only yours")
+        self.out = self.gui.add_text("Into folder", initial_value="exports", hint="relative to the project folder")
+        self.go = self.button("Export", self._start)
+        self.bar = self.gui.add_progress_bar(0.0, visible=False, animated=True)
+        self.result = self.gui.add_markdown("")
+        self._thread: threading.Thread | None = None
+
+    def _target(self) -> Path:
+        raw = (self.out.value or "exports").strip()
+        p = Path(raw)
+        return p if p.is_absolute() else self.s.project.root / p / self.fmt.value
+
+    def _start(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            self.s.notify("Export running", "Wait for the current export to finish.")
+            return
+        which = self.which.value
+        if which == "mine":
+            if not self.s.require_annotator():
+                return
+            which = self.s.annotator
+        out = self._target()
+        self.bar.visible = True
+        self.bar.value = 100.0
+        self.go.disabled = True
+        self._thread = threading.Thread(target=self._run, args=(self.fmt.value, out, which), daemon=True)
+        self._thread.start()
+
+    def _run(self, fmt: str, out: Path, which: str) -> None:
+        s = self.s
+        note = s.client.add_notification("Exporting", f"{fmt} → {out}", loading=True, with_close_button=False)
+        try:
+            report = s.project.export(fmt, out, which=which, progress=False)
+            text = str(report)
+            self.result.content = f"✓ {text}"
+            note.title, note.body, note.loading, note.with_close_button = "Exported", f"{text}", False, True
+            note.auto_close_seconds = 15.0
+        except Exception as exc:  # noqa: BLE001 - shown to the user, logged by the store
+            self.result.content = f"✗ export failed: {exc}"
+            note.title, note.body, note.loading, note.with_close_button = "Export failed", str(exc), False, True
+            note.color = "red"
+        finally:
+            self.bar.visible = False
+            self.go.disabled = False
+
+
+PANEL = ExportPanel

@@ -1,0 +1,63 @@
+"""Where am I: previous/next, jump, filter, the image's state and the project's progress."""
+
+from __future__ import annotations
+
+import html
+
+from app.actions import run_action
+from app.panels.base import Panel
+
+FILTERS = ("all", "unlabelled", "mine", "needs_second_pass", "disputed", "done")
+
+
+class NavigationPanel(Panel):
+    title = "Image"
+    order = 20
+
+    def build(self) -> None:
+        s = self.s
+        self.where = self.gui.add_markdown("…")
+        self.error = self.gui.add_html("", visible=False)
+        self.prev = self.button("◀ Prev (A)", lambda: run_action(s, "prev"))
+        self.next = self.button("Next ▶ (D)", lambda: run_action(s, "next"))
+        self.todo = self.button("Next unlabelled (U)", lambda: run_action(s, "next_todo"))
+        self.jump = self.gui.add_text("Jump to", initial_value="", hint="an index in the filter, or part of a file name")
+        self.button("Go", lambda: s.jump(self.jump.value))
+        self.filter = self.gui.add_dropdown("Filter", FILTERS, initial_value="all")
+        self.filter.on_update(s.handler(lambda e: s.set_filter(self.filter.value)))
+        self.progress = self.gui.add_progress_bar(0.0, animated=False)
+        self.counts = self.gui.add_markdown("")
+
+    def on_image(self) -> None:
+        s = self.s
+        row = s.image
+        if row is None:
+            self.where.content = f"**No image** in filter `{s.filter}`."
+        else:
+            pos = f"{(s.index or 0) + 1} / {s.count}" if s.index is not None else f"– / {s.count}"
+            self.where.content = (f"**{pos}** · `{row.name}` · {row.width}×{row.height} · "
+                                  f"state **{row.state}**")
+        if s.image_error:
+            self.error.content = ('<div class="dfpe-error-card"><b>Cannot show this image</b><br>'
+                                  f"{html.escape(s.image_error)}<br><i>Navigation still works.</i></div>")
+            self.error.visible = True
+        else:
+            self.error.visible = False
+        self.on_progress()
+
+    def on_progress(self) -> None:
+        s = self.s
+        counts = s.app.counts()
+        if not counts:
+            return
+        total, done = counts["images"] or 1, counts["labelled"]
+        self.progress.value = round(100.0 * done / total, 1)
+        parts = " · ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts["states"].items())
+        self.counts.content = f"**{done} of {counts['images']} labelled** — {parts}"
+        if s.image is not None:
+            pos = f"{(s.index or 0) + 1} / {s.count}" if s.index is not None else f"– / {s.count}"
+            self.where.content = (f"**{pos}** · `{s.image.name}` · {s.image.width}×{s.image.height} · "
+                                  f"state **{s.image.state}**")
+
+
+PANEL = NavigationPanel

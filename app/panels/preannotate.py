@@ -1,0 +1,138 @@
+"""Pre-annotation: run the model here or on every unlabelled image; accept or reject proposals.
+
+Proposals live in the store (``put_proposals``), apart from anyone's annotation, drawn in
+their own colour with their confidence. Accepting one copies it into the annotator's
+revision with provenance ``model``; the batch run over unlabelled images is cancellable.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from app.actions import run_action
+from app.model_runner import MODEL_NAME, ModelUnavailable
+from app.panels.base import Panel
+
+log = logging.getLogger("dfpe.app")
+
+
+class PreannotatePanel(Panel):
+    title = "Pre-annotate"
+    order = 50
+    expand = False
+
+    def build(self) -> None:
+        s = self.s
+        self.notice = self.gui.add_markdown(self._notice_text())
+        self.button("Run model on this image", self._run_here)
+        self.button("Run on all unlabelled", self._start_batch)
+        self.cancel = self.button("Cancel run", self._cancel, visible=False, color="red")
+        self.bar = self.gui.add_progress_bar(0.0, visible=False, animated=True)
+        self.threshold = self.gui.add_slider("Confidence ≥", min=0.0, max=1.0, step=0.05, initial_value=s.threshold)
+        self.threshold.on_update(s.handler(self._threshold))
+        self.pick = self.gui.add_dropdown("Proposal", ("none",), initial_value="none")
+        self.pick.on_update(s.handler(self._pick))
+        self.button("Accept proposal (Enter)", lambda: run_action(s, "accept"))
+        self.button("Accept all ≥ threshold (K)", lambda: run_action(s, "accept_all"))
+        self.button("Reject proposals (X)", lambda: run_action(s, "reject_all"))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _notice_text(self) -> str:
+        err = self.s.app.model.status()
+        return f"⚠ {err}. Pre-annotation is off; everything else works." if err else "Model: `default` (CPU)."
+
+    def _threshold(self, _e: object) -> None:
+        self.s.threshold = float(self.threshold.value)
+        self.s.refresh_fruits()
+
+    def _pick(self, _e: object) -> None:
+        v = self.pick.value
+        self.s.selected_proposal = None if v == "none" else int(v.split()[0].lstrip("#")) - 1
+        self.s.refresh_fruits()
+
+    def _run_here(self) -> None:
+        s = self.s
+        if s.image is None:
+            return
+        from dfpe.imageio import read_image
+
+        try:
+            fruits = s.app.model.predict(read_image(s.image.abs_path))
+        except ModelUnavailable as exc:
+            self.notice.content = self._notice_text()
+            s.notify("No model", str(exc), error=True)
+            return
+        s.set_proposals(fruits, MODEL_NAME)
+        shown = len(s.visible_proposals())
+        s.notify("Proposals", f"{len(fruits)} proposals, {shown} at or above {s.threshold:.2f}.")
+
+    def _start_batch(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            self.s.notify("Already running", "A pre-annotation run is in progress; cancel it first.")
+            return
+        self._stop.clear()
+        self.cancel.visible = True
+        self.bar.visible = True
+        self.bar.value = 0.0
+        self._thread = threading.Thread(target=self._batch, name="dfpe-preannotate", daemon=True)
+        self._thread.start()
+
+    def _cancel(self) -> None:
+        self._stop.set()
+
+    def _batch(self) -> None:
+        """Off the worker (it takes minutes): reads only, writes proposals, checks cancel each image."""
+        s = self.s
+        from dfpe.errors import ImageError
+        from dfpe.imageio import read_image
+
+        done = failed = 0
+        try:
+            total = s.project.image_count("unlabelled")
+            after = None
+            while not self._stop.is_set() and not s.closed:
+                row = s.project.neighbour(after, 1, "unlabelled")
+                if row is None:
+                    break
+                after = row.id
+                try:
+                    fruits = s.app.model.predict(read_image(row.abs_path))
+                    s.project.put_proposals(row.id, MODEL_NAME, fruits)
+                except ImageError as exc:
+                    failed += 1
+                    log.warning("pre-annotate: %s", exc)
+                done += 1
+                self.bar.value = round(100.0 * done / max(total, 1), 1)
+            stopped = self._stop.is_set()
+            s.notify("Pre-annotation " + ("cancelled" if stopped else "finished"),
+                     f"{done} images got proposals" + (f", {failed} could not be read" if failed else "") + ".")
+        except ModelUnavailable as exc:
+            s.notify("No model", str(exc), error=True)
+        except Exception:  # noqa: BLE001
+            log.exception("pre-annotation run failed")
+            s.notify("Pre-annotation failed", "See the server log.", error=True)
+        finally:
+            if not s.closed:
+                self.cancel.visible = False
+                self.bar.visible = False
+                self.notice.content = self._notice_text()
+                s.run(lambda: (s._load_proposals(), s.refresh_fruits()))
+
+    def on_fruits(self) -> None:
+        s = self.s
+        opts = ["none"] + [f"#{j + 1} {s.proposals[j].confidence or 0:.2f} {s.proposals[j].orientation.value}"
+                           for j in s.visible_proposals()]
+        self.pick.options = tuple(opts)
+        sel = s.selected_proposal
+        match = [o for o in opts[1:] if sel is not None and o.startswith(f"#{sel + 1} ")]
+        self.pick.value = match[0] if match else "none"
+
+    on_image = on_fruits
+
+    def on_close(self) -> None:
+        self._stop.set()
+
+
+PANEL = PreannotatePanel

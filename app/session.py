@@ -1,0 +1,465 @@
+"""One browser tab: who is annotating, which image, the fruits being edited, the view.
+
+Everything a client sees is per client (``client.gui`` / ``client.scene``), so two annotators
+never see each other's unsaved state. Every edit goes through :meth:`Session.commit`, which
+saves a revision in the store before the next callback is looked at (the callbacks of one
+client run one at a time on its :class:`~app.worker.SerialWorker`); a reload loses nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+from pydantic import ValidationError
+
+from dfpe.errors import ConflictError, DfpeError, ImageError
+from dfpe.geometry import PoseResult, pose_of_fruits
+from dfpe.schema import Fruit
+
+from . import edits
+from .overlay import DrawOptions, Overlay
+from .view import CameraState, fit_scale, screen_scale, top_down
+from .worker import SerialWorker
+
+if TYPE_CHECKING:
+    from .server import AnnotateApp
+
+log = logging.getLogger("dfpe.app")
+
+#: Width the floating control panel covers on the right of the canvas (CSS px).
+PANEL_PX = 430
+LOCAL_STORAGE_NAME = "dfpe.annotator"
+
+
+class Session:
+    def __init__(self, app: "AnnotateApp", client: Any) -> None:
+        self.app = app
+        self.client = client
+        self.project = app.project
+        self.worker = SerialWorker(f"client{client.client_id}")
+        self.lock = threading.RLock()
+        self.closed = False
+        # who and where
+        self.annotator: str | None = None
+        self.filter = "all"
+        self.image: Any = None  # dfpe.store.ImageRow
+        self.image_error: str | None = None
+        self.index: int | None = None
+        self.count = 0
+        # what is being edited
+        self.fruits: list[Fruit] = []
+        self.head_id: int | None = None
+        self.pose: PoseResult | None = None
+        self.selected: int | None = None
+        self.tool = "box"
+        self.pose_all = False
+        self.overlays_visible = True
+        self.proposals: list[Fruit] = []
+        self.selected_proposal: int | None = None
+        self.threshold = 0.3
+        # the view
+        self._view_size: tuple[int, int] | None = None
+        self.timings: dict[str, list[float]] = {}
+        self.overlay = Overlay(client, self._post_drag)
+        from .interaction import Interaction
+        from .panels import build_panels
+
+        self.interaction = Interaction(self)
+        self.panels = build_panels(self)
+
+    # -- callbacks --------------------------------------------------------------------------
+    def handler(self, fn: Callable[..., Any], key: Any = None, user_only: bool = True) -> Callable[..., Any]:
+        """A viser callback that queues ``fn(event)`` on this client's worker (never raises)."""
+
+        async def _cb(event: Any = None) -> None:
+            if self.closed:
+                return
+            if user_only and event is not None and getattr(event, "client", "n/a") is None:
+                return  # a value the server itself assigned, not a user action
+            self.worker.post(self._guarded, fn, event, key=key)
+
+        return _cb
+
+    def _guarded(self, fn: Callable[..., Any], event: Any) -> None:
+        if self.closed:
+            return
+        with self.lock:
+            try:
+                fn(event) if event is not None else fn()
+            except (DfpeError, ValueError, ValidationError) as exc:
+                log.info("client %s: refused: %s", self.client.client_id, exc)
+                self.notify("Not done", _short(exc), error=True)
+            except Exception:  # noqa: BLE001 - log, tell the user, keep serving
+                log.exception("client %s: %s failed", self.client.client_id, getattr(fn, "__name__", fn))
+                self.notify("Something went wrong", "The server logged the error; your saved work is safe.", error=True)
+
+    def _post_drag(self, target: Any, event: Any) -> None:
+        if self.closed:
+            return
+        key = ("drag", target) if getattr(event, "phase", "") == "update" else None
+        self.worker.post(self._guarded, lambda e: self.interaction.on_drag(target, e), event, key=key)
+
+    def run(self, fn: Callable[[], Any]) -> None:
+        """Queue work for this client from outside a viser callback."""
+        self.worker.post(self._guarded, lambda _e: fn(), True)
+
+    def close(self) -> None:
+        self.closed = True
+        self.worker.close()
+        for p in self.panels:
+            try:
+                p.on_close()
+            except Exception:  # noqa: BLE001
+                log.exception("panel %s close failed", type(p).__name__)
+
+    # -- start-up ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Runs on the worker right after connect: remember the name, show the first image."""
+        name = None
+        try:
+            name = self.client.local_storage.get_item(LOCAL_STORAGE_NAME, timeout=3.0)
+        except Exception:  # noqa: BLE001 - an old browser or a blocked storage: ask instead
+            name = None
+        if name:
+            self.set_annotator(name, remember=False)
+        self.wait_camera()
+        row = self.project.neighbour(None, 1, self.filter, self.annotator)
+        self.show(row)
+
+    def wait_camera(self, timeout: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self.closed:
+            try:
+                if self.client.camera.image_height > 0:
+                    return True
+            except AssertionError:
+                pass
+            time.sleep(0.02)
+        return False
+
+    # -- identity ---------------------------------------------------------------------------
+    def set_annotator(self, name: str, remember: bool = True) -> None:
+        name = (name or "").strip()
+        if not name or len(name) > 64 or name.lower() == "consensus" or any(c in name for c in "/\\\n\t"):
+            raise ValueError("a name is 1–64 characters, without slashes, and not 'consensus'")
+        self.annotator = name
+        if remember:
+            try:
+                self.client.local_storage.set_item(LOCAL_STORAGE_NAME, name)
+            except Exception:  # noqa: BLE001
+                pass
+        if self.image is not None:
+            self._load_head()
+            self.refresh_fruits()
+        self.emit("on_identity")
+
+    def require_annotator(self) -> bool:
+        if self.annotator:
+            return True
+        self.notify("Who are you?", "Type your name in the Annotator box first; edits are saved under it.", error=True)
+        return False
+
+    # -- navigation -------------------------------------------------------------------------
+    def show(self, row: Any, keep_selection: bool = False) -> None:
+        """Switch to an image (None: the filter matched nothing)."""
+        t0 = time.perf_counter()
+        self.image = row
+        self.selected = None if not keep_selection else self.selected
+        self.selected_proposal = None
+        self.image_error = None
+        if row is None:
+            self.fruits, self.head_id, self.pose, self.proposals = [], None, None, []
+            self.overlay.clear_image()
+            self.overlay.clear()
+            self.index, self.count = None, self.project.image_count(self.filter, self.annotator)
+            self.emit("on_image")
+            return
+        self.count = self.project.image_count(self.filter, self.annotator)
+        self.index = self.project.index_of(row.id, self.filter, self.annotator)
+        try:
+            rgb = self.app.images.get(row.abs_path)
+            if rgb.shape[0] <= 0:
+                raise ImageError(row.abs_path, "empty image")
+            self._fit_view(row.width, row.height)
+            self.overlay.show_image(rgb, row.width, row.height)
+        except ImageError as exc:
+            self.image_error = f"{row.path}: {exc.reason}"
+            log.warning("client %s: %s", self.client.client_id, self.image_error)
+            self.overlay.clear_image()
+            self._fit_view(row.width, row.height)
+        self._load_head()
+        self._load_proposals()
+        self.refresh_fruits(redraw_panels=False)
+        self.emit("on_image")
+        self.timings.setdefault("show", []).append(time.perf_counter() - t0)
+        nxt = self.project.neighbour(row.id, 1, self.filter, self.annotator)
+        self.app.images.prefetch(None if nxt is None else nxt.abs_path)
+
+    def step(self, step: int) -> None:
+        if self.image is None:
+            self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
+            return
+        row = self.project.neighbour(self.image.id, step, self.filter, self.annotator)
+        if row is None:
+            self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
+            return
+        self.show(row)
+
+    def next_needing_work(self) -> None:
+        start = self.image.id if self.image is not None else None
+        row = self.project.neighbour(start, 1, "unlabelled", self.annotator)
+        if row is None:
+            row = self.project.neighbour(None, 1, "unlabelled", self.annotator)
+        if row is None:
+            self.notify("Nothing left", "Every image has at least one annotation.")
+            return
+        self.show(row)
+
+    def jump(self, text: str) -> None:
+        text = (text or "").strip()
+        if not text:
+            return
+        if text.isdigit():
+            k = int(text)
+            rows = self.project.page(self.filter, self.annotator, offset=max(k - 1, 0), limit=1)
+            if not rows:
+                raise ValueError(f"no image #{k} in filter '{self.filter}' ({self.count} images)")
+            self.show(rows[0])
+            return
+        rows = self.project.find(text, limit=1)
+        if not rows:
+            raise ValueError(f"no image whose name contains {text!r}")
+        self.show(rows[0])
+
+    def set_filter(self, name: str) -> None:
+        self.filter = name
+        current = self.image
+        self.count = self.project.image_count(self.filter, self.annotator)
+        if current is not None and self.project.index_of(current.id, name, self.annotator) is not None:
+            self.index = self.project.index_of(current.id, name, self.annotator)
+            self.emit("on_image")
+            return
+        self.show(self.project.neighbour(None, 1, name, self.annotator))
+
+    # -- the view ---------------------------------------------------------------------------
+    def camera(self) -> CameraState:
+        return CameraState.of(self.client.camera)
+
+    def _fit_view(self, w: int, h: int, force: bool = False) -> None:
+        """Fit a new image size; an image of the size already shown keeps the user's view."""
+        if not force and self._view_size == (w, h):
+            return
+        self._view_size = (w, h)
+        self.reset_view(w, h)
+
+    def reset_view(self, w: int | None = None, h: int | None = None, scale: float | None = None) -> None:
+        if w is None or h is None:
+            if self.image is None:
+                return
+            w, h = self.image.width, self.image.height
+        cam = self.client.camera
+        try:
+            cw, ch, fov = cam.image_width, cam.image_height, cam.fov
+        except AssertionError:
+            cw, ch, fov = 1280, 800, 1.309
+        if ch <= 0:
+            cw, ch = 1280, 800
+        s = scale if scale is not None else fit_scale(w, h, cw, ch, PANEL_PX)
+        cu = w / 2 + (PANEL_PX / 2) / s if cw - PANEL_PX > w * s else w / 2
+        td = top_down(cu, h / 2, s, fov, ch)
+        cam.far = max(1e5, 20 * abs(td.position[2]))
+        cam.near = 0.5
+        cam.position = td.position
+        cam.look_at = td.look_at
+        cam.up_direction = td.up
+
+    def screen_scale(self) -> float:
+        try:
+            return screen_scale(self.camera())
+        except (AssertionError, ValueError):
+            return 1.0
+
+    # -- fruits -----------------------------------------------------------------------------
+    def _load_head(self) -> None:
+        if self.image is None or not self.annotator:
+            self.fruits, self.head_id = [], None
+            return
+        rev = self.project.head(self.image.id, self.annotator)
+        self.fruits = list(rev.fruits) if rev is not None else []
+        self.head_id = rev.id if rev is not None else None
+        if self.selected is not None and self.selected >= len(self.fruits):
+            self.selected = None
+
+    def _load_proposals(self) -> None:
+        self.proposals = []
+        if self.image is None:
+            return
+        props = self.project.proposals(self.image.id)
+        if props:
+            self.proposals = list(props[-1].fruits)
+
+    def settings(self) -> Any:
+        return self.app.settings()
+
+    def compute_pose(self, fruits: Sequence[Fruit]) -> PoseResult | None:
+        if not fruits:
+            return None
+        st = self.settings()
+        return pose_of_fruits(list(fruits), m=st.m, pixel_sigma=st.pixel_sigma)
+
+    def draw_options(self) -> DrawOptions:
+        return DrawOptions(selected=self.selected, pose_all=self.pose_all, visible=self.overlays_visible,
+                           screen_scale=self.screen_scale(), m=self.settings().m)
+
+    def refresh_fruits(self, redraw_panels: bool = True) -> None:
+        self.pose = self.compute_pose(self.fruits)
+        self.overlay.draw(self.fruits, self.pose, self.draw_options(), self.proposals, self.threshold,
+                          self.selected_proposal)
+        if redraw_panels:
+            self.emit("on_fruits")
+
+    def select(self, i: int | None) -> None:
+        self.selected = i if i is not None and 0 <= i < len(self.fruits) else None
+        self.refresh_fruits()
+
+    def commit(self, fruits: Sequence[Fruit], provenance: str = "manual", select: int | None | str = "keep") -> bool:
+        """Save the image's new fruit list as this annotator's next revision (autosave)."""
+        if not self.require_annotator() or self.image is None:
+            return False
+        t0 = time.perf_counter()
+        try:
+            rev = self.project.save(self.image.id, self.annotator, list(fruits),
+                                    base_revision_id=self.head_id, provenance=provenance)
+        except ConflictError:
+            self._load_head()
+            self.refresh_fruits()
+            self.notify("Reloaded", "This image was changed in another window under your name; "
+                        "its latest version is shown now. Please redo your last edit.", error=True)
+            return False
+        self.head_id = rev.id if rev is not None else self.head_id
+        self.fruits = list(rev.fruits) if rev is not None else list(fruits)
+        if select != "keep":
+            self.selected = select if isinstance(select, int) else None
+        if self.selected is not None and self.selected >= len(self.fruits):
+            self.selected = None
+        self.timings.setdefault("save", []).append(time.perf_counter() - t0)
+        self.refresh_fruits()
+        self.image = self.project.image(self.image.id)  # its state may have moved on
+        self.emit("on_progress")
+        return True
+
+    def edit(self, fn: Callable[[list[Fruit]], list[Fruit]], select: int | None | str = "keep") -> bool:
+        return self.commit(fn(list(self.fruits)), select=select)
+
+    def edit_selected(self, fn: Callable[[list[Fruit], int], list[Fruit]]) -> bool:
+        if self.selected is None:
+            self.notify("No fruit selected", "Click a fruit (or press Tab) first.")
+            return False
+        return self.commit(fn(list(self.fruits), self.selected))
+
+    def undo(self) -> None:
+        if not self.require_annotator() or self.image is None:
+            return
+        if not self.project.can_undo(self.image.id, self.annotator):
+            self.notify("Nothing to undo", "This image has no earlier revision of yours.")
+            return
+        try:
+            rev = self.project.undo(self.image.id, self.annotator, base_revision_id=self.head_id)
+        except ConflictError:
+            self._load_head()
+            self.refresh_fruits()
+            self.notify("Reloaded", "Changed in another window; showing the latest version.", error=True)
+            return
+        self._after_history(rev)
+
+    def redo(self) -> None:
+        if not self.require_annotator() or self.image is None:
+            return
+        if not self.project.can_redo(self.image.id, self.annotator):
+            self.notify("Nothing to redo", "No undone revision to restore.")
+            return
+        try:
+            rev = self.project.redo(self.image.id, self.annotator, base_revision_id=self.head_id)
+        except ConflictError:
+            self._load_head()
+            self.refresh_fruits()
+            return
+        self._after_history(rev)
+
+    def _after_history(self, rev: Any) -> None:
+        self.fruits = list(rev.fruits) if rev is not None else []
+        self.head_id = rev.id if rev is not None else None
+        if self.selected is not None and self.selected >= len(self.fruits):
+            self.selected = None
+        self.refresh_fruits()
+        self.image = self.project.image(self.image.id)
+        self.emit("on_progress")
+
+    def copy_previous(self) -> None:
+        if not self.require_annotator() or self.image is None:
+            return
+        prev = self.project.neighbour(self.image.id, -1, "all", self.annotator)
+        rev = None
+        while prev is not None and rev is None:
+            rev = self.project.head(prev.id, self.annotator)
+            if rev is None or not rev.fruits:
+                rev = None
+                prev = self.project.neighbour(prev.id, -1, "all", self.annotator)
+        if rev is None:
+            self.notify("Nothing to copy", "No earlier image has fruits of yours.")
+            return
+        copied = edits.copy_from(rev.fruits, self.annotator, self.image.width, self.image.height)
+        if self.commit([*self.fruits, *copied]):
+            self.notify("Copied", f"{len(copied)} fruits from {prev.name}.")
+
+    # -- proposals (pre-annotation) ------------------------------------------------------------
+    def visible_proposals(self) -> list[int]:
+        return [j for j, p in enumerate(self.proposals)
+                if (p.confidence if p.confidence is not None else 1.0) >= self.threshold]
+
+    def accept_proposals(self, indices: Sequence[int]) -> None:
+        if not self.require_annotator() or self.image is None or not indices:
+            return
+        take = [edits.adopt(self.proposals[j], self.annotator) for j in indices if 0 <= j < len(self.proposals)]
+        rest = [p for j, p in enumerate(self.proposals) if j not in set(indices)]
+        if self.commit([*self.fruits, *take], provenance="model"):
+            self.set_proposals(rest)
+
+    def set_proposals(self, fruits: Sequence[Fruit], model_name: str | None = None) -> None:
+        """Replace this image's pending proposals (in the store, so every client sees the same)."""
+        if self.image is None:
+            return
+        name = model_name or (self.project.proposals(self.image.id)[-1].model_name
+                              if self.project.proposals(self.image.id) else "default")
+        self.project.put_proposals(self.image.id, name, list(fruits))
+        self.proposals = list(fruits)
+        self.selected_proposal = None
+        self.refresh_fruits()
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def emit(self, hook: str) -> None:
+        for p in self.panels:
+            try:
+                getattr(p, hook)()
+            except Exception:  # noqa: BLE001 - one broken panel must not stop the others
+                log.exception("panel %s.%s failed", type(p).__name__, hook)
+
+    def notify(self, title: str, body: str, error: bool = False, seconds: float = 4.0) -> None:
+        if self.closed:
+            return
+        try:
+            self.client.add_notification(title, body, auto_close_seconds=seconds if not error else 8.0,
+                                         color="red" if error else None)
+        except Exception:  # noqa: BLE001
+            log.debug("notification to a gone client dropped")
+
+
+def _short(exc: BaseException) -> str:
+    if isinstance(exc, ValidationError):
+        errs = exc.errors()
+        return "; ".join(str(e.get("msg", e)) for e in errs[:3])
+    return str(exc)[:300]

@@ -1,0 +1,96 @@
+"""The browser harness for the app's tests and benchmark: a real app, a real chromium.
+
+``make_project`` copies ``sample_data/`` (or, while it is missing, writes a few real JPEGs
+in the same layout); ``AppUnderTest`` runs the real :class:`app.server.AnnotateApp` on a
+free loopback port in this process, so tests can read the store and the server's view of
+each client; ``browser`` launches Debian's chromium through playwright (never
+``playwright install``).
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "sample_data"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARTIFACTS = ROOT / "artifacts" / "app"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_jpeg(path: Path, width: int, height: int, seed: int) -> None:
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = np.zeros((height, width, 3), np.uint8)
+    img[:] = rng.integers(40, 120, 3)
+    for _ in range(6):
+        c = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+        axes = (int(rng.integers(20, width // 6)), int(rng.integers(20, height // 6)))
+        cv2.ellipse(img, c, axes, float(rng.integers(0, 180)), 0, 360, tuple(int(x) for x in rng.integers(60, 255, 3)), -1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+
+
+def make_project(dst: Path, n_small: int = 4, n_large: int = 3) -> Path:
+    """A fresh project folder; sample_data/ when it is there, else generated JPEGs."""
+    if (SAMPLE / "images").is_dir() and any((SAMPLE / "images").iterdir()):
+        shutil.copytree(SAMPLE, dst, ignore=shutil.ignore_patterns(".dfpe"))
+        return dst
+    for i in range(n_small):
+        write_jpeg(dst / "images" / f"small_{i:02d}.jpg", 640, 640, i)
+    for i in range(n_large):
+        write_jpeg(dst / "images" / f"large_{i:02d}.jpg", 1920, 1080, 100 + i)
+    return dst
+
+
+class AppUnderTest:
+    def __init__(self, project: Path) -> None:
+        from app.server import AnnotateApp
+
+        self.app = AnnotateApp(project, host="127.0.0.1", port=free_port()).start()
+
+    @property
+    def url(self) -> str:
+        return self.app.url
+
+    def sessions(self) -> list[Any]:
+        return list(self.app.sessions.values())
+
+    def session_named(self, name: str) -> Any:
+        return next(s for s in self.sessions() if s.annotator == name)
+
+    def stop(self) -> None:
+        self.app.stop()
+
+
+def wait_for(pred: Callable[[], Any], timeout: float = 20.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            v = pred()
+        except (KeyError, StopIteration, AssertionError, IndexError, AttributeError):
+            v = None
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f}s waiting for {what}")
+        time.sleep(0.03)
+
+
+def launch_browser(pw: Any) -> Any:
+    return pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

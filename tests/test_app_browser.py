@@ -1,0 +1,294 @@
+"""The annotation app in a real chromium against the real server and a real project store.
+
+Image pixels are mapped to screen pixels through the server's own view of each browser's
+camera (``app.view.image_to_screen_px``), so every assertion is about image pixels in the
+store. Screenshots of each step go to artifacts/app/.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from app.view import image_to_screen_px
+from dfpe.geometry import pose_of_fruits
+
+from .app_harness import ARTIFACTS, AppUnderTest, launch_browser, make_project, wait_for
+
+pytestmark = pytest.mark.browser
+playwright_api = pytest.importorskip("playwright.sync_api")
+
+VIEWPORT = {"width": 1400, "height": 900}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    if not Path("/usr/bin/chromium").exists():
+        pytest.fail("Debian's chromium is required for the browser tests: apt-get install -y chromium")
+    project = make_project(tmp_path_factory.mktemp("app") / "proj")
+    app = AppUnderTest(project)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with playwright_api.sync_playwright() as pw:
+        browser = launch_browser(pw)
+        yield {"app": app, "browser": browser, "project": project}
+        browser.close()
+    app.stop()
+
+
+def shot(page, name: str) -> None:
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+
+
+def open_as(env, name: str, context=None):
+    """A new page signed in as ``name``; returns (page, its server-side session)."""
+    app = env["app"]
+    before = {id(s) for s in app.sessions()}
+    ctx = context or env["browser"].new_context(viewport=VIEWPORT)
+    page = ctx.new_page()
+    page.goto(app.url)
+    session = wait_for(lambda: next(s for s in app.sessions() if id(s) not in before), what="a new session")
+    wait_for(lambda: session.image is not None, what="the first image")
+    if session.annotator != name:
+        field(page, "Your name").fill(name)
+        page.get_by_role("button", name="Use this name").click()
+        wait_for(lambda: session.annotator == name, what=f"annotator {name}")
+    session.worker.idle()
+    return page, session
+
+
+def field(page, label: str):
+    """The input next to a viser GUI label (viser's text inputs carry no id to label them by)."""
+    return page.locator(f"xpath=//label[normalize-space(.)='{label}']/ancestor::*[.//input][1]//input").first
+
+
+def canvas_origin(page) -> tuple[float, float]:
+    boxes = [c.bounding_box() for c in page.locator("canvas").all()]
+    best = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
+    return best["x"], best["y"]
+
+
+def to_page(page, session, u: float, v: float) -> tuple[float, float]:
+    ox, oy = canvas_origin(page)
+    x, y = image_to_screen_px(u, v, session.camera())
+    return ox + x, oy + y
+
+
+def drag(page, a: tuple[float, float], b: tuple[float, float], steps: int = 12) -> None:
+    page.mouse.move(*a)
+    page.mouse.down()
+    page.mouse.move(a[0] + (b[0] - a[0]) * 0.1, a[1] + (b[1] - a[1]) * 0.1, steps=3)
+    page.mouse.move(*b, steps=steps)
+    page.mouse.up()
+
+
+def head(env, session, name: str):
+    return env["app"].app.project.head(session.image.id, name)
+
+
+def wait_head(env, session, name: str, pred, what: str):
+    return wait_for(lambda: (r := head(env, session, name)) is not None and pred(r) and r, what=what)
+
+
+def test_draw_box_and_keypoints_land_in_store_within_a_pixel(env):
+    page, s = open_as(env, "tester")
+    s.reset_view(scale=1.0) if s.image.width <= 700 else None
+    s.worker.idle()
+    shot(page, "01_opened")
+    w, h = s.image.width, s.image.height
+    box = (0.30 * w, 0.30 * h, 0.55 * w, 0.70 * h)
+    n0 = len(s.fruits)
+    drag(page, to_page(page, s, box[0], box[1]), to_page(page, s, box[2], box[3]))
+    rev = wait_head(env, s, "tester", lambda r: len(r.fruits) == n0 + 1, "the new box in the store")
+    b = rev.fruits[-1].box
+    for got, want in zip((b.x1, b.y1, b.x2, b.y2), box):
+        assert abs(got - want) <= 1.0, (b, box)
+    wait_for(lambda: s.tool == "stem", what="the tool moving on to stem")
+    shot(page, "02_box")
+    stem = (0.42 * w, 0.33 * h)
+    navel = (0.44 * w, 0.64 * h)
+    page.mouse.click(*to_page(page, s, *stem))
+    rev = wait_head(env, s, "tester", lambda r: r.fruits[-1].stem is not None, "the stem")
+    page.mouse.click(*to_page(page, s, *navel))
+    rev = wait_head(env, s, "tester", lambda r: r.fruits[-1].navel is not None, "the navel")
+    f = rev.fruits[-1]
+    assert abs(f.stem.x - stem[0]) <= 1 and abs(f.stem.y - stem[1]) <= 1, f.stem
+    assert abs(f.navel.x - navel[0]) <= 1 and abs(f.navel.y - navel[1]) <= 1, f.navel
+    assert f.stem.visible and f.navel.visible and f.orientation.value == "front"
+    s.worker.idle()
+    shot(page, "03_keypoints_and_pose")
+    env["page1"], env["s1"] = page, s
+
+
+def test_drag_keypoint_moves_it(env):
+    page, s = env["page1"], env["s1"]
+    s.select(len(s.fruits) - 1)
+    s.worker.idle()
+    f = s.fruits[-1]
+    start = to_page(page, s, f.stem.x, f.stem.y)
+    scale = 1.0 / (to_page(page, s, f.stem.x + 100, f.stem.y)[0] - start[0]) * 100
+    dx, dy = 30.0, 18.0  # screen px
+    drag(page, start, (start[0] + dx, start[1] + dy))
+    want = (f.stem.x + dx * scale, f.stem.y + dy * scale)
+    rev = wait_head(env, s, "tester", lambda r: abs(r.fruits[-1].stem.x - f.stem.x) > 2, "the dragged stem")
+    got = rev.fruits[-1].stem
+    assert abs(got.x - want[0]) <= 1.0 and abs(got.y - want[1]) <= 1.0, (got, want)
+    assert rev.fruits[-1].navel == f.navel  # the other point stayed
+    s.worker.idle()
+    shot(page, "04_dragged_stem")
+
+
+def test_toggle_orientation_and_visibility(env):
+    page, s = env["page1"], env["s1"]
+    i = len(s.fruits) - 1
+    s.select(i)
+    s.worker.idle()
+    page.mouse.move(5, 5)
+    page.keyboard.press("f")  # hotkey
+    wait_head(env, s, "tester", lambda r: r.fruits[i].orientation.value == "back", "orientation back (F)")
+    page.get_by_role("button", name="Stem visible/occluded (1)").click()  # button
+    wait_head(env, s, "tester", lambda r: not r.fruits[i].stem.visible, "stem occluded")
+    page.keyboard.press("2")
+    rev = wait_head(env, s, "tester", lambda r: not r.fruits[i].navel.visible, "navel occluded (2)")
+    assert rev.fruits[i].orientation.value == "back"
+    page.keyboard.press("f")
+    wait_head(env, s, "tester", lambda r: r.fruits[i].orientation.value == "front", "orientation front again")
+    s.worker.idle()
+    shot(page, "05_toggled")
+
+
+def test_pose_text_matches_library(env):
+    page, s = env["page1"], env["s1"]
+    i = len(s.fruits) - 1
+    s.select(i)
+    s.worker.idle()
+    rev = head(env, s, "tester")
+    pose = pose_of_fruits(rev.fruits, m=s.settings().m, pixel_sigma=s.settings().pixel_sigma)
+    loc = page.locator(f".dfpe-pose[data-fruit='{i + 1}']")
+    loc.wait_for(timeout=10000)
+    text = loc.inner_text()
+    m = re.search(r"roll (-?[\d.]+)° · yaw (-?[\d.]+)° \((\d+)–(\d+)°\)", text)
+    assert m, text
+    roll, yaw, lo, hi = (float(x) for x in m.groups())
+    assert abs(roll - pose.roll_deg[i]) <= 0.051 and abs(yaw - pose.yaw_deg[i]) <= 0.051, (text, pose.row(i))
+    assert abs(lo - pose.yaw_abs_lo_deg[i]) <= 0.5 and abs(hi - pose.yaw_abs_hi_deg[i]) <= 0.5
+    # the 3D overlay exists in this client's scene: ellipse, stem–navel line, axis arrow, spheroid
+    for part in ("ellipse", "sn", "axis", "spheroid"):
+        assert s.client.scene.get_handle_by_name(f"/fruits/{i}/pose/{part}") is not None, part
+    shot(page, "06_pose")
+
+
+def test_undo_redo_deeper_than_ten(env):
+    page, s = env["page1"], env["s1"]
+    i = len(s.fruits) - 1
+    s.select(i)
+    s.worker.idle()
+    before = head(env, s, "tester").fruits
+    for _ in range(12):
+        page.keyboard.press("f")
+    wait_head(env, s, "tester", lambda r: len(env["app"].app.project.history(s.image.id, "tester")) >= 12,
+              "twelve more revisions")
+    s.worker.idle()
+    for _ in range(12):
+        page.keyboard.press("Control+z")
+    wait_head(env, s, "tester", lambda r: r.fruits == before, "twelve undos back to the start")
+    page.keyboard.press("Control+y")
+    wait_head(env, s, "tester", lambda r: r.fruits[i].orientation != before[i].orientation, "one redo")
+    page.keyboard.press("Control+z")
+    wait_head(env, s, "tester", lambda r: r.fruits == before, "undone again")
+
+
+def test_reload_loses_nothing(env):
+    page, s = env["page1"], env["s1"]
+    image_id = s.image.id
+    stored = head(env, s, "tester").fruits
+    page.reload()
+    app = env["app"]
+    s2 = wait_for(lambda: next(x for x in app.sessions() if x is not s and x.annotator == "tester"),
+                  what="the reloaded session (name remembered by the browser)")
+    s2.worker.idle()
+    if s2.image.id != image_id:
+        s2.run(lambda: s2.show(app.app.project.image(image_id)))
+        s2.worker.idle()
+    assert s2.fruits == stored
+    assert len(s2.client.scene.get_handle_by_name("/fruits/0/box") and s2.fruits) == len(stored)
+    shot(page, "07_reloaded")
+    env["s1"] = s2
+
+
+def test_two_annotators_on_one_image_both_kept(env):
+    app = env["app"]
+    page_a, a = env["page1"], env["s1"]
+    page_b, b = open_as(env, "tester2")
+    b.run(lambda: b.show(app.app.project.image(a.image.id)))
+    b.worker.idle()
+    a.interaction.set_tool("box")
+    b.interaction.set_tool("box")
+    w, h = a.image.width, a.image.height
+    n_a = len(a.fruits)
+    drag(page_b, to_page(page_b, b, 0.70 * w, 0.10 * h), to_page(page_b, b, 0.85 * w, 0.30 * h))
+    drag(page_a, to_page(page_a, a, 0.05 * w, 0.75 * h), to_page(page_a, a, 0.20 * w, 0.95 * h))
+    rb = wait_head(env, b, "tester2", lambda r: len(r.fruits) == 1, "tester2's box")
+    ra = wait_head(env, a, "tester", lambda r: len(r.fruits) == n_a + 1, "tester's new box")
+    assert abs(rb.fruits[0].box.x1 - 0.70 * w) <= 1 and abs(ra.fruits[-1].box.x1 - 0.05 * w) <= 1
+    a.worker.idle()
+    b.worker.idle()
+    assert len(a.fruits) == n_a + 1 and len(b.fruits) == 1  # nobody sees the other's work
+    shot(page_a, "08_two_annotators_a")
+    shot(page_b, "08_two_annotators_b")
+    page_b.context.close()
+
+
+def test_corrupt_image_shows_error_card_and_navigation_continues(env):
+    page, s = env["page1"], env["s1"]
+    app = env["app"].app
+    rows = app.project.page("all", None, 0, 100)
+    victim = rows[-1]
+    backup = victim.abs_path.read_bytes()
+    app.images.forget(victim.abs_path)
+    victim.abs_path.write_bytes(b"\xff\xd8\xff not really a jpeg")
+    try:
+        field(page, "Jump to").fill(victim.name)
+        page.get_by_role("button", name="Go", exact=True).click()
+        card = page.locator(".dfpe-error-card")
+        card.wait_for(timeout=10000)
+        assert victim.path in card.inner_text()
+        shot(page, "09_error_card")
+        page.keyboard.press("a")
+        wait_for(lambda: s.image.id != victim.id and s.image_error is None, what="navigation past the bad image")
+        card.wait_for(state="hidden", timeout=10000)
+    finally:
+        victim.abs_path.write_bytes(backup)
+        app.images.forget(victim.abs_path)
+
+
+def test_navigation_filter_and_progress(env):
+    page, s = env["page1"], env["s1"]
+    first = s.image.id
+    page.keyboard.press("d")
+    wait_for(lambda: s.image.id != first, what="next image (D)")
+    page.keyboard.press("a")
+    wait_for(lambda: s.image.id == first, what="previous image (A)")
+    nav = next(p for p in s.panels if type(p).__name__ == "NavigationPanel")
+    page.locator(f"[id='{nav.filter._impl.uuid}']").click()
+    page.get_by_role("option", name="mine", exact=True).click()
+    wait_for(lambda: s.filter == "mine", what="filter 'mine' chosen in the dropdown")
+    s.worker.idle()
+    assert s.count == env["app"].app.project.image_count("mine", "tester") >= 1
+    s.run(lambda: s.set_filter("all"))
+    s.worker.idle()
+    shot(page, "10_navigation")
+
+
+def test_export_writes_files(env, tmp_path):
+    s = env["s1"]
+    out = tmp_path / "yolo_out"
+    panel = next(p for p in s.panels if type(p).__name__ == "ExportPanel")
+    panel.out.value = str(out)
+    page = env["page1"]
+    page.get_by_role("button", name="Export", exact=True).click()
+    wait_for(lambda: (out / "data.yaml").exists() or any(out.rglob("*.txt")), timeout=60, what="the YOLO export")
+    wait_for(lambda: "exported as yolo" in panel.result.content, what="the export report")
+    shot(page, "11_export")
