@@ -194,39 +194,59 @@ def public(result: dict[str, object]) -> dict[str, object]:
 
 
 def plot(results: list[dict[str, object]], out: str | Path) -> Path:
-    """Yaw error against true yaw and against roll, one colour per camera setting."""
+    """Yaw error against true yaw (left) and true roll (right): the top row with the
+    perspective correction (and the orthographic camera), the bottom row without it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
-    ci = 0
-    for res in results:
-        arr = res["_arrays"]  # type: ignore[index]
-        for variant, err in arr["yaw_err"].items():  # type: ignore[union-attr]
-            if variant == "without_correction" and "with_correction" in arr["yaw_err"]:  # type: ignore[operator]
-                label, alpha = f"{res['camera']} (no correction)", 0.25
-            else:
-                label, alpha = f"{res['camera']}" + (" (corrected)" if variant == "with_correction" else ""), 0.5
-            c = colours[ci % len(colours)]
-            ci += 1
-            axes[0].scatter(arr["true_yaw"], err, s=2, alpha=alpha, color=c, label=label, rasterized=True)
-            axes[1].scatter(arr["true_roll"], err, s=2, alpha=alpha, color=c, rasterized=True)
-    axes[0].set_xlabel("true yaw ψ (°, relative to the optical axis)")
-    axes[1].set_xlabel("true roll θ (°)")
-    axes[0].set_ylabel("yaw error (°)")
-    for ax in axes:
-        ax.axhline(0, color="k", lw=0.5)
-        ax.grid(alpha=0.3)
-    axes[0].legend(markerscale=5, fontsize=7, loc="best")
-    fig.suptitle("dfpe validate-pose: geometry on ground-truth boxes and keypoints of synthetic renders", fontsize=10)
+    has_pinhole = any("with_correction" in r for r in results)
+    rows = [("with_correction", "with perspective correction (ortho: exact camera)")]
+    if has_pinhole:
+        rows.append(("without_correction", "without correction (orthographic formulas taken as camera frame)"))
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 3.6 * len(rows)), squeeze=False)
+    colours = {}
+    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
+    for ri, (variant, title) in enumerate(rows):
+        lim = 1.0
+        for res in results:
+            arr = res["_arrays"]  # type: ignore[index]
+            errs = arr["yaw_err"]  # type: ignore[index]
+            pinhole = "with_correction" in errs
+            if variant == "without_correction" and not pinhole:
+                continue
+            err = errs[variant] if pinhole else errs["without_correction"]
+            c = colours.setdefault(str(res["camera"]) + str(res.get("grid_px")), palette[len(colours) % len(palette)])
+            label = str(res["camera"]) + (f", labels on a {res['grid_px']:g} px grid" if res.get("grid_px") else "")
+            for ci, x in enumerate((arr["true_yaw"], arr["true_roll"])):
+                axes[ri, ci].scatter(x, err, s=2, alpha=0.35, color=c, label=label, rasterized=True)
+            # median |error| per 5° of true yaw
+            edges = np.arange(-80, 85, 5)
+            mid, med = [], []
+            for lo, hi in zip(edges[:-1], edges[1:]):
+                sel = (arr["true_yaw"] >= lo) & (arr["true_yaw"] < hi)
+                if sel.sum() >= 5:
+                    mid.append((lo + hi) / 2)
+                    med.append(float(np.median(np.abs(err[sel]))))
+            axes[ri, 0].plot(mid, med, color=c, lw=1.5)
+            if err.size:
+                lim = max(lim, float(np.percentile(np.abs(err), 99.5)))
+        for ci, xl in enumerate(("true yaw ψ (°, relative to the optical axis)", "true roll θ (°)")):
+            ax = axes[ri, ci]
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_ylim(-1.1 * lim, 1.1 * lim)
+            ax.grid(alpha=0.3)
+            ax.set_xlabel(xl)
+            ax.set_ylabel("yaw error (°)")
+            ax.set_title(title, fontsize=8)
+        axes[ri, 0].legend(markerscale=5, fontsize=7, loc="upper left")
+    fig.suptitle("dfpe validate-pose: geometry on ground-truth boxes and keypoints (lines: median |error| per 5° of yaw)", fontsize=9)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
+    fig.savefig(tmp, dpi=80)
     plt.close(fig)
     tmp.replace(out)
     return out
@@ -248,7 +268,7 @@ def markdown_table(results: list[dict[str, object]]) -> str:
             if variant not in r:
                 continue
             v = r[variant]
-            corr = "—" if r["camera"] == "ortho" else ("with" if variant == "with_correction" else "without")
+            corr = "—" if str(r["camera"]).startswith("ortho") else ("with" if variant == "with_correction" else "without")
             lines.append(f"| {r['camera']} | {corr} | {ok} / {r['fruits']} | {_s(v['roll'])} | {_s(v['yaw'])} | {_s(v['axis'])} |")
     lines += ["", "Yaw error (°) by true |yaw|, median (p95):", ""]
     bins = list(zip(YAW_BINS[:-1], YAW_BINS[1:]))
@@ -258,7 +278,7 @@ def markdown_table(results: list[dict[str, object]]) -> str:
         for variant in ("without_correction", "with_correction"):
             if variant not in r:
                 continue
-            corr = "—" if r["camera"] == "ortho" else ("with" if variant == "with_correction" else "without")
+            corr = "—" if str(r["camera"]).startswith("ortho") else ("with" if variant == "with_correction" else "without")
             cells = [f"{b['median']:.2f} ({b['p95']:.2f})" if b["n"] else "—" for b in r[variant]["yaw_by_true_yaw"]]
             lines.append(f"| {r['camera']} | {corr} | " + " | ".join(cells) + " |")
     others = []

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,12 +58,21 @@ class FruitSpec:
     def B(self) -> float:
         return self.A / self.m
 
-    def basis(self) -> tuple[F64, F64, F64]:
-        d = np.asarray(self.axis, dtype=np.float64)
-        helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        e1 = np.cross(d, helper)
-        e1 /= np.linalg.norm(e1)
-        return d, e1, np.cross(d, e1)
+    @cached_property
+    def _basis(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        dx, dy, dz = self.axis
+        if abs(dz) < 0.9:  # e1 = d × z
+            e1 = (dy, -dx, 0.0)
+        else:  # e1 = d × x
+            e1 = (0.0, dz, -dy)
+        n = math.sqrt(sum(c * c for c in e1))
+        e1 = tuple(c / n for c in e1)
+        e2 = (dy * e1[2] - dz * e1[1], dz * e1[0] - dx * e1[2], dx * e1[1] - dy * e1[0])
+        return (dx, dy, dz), e1, e2
+
+    def basis(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Orthonormal (d, e1, e2): the axis and two directions across it."""
+        return self._basis
 
     def shape_matrix(self) -> F64:
         """M with (X−C)ᵀ M⁻¹ (X−C) = 1 on the surface: A²ddᵀ + B²(I − ddᵀ)."""
@@ -200,6 +210,7 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     return np.clip(out, 0.0, 1.0, out=out)
 
 
+@lru_cache(maxsize=256)
 def pole_self_visible(spec: FruitSpec, camera: Camera) -> tuple[bool, bool]:
     """Whether the stem and the navel are seen at their own pixels (not hidden by the body).
 

@@ -1,0 +1,78 @@
+"""Renderer throughput: images per second at 640×640 and 1920×1080, written files included.
+
+``python -m bench.synth [--count N]`` renders N images per size with ``dfpe synth``'s own
+writer (JPEG, LabelMe, truth, manifest) into a temporary folder, one process, and writes
+the section "synth" of BENCHMARKS.md. Goal: ≥ 20 images/s at 640×640.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from bench.report import update_section
+from dfpe.synth import render_sample
+from dfpe.synth.dataset import write_dataset
+
+GOAL_640 = 20.0
+
+
+def measure(size: str, camera: str, count: int, root: Path) -> dict[str, float]:
+    w, h = (int(x) for x in size.split("x"))
+    render_sample(0, 0, (w, h), camera)  # warm caches (noise field, imports)
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    manifest = write_dataset(root / f"{size}-{camera}", count, seed=1, size=(w, h), camera=camera, progress=False)
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    fruits = manifest["labelled_fruits"] + manifest["ignored_fruits"]
+    t1 = time.perf_counter()
+    for i in range(count):
+        render_sample(1, i, (w, h), camera)
+    render_only = time.perf_counter() - t1
+    return {
+        "size": size,
+        "camera": camera,
+        "images": count,
+        "fruits_per_image": fruits / count,
+        "images_per_s": count / wall,
+        "images_per_cpu_s": count / cpu,
+        "render_only_per_s": count / render_only,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--count", type=int, default=200)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in ("640x640", "1920x1080"):
+            for camera in ("ortho", "pinhole"):
+                n = args.count if size == "640x640" else max(10, args.count // 4)
+                rows.append(measure(size, camera, n, Path(tmp)))
+                print(json.dumps(rows[-1]))
+    lines = [
+        f"`python -m bench.synth --count {args.count}` — `write_dataset` (render + JPEG q90 + LabelMe + truth), "
+        "one process; 1920×1080 with a quarter of the images. Goal: ≥ 20 images/s at 640×640.",
+        "",
+        "| size | camera | images | fruits / image | images/s (wall, written) | images/s per CPU-second | render only, images/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['size']} | {r['camera']} | {r['images']} | {r['fruits_per_image']:.1f} | {r['images_per_s']:.1f} | "
+            f"{r['images_per_cpu_s']:.1f} | {r['render_only_per_s']:.1f} |"
+        )
+    worst = min(r["images_per_s"] for r in rows if r["size"] == "640x640")
+    verdict = "met" if worst >= GOAL_640 else "MISSED"
+    lines += ["", f"Goal (≥ {GOAL_640:g} images/s at 640×640, wall clock, files written): **{verdict}** ({worst:.1f} images/s at worst)."]
+    lines.append("The machine is shared (2 cores, other engineers' jobs running): wall-clock rates vary run to run; the per-CPU-second column is the steadier figure.")
+    update_section("synth", "## synth — renderer throughput\n\n" + "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
