@@ -203,3 +203,49 @@ def test_reviewer_rules() -> None:
         check_reviewer(ProjectSettings(), "alice", "alice")
     with pytest.raises(ReviewError, match="not a reviewer"):
         check_reviewer(ProjectSettings(reviewers=["carol"]), "bob", "alice")
+
+
+def test_vectorised_matching_equals_hungarian_per_image() -> None:
+    """The forced-assignment fast path and the Hungarian path agree on crowded random scenes."""
+    from dfpe.metrics import oks_matrix
+    from dfpe.review.matching import REVIEW_SIGMAS, match_batch
+
+    rng = np.random.default_rng(11)
+    n_img = 300
+    na, nb = rng.integers(0, 6, n_img), rng.integers(0, 6, n_img)
+
+    def boxes(n: int) -> np.ndarray:
+        c = rng.uniform(0, 50, (n, 2))  # a small area: many competing overlaps
+        s = rng.uniform(20, 60, (n, 2))
+        return np.concatenate([c, c + s], axis=1)
+
+    def fruits(n: int) -> FruitArrays:
+        bx = boxes(n)
+        kps = bx[:, None, :2] + rng.uniform(0, 20, (n, 2, 2))
+        vis = rng.integers(0, 3, (n, 2)).astype(np.int8)
+        kps[vis == 0] = np.nan
+        return FruitArrays(bx, kps, vis, rng.random(n) < 0.5)
+
+    a, b = fruits(int(na.sum())), fruits(int(nb.sum()))
+    oa, ob = offsets_of(na), offsets_of(nb)
+    m = match_batch(a, oa, b, ob, 0.3)
+    got = {(int(i), int(x), int(y)) for i, x, y in zip(m.image, m.a, m.b)}
+    want = set()
+    contested_seen = 0
+    for i in range(n_img):
+        ra, rb, _ = match_image(a.boxes[oa[i]:oa[i + 1]], b.boxes[ob[i]:ob[i + 1]], 0.3)
+        want |= {(i, int(x + oa[i]), int(y + ob[i])) for x, y in zip(ra, rb)}
+        contested_seen += len(ra) > 1
+    assert contested_seen > 20  # the scenes really exercise the assignment
+    # the two may differ only where the optimum is tied; check the total IoU instead of identity
+    def total(pairs: set) -> float:
+        from dfpe.metrics import iou_matrix
+
+        return sum(iou_matrix(a.boxes[[x]], b.boxes[[y]])[0, 0] for _, x, y in pairs)
+
+    assert got == want or total(got) == pytest.approx(total(want))
+    assert len(got) == len(want)
+    for p in range(len(m.a)):
+        want_oks = oks_matrix(a.kps[[m.a[p]]], a.vis[[m.a[p]]], a.area[[m.a[p]]], b.kps[[m.b[p]]], REVIEW_SIGMAS)[0, 0]
+        assert m.oks[p] == pytest.approx(want_oks)
+    assert set(m.a_only.tolist()) == set(range(len(a))) - set(m.a.tolist())

@@ -60,14 +60,14 @@ def test_blind_comparison_disputes_resolution_and_export(project: Project, tmp_p
     rb = project.save(img, "bob", b_fruits, None)
 
     out = blind_compare(project, img, actor="carol")
-    assert (out.a.annotator, out.b.annotator) == ("alice", "bob")
+    assert (out.a_annotator, out.b_annotator) == ("alice", "bob")
     assert len(out.dispute_ids) == 2
     assert project.image(img).state == "disputed"
     queue = project.disputes("open")
     assert [d.cause for d in queue] == ["occluded_keypoint_position", "missed_fruit"]
     occl, missed = queue
     assert occl.priority > missed.priority
-    assert (occl.a_revision_id, occl.b_revision_id) == (ra.id, rb.id)
+    assert (occl.a_revision_id, occl.b_revision_id) == (ra.id, rb.id) == (out.a_revision_id, out.b_revision_id)
     assert occl.detail["keypoints"]["navel"]["distance_px"] == pytest.approx(15.0)
     assert occl.detail["a_annotator"] == "alice" and occl.detail["mode"] == "blind"
     assert missed.detail["only_in"] == "a" and missed.detail["a_index"] == 2
@@ -222,3 +222,27 @@ def test_two_people_resolving_one_image_at_once_lose_nothing(project: Project) -
     cons = project.head(img, CONSENSUS).fruits
     assert [f.stem for f in cons] == [f.stem for f in b] and cons[0].navel == b[0].navel
     assert len(project.history(img, CONSENSUS)) == 3
+
+
+def test_blind_compare_all_equals_one_by_one(project: Project) -> None:
+    from dfpe.review import compare_fruits
+    from dfpe.review.compare import Thresholds
+
+    ids = _ids(project)
+    a = _scene()
+    variants = [
+        [moved(a[0], "navel", 15.0, 0.0), a[1]],
+        [a[2], a[1].model_copy(update={"orientation": Orientation.front}), a[0], spheroid_fruit(100, 500, 100, 10, 0)],
+    ]
+    for img, b in zip(ids[:2], variants):
+        project.save(img, "alice", a, None)
+        project.save(img, "bob", b, None)
+    outs = blind_compare_all(project, actor="lead", chunk=1)
+    assert [o.image_id for o in outs] == ids[:2] and not any(o.already_compared for o in outs)
+    th = Thresholds.from_settings(project.settings)
+    for o, b in zip(outs, variants):
+        want = [(d.cause, d.a_index, d.b_index, d.priority, d.causes) for d in compare_fruits(a, b, th).disputes()]
+        got = [project.dispute(i) for i in o.dispute_ids]
+        assert [(d.cause, d.detail["a_index"], d.detail["b_index"], d.priority, d.detail["causes"]) for d in got] == want
+        assert all(d.created_by == "lead" for d in got)
+    assert all(o.already_compared for o in blind_compare_all(project))

@@ -82,3 +82,20 @@ class FruitArrays:
                     kps[i, k] = (kp["x"], kp["y"])
                     vis[i, k] = VISIBLE if kp.get("visible", True) else OCCLUDED
         return cls(boxes, kps, vis, front)
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, NDArray[Any]], index: NDArray[np.intp] | None = None) -> "FruitArrays":
+        """From fruit columns (``dfpe.store.review_queries.FRUIT_COLUMNS``), rows ``index``."""
+        ix = slice(None) if index is None else index
+        boxes = np.stack([t["x1"][ix], t["y1"][ix], t["x2"][ix], t["y2"][ix]], axis=1)
+        kps = np.stack(
+            [np.stack([t["stem_x"][ix], t["stem_y"][ix]], axis=1), np.stack([t["navel_x"][ix], t["navel_y"][ix]], axis=1)],
+            axis=1,
+        )
+        vis = np.zeros((len(boxes), 2), np.int8)
+        for k, name in enumerate(KEYPOINTS):
+            present = np.isfinite(kps[:, k]).all(axis=1)
+            visible = np.nan_to_num(t[f"{name}_visible"][ix], nan=1.0) != 0  # absent flag = default True
+            vis[:, k] = np.where(present, np.where(visible, VISIBLE, OCCLUDED), ABSENT)
+        return cls(boxes, kps, vis, np.asarray(t["front"][ix], bool))
+

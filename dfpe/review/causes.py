@@ -8,6 +8,7 @@ a hidden navel's position is a guess, and two guesses differ), then by the worst
 from __future__ import annotations
 
 from enum import IntFlag
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +46,12 @@ OCCLUDED_TIER = 100
 
 def cause_names(mask: int) -> list[str]:
     """The causes in ``mask``, most urgent first."""
-    return [c.name for c in reversed(CAUSE_ORDER) if mask & c]
+    return list(_names(int(mask)))
+
+
+@lru_cache(maxsize=1024)
+def _names(mask: int) -> tuple[str, ...]:
+    return tuple(c.name for c in reversed(CAUSE_ORDER) if mask & int(c))
 
 
 def primary_cause(mask: int) -> str:

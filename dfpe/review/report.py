@@ -34,6 +34,14 @@ def _csv(rows: list[dict[str, Any]], columns: list[str] | tuple[str, ...]) -> st
     return buf.getvalue()
 
 
+def _csv_columns(columns: dict[str, list[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(columns.keys())
+    w.writerows(("" if v is None else v for v in row) for row in zip(*columns.values()))
+    return buf.getvalue()
+
+
 def _png(fig: Any) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
@@ -54,8 +62,9 @@ def pair_figure(p: PairSummary) -> bytes:
     for ax, (key, label, unit) in zip(axes.ravel()[:6], MEASURES):
         v = p.values.get(key, np.empty(0))
         v = v[np.isfinite(v)]
-        if v.size:
-            ax.hist(v, bins=40, color="#3a7" if key in ("iou", "oks") else "#37a")
+        if v.size:  # one filled step artist, not one patch per bin: drawing stays fast
+            counts, edges = np.histogram(v, bins=40)
+            ax.stairs(counts, edges, fill=True, color="#3a7" if key in ("iou", "oks") else "#37a")
         else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(f"{label} (n={v.size})", fontsize=9)
@@ -75,7 +84,7 @@ def pair_figure(p: PairSummary) -> bytes:
         ax.set_ylabel(p.a, fontsize=8)
         ax.set_title(f"{title}: κ = {'n/a' if kappa is None else f'{kappa:.3f}'}", fontsize=9)
     fig.suptitle(p.label)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.05, right=0.98, top=0.9, bottom=0.09, hspace=0.45, wspace=0.3)
     return _png(fig)
 
 
@@ -97,7 +106,7 @@ def causes_figure(s: AgreementSummary) -> bytes:
     ax.invert_yaxis()
     ax.set_xlabel("disputes (each cause a dispute carries)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.3, right=0.97, top=0.95, bottom=0.15)
     return _png(fig)
 
 
@@ -195,8 +204,7 @@ def write_report(s: AgreementSummary, out: str | Path, awaiting_all: list[str] |
         put(name, png)
     put("summary.json", s.to_json())
     put("annotator_pairs.csv", _csv([p.to_dict() for p in s.pairs], PAIR_COLUMNS))
-    row_cols = list(s.rows[0].keys()) if s.rows else ["mode", "a", "b", "image"]
-    put("fruit_pairs.csv", _csv(s.rows, row_cols))
+    put("fruit_pairs.csv", _csv_columns(s.columns))
     cause_rows = [
         {"cause": c, "open": s.disputes["by_cause"].get(c, {}).get("open", 0),
          "resolved": s.disputes["by_cause"].get(c, {}).get("resolved", 0),

@@ -109,11 +109,11 @@ class AgreementSummary:
     pairs: list[PairSummary]
     disputes: dict[str, Any]
     verdicts: dict[str, dict[str, int]]
-    #: Per matched pair rows (blind and cross) for the CSV.
-    rows: list[dict[str, Any]] = field(default_factory=list, repr=False)
+    #: One row per matched fruit pair (blind and cross), as columns, for the CSV.
+    columns: dict[str, list[Any]] = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in self.__dict__.items() if k not in ("pairs", "rows")}
+        d = {k: v for k, v in self.__dict__.items() if k not in ("pairs", "columns")}
         d["pairs"] = [p.to_dict() for p in self.pairs]
         return d
 
@@ -134,9 +134,16 @@ class _Side:
         return FruitArrays.from_dicts(self.dicts), offsets_of(self.counts)
 
 
-def _blind_items(project: Project) -> tuple[list[tuple[str, str, str]], list[int], list[str], _Side, _Side]:
+def _ranges(starts: NDArray[np.intp], ends: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Concatenated ``arange(s, e)`` for each pair, vectorised."""
+    counts = ends - starts
+    total = int(counts.sum())
+    return (np.repeat(starts - (np.cumsum(counts) - counts), counts) + np.arange(total)).astype(np.intp)
+
+
+def _blind_items(project: Project) -> tuple[list[tuple[str, str, str]], list[int], list[str], Comparison | None, Thresholds | None]:
     """Every (image, annotator pair) with two independent human annotations."""
-    heads = rq.double_annotated_heads(project)
+    heads = rq.double_annotated_heads(project, payload=False)
     by_image: dict[int, list[rq.HeadRow]] = defaultdict(list)
     for h in heads:
         by_image[h.image_id].append(h)
@@ -144,10 +151,10 @@ def _blind_items(project: Project) -> tuple[list[tuple[str, str, str]], list[int
     item_group: list[int] = []
     item_path: list[str] = []
     gindex: dict[tuple[str, str, str], int] = {}
-    a, b = _Side(), _Side()
+    rev_a: list[int] = []
+    rev_b: list[int] = []
     for rows in by_image.values():
         rows.sort(key=lambda r: r.first_revision_id)  # who labelled first is A
-        parsed = [json.loads(r.payload) for r in rows]
         for i in range(len(rows)):
             for j in range(i + 1, len(rows)):
                 key = ("blind", rows[i].annotator, rows[j].annotator)
@@ -156,9 +163,17 @@ def _blind_items(project: Project) -> tuple[list[tuple[str, str, str]], list[int
                     groups.append(key)
                 item_group.append(g)
                 item_path.append(rows[i].path)
-                a.add(parsed[i])
-                b.add(parsed[j])
-    return groups, item_group, item_path, a, b
+                rev_a.append(rows[i].revision_id)
+                rev_b.append(rows[j].revision_id)
+    return groups, item_group, item_path, np.asarray(rev_a, np.int64), np.asarray(rev_b, np.int64)
+
+
+def _side(table: dict[str, Any], revs: NDArray[np.int64]) -> tuple[FruitArrays, NDArray[np.intp]]:
+    """The fruits of each revision in ``revs`` (in that order) and their offsets."""
+    rid = table["revision_id"]
+    starts = np.searchsorted(rid, revs, "left").astype(np.intp)
+    ends = np.searchsorted(rid, revs, "right").astype(np.intp)
+    return FruitArrays.from_table(table, _ranges(starts, ends)), offsets_of(ends - starts)
 
 
 def _cross_items(project: Project):
@@ -198,28 +213,42 @@ def _cross_items(project: Project):
     return groups, item_group, item_path, a, b, only_a, only_b, images, dict(counts)
 
 
-def _pair_rows(mode_groups: list[tuple[str, str, str]], comp: Comparison, item_group: NDArray[np.intp], item_path: list[str]) -> list[dict[str, Any]]:
+def _col(x: NDArray[np.float64]) -> list[float | None]:
+    """A float column for CSV/JSON: rounded, NaN as None."""
+    r = np.round(np.asarray(x, np.float64), 4)
+    return [None if v != v else v for v in r.tolist()]
+
+
+def _pair_columns(mode_groups: list[tuple[str, str, str]], comp: Comparison, item_group: NDArray[np.intp], item_path: list[str]) -> dict[str, list[Any]]:
+    """One row per matched fruit pair, as columns (built vectorised)."""
     pm = comp.pairs
-    rows = []
     g = item_group[pm.image] if len(pm) else np.empty(0, np.intp)
-    for p in range(len(pm)):
-        mode, a, b = mode_groups[int(g[p])]
-        img = int(pm.image[p])
-        rows.append({
-            "mode": mode, "a": a, "b": b, "image": item_path[img],
-            "a_index": int(pm.a[p] - comp.a_offsets[img]), "b_index": int(pm.b[p] - comp.b_offsets[img]),
-            "iou": _nan_none(pm.iou[p]), "oks": _nan_none(pm.oks[p]),
-            **{f"{k}_dist_px": _nan_none(pm.kp_dist_px[p, i]) for i, k in enumerate(KEYPOINTS)},
-            **{f"{k}_dist_frac": _nan_none(pm.kp_dist_frac[p, i]) for i, k in enumerate(KEYPOINTS)},
-            "orientation_a": "front" if comp.a_fruits.front[pm.a[p]] else "back",
-            "orientation_b": "front" if comp.b_fruits.front[pm.b[p]] else "back",
-            **{f"{k}_vis_a": int(pm.vis_a[p, i]) for i, k in enumerate(KEYPOINTS)},
-            **{f"{k}_vis_b": int(pm.vis_b[p, i]) for i, k in enumerate(KEYPOINTS)},
-            "roll_a": _nan_none(pm.roll_a[p]), "roll_b": _nan_none(pm.roll_b[p]), "droll": _nan_none(pm.droll[p]),
-            "yaw_a": _nan_none(pm.yaw_a[p]), "yaw_b": _nan_none(pm.yaw_b[p]), "dyaw": _nan_none(pm.dyaw[p]),
-            "causes": ";".join(cause_names(int(pm.causes[p]))),
-        })
-    return rows
+    labels = np.array([list(k) for k in mode_groups] or [["", "", ""]], dtype=object)
+    paths = np.array(item_path or [""], dtype=object)
+    cols: dict[str, list[Any]] = {
+        "mode": labels[g, 0].tolist(), "a": labels[g, 1].tolist(), "b": labels[g, 2].tolist(),
+        "image": paths[pm.image].tolist(),
+        "a_index": (pm.a - comp.a_offsets[pm.image]).tolist(), "b_index": (pm.b - comp.b_offsets[pm.image]).tolist(),
+        "iou": _col(pm.iou), "oks": _col(pm.oks),
+    }
+    for i, k in enumerate(KEYPOINTS):
+        cols[f"{k}_dist_px"] = _col(pm.kp_dist_px[:, i])
+    for i, k in enumerate(KEYPOINTS):
+        cols[f"{k}_dist_frac"] = _col(pm.kp_dist_frac[:, i])
+    orient = np.array(["back", "front"], dtype=object)
+    cols["orientation_a"] = orient[comp.a_fruits.front[pm.a].astype(int)].tolist()
+    cols["orientation_b"] = orient[comp.b_fruits.front[pm.b].astype(int)].tolist()
+    for side, vis in (("a", pm.vis_a), ("b", pm.vis_b)):
+        for i, k in enumerate(KEYPOINTS):
+            cols[f"{k}_vis_{side}"] = vis[:, i].tolist()
+    for name in ("roll_a", "roll_b", "droll", "yaw_a", "yaw_b", "dyaw"):
+        cols[name] = _col(getattr(pm, name))
+    cols["causes"] = [";".join(cause_names(m)) for m in pm.causes.tolist()]
+    return cols
+
+
+def _merge_columns(x: dict[str, list[Any]], y: dict[str, list[Any]]) -> dict[str, list[Any]]:
+    return {k: x[k] + y[k] for k in x}
 
 
 def _summarise(
@@ -293,9 +322,10 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
     th = Thresholds.from_settings(settings)
     counts = project.status_counts()
 
-    groups_b, ig_b, paths_b, a_b, b_b = _blind_items(project)
-    fa, oa = a_b.arrays()
-    fb, ob = b_b.arrays()
+    groups_b, ig_b, paths_b, rev_a, rev_b = _blind_items(project)
+    table = rq.double_annotated_fruits(project)
+    fa, oa = _side(table, rev_a)
+    fb, ob = _side(table, rev_b)
     comp_b = compare_batch(fa, oa, fb, ob, th)
     ig_b_arr = np.asarray(ig_b, np.intp)
     nb = len(groups_b)
@@ -307,7 +337,7 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
         np.bincount(ig_b_arr, weights=np.diff(oa), minlength=nb).astype(np.int64),
         np.bincount(ig_b_arr, weights=np.diff(ob), minlength=nb).astype(np.int64),
     )
-    rows = _pair_rows(groups_b, comp_b, ig_b_arr, paths_b)
+    columns = _pair_columns(groups_b, comp_b, ig_b_arr, paths_b)
 
     groups_c, ig_c, paths_c, a_c, b_c, only_a, only_b, images_c, verdicts = _cross_items(project)
     if groups_c:
@@ -324,7 +354,7 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
             np.array([only_a[k] for k in range(nc)], np.int64), np.array([only_b[k] for k in range(nc)], np.int64),
             np.array([len(images_c[k]) for k in range(nc)], np.int64), fruits_a, fruits_b,
         )
-        rows += _pair_rows(groups_c, comp_c, ig_c_arr, paths_c)
+        columns = _merge_columns(columns, _pair_columns(groups_c, comp_c, ig_c_arr, paths_c))
 
     n_wait, wait_paths, wait_by = rq.awaiting_second_pass(project, awaiting_limit)
     return AgreementSummary(
@@ -340,5 +370,5 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
         pairs=pairs,
         disputes=_disputes_summary(project),
         verdicts=verdicts,
-        rows=rows,
+        columns=columns,
     )

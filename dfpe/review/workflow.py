@@ -22,7 +22,8 @@ from dfpe.store import CONSENSUS, Dispute, Project, Revision, Verdict
 from dfpe.store import review_queries as rq
 
 from .causes import Cause, cause_names, primary_cause, priorities
-from .compare import Comparison, Thresholds, compare_fruits
+from .arrays import FruitArrays
+from .compare import Comparison, DisputeSpec, Thresholds, compare_batch, compare_fruits, offsets_of
 from .sampling import ReviewError, check_reviewer
 
 Choice = Literal["a", "b", "edit"]
@@ -41,8 +42,11 @@ def _fruit(d: dict[str, Any] | None) -> Fruit | None:
 @dataclass(frozen=True)
 class BlindOutcome:
     image_id: int
-    a: Revision
-    b: Revision
+    a_annotator: str
+    b_annotator: str
+    a_revision_id: int
+    b_revision_id: int
+    #: The comparison (one image), or None when it was not run (compared before, or batch mode).
     comparison: Comparison | None
     dispute_ids: list[int] = field(default_factory=list)
     #: True when these two revisions had been compared before (nothing new was opened).
@@ -55,6 +59,38 @@ def annotators_in_order(project: Project, image_id: int) -> list[str]:
     first = rq.first_revision_ids(project, image_id)
     humans = [a for a in heads if a != CONSENSUS]
     return sorted(humans, key=lambda a: first.get(a, heads[a].id))
+
+
+def _open_blind(
+    project: Project,
+    image_id: int,
+    names: tuple[str, str],
+    revs: tuple[int, int],
+    fruits: tuple[Sequence[dict[str, Any]], Sequence[dict[str, Any]]],
+    specs: Sequence[DisputeSpec],
+    pairs: int,
+    actor: str | None,
+) -> list[int]:
+    """Open the disputes of one compared image and log the comparison (caller's transaction)."""
+    (a, b), (ra, rb), (fa, fb) = names, revs, fruits
+    ids = []
+    for spec in specs:
+        detail = {
+            "mode": BLIND,
+            "a_annotator": a,
+            "b_annotator": b,
+            "a_index": spec.a_index,
+            "b_index": spec.b_index,
+            "a_fruit": fa[spec.a_index] if spec.a_index is not None else None,
+            "b_fruit": fb[spec.b_index] if spec.b_index is not None else None,
+            **spec.detail,
+            "causes": spec.causes,
+        }
+        ids.append(project.open_dispute(image_id, spec.cause, detail, ra, rb, spec.priority,
+                                        created_by=actor or f"blind:{a}/{b}"))
+    rq.record_comparison(project.db.conn, image_id, ra, rb, actor,
+                         {"a_annotator": a, "b_annotator": b, "pairs": pairs, "disputes": ids})
+    return ids
 
 
 def blind_compare(
@@ -70,42 +106,76 @@ def blind_compare(
     b = b or next((x for x in order if x != a), None)
     if a is None or b is None or a == b:
         raise ReviewError(f"image {image_id}: a blind comparison needs two annotators' work (have: {', '.join(order) or 'none'})")
-    settings = project.settings
-    th = Thresholds.from_settings(settings)
+    th = Thresholds.from_settings(project.settings)
     with project.db.write() as conn:
         ra, rb = project.head(image_id, a), project.head(image_id, b)
         if ra is None or rb is None:
             raise ReviewError(f"image {image_id}: {a if ra is None else b!r} has no annotation to compare")
         if rq.comparison_recorded(conn, image_id, ra.id, rb.id):
-            return BlindOutcome(image_id, ra, rb, None, already_compared=True)
-        fa, fb = ra.fruits, rb.fruits
-        comp = compare_fruits(fa, fb, th)
-        ids = []
-        for spec in comp.disputes():
-            detail = {
-                "mode": BLIND,
-                "a_annotator": a,
-                "b_annotator": b,
-                "a_index": spec.a_index,
-                "b_index": spec.b_index,
-                "a_fruit": _fruit_json(fa[spec.a_index]) if spec.a_index is not None else None,
-                "b_fruit": _fruit_json(fb[spec.b_index]) if spec.b_index is not None else None,
-                **spec.detail,
-                "causes": spec.causes,
-            }
-            ids.append(project.open_dispute(image_id, spec.cause, detail, ra.id, rb.id, spec.priority,
-                                            created_by=actor or f"blind:{a}/{b}"))
-        rq.record_comparison(conn, image_id, ra.id, rb.id, actor, {
-            "a_annotator": a, "b_annotator": b, "pairs": len(comp.pairs), "disputes": ids})
-    return BlindOutcome(image_id, ra, rb, comp, ids)
+            return BlindOutcome(image_id, a, b, ra.id, rb.id, None, already_compared=True)
+        comp = compare_fruits(ra.fruits, rb.fruits, th)
+        fa = [_fruit_json(f) for f in ra.fruits]
+        fb = [_fruit_json(f) for f in rb.fruits]
+        ids = _open_blind(project, image_id, (a, b), (ra.id, rb.id), (fa, fb), comp.disputes(), len(comp.pairs), actor)
+    return BlindOutcome(image_id, a, b, ra.id, rb.id, comp, ids)
 
 
-def blind_compare_all(project: Project, actor: str | None = None, progress: bool = False) -> list[BlindOutcome]:
-    """Blind-compare every image two people have labelled (skipping pairs compared before)."""
+def blind_compare_all(
+    project: Project, actor: str | None = None, progress: bool = False, chunk: int = 500
+) -> list[BlindOutcome]:
+    """Blind-compare every image two people labelled (the first two labellers), skipping
+    revision pairs compared before.
+
+    One vectorised comparison over all of them, then the disputes are opened in
+    transactions of ``chunk`` images; an image whose heads moved meanwhile is left for the
+    next run (its outcome says ``already_compared`` False and has no disputes).
+    """
+    import json
+
     from tqdm import tqdm
 
-    ids = rq.image_ids_to_compare(project)
-    return [blind_compare(project, i, actor=actor) for i in tqdm(ids, disable=not progress, desc="comparing", unit="img")]
+    th = Thresholds.from_settings(project.settings)
+    done = rq.compared_revision_pairs(project)
+    by_image: dict[int, list[rq.HeadRow]] = {}
+    for h in rq.double_annotated_heads(project):
+        by_image.setdefault(h.image_id, []).append(h)
+    outcomes: list[BlindOutcome] = []
+    todo: list[tuple[int, rq.HeadRow, rq.HeadRow]] = []
+    for image_id, rows in by_image.items():
+        ra, rb = sorted(rows, key=lambda r: r.first_revision_id)[:2]
+        if (ra.revision_id, rb.revision_id) in done:
+            outcomes.append(BlindOutcome(image_id, ra.annotator, rb.annotator, ra.revision_id, rb.revision_id,
+                                         None, already_compared=True))
+        else:
+            todo.append((image_id, ra, rb))
+    fa = [json.loads(ra.payload) for _, ra, _ in todo]
+    fb = [json.loads(rb.payload) for _, _, rb in todo]
+    comp = compare_batch(
+        FruitArrays.from_dicts([f for fs in fa for f in fs]), offsets_of([len(x) for x in fa]),
+        FruitArrays.from_dicts([f for fs in fb for f in fs]), offsets_of([len(x) for x in fb]), th,
+    )
+    specs: dict[int, list[DisputeSpec]] = {}
+    for spec in comp.disputes():
+        specs.setdefault(spec.image, []).append(spec)
+    pairs_per = np.bincount(comp.pairs.image, minlength=len(todo))
+    bar = tqdm(total=len(todo), disable=not progress, desc="comparing", unit="img")
+    for start in range(0, len(todo), chunk):
+        with project.db.write() as conn:
+            for k in range(start, min(start + chunk, len(todo))):
+                image_id, ra, rb = todo[k]
+                now_a, now_b = (project.head(image_id, x.annotator) for x in (ra, rb))
+                if now_a is None or now_b is None or (now_a.id, now_b.id) != (ra.revision_id, rb.revision_id):
+                    continue  # edited since we read it: the next run compares the new revisions
+                if rq.comparison_recorded(conn, image_id, ra.revision_id, rb.revision_id):
+                    continue
+                ids = _open_blind(project, image_id, (ra.annotator, rb.annotator), (ra.revision_id, rb.revision_id),
+                                  (fa[k], fb[k]), specs.get(k, []), int(pairs_per[k]), actor)
+                outcomes.append(BlindOutcome(image_id, ra.annotator, rb.annotator, ra.revision_id, rb.revision_id,
+                                             None, ids))
+        bar.update(min(chunk, len(todo) - start))
+    bar.close()
+    outcomes.sort(key=lambda o: o.image_id)
+    return outcomes
 
 
 # -- cross-verification --------------------------------------------------------------------

@@ -29,15 +29,16 @@ class HeadRow:
     revision_id: int
     #: The annotator's first revision on the image: who came first is annotator A.
     first_revision_id: int
-    payload: str
+    payload: str | None
 
 
-def double_annotated_heads(project: Project) -> list[HeadRow]:
-    """The human heads of every image that two or more annotators labelled, by image."""
+def double_annotated_heads(project: Project, payload: bool = True) -> list[HeadRow]:
+    """The human heads of every image that two or more annotators labelled, by image
+    (``payload`` False: without the JSON, for callers that read ``double_annotated_fruits``)."""
     rows = project.db.conn.execute(
         "SELECT i.id, i.path, h.annotator, r.id, "
         "  (SELECT min(r2.id) FROM revisions r2 WHERE r2.image_id = i.id AND r2.annotator = h.annotator), "
-        "  r.payload "
+        f"  {'r.payload' if payload else 'NULL'} "
         "FROM images i JOIN heads h ON h.image_id = i.id JOIN revisions r ON r.id = h.revision_id "
         f"WHERE i.n_labelled >= 2 AND h.annotator != '{CONSENSUS}' ORDER BY i.id, 5",
     ).fetchall()
@@ -138,3 +139,36 @@ def compared_revision_pairs(project: Project) -> set[tuple[int, int]]:
     return {(int(a), int(b)) for a, b in project.db.conn.execute(
         "SELECT json_extract(detail, '$.a'), json_extract(detail, '$.b') FROM audit WHERE action = ?",
         (COMPARE_ACTION,))}
+
+
+#: One row per fruit of a payload, unpacked by SQLite's JSON functions (no Python parsing).
+_FRUIT_FIELDS = (
+    "'$.box.x1'", "'$.box.y1'", "'$.box.x2'", "'$.box.y2'", "'$.orientation'",
+    "'$.stem.x'", "'$.stem.y'", "'$.stem.visible'", "'$.navel.x'", "'$.navel.y'", "'$.navel.visible'",
+)
+FRUIT_COLUMNS = ("revision_id", "index", "x1", "y1", "x2", "y2", "front",
+                 "stem_x", "stem_y", "stem_visible", "navel_x", "navel_y", "navel_visible")
+
+
+def double_annotated_fruits(project: Project) -> dict[str, Any]:
+    """Every fruit of the human heads of double-annotated images as numpy columns
+    (``FRUIT_COLUMNS``), sorted by revision and fruit index; absent keypoints are NaN."""
+    import numpy as np
+
+    extract = ", ".join(f"json_extract(f.value, {p})" for p in _FRUIT_FIELDS)
+    rows = project.db.conn.execute(
+        f"SELECT r.id, f.key, {extract} "
+        "FROM images i JOIN heads h ON h.image_id = i.id JOIN revisions r ON r.id = h.revision_id, "
+        "     json_each(r.payload) f "
+        f"WHERE i.n_labelled >= 2 AND h.annotator != '{CONSENSUS}' ORDER BY r.id, f.key"
+    ).fetchall()
+    cols = list(zip(*rows)) if rows else [()] * len(FRUIT_COLUMNS)
+    out: dict[str, Any] = {}
+    for name, col in zip(FRUIT_COLUMNS, cols):
+        if name == "front":
+            out[name] = np.array([v == "front" for v in col], dtype=bool)
+        elif name in ("revision_id", "index"):
+            out[name] = np.array(col, dtype=np.int64)
+        else:  # None (absent) becomes NaN
+            out[name] = np.array(col, dtype=np.float64)
+    return out
