@@ -83,7 +83,9 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
     cam = scene.camera
     w, h = cam.width, cam.height
     hw, hh = max(2, w // 2), max(2, h // 2)
-    small = backdrop.background(rng, scene.background, hh, hw, scene.bg_brightness)
+    # the backdrop is out of focus: compose it at a quarter of the size, branches at half
+    tiny = backdrop.background(rng, scene.background, max(2, h // 4), max(2, w // 4), scene.bg_brightness)
+    small = cv2.resize(tiny, (hw, hh), interpolation=cv2.INTER_LINEAR)
     far_gain = scene.bg_brightness * (0.75 if scene.light.direction == "back" else 0.95)
     for br in scene.far_branches:
         backdrop.draw_branch(small, br.centre * (hw / w), br.width * (hw / w), br.colour, far_gain * 0.8, br.scallops)
