@@ -76,7 +76,9 @@ class FruitTruth(_Model):
     box: tuple[float, float, float, float]  #: exact silhouette extent (x1, y1, x2, y2)
     stem: KeypointTruth
     navel: KeypointTruth
-    length_px: float  #: |SN| in pixels plus the silhouette's width: a size for binning
+    #: The fruit's length 2A in pixels as sampled (side-on; for the pinhole camera at the
+    #: fruit's distance on the optical axis): a size for binning.
+    length_px: float
     occlusion: float = Field(ge=0.0, le=1.0)  #: fraction of the silhouette hidden
 
 
