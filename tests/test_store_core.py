@@ -217,12 +217,22 @@ def test_state_rule_and_filters(project: Project) -> None:
     # cross-verification: bob agrees with the one fruit → done
     project.add_verdict(ids[0], "bob", ra.id, 0, "agreed")
     assert project.image(ids[0]).state == "done"
-    # blind double annotation: two annotators → done
-    project.save(ids[1], "alice", [fruit(10)], None)
-    project.save(ids[1], "bob", [fruit(11)], None)
-    assert project.image(ids[1]).state == "done"
+    # blind double annotation: second pass under way until the comparison is logged
+    a1 = project.save(ids[1], "alice", [fruit(10)], None)
+    rb = project.save(ids[1], "bob", [fruit(11)], None)
+    assert project.image(ids[1]).state == "second_pass"
+    assert project.page("needs_second_pass", "bob") == []  # bob has done his part
+    from dfpe.store import review_queries as rq
+
+    with project.db.write() as conn:
+        rq.record_comparison(conn, ids[1], a1.id, rb.id, "carol", {})
+    assert project.image(ids[1]).state == "done"  # the trigger re-derived it
+    # a new edit by bob is not compared yet
+    rb2 = project.save(ids[1], "bob", [fruit(11.5)], rb.id)
+    assert project.image(ids[1]).state == "second_pass"
+    rb = project.undo(ids[1], "bob")
+    assert rb.id != rb2.id and project.image(ids[1]).state == "done"
     # a dispute makes it disputed until resolved into consensus
-    rb = project.head(ids[1], "bob")
     did = project.open_dispute(ids[1], "occluded_keypoint", {"fruit": 0}, project.head(ids[1], "alice").id, rb.id, 10)
     assert project.image(ids[1]).state == "disputed"
     assert [r.id for r in project.page("disputed")] == [ids[1]]
@@ -377,7 +387,7 @@ def test_migration_from_v1(tmp_path: Path) -> None:
     conn.close()
     d = dbmod.Database(path)
     assert d.conn.execute("PRAGMA user_version").fetchone()[0] == dbmod.SCHEMA_VERSION
-    assert d.conn.execute("SELECT sole_annotator FROM images").fetchone()[0] == "alice"
+    assert d.conn.execute("SELECT sole_annotator, state FROM images").fetchone() == ("alice", "labelled")
     assert d.integrity_check() == "ok"
     d.close()
     newer = sqlite3.connect(path)

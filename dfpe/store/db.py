@@ -19,13 +19,14 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from dfpe.errors import DfpeError
 
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -150,8 +151,19 @@ UPDATE images SET sole_annotator = (
     AND h.revision_id IS NOT NULL LIMIT 1) WHERE n_labelled = 1;
 """
 
-#: MIGRATIONS[v] takes a database from version v to v + 1.
-MIGRATIONS: dict[int, str] = {0: _V1, 1: _V2}
+
+def _v3() -> str:
+    """Version 3: two annotators' work counts as a finished second pass only once compared;
+    a trigger keeps the cached state right when the comparison is logged. (Re-derives every
+    image's state under the new rule.)"""
+    from dfpe.store.state import _REFRESH, _STATE, compare_trigger_sql
+
+    return compare_trigger_sql() + "\n" + _REFRESH.replace("WHERE id = ?", "") .strip() + ";\n" + \
+        _STATE.replace("WHERE id = ?", "").strip() + ";\n"
+
+
+#: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3}
 
 
 class StoreError(DfpeError):
@@ -256,7 +268,8 @@ class Database:
             if version == 0 and c.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
                 raise StoreError(f"{self.path}: an SQLite file, but not a DFPE project")
             while version < SCHEMA_VERSION:
-                for stmt in _split_sql(MIGRATIONS[version]):
+                script = MIGRATIONS[version]
+                for stmt in _split_sql(script() if callable(script) else script):
                     c.execute(stmt)
                 version += 1
                 c.execute(f"PRAGMA user_version = {version}")

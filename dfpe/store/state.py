@@ -5,16 +5,20 @@ The rule, first match wins:
 1. ``disputed``    — an open dispute exists for the image;
 2. ``done``        — a consensus revision is the consensus head;
 3. ``unlabelled``  — no human annotator's head holds a revision (``consensus`` is not human);
-4. ``done``        — the second pass happened and left no open dispute: two or more human
-                     annotators have labelled it (blind double annotation), or a reviewer
-                     other than the author gave verdicts on a labelled head covering all of
-                     its fruits (or one whole-revision verdict, ``fruit_index`` NULL);
-5. ``second_pass`` — labelled once, and the image is selected for a second pass
+4. ``done``        — the second pass happened and left no open dispute: a blind comparison
+                     of two current human heads was recorded (audit action
+                     ``blind_compare`` with ``detail.a``/``detail.b`` = their revision ids,
+                     as ``dfpe.store.review_queries.record_comparison`` writes it), or a
+                     reviewer other than the author gave verdicts on a labelled head covering
+                     all of its fruits (or one whole-revision verdict, ``fruit_index`` NULL);
+5. ``second_pass`` — a second pass is due or under way: labelled by two or more annotators
+                     but not yet compared, or labelled once and selected for a second pass
                      (``ProjectSettings.second_pass_fraction``/``second_pass_seed``);
 6. ``labelled``    — labelled once, no second pass asked for (the final state for it).
 
 The state and its inputs are cached in ``images`` columns, recomputed inside the same
-transaction as every write that can change them, so filters are one indexed query.
+transaction as every write that can change them (a trigger does it when a comparison is
+logged), so filters are one indexed query.
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ import sqlite3
 from collections.abc import Iterable
 
 from dfpe.store.models import CONSENSUS
+
+#: The audit action of a recorded blind comparison (written by ``dfpe.store.review_queries``).
+COMPARE_ACTION = "blind_compare"
 
 _REFRESH = f"""
 UPDATE images SET
@@ -40,6 +47,12 @@ UPDATE images SET
             OR (r.n_fruits > 0 AND r.n_fruits <= (
                 SELECT count(DISTINCT v.fruit_index) FROM verdicts v
                 WHERE v.revision_id = r.id AND v.reviewer != h.annotator AND v.fruit_index IS NOT NULL))))
+        OR EXISTS (
+        SELECT 1 FROM audit a WHERE a.image_id = images.id AND a.action = '{COMPARE_ACTION}'
+            AND json_extract(a.detail, '$.a') IN (SELECT revision_id FROM heads
+                WHERE image_id = images.id AND annotator != '{CONSENSUS}' AND revision_id IS NOT NULL)
+            AND json_extract(a.detail, '$.b') IN (SELECT revision_id FROM heads
+                WHERE image_id = images.id AND annotator != '{CONSENSUS}' AND revision_id IS NOT NULL))
 WHERE id = ?
 """
 
@@ -52,8 +65,8 @@ UPDATE images SET
     WHEN n_open > 0 THEN 'disputed'
     WHEN consensus THEN 'done'
     WHEN n_labelled = 0 THEN 'unlabelled'
-    WHEN n_labelled >= 2 OR reviewed THEN 'done'
-    WHEN second_pass THEN 'second_pass'
+    WHEN reviewed THEN 'done'
+    WHEN n_labelled >= 2 OR second_pass THEN 'second_pass'
     ELSE 'labelled' END
 WHERE id = ?
 """
@@ -79,3 +92,11 @@ def second_pass_selected(sha256: str, fraction: float, seed: int) -> bool:
         return False
     h = hashlib.sha256(f"{seed}:{sha256}".encode()).digest()
     return int.from_bytes(h[:8], "big") / 2.0**64 < fraction
+
+
+def compare_trigger_sql() -> str:
+    """A trigger that re-derives an image's state when a blind comparison is logged."""
+    body = (_REFRESH.replace("WHERE id = ?", "WHERE id = NEW.image_id").strip() + ";\n"
+            + _STATE.replace("WHERE id = ?", "WHERE id = NEW.image_id").strip() + ";")
+    return (f"CREATE TRIGGER audit_compare_state AFTER INSERT ON audit WHEN NEW.action = '{COMPARE_ACTION}' "
+            f"AND NEW.image_id IS NOT NULL BEGIN\n{body}\nEND;")
