@@ -225,3 +225,28 @@ def test_interrupted_run_leaves_only_whole_files(tmp_path: Path) -> None:
     for p in (out / "truth").glob("*.json"):
         read_truth(p)
     assert os.path.isdir(out / "images")
+
+
+def test_heavily_occluded_fruits_are_ignored_not_labelled() -> None:
+    s = render_sample(31, 8, (640, 640))
+    ignored = [t for t in s.truth.fruits if t.ignored]
+    assert ignored and all(t.occlusion > MAX_OCCLUSION and t.label_index is None for t in ignored)
+    assert len(s.annotation.fruits) == len(s.truth.fruits) - len(ignored)
+    boxes = {f.box.as_tuple() for f in s.annotation.fruits}
+    for t in ignored:
+        assert tuple(round(v, 2) for v in t.box) not in boxes
+        # most of its silhouette is indeed something else in the mask
+        x1, y1, x2, y2 = (int(v) for v in t.box)
+        assert (s.mask[y1:y2, x1:x2] == t.index + 1).sum() < 0.5 * (math.pi / 4) * (x2 - x1 + 1) * (y2 - y1 + 1)
+
+
+def test_sizes() -> None:
+    from dfpe.synth.dataset import parse_size, size_for
+
+    assert parse_size("1920x1080") == (1920, 1080) and parse_size("mixed") == "mixed"
+    for bad in ("640", "0x640", "axb", "99999x10"):
+        with pytest.raises(ValueError):
+            parse_size(bad)
+    picks = {size_for("mixed", 1, i) for i in range(40)}
+    assert picks == {(640, 640), (1920, 1080)}
+    assert [size_for("mixed", 1, i) for i in range(10)] == [size_for("mixed", 1, i) for i in range(10)]
