@@ -148,7 +148,8 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
     mask[occ_kind > 0] = OCCLUDER
     if scene.blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), scene.blur_sigma)
-    img = cv2.convertScaleAbs(img, alpha=scene.gain)
+    wb = scene.white_balance
+    img = cv2.multiply(img, (scene.gain * wb[0], scene.gain * wb[1], scene.gain * wb[2], 0.0))
     img = _add_noise(img, scene.noise, rng)
     return img, mask, occ_kind
 

@@ -70,6 +70,7 @@ class Scene:
     blur_sigma: float = 0.6
     noise: float = 3.0
     gain: float = 1.0
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 def unit_axis(direction_deg: float, yaw_deg: float) -> F64:
@@ -253,4 +254,6 @@ def sample_scene(camera: Camera, rng: np.random.Generator) -> Scene:
     scene.blur_sigma = float(rng.uniform(0.4, 1.0))
     scene.noise = float(rng.uniform(1.0, 5.0))
     scene.gain = float(rng.uniform(0.9, 1.1))
+    warm = float(rng.uniform(-0.08, 0.08))  # colour temperature of the light / camera
+    scene.white_balance = (1.0 + warm, 1.0, 1.0 - warm)
     return scene
