@@ -78,8 +78,9 @@ def _angles(d: NDArray) -> tuple[float, float, float]:
     return direction, _fold90(direction), yaw
 
 
-def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int16], U8]:
-    """The image, the instance mask and the occluder map (0 none, 1 leaf, 2 branch)."""
+def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int16], U8, list]:
+    """The image, the instance mask, the occluder map (0 none, 1 leaf, 2 branch) and each
+    fruit's full silhouette (patch bounds and hit mask)."""
     cam = scene.camera
     w, h = cam.width, cam.height
     hw, hh = max(2, w // 2), max(2, h // 2)
@@ -98,6 +99,7 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
         backdrop.draw_branch(img, br.centre, br.width, br.colour, lit, br.scallops)
 
     mask = np.zeros((h, w), np.int16)
+    silhouettes: list[tuple[int, int, int, int, NDArray[np.bool_]]] = []
     zbuf = np.full((h, w), np.inf, np.float32)
     for k, pf in enumerate(scene.fruits):
         x0, y0 = max(0, int(math.floor(pf.box[0]))), max(0, int(math.floor(pf.box[1])))
@@ -107,6 +109,7 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
         origin, direction = cam.ray_grid(u, v)
         hit, depth, rel = intersect(pf.spec, origin, direction)
         hit = np.broadcast_to(hit, (y1 - y0, x1 - x0))
+        silhouettes.append((y0, y1, x0, x1, hit))
         zpatch = zbuf[y0:y1, x0:x1]
         upd = hit & (depth < zpatch)
         rows, cols = np.nonzero(upd)
@@ -151,12 +154,12 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
     wb = scene.white_balance
     img = cv2.multiply(img, (scene.gain * wb[0], scene.gain * wb[1], scene.gain * wb[2], 0.0))
     img = _add_noise(img, scene.noise, rng)
-    return img, mask, occ_kind
+    return img, mask, occ_kind, silhouettes
 
 
 def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, index: int, image_rel: str) -> SynthSample:
     cam = scene.camera
-    img, mask, kind_map = _compose(scene, rng)
+    img, mask, kind_map, silhouettes = _compose(scene, rng)
     h, w = mask.shape
     fruits_truth: list[FruitTruth] = []
     labelled: list[Fruit] = []
@@ -169,12 +172,7 @@ def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, i
         direction_r, roll_r, yaw_r = _angles(d_ray)
         front = yaw_r > 0 or (yaw_r == 0 and direction_r >= 0)
         # occlusion: share of the silhouette's pixels where this fruit is not what is seen
-        x0, y0 = max(0, int(math.floor(pf.box[0]))), max(0, int(math.floor(pf.box[1])))
-        x1, y1 = min(w, int(math.ceil(pf.box[2]))), min(h, int(math.ceil(pf.box[3])))
-        u = (np.arange(x0, x1, dtype=np.float64) + 0.5)[None, :]
-        v = (np.arange(y0, y1, dtype=np.float64) + 0.5)[:, None]
-        hit, _, _ = intersect(spec, *cam.ray_grid(u, v))
-        hit = np.broadcast_to(hit, (y1 - y0, x1 - x0))
+        y0, y1, x0, x1, hit = silhouettes[k]
         full = int(hit.sum())
         seen = int((hit & (mask[y0:y1, x0:x1] == k + 1)).sum())
         occlusion = 1.0 - seen / full if full else 1.0
