@@ -112,6 +112,7 @@ def generate(path: Path, images: int, fraction: float, seed: int = 0) -> dict[st
         refresh(conn, ids)
     n = {"images": images, "fruits": 2 * images, "second_pass": sample, "bob": len(selected)}
     p.close()
+    (path / "bench_info.json").write_text(json.dumps(n))
     return n
 
 
@@ -166,13 +167,21 @@ def main(
         measure(step, path)
         return
     t0 = time.perf_counter()
-    if regenerate or not path.exists():
-        n = generate(path, images, fraction)
+    if regenerate or not (path / "bench_info.json").exists():
+        generate(path, images, fraction)
     gen_s = time.perf_counter() - t0
+    n = json.loads((path / "bench_info.json").read_text())
+    images = n["images"]
     before = _run("report", path)  # before any blind comparison: no disputes yet
     compare = _run("compare", path)
     report = _run("report", path)
-    goal = "met" if report["wall_s"] < 10 else "MISSED"
+    t1 = time.perf_counter()
+    cli = subprocess.run([str(Path(sys.executable).with_name("dfpe")), "review-report", str(path), "--out", str(OUT / "report_cli")],
+                         cwd=ROOT, capture_output=True, text=True, check=False)
+    cli_s = time.perf_counter() - t1
+    if cli.returncode != 0:
+        raise SystemExit(f"dfpe review-report failed:\n{cli.stderr}")
+    goal = "met" if report["wall_s"] < 10 and cli_s < 10 else "MISSED"
     md = f"""## review — agreement report
 
 `python -m bench.review --images {images} --fraction {fraction}`
@@ -180,7 +189,7 @@ def main(
 A generated project of {images:,} images and {2 * images:,} fruits (annotator alice), of which
 the store's reproducible sample selected {n['second_pass']:,} ({fraction:.0%}) for a second pass;
 annotator bob has labelled 80 % of those again blind (the rest still awaits its second pass), with ±2 px jitter, 3 % orientation flips, 5 %
-visibility flips and 2 % missed fruits. Generation took {gen_s:.1f} s (not measured below).
+visibility flips and 2 % missed fruits. Generation took {gen_s:.1f} s (not measured below; 0 when reused).
 Each step runs in a fresh process; peak RSS includes the interpreter and imports.
 
 | step | wall time | peak RSS |
@@ -189,7 +198,9 @@ Each step runs in a fresh process; peak RSS includes the interpreter and imports
 | blind comparison of every double-annotated image (`dfpe review-compare`), opening disputes | {compare['wall_s']:.2f} s for {compare['images']:,} images, {compare['disputes']:,} disputes | {compare['peak_rss_mb']:.0f} MB |
 | agreement report with those disputes (`dfpe review-report`) | **{report['wall_s']:.2f} s** (summary {report['summary_s']:.2f} s) | {report['peak_rss_mb']:.0f} MB |
 
-Goal: the report under 10 s — **{goal}** ({report['wall_s']:.2f} s).
+| the whole command `dfpe review-report PROJECT --out DIR` (interpreter start and imports included) | **{cli_s:.2f} s** | — |
+
+Goal: the report under 10 s — **{goal}** ({report['wall_s']:.2f} s in-process, {cli_s:.2f} s as a command).
 Pairs: {', '.join(f"{lab}: {m:,} fruit pairs, κ orientation {ko:.3f}, κ visibility {kv:.3f}" for lab, m, ko, kv in report['pairs'])};
 {report['open_disputes']:,} open disputes; {report['awaiting']:,} images awaiting a second pass.
 """

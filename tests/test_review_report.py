@@ -84,7 +84,9 @@ def test_summary_kappa_and_counts_by_hand(project: Project) -> None:
     assert s.disputes["open"] == 4
     assert s.disputes["by_primary_cause"]["orientation"]["open"] == 1
     assert s.disputes["by_pair"]["alice vs bob (blind)"]["open"] == 2
-    assert s.awaiting_second_pass == 2 and len(s.awaiting_paths) == 2
+    # images 3 and 4 wait for a second person; image 1 (labelled twice) for its comparison
+    assert s.awaiting_second_pass == 3 and len(s.awaiting_paths) == 3
+    assert s.awaiting_comparison == 1
     assert s.awaiting_by_annotator == {"alice": 2}
     json.loads(s.to_json())  # JSON-clean (no NaN, no numpy types)
 
@@ -95,7 +97,7 @@ def test_review_report_command_writes_html_json_csv(project: Project, tmp_path: 
     assert res.exit_code == 0, res.output
     assert "κ orientation 0.667" in res.output
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["awaiting_second_pass"] == 2 and len(summary["pairs"]) == 2
+    assert summary["awaiting_second_pass"] == 3 and len(summary["pairs"]) == 2
     html = (out / "index.html").read_text()
     pngs = re.findall(r"src=['\"]([^'\"]+\.png)['\"]", html)
     assert len(pngs) == 3
@@ -107,7 +109,7 @@ def test_review_report_command_writes_html_json_csv(project: Project, tmp_path: 
     flipped = [r for r in rows if r["orientation_a"] != r["orientation_b"]]
     assert len(flipped) == 1 and flipped[0]["causes"] == "orientation"
     with open(out / "awaiting_second_pass.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 2
+        assert len(list(csv.DictReader(fh))) == 3
     with open(out / "annotator_pairs.csv") as fh:
         pairs = list(csv.DictReader(fh))
     assert float(pairs[0]["kappa_visibility"]) == pytest.approx(0.75, abs=1e-3)
@@ -118,6 +120,7 @@ def test_cli_compare_disputes_resolve(project: Project, tmp_path: Path) -> None:
     res = r.invoke(app, ["review-compare", str(project.root), "-q", "--by", "lead"])
     assert res.exit_code == 0, res.output
     assert "2 double-annotated images, 1 compared now" in res.output and "0 disputes opened" in res.output
+    assert project.image_count("done") >= 1  # the identical pair is done once compared
     res = r.invoke(app, ["disputes", str(project.root), "--json"])
     queue = json.loads(res.output)
     assert len(queue) == 4 and queue[0]["priority"] >= queue[-1]["priority"]

@@ -34,6 +34,12 @@ def _csv(rows: list[dict[str, Any]], columns: list[str] | tuple[str, ...]) -> st
     return buf.getvalue()
 
 
+def _cause_list(s: AgreementSummary) -> list[str]:
+    """Our causes in queue order, then any other cause the store holds (older tools, imports)."""
+    extra = sorted((set(s.disputes["by_cause"]) | set(s.disputes["by_primary_cause"])) - set(CAUSE_NAMES))
+    return list(CAUSE_NAMES) + extra
+
+
 def _csv_columns(columns: dict[str, list[Any]]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -94,7 +100,7 @@ def causes_figure(s: AgreementSummary) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = list(CAUSE_NAMES)
+    names = _cause_list(s)
     by = s.disputes["by_cause"]
     opened = [by.get(c, {}).get("open", 0) for c in names]
     resolved = [by.get(c, {}).get("resolved", 0) for c in names]
@@ -155,7 +161,7 @@ def render_html(s: AgreementSummary, figures: dict[str, bytes]) -> str:
     cause_rows = "".join(
         f"<tr><td>{e(c)}</td><td>{d['by_cause'].get(c, {}).get('open', 0)}</td><td>{d['by_cause'].get(c, {}).get('resolved', 0)}</td>"
         f"<td>{d['by_primary_cause'].get(c, {}).get('open', 0)}</td><td>{d['by_primary_cause'].get(c, {}).get('resolved', 0)}</td></tr>"
-        for c in CAUSE_NAMES
+        for c in _cause_list(s)
     )
     waiting = "".join(f"<li>{e(pth)}</li>" for pth in s.awaiting_paths)
     more = s.awaiting_second_pass - len(s.awaiting_paths)
@@ -181,7 +187,9 @@ come from cross-verification verdicts (the reviewer saw A's work: biased towards
 <table><tr><th>cause</th><th>open (any)</th><th>resolved (any)</th><th>open (primary)</th><th>resolved (primary)</th></tr>{cause_rows}</table>
 <img src="disputes_by_cause.png" alt="disputes by cause">
 <h2>Awaiting a second pass</h2>
-<p>{s.awaiting_second_pass} images; by who labelled them: {e(', '.join(f'{k} {v}' for k, v in s.awaiting_by_annotator.items()) or 'none')}.
+<p>{s.awaiting_second_pass} images: {s.awaiting_second_pass - s.awaiting_comparison} labelled once, waiting for a second
+person (by who labelled them: {e(', '.join(f'{k} {v}' for k, v in s.awaiting_by_annotator.items()) or 'none')}), and
+{s.awaiting_comparison} labelled twice, waiting for the blind comparison (<code>dfpe review-compare</code>).
 The full list is in <code>awaiting_second_pass.csv</code>.</p>
 <ul>{waiting}</ul>{f'<p>… and {more} more.</p>' if more > 0 else ''}
 </body></html>
@@ -210,7 +218,7 @@ def write_report(s: AgreementSummary, out: str | Path, awaiting_all: list[str] |
          "resolved": s.disputes["by_cause"].get(c, {}).get("resolved", 0),
          "open_primary": s.disputes["by_primary_cause"].get(c, {}).get("open", 0),
          "resolved_primary": s.disputes["by_primary_cause"].get(c, {}).get("resolved", 0)}
-        for c in CAUSE_NAMES
+        for c in _cause_list(s)
     ]
     put("disputes_by_cause.csv", _csv(cause_rows, ("cause", "open", "resolved", "open_primary", "resolved_primary")))
     waiting = awaiting_all if awaiting_all is not None else s.awaiting_paths

@@ -106,6 +106,8 @@ class AgreementSummary:
     awaiting_second_pass: int
     awaiting_paths: list[str]
     awaiting_by_annotator: dict[str, int]
+    #: Of those awaiting: labelled by two people, waiting only for the blind comparison.
+    awaiting_comparison: int
     pairs: list[PairSummary]
     disputes: dict[str, Any]
     verdicts: dict[str, dict[str, int]]
@@ -356,7 +358,7 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
         )
         columns = _merge_columns(columns, _pair_columns(groups_c, comp_c, ig_c_arr, paths_c))
 
-    n_wait, wait_paths, wait_by = rq.awaiting_second_pass(project, awaiting_limit)
+    n_wait, wait_paths, wait_by, wait_compare = rq.awaiting_second_pass(project, awaiting_limit)
     return AgreementSummary(
         project=str(project.root),
         generated_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -367,6 +369,7 @@ def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementS
         awaiting_second_pass=int(n_wait),
         awaiting_paths=wait_paths,
         awaiting_by_annotator=wait_by,
+        awaiting_comparison=wait_compare,
         pairs=pairs,
         disputes=_disputes_summary(project),
         verdicts=verdicts,

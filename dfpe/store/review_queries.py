@@ -16,9 +16,7 @@ from typing import Any
 from dfpe.store.base import audit
 from dfpe.store.models import CONSENSUS
 from dfpe.store.project import Project
-
-#: The audit action a blind comparison leaves, so it is never run twice on the same revisions.
-COMPARE_ACTION = "blind_compare"
+from dfpe.store.state import COMPARE_ACTION  # the store's state rule watches for this action
 
 
 @dataclass(frozen=True)
@@ -91,18 +89,23 @@ def dispute_cause_counts(project: Project) -> list[dict[str, Any]]:
     return out
 
 
-def awaiting_second_pass(project: Project, limit: int = 200) -> tuple[int, list[str], dict[str, int]]:
-    """(count, the first ``limit`` paths, count by the annotator who labelled them) of the
-    images selected for a second pass that only one person has labelled."""
+def awaiting_second_pass(project: Project, limit: int = 200) -> tuple[int, list[str], dict[str, int], int]:
+    """Images whose second pass is due: (count, the first ``limit`` paths (-1: all), count by
+    the annotator who labelled them, how many of them are labelled twice but not compared).
+
+    The store's ``second_pass`` state covers both: selected and labelled once (waiting for
+    a second person), and labelled by two people whose work has not been compared yet.
+    """
     conn = project.db.conn
-    n = conn.execute("SELECT count(*) FROM images WHERE state = 'second_pass'").fetchone()[0]
+    n, twice = conn.execute(
+        "SELECT count(*), coalesce(sum(n_labelled >= 2), 0) FROM images WHERE state = 'second_pass'").fetchone()
     paths = [r[0] for r in conn.execute(
         "SELECT path FROM images WHERE state = 'second_pass' ORDER BY id LIMIT ?", (int(limit),))]
     by = dict(conn.execute(
         "SELECT h.annotator, count(*) FROM images i JOIN heads h ON h.image_id = i.id "
-        f"WHERE i.state = 'second_pass' AND h.annotator != '{CONSENSUS}' AND h.revision_id IS NOT NULL "
-        "GROUP BY h.annotator ORDER BY h.annotator").fetchall())
-    return n, paths, by
+        f"WHERE i.state = 'second_pass' AND i.n_labelled = 1 AND h.annotator != '{CONSENSUS}' "
+        "AND h.revision_id IS NOT NULL GROUP BY h.annotator ORDER BY h.annotator").fetchall())
+    return int(n), paths, by, int(twice)
 
 
 def comparison_recorded(conn: sqlite3.Connection, image_id: int, a_revision_id: int, b_revision_id: int) -> bool:
