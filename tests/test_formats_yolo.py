@@ -305,3 +305,41 @@ def test_labels_never_use_too_few_digits() -> None:
     line = fruits_to_yolo_lines([f], 20000, 15000)[0]
     assert max(len(t.split(".")[1]) for t in line.split() if "." in t) == 9
     json.dumps(line)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_EDGE = st.sampled_from([0.0, -0.0, 1.0, 2.0, 3.0, 0.5, 1.01, 1.0100001, -0.01, -0.0100001, 1e-9, 0.999,
+                         float("nan"), float("inf"), -float("inf")])
+_VALUE = st.one_of(_EDGE, st.floats(-0.5, 2.5, allow_nan=False))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.lists(_VALUE, min_size=16, max_size=18), min_size=0, max_size=4), st.sampled_from([1, 2]),
+       st.booleans())
+def test_validator_fast_path_agrees_with_the_worded_one(rows: list[list[float]], nc: int, dup: bool) -> None:
+    from dfpe.formats.yolo import _all_valid, _problems
+
+    lines = [" ".join(repr(v) for v in r) for r in rows]
+    if dup and lines:
+        lines.append(lines[0])
+    text = "\n".join(lines)
+    assert _all_valid(text, nc) == (not _problems(text, nc, "h.txt"))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 16), _EDGE, st.sampled_from([1, 2]), st.booleans())
+def test_validator_paths_agree_near_valid_rows(seed: int, index: int, value: float, nc: int, perturb: bool) -> None:
+    from dfpe.formats.yolo import _all_valid, _problems
+
+    ann = scene(640, 480, seed=seed % 50)
+    lines = fruits_to_yolo_lines(ann.fruits, 640, 480, single_class=nc == 1)
+    if perturb:
+        parts = lines[seed % len(lines)].split()
+        parts[index] = repr(value)
+        lines[seed % len(lines)] = " ".join(parts)
+    text = "\n".join(lines)
+    assert _all_valid(text, nc) == (not _problems(text, nc, "h.txt"))
+    if not perturb:
+        assert _all_valid(text, nc)

@@ -20,6 +20,7 @@ close call, is reported.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,8 @@ SINGLE_COST = 0.25
 CLOSE_CALL = 0.02
 #: Clusters with more stem assignments than this are solved approximately (and say so).
 MAX_ENUMERATION = 4096
+#: Clusters with at most this many joint (stem, navel) combinations are brute-forced exactly.
+BRUTE_FORCE_LIMIT = 20_000
 _FORBIDDEN = 1e6
 
 
@@ -76,9 +79,55 @@ class _Cluster:
     def __init__(self, boxes: list[int], stems: list[int], navels: list[int], cs: NDArray[np.bool_],
                  cn: NDArray[np.bool_], pair: NDArray[np.float64]) -> None:
         self.boxes, self.stems, self.navels = boxes, stems, navels
-        self.cs = cs[np.ix_(stems, boxes)]  # local S×B containment
-        self.cn = cn[np.ix_(navels, boxes)]
-        self.pair = pair[np.ix_(stems, navels, boxes)] if stems and navels else np.zeros((len(stems), len(navels), len(boxes)))
+        self.cs = cs[stems][:, boxes]  # local S×B containment
+        self.cn = cn[navels][:, boxes]
+        self.pair = (pair[stems][:, navels][:, :, boxes] if stems and navels
+                     else np.zeros((len(stems), len(navels), len(boxes))))
+
+    def brute_force(self) -> tuple[NDArray[np.int64], NDArray[np.int64], float, float] | None:
+        """Exact over every (stem, navel) assignment in plain Python — cheapest for the small
+        clusters real images have; None when the cluster is too big for it."""
+        nb = len(self.boxes)
+        s_choices = [[b for b in range(nb) if row[b]] + [-1] for row in self.cs.tolist()]
+        n_choices = [[b for b in range(nb) if row[b]] + [-1] for row in self.cn.tolist()]
+        total = 1
+        for ch in s_choices + n_choices:
+            total *= len(ch)
+        if total > BRUTE_FORCE_LIMIT:
+            return None
+
+        def maps(choices: list[list[int]]) -> list[tuple[tuple[int, ...], int]]:
+            out = []
+            for combo in itertools.product(*choices):
+                used = [b for b in combo if b >= 0]
+                if len(used) != len(set(used)):
+                    continue
+                per_box = [-1] * nb
+                for i, b in enumerate(combo):
+                    if b >= 0:
+                        per_box[b] = i
+                out.append((tuple(per_box), len(combo) - len(used)))
+            return out
+
+        pair = self.pair.tolist()
+        best = (np.inf, (), ())
+        second = np.inf
+        n_maps = maps(n_choices)
+        for s_box, s_un in maps(s_choices):
+            for n_box, n_un in n_maps:
+                cost = UNASSIGNED_COST * (s_un + n_un)
+                for b in range(nb):
+                    si, ni = s_box[b], n_box[b]
+                    if si >= 0 and ni >= 0:
+                        cost += pair[si][ni][b]
+                    elif si >= 0 or ni >= 0:
+                        cost += SINGLE_COST
+                if cost < best[0] - 1e-12:
+                    second = min(second, best[0])
+                    best = (cost, s_box, n_box)
+                else:
+                    second = min(second, cost)
+        return (np.array(best[1], dtype=np.int64), np.array(best[2], dtype=np.int64), float(best[0]), float(second))
 
     def _best_second(self, fixed: NDArray[np.int64], free_c: NDArray[np.bool_],
                      cost_with: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
@@ -116,6 +165,9 @@ class _Cluster:
     def solve(self) -> tuple[NDArray[np.int64], NDArray[np.int64], float, float, bool]:
         """(stem per box, navel per box, best cost, second-best cost or inf, exact?)."""
         nb = len(self.boxes)
+        brute = self.brute_force()
+        if brute is not None:
+            return (*brute, True)
         choices = self._stem_choices()
         count = 1
         for ch in choices:
@@ -197,9 +249,134 @@ def _clusters(cs: NDArray[np.bool_], cn: NDArray[np.bool_]) -> list[tuple[list[i
     return list(groups.values())
 
 
+#: Inputs up to this many box–point pairs take the pure-Python path (numpy's per-call cost
+#: dominates on a handful of fruits); both paths give identical assignments (tested).
+SMALL_PROBLEM = 400
+
+
+def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: list[list[float]],
+                  tol: float) -> Assignment | None:
+    """The same algorithm in plain Python for small inputs; None if a cluster is too big for
+    brute force (then the numpy path runs)."""
+    nb = len(boxes)
+    inside = [[b for b, (x1, y1, x2, y2) in enumerate(boxes)
+               if x1 - tol <= x <= x2 + tol and y1 - tol <= y <= y2 + tol] for x, y in stems + navels]
+    ns = len(stems)
+    s_in, n_in = inside[:ns], inside[ns:]
+    result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
+    for kind, cand in (("stem", s_in), ("navel", n_in)):
+        for p, c in enumerate(cand):
+            if not c:
+                result.notes.append((kind, p, "outside", (), -1))
+    # Clusters: boxes linked by points inside several of them.
+    parent = list(range(nb))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for c in inside:
+        for b in c[1:]:
+            ra, rb = find(c[0]), find(b)
+            if ra != rb:
+                parent[rb] = ra
+    clusters: dict[int, tuple[list[int], list[int], list[int]]] = {}
+    for b in range(nb):
+        clusters.setdefault(find(b), ([], [], []))[0].append(b)
+    for kind, cand in ((1, s_in), (2, n_in)):
+        for p, c in enumerate(cand):
+            if c:
+                clusters[find(c[0])][kind].append(p)
+    centre = [((x1 + x2) / 2.0, (y1 + y2) / 2.0, math.hypot(x2 - x1, y2 - y1)) for x1, y1, x2, y2 in boxes]
+    for bl, sl, nl in clusters.values():
+        if not sl and not nl:
+            continue
+        if len(bl) == 1 and len(sl) <= 1 and len(nl) <= 1:  # nothing to choose
+            if sl:
+                result.stem_of_box[bl[0]] = sl[0]
+            if nl:
+                result.navel_of_box[bl[0]] = nl[0]
+            continue
+        local = {b: i for i, b in enumerate(bl)}
+        s_choices = [[local[b] for b in s_in[p]] + [-1] for p in sl]
+        n_choices = [[local[b] for b in n_in[p]] + [-1] for p in nl]
+        total = 1
+        for ch in s_choices + n_choices:
+            total *= len(ch)
+        if total > BRUTE_FORCE_LIMIT:
+            return None
+        k = len(bl)
+
+        def maps(choices: list[list[int]]) -> list[tuple[tuple[int, ...], int]]:
+            out = []
+            for combo in itertools.product(*choices):
+                used = [b for b in combo if b >= 0]
+                if len(used) != len(set(used)):
+                    continue
+                per_box = [-1] * k
+                for i, b in enumerate(combo):
+                    if b >= 0:
+                        per_box[b] = i
+                out.append((tuple(per_box), len(combo) - len(used)))
+            return out
+
+        pair: dict[tuple[int, int, int], float] = {}
+        for i, sp in enumerate(sl):
+            sx, sy = stems[sp]
+            for j, npi in enumerate(nl):
+                nx, ny = navels[npi]
+                for lb, b in enumerate(bl):
+                    cx, cy, diag = centre[b]
+                    pair[i, j, lb] = math.hypot((sx + nx) / 2.0 - cx, (sy + ny) / 2.0 - cy) / diag
+        best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
+        second = math.inf
+        n_maps = maps(n_choices)
+        for s_box, s_un in maps(s_choices):
+            for n_box, n_un in n_maps:
+                cost = UNASSIGNED_COST * (s_un + n_un)
+                for lb in range(k):
+                    si, ni = s_box[lb], n_box[lb]
+                    if si >= 0 and ni >= 0:
+                        cost += pair[si, ni, lb]
+                    elif si >= 0 or ni >= 0:
+                        cost += SINGLE_COST
+                if cost < best[0] - 1e-12:
+                    second = min(second, best[0])
+                    best = (cost, s_box, n_box)
+                else:
+                    second = min(second, cost)
+        if k > 1 and second - best[0] < CLOSE_CALL:
+            result.close_calls.append((tuple(bl), float(second - best[0])))
+        for lb, b in enumerate(bl):
+            if best[1][lb] >= 0:
+                result.stem_of_box[b] = sl[best[1][lb]]
+            if best[2][lb] >= 0:
+                result.navel_of_box[b] = nl[best[2][lb]]
+    for kind, cand, of_box in (("stem", s_in, result.stem_of_box), ("navel", n_in, result.navel_of_box)):
+        chosen = {int(p): b for b, p in enumerate(of_box.tolist()) if p >= 0}
+        for p, c in enumerate(cand):
+            if not c:
+                continue
+            got = chosen.get(p, -1)
+            if got < 0:
+                result.notes.append((kind, p, "unassigned", tuple(c), -1))
+            elif len(c) > 1:
+                result.notes.append((kind, p, "ambiguous", tuple(c), got))
+    return result
+
+
 def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], navels: NDArray[np.float64],
-                     tol: float) -> Assignment:
+                     tol: float, small_path: bool = True) -> Assignment:
     """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2)."""
+    if small_path:
+        bl_, sl_, nl_ = (np.asarray(a, dtype=np.float64).reshape(-1, d).tolist()
+                         for a, d in ((boxes, 4), (stems, 2), (navels, 2)))
+        if len(bl_) * (len(sl_) + len(nl_)) <= SMALL_PROBLEM:
+            small = _assign_small(bl_, sl_, nl_, tol)
+            if small is not None:
+                return small
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     stems = np.asarray(stems, dtype=np.float64).reshape(-1, 2)
     navels = np.asarray(navels, dtype=np.float64).reshape(-1, 2)
@@ -223,6 +400,12 @@ def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], nav
     pair = _pair_cost(stems, navels, boxes) if len(stems) and len(navels) else np.zeros((len(stems), len(navels), nb))
     for bl, sl, nl in _clusters(cs, cn):
         if not sl and not nl:
+            continue
+        if len(bl) == 1 and len(sl) <= 1 and len(nl) <= 1:  # nothing to choose
+            if sl:
+                result.stem_of_box[bl[0]] = sl[0]
+            if nl:
+                result.navel_of_box[bl[0]] = nl[0]
             continue
         cl = _Cluster(bl, sl, nl, cs, cn, pair)
         stem_of, navel_of, best, second, exact = cl.solve()

@@ -98,11 +98,12 @@ def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (),
     files = _labelme_files(src)
     base = src if src.is_dir() else src.parent
     allowed = [base, *roots]
+    cache: dict[str, str] = {}
 
     def gen() -> Iterator[Source]:
         for f in files:
             try:
-                r = read_labelme(f, roots=allowed, annotator=annotator, check_image=check_image)
+                r = read_labelme(f, roots=allowed, annotator=annotator, check_image=check_image, path_cache=cache)
                 blob = None
                 if not r.image_exists and r.image_data:
                     try:

@@ -21,6 +21,7 @@ import base64
 import binascii
 import json
 import math
+import os
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -113,6 +114,11 @@ def _points(v: Any, path: Path, where: str) -> list[tuple[float, float]]:
         raise FormatError(path, f"{where}.points is {type(v).__name__}, not a list")
     out = []
     for i, p in enumerate(v):
+        if type(p) is list and len(p) == 2:  # fast path: two in-range floats (NaN fails the test)
+            x, y = p
+            if type(x) is float and type(y) is float and -MAX_COORD <= x <= MAX_COORD and -MAX_COORD <= y <= MAX_COORD:
+                out.append((x, y))
+                continue
         if not isinstance(p, list) or len(p) != 2:
             raise FormatError(path, f"{where}.points[{i}] = {p!r:.60} is not an [x, y] pair")
         out.append((_number(p[0], path, f"{where}.points[{i}][0]"), _number(p[1], path, f"{where}.points[{i}][1]")))
@@ -132,35 +138,54 @@ def _size_field(doc: dict[str, Any], key: str, path: Path) -> int | None:
     return v
 
 
-def _within(p: Path, roots: Sequence[Path]) -> Path | None:
-    """The deepest root that contains ``p`` (both resolved), or None."""
+def _within(p: str, roots: Sequence[str]) -> str | None:
+    """The deepest root that contains ``p`` (all resolved, absolute strings), or None."""
     best = None
     for r in roots:
-        if p == r or p.is_relative_to(r):
-            if best is None or len(r.parts) > len(best.parts):
+        if p == r or p.startswith(r if r.endswith(os.sep) else r + os.sep):
+            if best is None or len(r) > len(best):
                 best = r
     return best
 
 
-def resolve_image_path(json_path: Path, image_path: str, roots: Sequence[Path]) -> tuple[Path, Path]:
-    """(resolved image path, the root containing it); FormatError when it escapes every root."""
+def _realpath(p: str, cache: dict[str, str] | None) -> str:
+    """os.path.realpath, with the folder part memoised in ``cache`` (one conversion's worth:
+    thousands of images share a folder, and realpath lstat()s every component)."""
+    if cache is None:
+        return os.path.realpath(p)
+    head, name = os.path.split(p)
+    real_head = cache.get(head)
+    if real_head is None:
+        real_head = cache[head] = os.path.realpath(head)
+    joined = os.path.join(real_head, name)
+    if name in ("", ".", "..") or os.path.islink(joined):
+        return os.path.realpath(joined)
+    return joined
+
+
+def resolve_image_path(json_path: Path, image_path: str, roots: Sequence[str | Path],
+                       cache: dict[str, str] | None = None) -> tuple[Path, Path]:
+    """(resolved image path, the root containing it); FormatError when it escapes every root.
+
+    ``roots`` must be resolved already. ``cache`` (optional, per batch) memoises folder
+    resolution; the file itself is always checked for being a symlink.
+    """
     if not isinstance(image_path, str) or not image_path.strip():
         raise FormatError(json_path, f"imagePath = {image_path!r:.60} is not a non-empty string")
     if len(image_path) > MAX_PATH_CHARS or "\x00" in image_path:
         raise FormatError(json_path, "imagePath is too long or contains a NUL byte")
     rel = image_path.replace("\\", "/")  # LabelMe on Windows writes backslashes
-    candidate = Path(rel)
-    if not candidate.is_absolute():
-        candidate = json_path.parent / candidate
+    candidate = rel if os.path.isabs(rel) else os.path.join(json_path.parent, rel)
     try:
-        resolved = candidate.resolve()  # follows symlinks: a link pointing out is an escape too
-    except (OSError, RuntimeError) as exc:
+        # Follows symlinks: a link pointing out of the roots is an escape too.
+        resolved = _realpath(candidate, cache)
+    except (OSError, RuntimeError, ValueError) as exc:
         raise FormatError(json_path, f"imagePath {image_path!r} cannot be resolved: {exc}") from None
-    root = _within(resolved, roots)
+    root = _within(resolved, [str(r) for r in roots])
     if root is None:
         shown = ", ".join(str(r) for r in roots)
         raise FormatError(json_path, f"imagePath {image_path!r} resolves to {resolved}, outside the allowed folder(s) {shown}")
-    return resolved, root
+    return Path(resolved), Path(root)
 
 
 def _validation_message(exc: ValidationError) -> str:
@@ -177,14 +202,17 @@ def _fmt(x: float, y: float) -> str:
 
 
 def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",
-                 check_image: bool = True) -> LabelmeResult:
+                 check_image: bool = True, *, path_cache: dict[str, str] | None = None) -> LabelmeResult:
     """Read one LabelMe JSON into an :class:`Annotation` (see the module docstring).
 
     ``check_image=False`` trusts imageWidth/imageHeight and never opens the image (faster on
     huge folders whose images were checked already); the default verifies them.
+
+    ``path_cache``: pass one dict to a batch of calls to memoise folder resolution.
     """
     path = Path(path).absolute()
-    root_list = [Path(r).resolve() for r in roots] if roots else [path.parent.resolve()]
+    root_list = [_realpath(os.path.abspath(r), path_cache) for r in roots] if roots \
+        else [_realpath(str(path.parent), path_cache)]
     doc = _load_json(path)
     if not isinstance(doc, dict):
         raise FormatError(path, f"top level is a JSON {type(doc).__name__}, not an object")
@@ -201,14 +229,14 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
         raise FormatError(path, f"{len(shapes):,} shapes, more than the {MAX_SHAPES:,} allowed")
     if "imagePath" not in doc:
         raise FormatError(path, "missing key 'imagePath'")
-    image_path, root = resolve_image_path(path, doc["imagePath"], root_list)
+    image_path, root = resolve_image_path(path, doc["imagePath"], root_list, path_cache)
     width_j = _size_field(doc, "imageWidth", path)
     height_j = _size_field(doc, "imageHeight", path)
     image_data = doc.get("imageData")
     if image_data is not None and not isinstance(image_data, str):
         raise FormatError(path, f"imageData is a {type(image_data).__name__}, not a base64 string or null")
 
-    exists = image_path.is_file()
+    exists = os.path.isfile(image_path)
     real: tuple[int, int] | None = None
     source = ""
     if exists and (check_image or width_j is None or height_j is None):
@@ -320,7 +348,8 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
         names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
         warnings.append(f"{path}: {len(cluster)} overlapping boxes ({names}); assignment solved approximately")
 
-    rel = image_path.relative_to(root).as_posix() if image_path != root else image_path.name
+    ip, rp = str(image_path), str(root)
+    rel = ip[len(rp):].lstrip(os.sep).replace(os.sep, "/") if ip != rp else image_path.name
     try:
         fruits = []
         for b, (x1, y1, x2, y2) in enumerate(boxes):

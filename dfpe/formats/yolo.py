@@ -21,7 +21,9 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import re
 import shutil
+import struct
 import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -55,11 +57,6 @@ _BACK_SLOTS = (11, 14)  # k3 (stem), k4 (navel)
 _INT_COLUMNS = frozenset({0, 7, 10, 13, 16})
 
 
-def _num(v: float) -> str:
-    s = f"{v:.9f}".rstrip("0").rstrip(".")
-    return "0" if s in ("", "-0") else s
-
-
 def fruits_to_array(fruits: Iterable[Fruit], width: int, height: int, single_class: bool = False) -> np.ndarray:
     """N×17 float array of normalised labels (clipped to the image)."""
     fruits = list(fruits)
@@ -89,8 +86,17 @@ def fruits_to_array(fruits: Iterable[Fruit], width: int, height: int, single_cla
     return out
 
 
+_ROW_FORMAT = " ".join("%d" if i in _INT_COLUMNS else "%.9f" for i in range(COLUMNS))
+# Zeros ending a token after its decimal point (every float token has one; integer tokens
+# are 0, 1 or 2 and are never touched), then a point left bare.
+_TRAILING_ZEROS = re.compile(r"(?:(?<=\.)|(?<=[1-9]))0+(?= |$)")
+_BARE_POINT = re.compile(r"\.(?= |$)")
+
+
 def _row_text(row: np.ndarray) -> str:
-    return " ".join(str(int(v)) if i in _INT_COLUMNS else _num(float(v)) for i, v in enumerate(row))
+    """One label line: 9 decimals, trailing zeros dropped (``0.500000000`` → ``0.5``, ``0 0 0``)."""
+    text = _ROW_FORMAT % tuple(row.tolist())
+    return _BARE_POINT.sub("", _TRAILING_ZEROS.sub("", text))
 
 
 def fruits_to_yolo_lines(fruits: Iterable[Fruit], width: int, height: int, single_class: bool = False) -> list[str]:
@@ -103,6 +109,11 @@ def validate_yolo_labels(text: str, nc: int, path: str | Path = "<labels>") -> l
 
     Empty list = valid. Each problem names the file and the line.
     """
+    return [] if _all_valid(text, nc) else _problems(text, nc, path)
+
+
+def _problems(text: str, nc: int, path: str | Path) -> list[str]:
+    """The line-by-line validator that words every problem (the slow path)."""
     problems: list[str] = []
     if len(text) > MAX_LABEL_BYTES:
         return [f"{path}: label file is {len(text):,} characters, more than {MAX_LABEL_BYTES:,}"]
@@ -152,6 +163,48 @@ def validate_yolo_labels(text: str, nc: int, path: str | Path = "<labels>") -> l
         else:
             seen[key] = ln
     return problems
+
+
+def _all_valid(text: str, nc: int) -> bool:
+    """Fast path of the validator: True only when every rule holds (any doubt → False, and
+    the line-by-line check words the problems). Plain Python: label files are a few lines."""
+    if len(text) > MAX_LABEL_BYTES:
+        return False
+    hi = max(nc, 2)  # nothing valid exceeds the class count or v = 2; NaN and inf fail too
+    lo = -TOLERANCE
+    top = 1 + TOLERANCE
+    seen: set[tuple[float, ...]] = set()
+    n = 0
+    for line in text.splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        n += 1
+        if len(parts) != COLUMNS or n > MAX_LABEL_LINES:
+            return False
+        try:
+            v = [float(p) for p in parts]
+        except ValueError:
+            return False
+        for x in v:
+            if not lo <= x <= hi:
+                return False
+        c, cx, cy, w, h = v[0], v[1], v[2], v[3], v[4]
+        if not (c.is_integer() and c < nc and w > 0 and h > 0 and cx - w / 2 >= lo and cy - h / 2 >= lo
+                and cx + w / 2 <= top and cy + h / 2 <= top):
+            return False
+        if max(v[5], v[6], v[8], v[9], v[11], v[12], v[14], v[15]) > top:
+            return False
+        if not (v[7] in _VIS and v[10] in _VIS and v[13] in _VIS and v[16] in _VIS):
+            return False
+        key = struct.unpack("17f", struct.pack("17f", *v))  # float32 rows, as Ultralytics compares (-0 == 0)
+        if key in seen:
+            return False
+        seen.add(key)
+    return True
+
+
+_VIS = (0.0, 1.0, 2.0)
 
 
 def _as_line(problem: str, path: str | Path) -> str:

@@ -1,0 +1,209 @@
+"""Benchmark: 8,476 LabelMe files (the paper's dataset size) → a YOLO dataset.
+
+Side by side in one run, on the same generated folder, interleaved and repeated:
+
+* the I/O floor: a loop that only ``json.load``s every file;
+* ``dfpe.formats.convert.convert(..., to="yolo")``: the whole pipeline (read + checks +
+  keypoint assignment + models + labels + validator + image links + data.yaml + rename),
+  once with the default image-header check and once trusting imageWidth/imageHeight.
+
+The folder: ``labels/*.json`` (LabelMe 5.2.1, imageData null, 4 fruits each, one overlapping
+pair per image so the assignment solver runs) and ``images/*.jpg``, 8,476 distinct files
+that are copies of one 320×240 JPEG (every header read is a real open of its own file). An
+``--embed`` variant stores the image as base64 imageData too (LabelMe's default), which
+makes the floor heavier and the ratio kinder; the lean variant is the demanding one.
+
+Peak memory is measured in separate passes under ``tracemalloc`` (Python allocations), so
+that the tracing cost stays out of the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import resource
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+N_PAPER = 8476
+
+
+def _fruit_shapes(rng: np.random.Generator, w: int, h: int) -> list[dict]:
+    shapes = []
+    centres = [(0.3 * w, 0.3 * h), (0.36 * w, 0.34 * h), (0.7 * w, 0.7 * h), (0.75 * w, 0.25 * h)]
+    for i, (cx, cy) in enumerate(centres):
+        hw, hh = rng.uniform(0.08, 0.12) * w, rng.uniform(0.08, 0.12) * h
+        t, a = rng.uniform(0.3, 0.9), rng.uniform(0, 2 * np.pi)
+        dx, dy = t * hw * np.cos(a), t * hh * np.sin(a)
+        shapes.append({"label": "dragon_fruit", "points": [[cx - hw, cy - hh], [cx + hw, cy + hh]], "group_id": i % 2,
+                       "description": "", "shape_type": "rectangle", "flags": {}, "mask": None})
+        for name, sx, sy, gid in (("stem", cx + dx, cy + dy, int(rng.random() < 0.3)), ("navel", cx - dx, cy - dy, 0)):
+            shapes.append({"label": name, "points": [[sx, sy]], "group_id": gid, "description": "",
+                           "shape_type": "point", "flags": {}, "mask": None})
+    rng.shuffle(shapes)
+    return shapes
+
+
+def generate(root: Path, n: int, embed: bool) -> tuple[int, int]:
+    """Write the folder; returns (total JSON bytes, image bytes each)."""
+    import cv2
+
+    w, h = 320, 240
+    rng = np.random.default_rng(0)
+    img = np.full((h, w, 3), 90, np.uint8)
+    img[::8] = 30
+    ok, enc = cv2.imencode(".jpg", img)
+    assert ok
+    jpeg = enc.tobytes()
+    data = base64.b64encode(jpeg).decode() if embed else None
+    (root / "labels").mkdir(parents=True)
+    (root / "images").mkdir()
+    total = 0
+    for i in range(n):
+        (root / "images" / f"img_{i:05d}.jpg").write_bytes(jpeg)
+        doc = {"version": "5.2.1", "flags": {}, "shapes": _fruit_shapes(rng, w, h),
+               "imagePath": f"../images/img_{i:05d}.jpg", "imageData": data, "imageHeight": h, "imageWidth": w}
+        text = json.dumps(doc, indent=2)
+        (root / "labels" / f"img_{i:05d}.json").write_text(text)
+        total += len(text)
+    return total, len(jpeg)
+
+
+def floor(root: Path) -> int:
+    n = 0
+    for p in sorted((root / "labels").glob("*.json")):
+        with open(p, "rb") as fh:
+            json.load(fh)
+        n += 1
+    return n
+
+
+def run_convert(root: Path, out: Path, check_image: bool) -> int:
+    from dfpe.formats import convert as conv
+
+    summary = conv.ConvertSummary()
+    sources = conv.iter_labelme(root, summary, check_image=check_image)
+    from dfpe.formats.yolo import export_yolo_dataset
+
+    items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
+    res = export_yolo_dataset(items, out, val_fraction=0.2, progress=False)
+    if summary.skipped or res.skipped:
+        raise SystemExit(f"benchmark data was skipped: {(summary.skipped + res.skipped)[:3]}")
+    return res.exported
+
+
+def timed(fn: Callable[[], int]) -> tuple[float, int]:
+    t = time.perf_counter()
+    n = fn()
+    return time.perf_counter() - t, n
+
+
+def peak_mib(fn: Callable[[], int]) -> float:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+
+
+def bench(n: int, repeats: int, embed: bool, tmp: Path) -> dict[str, object]:
+    root = tmp / ("embedded" if embed else "lean")
+    t0 = time.perf_counter()
+    json_bytes, img_bytes = generate(root, n, embed)
+    gen_s = time.perf_counter() - t0
+    out = tmp / "out"
+    runs: dict[str, list[float]] = {"floor": [], "convert": [], "convert_trusted": []}
+    def fresh(check: bool) -> Callable[[], int]:
+        return lambda: run_convert(root, out, check)
+
+    jobs = {"floor": lambda: floor(root), "convert": fresh(True), "convert_trusted": fresh(False)}
+    timed(jobs["floor"])  # warm the page cache and imports
+    timed(jobs["convert"])
+    for _ in range(repeats):
+        for name, fn in jobs.items():
+            shutil.rmtree(out, ignore_errors=True)  # each timed export starts from nothing
+            dt, count = timed(fn)
+            assert count == n, (name, count)
+            runs[name].append(dt)
+    mem = {name: peak_mib(fn) for name, fn in jobs.items()}
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    shutil.rmtree(root)
+    shutil.rmtree(out, ignore_errors=True)
+    return {"embed": embed, "n": n, "json_mib": json_bytes / 2**20, "img_bytes": img_bytes, "gen_s": gen_s,
+            "median_s": med, "runs": runs, "peak_mib": mem}
+
+
+def table(results: list[dict[str, object]]) -> str:
+    lines = ["| files | imageData | pipeline | median s | files/s | × floor | peak traced MiB |",
+             "| ---: | --- | --- | ---: | ---: | ---: | ---: |"]
+    for r in results:
+        med: dict[str, float] = r["median_s"]  # type: ignore[assignment]
+        mem: dict[str, float] = r["peak_mib"]  # type: ignore[assignment]
+        n = int(r["n"])  # type: ignore[arg-type]
+        label = f"embedded ({int(r['img_bytes']) / 1024:.0f} KiB JPEG)" if r["embed"] else "null"
+        for name, desc in (("floor", "`json.load` only (I/O floor)"),
+                           ("convert", "`convert --to yolo` (image headers checked, default)"),
+                           ("convert_trusted", "`convert --to yolo` trusting imageWidth/Height")):
+            ratio = med[name] / med["floor"]
+            lines.append(f"| {n:,} | {label} | {desc} | {med[name]:.2f} | {n / med[name]:,.0f} | "
+                         f"{ratio:.2f} | {mem[name]:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=N_PAPER)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variants", default="lean,embedded", help="lean, embedded or both (comma-separated)")
+    ap.add_argument("--no-write", action="store_true", help="print only; leave BENCHMARKS.md alone")
+    args = ap.parse_args(argv)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="dfpe-bench-convert-") as d:
+        for v in args.variants.split(","):
+            results.append(bench(args.n, args.repeats, v.strip() == "embedded", Path(d)))
+            print(json.dumps({k: v for k, v in results[-1].items() if k != "runs"}, default=str), file=sys.stderr)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    lean = next((r for r in results if not r["embed"]), results[0])
+    med: dict[str, float] = lean["median_s"]  # type: ignore[assignment]
+    ratio = med["convert"] / med["floor"]
+    ratio_t = med["convert_trusted"] / med["floor"]
+    verdict = ("met" if ratio <= 2.0 else f"**missed** ({ratio:.1f}×)") 
+    cmd = "python -m bench.convert" + ("" if args.n == N_PAPER else f" --n {args.n}") + \
+        ("" if args.repeats == 3 else f" --repeats {args.repeats}") + \
+        ("" if args.variants == "lean,embedded" else f" --variants {args.variants}")
+    md = f"""## convert — LabelMe folder → YOLO dataset
+
+Command: `{cmd}`
+
+{table(results)}
+
+Goal: conversion within 2× of the `json.load` floor on lean files (imageData null, the
+demanding case) — {verdict}; trusting the JSON's image size instead of opening each header:
+{ratio_t:.2f}×. Median of {args.repeats} interleaved runs each; every run converts all files into a
+complete dataset (labels validated, images symlinked, data.yaml, folder renamed into place).
+Folder: {lean['n']:,} LabelMe 5.2.1 files, 4 fruits each (one overlapping pair, shapes
+shuffled, so the assignment solver runs), each referencing its own image file (copies of
+one 320×240 JPEG). Peak memory: Python allocations under tracemalloc in a separate pass
+(streaming: it does not grow with the folder); process max RSS {rss:.0f} MiB including
+numpy/scipy/pydantic imports. The machine is shared (2 cores, other jobs running), so
+absolute times are noisy; the ratios are from interleaved runs.
+"""
+    print(md)
+    if not args.no_write:
+        from bench.report import update_section
+
+        update_section("convert", md)
+
+
+if __name__ == "__main__":
+    main()
