@@ -395,3 +395,29 @@ def test_migration_from_v1(tmp_path: Path) -> None:
     newer.close()
     with pytest.raises(StoreError, match="newer"):
         dbmod.Database(path)
+
+
+def test_writers_wait_for_the_lock_then_fail_clearly(tmp_path: Path, monkeypatch) -> None:
+    import time
+
+    from dfpe.store import db as dbmod
+
+    p = Project.init(tmp_path / "p", [], progress=False)
+    p.register_images([NewImage("a.jpg", 100, 100, "0" * 64)])
+    iid = p.page()[0].id
+    other = sqlite3.connect(p.db_path, isolation_level=None, check_same_thread=False)
+    other.execute("BEGIN IMMEDIATE")  # another process mid-write
+    threading.Timer(0.5, lambda: other.execute("COMMIT")).start()
+    t = time.monotonic()
+    p.save(iid, "alice", [fruit(10)], None)  # waits for the lock instead of failing
+    assert time.monotonic() - t >= 0.4
+    p.close()
+    monkeypatch.setattr(dbmod, "BUSY_TIMEOUT_MS", 200)
+    q = Project.open(tmp_path / "p")
+    other.execute("BEGIN IMMEDIATE")
+    with pytest.raises(StoreError, match="write lock"):
+        q.save(iid, "alice", [fruit(20)], q.head(iid, "alice").id)
+    other.execute("ROLLBACK")
+    other.close()
+    assert [f.box.x1 for f in q.head(iid, "alice").fruits] == [10]
+    q.close()

@@ -232,7 +232,13 @@ class Database:
         if conn.in_transaction:  # nested: join the outer transaction
             yield conn
             return
-        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise StoreError(
+                f"{self.path}: could not start a write ({exc}); another process has held the project's "
+                f"write lock for more than {BUSY_TIMEOUT_MS // 1000} s"
+            ) from exc
         try:
             yield conn
         except BaseException:
