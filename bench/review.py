@@ -129,6 +129,8 @@ def measure(step: str, path: Path) -> None:
     from dfpe.store import review_queries as rq
 
     base = _rss_mb()
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = ru0.ru_utime + ru0.ru_stime
     p = Project.open(path)
     t0 = time.perf_counter()
     info: dict[str, object] = {}
@@ -143,8 +145,10 @@ def measure(step: str, path: Path) -> None:
                 "pairs": [(x.label, x.matched, x.kappa_orientation, x.kappa_visibility) for x in s.pairs],
                 "open_disputes": s.disputes["open"], "awaiting": s.awaiting_second_pass}
     wall = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     p.close()
     print(json.dumps({"step": step, "wall_s": round(wall, 3), "peak_rss_mb": round(_rss_mb(), 1),
+                      "cpu_s": round(ru.ru_utime + ru.ru_stime - cpu0, 3),
                       "rss_before_mb": round(base, 1), **info}))
 
 
@@ -156,53 +160,82 @@ def _run(step: str, path: Path) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def _measure_source(path: Path) -> dict:
+    before = _run("report", path)  # before any blind comparison of this run
+    compare = _run("compare", path)
+    report = _run("report", path)
+    t1 = time.perf_counter()
+    ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cli = subprocess.run([str(Path(sys.executable).with_name("dfpe")), "review-report", str(path), "--out", str(OUT / "report_cli")],
+                         cwd=ROOT, capture_output=True, text=True, check=False)
+    cli_s = time.perf_counter() - t1
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if cli.returncode != 0:
+        raise SystemExit(f"dfpe review-report failed:\n{cli.stderr}")
+    cli_cpu = (ch1.ru_utime + ch1.ru_stime) - (ch0.ru_utime + ch0.ru_stime)
+    return {"before": before, "compare": compare, "report": report, "cli_s": cli_s, "cli_cpu_s": cli_cpu,
+            "cli_rss_mb": ch1.ru_maxrss / 1024}
+
+
+def _table(r: dict) -> str:
+    b, c, rep = r["before"], r["compare"], r["report"]
+    pairs = "; ".join(f"{lab}: {m:,} fruit pairs, κ orientation {ko:.3f}, κ visibility {kv:.3f}" for lab, m, ko, kv in rep["pairs"])
+    return f"""| step | wall time | CPU time | peak RSS |
+| --- | --- | --- | --- |
+| agreement report (`agreement_summary` + `write_report`), before the comparison | {b['wall_s']:.2f} s (summary {b['summary_s']:.2f} s) | {b['cpu_s']:.2f} s | {b['peak_rss_mb']:.0f} MB |
+| blind comparison of every double-annotated image (`dfpe review-compare`), opening disputes | {c['wall_s']:.2f} s for {c['images']:,} images, {c['disputes']:,} disputes | {c['cpu_s']:.2f} s | {c['peak_rss_mb']:.0f} MB |
+| agreement report after it (`agreement_summary` + `write_report`) | **{rep['wall_s']:.2f} s** (summary {rep['summary_s']:.2f} s) | {rep['cpu_s']:.2f} s | {rep['peak_rss_mb']:.0f} MB |
+| the whole command `dfpe review-report PROJECT --out DIR` (interpreter start and imports included) | **{r['cli_s']:.2f} s** | {r['cli_cpu_s']:.2f} s | {r['cli_rss_mb']:.0f} MB (max over child processes) |
+
+{pairs}; {rep['open_disputes']:,} open disputes; {rep['awaiting']:,} images awaiting a second pass."""
+
+
 def main(
-    images: int = typer.Option(100_000, help="Images in the generated project."),
-    fraction: float = typer.Option(0.1, help="Second-pass fraction."),
+    images: int = typer.Option(100_000, help="Images in each generated project."),
+    fraction: float = typer.Option(0.1, help="Second-pass fraction (realistic project)."),
     step: str = typer.Option("", help="Internal: run one measured step."),
-    path: Path = typer.Option(OUT / "project", help="Where the project is generated."),
-    regenerate: bool = typer.Option(True, help="Build the project afresh."),
+    path: Path = typer.Option(OUT / "project", help="Internal: the project of --step."),
 ) -> None:
     if step:
         measure(step, path)
         return
+    from bench.store import step_generate
+
     t0 = time.perf_counter()
-    if regenerate or not (path / "bench_info.json").exists():
-        generate(path, images, fraction)
-    gen_s = time.perf_counter() - t0
-    n = json.loads((path / "bench_info.json").read_text())
-    images = n["images"]
-    before = _run("report", path)  # before any blind comparison: no disputes yet
-    compare = _run("compare", path)
-    report = _run("report", path)
-    t1 = time.perf_counter()
-    cli = subprocess.run([str(Path(sys.executable).with_name("dfpe")), "review-report", str(path), "--out", str(OUT / "report_cli")],
-                         cwd=ROOT, capture_output=True, text=True, check=False)
-    cli_s = time.perf_counter() - t1
-    if cli.returncode != 0:
-        raise SystemExit(f"dfpe review-report failed:\n{cli.stderr}")
-    goal = "met" if report["wall_s"] < 10 and cli_s < 10 else "MISSED"
+    store_info = step_generate(OUT / "store", images)  # the store benchmark's own project
+    store_gen = time.perf_counter() - t0
+    store = _measure_source(OUT / "store" / "project")
+    t0 = time.perf_counter()
+    n = generate(OUT / "project", images, fraction)
+    noisy_gen = time.perf_counter() - t0
+    noisy = _measure_source(OUT / "project")
+    worst = max(store["report"]["wall_s"], store["cli_s"], noisy["report"]["wall_s"], noisy["cli_s"])
+    goal = "met" if worst < 10 else "MISSED"
     md = f"""## review — agreement report
 
 `python -m bench.review --images {images} --fraction {fraction}`
 
-A generated project of {images:,} images and {2 * images:,} fruits (annotator alice), of which
-the store's reproducible sample selected {n['second_pass']:,} ({fraction:.0%}) for a second pass;
-annotator bob has labelled 80 % of those again blind (the rest still awaits its second pass), with ±2 px jitter, 3 % orientation flips, 5 %
-visibility flips and 2 % missed fruits. Generation took {gen_s:.1f} s (not measured below; 0 when reused).
-Each step runs in a fresh process; peak RSS includes the interpreter and imports.
+Goal (issue 7): the agreement report over the 100,000-image project with a second pass on
+10 % of it under 10 s — **{goal}** (slowest measurement below: {worst:.2f} s). Each step runs
+in a fresh process; peak RSS includes the interpreter and imports. Project generation is
+not measured. The machine (2 cores) was shared with other jobs while this ran, so wall
+times vary a lot between runs; the CPU time (user + system) of each step is steadier.
 
-| step | wall time | peak RSS |
-| --- | --- | --- |
-| agreement report (`agreement_summary` + `write_report`), no disputes yet | {before['wall_s']:.2f} s (summary {before['summary_s']:.2f} s) | {before['peak_rss_mb']:.0f} MB |
-| blind comparison of every double-annotated image (`dfpe review-compare`), opening disputes | {compare['wall_s']:.2f} s for {compare['images']:,} images, {compare['disputes']:,} disputes | {compare['peak_rss_mb']:.0f} MB |
-| agreement report with those disputes (`dfpe review-report`) | **{report['wall_s']:.2f} s** (summary {report['summary_s']:.2f} s) | {report['peak_rss_mb']:.0f} MB |
+**1. The store benchmark's project** (`bench.store.step_generate`, generated in {store_gen:.0f} s):
+{store_info['images']:,} images, {store_info['fruits']:,} fruits in heads; alice labels 90 %
+of the images, bob 10 % of all of them (blind second pass); 1,500 disputes written by the
+store benchmark (1,000 open). Its fruits are a fixed pattern, not real disagreement, so its κ
+values mean nothing; it measures scale.
 
-| the whole command `dfpe review-report PROJECT --out DIR` (interpreter start and imports included) | **{cli_s:.2f} s** | — |
+{_table(store)}
 
-Goal: the report under 10 s — **{goal}** ({report['wall_s']:.2f} s in-process, {cli_s:.2f} s as a command).
-Pairs: {', '.join(f"{lab}: {m:,} fruit pairs, κ orientation {ko:.3f}, κ visibility {kv:.3f}" for lab, m, ko, kv in report['pairs'])};
-{report['open_disputes']:,} open disputes; {report['awaiting']:,} images awaiting a second pass.
+**2. A realistic second pass** (`bench.review.generate`, {noisy_gen:.0f} s): {images:,} images ×
+2 exact spheroid fruits by alice; the store's reproducible sample selected {n['second_pass']:,}
+({fraction:.0%}) for a second pass; bob has labelled {n['bob']:,} of them (80 %) again blind with
+±2 px jitter, 3 % orientation flips, 5 % visibility flips and 2 % missed fruits; the rest
+still awaits the second pass.
+
+{_table(noisy)}
 """
     from bench.report import update_section
 
