@@ -343,3 +343,12 @@ def test_validator_paths_agree_near_valid_rows(seed: int, index: int, value: flo
     assert _all_valid(text, nc) == (not _problems(text, nc, "h.txt"))
     if not perturb:
         assert _all_valid(text, nc)
+
+
+def test_reexport_over_itself_keeps_images(tmp_path: Path) -> None:
+    items = _items(tmp_path, 4)
+    export_yolo_dataset(items, tmp_path / "ds", progress=False)
+    again = list(read_yolo_dataset(tmp_path / "ds"))
+    export_yolo_dataset(again, tmp_path / "ds", progress=False)  # links must point at the sources, not the old links
+    for img in (tmp_path / "ds" / "images").glob("*/*"):
+        assert img.resolve().is_file() and img.resolve().parent == (tmp_path / "src" / "images").resolve()

@@ -86,9 +86,15 @@ class _Sized:
 
 
 def _labelme_files(src: Path) -> list[Path]:
+    """Every *.json under src (hidden folders and files skipped), sorted; os.walk on strings
+    because pathlib's rglob + sort costs more than reading on 10k-file folders."""
     if src.is_file():
         return [src]
-    return sorted(p for p in src.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(src).parts))
+    found: list[str] = []
+    for folder, dirs, files in os.walk(src):
+        dirs[:] = [d for d in dirs if not d.startswith(".")]
+        found.extend(os.path.join(folder, f) for f in files if f.endswith(".json") and not f.startswith("."))
+    return [Path(f) for f in sorted(found)]
 
 
 def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (), annotator: str = "imported",

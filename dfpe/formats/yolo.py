@@ -318,9 +318,10 @@ def data_yaml(out_dir: Path, single_class: bool, train: str = "images/train", va
     }
 
 
-def _place_image(src: Path | bytes, dst: Path, mode: str) -> None:
+def _place_image(src: str | bytes, dst: str, mode: str) -> None:
     if isinstance(src, bytes):
-        dst.write_bytes(src)
+        with open(dst, "wb") as fh:
+            fh.write(src)
     elif mode == "copy":
         shutil.copyfile(src, dst)
     else:
@@ -374,16 +375,17 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             (tmp / "images" / split).mkdir(parents=True)
             (tmp / "labels" / split).mkdir(parents=True)
         names: dict[str, str] = {}  # output stem → source
+        tmp_s = str(tmp)
         total = len(items) if hasattr(items, "__len__") else None  # type: ignore[arg-type]
         for item in tqdm(items, total=total, disable=not progress, unit="image", desc="yolo export"):
-            ann, src = item[0], Path(item[1])
+            ann, src_id = item[0], os.path.abspath(item[1])  # plain strings: pathlib costs per file add up
             blob = item[2] if len(item) > 2 else None  # type: ignore[misc]
-            src_id = str(src)
-            suffix = src.suffix.lower()
+            base, ext = os.path.splitext(os.path.basename(src_id))
+            suffix = ext.lower()
             if suffix not in IMG_FORMATS:
-                summary.skipped.append((src_id, f"image type {src.suffix or '(none)'!r} is not one Ultralytics loads"))
+                summary.skipped.append((src_id, f"image type {ext or '(none)'!r} is not one Ultralytics loads"))
                 continue
-            if blob is None and not src.is_file():
+            if blob is None and not os.path.isfile(src_id):
                 summary.skipped.append((src_id, "image file not found"))
                 continue
             w, h = ann.image.width, ann.image.height
@@ -391,9 +393,9 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
                 summary.skipped.append((src_id, f"image is {w}x{h}; Ultralytics refuses images under {MIN_IMAGE_SIDE} px"))
                 continue
             # Ultralytics pairs image and label by stem, so stems must be unique (x.jpg, x.png clash).
-            stem = src.stem
+            stem = base
             if names.get(stem, src_id) != src_id:
-                stem = f"{src.stem}-{hashlib.sha1(src_id.encode()).hexdigest()[:10]}"
+                stem = f"{base}-{hashlib.sha1(src_id.encode()).hexdigest()[:10]}"
             if stem in names:
                 summary.skipped.append((src_id, "image already exported from another annotation"))
                 continue
@@ -409,8 +411,11 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
                 continue
             split = split_of(split_key(ann.image), val_fraction)
             names[stem] = src_id
-            (tmp / "labels" / split / (stem + ".txt")).write_text(text)
-            _place_image(blob if blob is not None else src.resolve(), tmp / "images" / split / (stem + suffix), images)
+            with open(os.path.join(tmp_s, "labels", split, stem + ".txt"), "w", encoding="utf-8") as fh:
+                fh.write(text)
+            # Link to the final target, not to a link (a re-export may replace the folder holding it).
+            target = os.path.realpath(src_id) if blob is None and os.path.islink(src_id) else src_id
+            _place_image(blob if blob is not None else target, os.path.join(tmp_s, "images", split, stem + suffix), images)
             setattr(summary, split, getattr(summary, split) + 1)
             summary.fruits += len(unique)
         train, val = "images/train", "images/val"
