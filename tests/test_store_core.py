@@ -333,6 +333,7 @@ def test_navigation_queries(tmp_path: Path) -> None:
     assert p.index_of(mine[4], "mine", "alice") == 4
     assert p.index_of(ids[1], "mine", "alice") is None
     assert [r.id for r in p.page("mine", "alice", offset=2, limit=3)] == mine[2:5]
+    assert [r.id for r in p.page("mine", "alice", after_id=mine[2], limit=2)] == mine[3:5]
     assert p.image_count("unlabelled") == 50 - len(mine)
     assert [r.path for r in p.find("001")] == ["img/0001.jpg"] + [f"img/{i:04d}.jpg" for i in range(10, 20)]
     assert {r.path for r in p.find("004")} == {"img/0004.jpg"} | {f"img/004{k}.jpg" for k in range(10)}

@@ -238,10 +238,17 @@ class ImagesMixin(StoreBase):
             rows.update((r[0], r) for r in self.db.conn.execute(f"SELECT {IMAGE_COLS} FROM images WHERE id IN ({q})", chunk))
         return [self._image_row(rows[i]) for i in ids if i in rows]
 
-    def page(self, filter: str = "all", annotator: str | None = None, offset: int = 0, limit: int = 100) -> list[ImageRow]:
-        """Images matching ``filter`` in project order, ``limit`` of them from ``offset``."""
+    def page(self, filter: str = "all", annotator: str | None = None, offset: int = 0, limit: int = 100,
+             after_id: int | None = None) -> list[ImageRow]:
+        """Images matching ``filter`` in project order, ``limit`` of them from ``offset``.
+
+        The cost of ``offset`` grows with it (an index walk, ~0.1 µs a row); to scroll, pass
+        the last id shown as ``after_id`` instead (then ``offset`` counts from there).
+        """
         src, where, args, idc = _filter_sql(filter, annotator)
         limit = max(0, int(limit))
+        if after_id is not None:
+            where, args = f"{where} AND {idc} > ?", [*args, int(after_id)]
         with self.db.read() as conn:
             ids = [r[0] for r in conn.execute(
                 f"SELECT {idc} FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?",
@@ -304,24 +311,18 @@ class ImagesMixin(StoreBase):
         """Project counts in a handful of aggregate queries (no per-image Python work)."""
         with self.db.read() as conn:
             states = {s: 0 for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
-            images = double = consensus = problems = selected = 0
-            for state, n, d, c, p, s in conn.execute(
-                "SELECT state, count(*), sum(n_labelled >= 2), sum(consensus), sum(integrity != 'ok'), "
-                "sum(second_pass) FROM images GROUP BY state"
-            ):
-                states[state] = n
-                images += n
-                double += d
-                consensus += c
-                problems += p
-                selected += s
+            # the covering state index for the states, one sequential scan for the rest
+            states.update(conn.execute("SELECT state, count(*) FROM images GROUP BY state").fetchall())
+            images = sum(states.values())
+            double, consensus, missing, changed, selected = (v or 0 for v in conn.execute(
+                "SELECT sum(n_labelled >= 2), sum(consensus), sum(integrity = 'missing'), "
+                "sum(integrity = 'changed'), sum(second_pass) FROM images NOT INDEXED").fetchone())
             labelled_by = dict(
                 conn.execute(
                     "SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL "
                     f"AND annotator != '{CONSENSUS}' GROUP BY annotator ORDER BY annotator"
                 ).fetchall()
             )
-            integrity = dict(conn.execute("SELECT integrity, count(*) FROM images GROUP BY integrity").fetchall())
             open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
             revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
         return {
@@ -334,8 +335,8 @@ class ImagesMixin(StoreBase):
             "open_disputes": open_disputes,
             "consensus": consensus,
             "second_pass_selected": selected,
-            "missing": integrity.get("missing", 0),
-            "changed": integrity.get("changed", 0),
+            "missing": missing,
+            "changed": changed,
             "revisions": revisions,
         }
 
