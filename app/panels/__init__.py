@@ -23,6 +23,9 @@ PANEL_MODULES: list[str] = [
     "app.panels.pose",
     "app.panels.preannotate",
     "app.panels.export",
+    "app.panels.review",
+    "app.panels.disputes",
+    "app.panels.agreement",
     "app.panels.help",
 ]
 

@@ -225,3 +225,10 @@ def write_report(s: AgreementSummary, out: str | Path, awaiting_all: list[str] |
     put("awaiting_second_pass.csv", _csv([{"path": p} for p in waiting], ("path",)))
     put("index.html", render_html(s, figures))
     return written
+
+
+def figure_arrays(s: AgreementSummary) -> dict[str, np.ndarray]:
+    """The report's figures as RGB arrays (what the app's agreement panel shows)."""
+    from PIL import Image
+
+    return {name: np.asarray(Image.open(io.BytesIO(png)).convert("RGB")) for name, png in render_figures(s).items()}

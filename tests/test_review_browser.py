@@ -1,0 +1,171 @@
+"""Review in a real chromium: two browser contexts, annotator and reviewer, on the same
+image at the same time. The reviewer disputes an occluded navel, the dispute appears in the
+queue, the annotator resolves it, and the YOLO export holds the consensus."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from app.view import image_to_screen_px
+from dfpe.formats.yolo import parse_yolo_labels
+from dfpe.store import CONSENSUS
+
+from .app_harness import ARTIFACTS, AppUnderTest, launch_browser, make_project, wait_for
+
+pytestmark = pytest.mark.browser
+playwright_api = pytest.importorskip("playwright.sync_api")
+
+VIEWPORT = {"width": 1400, "height": 900}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    if not Path("/usr/bin/chromium").exists():
+        pytest.fail("Debian's chromium is required for the browser tests: apt-get install -y chromium")
+    project = make_project(tmp_path_factory.mktemp("review") / "proj")
+    app = AppUnderTest(project)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with playwright_api.sync_playwright() as pw:
+        browser = launch_browser(pw)
+        yield {"app": app, "browser": browser, "project": project}
+        browser.close()
+    app.stop()
+
+
+def shot(page, name: str) -> None:
+    page.screenshot(path=str(ARTIFACTS / f"review_{name}.png"))
+
+
+def field(page, label: str):
+    return page.locator(f"xpath=//label[normalize-space(.)='{label}']/ancestor::*[.//input][1]//input").first
+
+
+def open_as(env, name: str):
+    """A page in a browser context of its own, signed in as ``name``."""
+    app = env["app"]
+    before = {id(s) for s in app.sessions()}
+    page = env["browser"].new_context(viewport=VIEWPORT).new_page()
+    page.goto(app.url)
+    session = wait_for(lambda: next(s for s in app.sessions() if id(s) not in before), what="a new session")
+    wait_for(lambda: session.image is not None, what="the first image")
+    field(page, "Your name").fill(name)
+    page.get_by_role("button", name="Use this name").click()
+    wait_for(lambda: session.annotator == name, what=f"annotator {name}")
+    session.worker.idle()
+    return page, session
+
+
+def canvas_origin(page) -> tuple[float, float]:
+    boxes = [c.bounding_box() for c in page.locator("canvas").all()]
+    best = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
+    return best["x"], best["y"]
+
+
+def to_page(page, session, u: float, v: float) -> tuple[float, float]:
+    ox, oy = canvas_origin(page)
+    x, y = image_to_screen_px(u, v, session.camera())
+    return ox + x, oy + y
+
+
+def drag(page, a, b, steps: int = 12) -> None:
+    page.mouse.move(*a)
+    page.mouse.down()
+    page.mouse.move(a[0] + (b[0] - a[0]) * 0.1, a[1] + (b[1] - a[1]) * 0.1, steps=3)
+    page.mouse.move(*b, steps=steps)
+    page.mouse.up()
+
+
+def expand(page, folder: str, button: str) -> None:
+    b = page.get_by_role("button", name=button, exact=True)
+    if not b.is_visible():
+        page.get_by_text(folder, exact=True).first.click()
+    wait_for(b.is_visible, what=f"the {folder} panel open")
+
+
+def panel(session, name: str):
+    return next(p for p in session.panels if type(p).__name__ == name)
+
+
+def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, tmp_path):
+    project = env["app"].app.project
+    alice_page, alice = open_as(env, "alice")
+    bob_page, bob = open_as(env, "bob")
+    assert alice.image.id == bob.image.id  # the same image, both open at once
+    img = alice.image
+    w, h = img.width, img.height
+
+    # alice labels a fruit through her browser: box, stem, navel, navel occluded
+    box = (0.35 * w, 0.30 * h, 0.55 * w, 0.70 * h)
+    stem, navel = (0.45 * w, 0.33 * h), (0.46 * w, 0.66 * h)
+    drag(alice_page, to_page(alice_page, alice, box[0], box[1]), to_page(alice_page, alice, box[2], box[3]))
+    wait_for(lambda: alice.tool == "stem", what="alice's box")
+    alice_page.mouse.click(*to_page(alice_page, alice, *stem))
+    wait_for(lambda: alice.tool == "navel", what="alice's stem")
+    alice_page.mouse.click(*to_page(alice_page, alice, *navel))
+    rev = wait_for(lambda: (r := project.head(img.id, "alice")) and r.fruits[-1].navel is not None and r,
+                   what="alice's navel in the store")
+    alice.select(len(rev.fruits) - 1)
+    alice.worker.idle()
+    alice_page.get_by_role("button", name="Navel visible/occluded (2)").click()
+    rev = wait_for(lambda: (r := project.head(img.id, "alice")) and not r.fruits[-1].navel.visible and r,
+                   what="alice's navel marked occluded")
+    k = len(rev.fruits) - 1
+    a_navel = rev.fruits[k].navel
+    shot(alice_page, "01_alice_labelled")
+
+    # bob cross-verifies alice's work in his own browser, on the same image
+    expand(bob_page, "Second pass", "Cross-verify")
+    bob_page.get_by_role("button", name="Cross-verify", exact=True).click()
+    rp = panel(bob, "ReviewPanel")
+    wait_for(lambda: rp.mode == "cross-verify" and rp.rev is not None and rp.rev.id == rev.id, what="bob reviewing alice")
+    bob.run(lambda: (setattr(rp, "k", k), rp.editor.start(rp._fruit()), rp._redraw()))
+    bob.worker.idle()
+    target = (a_navel.x + 15.0, a_navel.y)
+    bob_page.get_by_role("button", name="Place navel (then click)").click()
+    wait_for(lambda: rp.editor.armed == "navel", what="placing armed")
+    bob_page.mouse.click(*to_page(bob_page, bob, *target))
+    wait_for(lambda: rp.editor.changed, what="bob's proposal")
+    moved = rp.editor.proposal.navel
+    assert abs(moved.x - target[0]) <= 1.0 and abs(moved.y - target[1]) <= 1.0 and not moved.visible
+    field(bob_page, "Comment").fill("the navel shows through the leaves further right")
+    bob.worker.idle()
+    shot(bob_page, "02_bob_proposal")
+    bob_page.get_by_role("button", name="Dispute (with the draft)").click()
+    d = wait_for(lambda: project.disputes("open"), what="the dispute in the store")[0]
+    assert d.cause == "occluded_keypoint_position" and d.priority >= 100
+    assert d.detail["comment"] == "the navel shows through the leaves further right"
+    assert d.detail["b_annotator"] == "bob" and d.detail["a_index"] == k
+    assert project.image(img.id).state == "disputed"
+
+    # the dispute appears in alice's queue (her browser, still open on the same image)
+    expand(alice_page, "Disputes", "Refresh queue")
+    alice_page.get_by_role("button", name="Refresh queue").click()
+    dp = panel(alice, "DisputesPanel")
+    wait_for(lambda: dp._rows and dp._rows[0].id == d.id, what="the dispute at the head of alice's queue")
+    alice_page.get_by_role("button", name="Next dispute").click()
+    wait_for(lambda: dp.active and dp.current is not None and dp.current.id == d.id, what="the dispute opened")
+    wait_for(lambda: alice_page.get_by_text(f"Dispute #{d.id}").first.is_visible(), what="the dispute shown")
+    assert d.detail["keypoints"]["navel"]["distance_px"] == pytest.approx(15.0, abs=1.0)  # a click is ±1 px
+    assert "px apart" in dp.detail.content and "occluded" in dp.detail.content
+    shot(alice_page, "03_dispute_queue")
+    field(alice_page, "Why (comment)").fill("agreed: the leaf hides it, bob's position fits the stem axis")
+    alice.worker.idle()
+    alice_page.get_by_role("button", name="Take B", exact=True).click()
+    cons = wait_for(lambda: project.head(img.id, CONSENSUS), what="the consensus revision")
+    assert cons.author == "alice" and "bob's position" in cons.comment
+    assert project.dispute(d.id).status == "resolved"
+    got = cons.fruits[k].navel
+    assert (got.x, got.y, got.visible) == (moved.x, moved.y, False)
+    shot(alice_page, "04_resolved")
+
+    # exports default to consensus
+    out = tmp_path / "yolo"
+    project.export("yolo", out, progress=False)
+    (label,) = list(out.glob(f"labels/*/{Path(img.path).stem}.txt"))
+    fruits = parse_yolo_labels(label.read_text(), w, h, label)
+    assert fruits[k].navel.x == pytest.approx(moved.x, abs=0.01) and not fruits[k].navel.visible
+    assert fruits[k].navel.x != pytest.approx(a_navel.x, abs=1.0)
+    bob_page.context.close()
+    alice_page.context.close()
