@@ -28,11 +28,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--keep", type=Path, default=None, help="Render into this folder and keep it (default: a temporary one).")
     args = ap.parse_args()
     w, h = (int(x) for x in args.size.split("x"))
     results = []
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp_default:
+        tmp = str(args.keep) if args.keep else tmp_default
         for camera, fov in CAMERAS:
             out = Path(tmp) / f"{camera}{int(fov)}"
             write_dataset(out, args.count, args.seed, size=(w, h), camera=camera, fov_deg=fov, workers=args.workers)

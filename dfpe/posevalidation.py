@@ -35,6 +35,7 @@ from .schema import CameraIntrinsics
 
 F64 = NDArray[np.float64]
 YAW_BINS = (0, 10, 20, 30, 40, 50, 60, 70, 90)
+MAX_POINTS = 2500
 
 
 @dataclass
@@ -219,8 +220,10 @@ def plot(results: list[dict[str, object]], out: str | Path) -> Path:
             err = errs[variant] if pinhole else errs["without_correction"]
             c = colours.setdefault(str(res["camera"]) + str(res.get("grid_px")), palette[len(colours) % len(palette)])
             label = str(res["camera"]) + (f", labels on a {res['grid_px']:g} px grid" if res.get("grid_px") else "")
+            # at most MAX_POINTS dots per series keep the PNG small; the medians use all
+            pick = np.random.default_rng(0).permutation(err.size)[:MAX_POINTS]
             for ci, x in enumerate((arr["true_yaw"], arr["true_roll"])):
-                axes[ri, ci].scatter(x, err, s=2, alpha=0.35, color=c, label=label, rasterized=True)
+                axes[ri, ci].scatter(x[pick], err[pick], s=2, alpha=0.35, color=c, label=label, rasterized=True)
             # median |error| per 5° of true yaw
             edges = np.arange(-80, 85, 5)
             mid, med = [], []
