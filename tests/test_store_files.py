@@ -253,3 +253,21 @@ def test_cli_init_status_import_export(tmp_path: Path) -> None:
     assert r.returncode == 0 and "3 already registered" in r.stdout
     r = _dfpe("status", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "no such project" in r.stderr
+
+
+def test_failed_folder_build_leaves_nothing_half_built(tmp_path: Path, monkeypatch) -> None:
+    from dfpe.store.project import Project as P
+
+    folder = make_folder(tmp_path / "sample", n=2)
+
+    def boom(self, *a, **k):
+        raise RuntimeError("killed mid-build")
+
+    monkeypatch.setattr(P, "import_labelme", boom)
+    with pytest.raises(RuntimeError):
+        Project.open(folder)
+    assert not (folder / ".dfpe" / "project.sqlite").exists()
+    assert not [p.name for p in (folder / ".dfpe").iterdir() if "building" in p.name]
+    monkeypatch.undo()
+    with Project.open(folder) as p:
+        assert p.image_count() == 2 and p.annotators() == ["alice", "bob"]
