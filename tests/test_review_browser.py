@@ -169,3 +169,83 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     assert fruits[k].navel.x != pytest.approx(a_navel.x, abs=1.0)
     bob_page.context.close()
     alice_page.context.close()
+
+
+def _label_fruit(page, s, project, name: str, box, stem, navel) -> None:
+    n0 = len(s.fruits)
+    s.run(lambda: s.interaction.set_tool("box"))
+    s.worker.idle()
+    drag(page, to_page(page, s, box[0], box[1]), to_page(page, s, box[2], box[3]))
+    wait_for(lambda: s.tool == "stem", what=f"{name}'s box")
+    page.mouse.click(*to_page(page, s, *stem))
+    wait_for(lambda: s.tool == "navel", what=f"{name}'s stem")
+    page.mouse.click(*to_page(page, s, *navel))
+    wait_for(lambda: (r := project.head(s.image.id, name)) and len(r.fruits) == n0 + 1 and r.fruits[-1].navel,
+             what=f"{name}'s navel")
+
+
+def _go_to(page, s, name: str) -> None:
+    field(page, "Jump to").fill(name)
+    page.get_by_role("button", name="Go", exact=True).click()
+    wait_for(lambda: s.image is not None and name in s.image.path, what=f"image {name}")
+    s.worker.idle()
+
+
+def test_blind_pass_submit_edit_resolution_and_agreement_panel(env):
+    project = env["app"].app.project
+    image = next(r for r in project.page("unlabelled"))  # nobody has labelled it
+    stem_name = Path(image.path).stem
+    carol_page, carol = open_as(env, "carol")
+    dave_page, dave = open_as(env, "dave")
+    _go_to(carol_page, carol, stem_name)
+    _go_to(dave_page, dave, stem_name)
+    w, h = image.width, image.height
+    box, stem, navel = (0.30 * w, 0.30 * h, 0.50 * w, 0.65 * h), (0.40 * w, 0.33 * h), (0.41 * w, 0.62 * h)
+    _label_fruit(carol_page, carol, project, "carol", box, stem, navel)
+
+    # dave labels blind: he does not see carol's fruit
+    expand(dave_page, "Second pass", "Blind")
+    dave_page.get_by_role("button", name="Blind", exact=True).click()
+    rp = panel(dave, "ReviewPanel")
+    wait_for(lambda: rp.mode == "blind" and "hidden" in rp.info.content, what="blind mode, carol's work hidden")
+    assert dave.fruits == [] and dave.client.scene.get_handle_by_name("/review/cross/v0/box") is None
+    _label_fruit(dave_page, dave, project, "dave", box, stem, navel)
+    dave.select(0)
+    dave.worker.idle()
+    dave_page.mouse.move(5, 5)
+    dave_page.keyboard.press("f")  # dave calls it a back view
+    wait_for(lambda: project.head(image.id, "dave").fruits[0].orientation.value == "back", what="dave's flip")
+    dave_page.get_by_role("button", name="Submit for comparison").click()
+    d = wait_for(lambda: project.disputes("open", image_id=image.id), what="the blind comparison's dispute")[0]
+    assert d.cause == "orientation" and d.detail["mode"] == "blind"
+    assert (d.detail["a_annotator"], d.detail["b_annotator"]) == ("carol", "dave")
+    shot(dave_page, "05_blind_submitted")
+
+    # carol settles it with an edit: her fruit, navel marked occluded
+    expand(carol_page, "Disputes", "Refresh queue")
+    dp = panel(carol, "DisputesPanel")
+    carol.run(lambda: dp.open(d.id))
+    wait_for(lambda: dp.active and dp.current.id == d.id, what="carol's dispute view")
+    carol_page.get_by_role("button", name="Edit, starting from A").click()
+    wait_for(lambda: dp.editor.base is not None, what="the edit started")
+    carol_page.get_by_role("button", name="Navel visible ⇄ occluded").last.click()
+    wait_for(lambda: dp.editor.changed, what="the edited navel")
+    field(carol_page, "Why (comment)").fill("front view; the navel is behind a leaf")
+    carol.worker.idle()
+    shot(carol_page, "06_edit")
+    carol_page.get_by_role("button", name="Resolve with the edit").click()
+    cons = wait_for(lambda: project.head(image.id, "consensus"), what="the consensus of the edit")
+    (f,) = cons.fruits
+    assert f.orientation.value == "front" and not f.navel.visible and cons.author == "carol"
+    assert project.image(image.id).state == "done"
+
+    # the agreement panel renders the project's summary with its plots
+    expand(carol_page, "Agreement", "Compute agreement")
+    carol_page.get_by_role("button", name="Compute agreement").click()
+    ap = panel(carol, "AgreementPanel")
+    wait_for(lambda: ap.summary is not None and ap.images, timeout=60, what="the agreement summary")
+    assert "carol vs dave (blind)" in ap.text.content and "alice vs bob (cross)" in ap.text.content
+    wait_for(lambda: carol_page.locator("img").count() >= 2, what="the plots in the page")
+    shot(carol_page, "07_agreement")
+    carol_page.context.close()
+    dave_page.context.close()
