@@ -38,6 +38,7 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.synth",
     "dfpe.commands.validate_pose",
     "dfpe.commands.review",
+    "dfpe.commands.model",
 ]
 
 

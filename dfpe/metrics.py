@@ -90,6 +90,9 @@ class ImageTruth:
     kps: F64 | None = None  #: N×K×2
     kp_vis: NDArray[np.int64] | None = None  #: N×K, > 0 labelled
     area: F64 | None = None  #: N, defaults to the box area
+    #: N, True for fruits that may absorb a detection but never count (like pycocotools'
+    #: keypoint-less ground truth); None: none ignored.
+    ignore: NDArray[np.bool_] | None = None
 
 
 @dataclass
@@ -229,6 +232,8 @@ def evaluate_map(
             gt_ign_all = (np.asarray(gt.kp_vis) > 0).sum(-1) == 0
         else:
             gt_ign_all = np.zeros(len(gcls), bool)
+        if gt.ignore is not None:
+            gt_ign_all = gt_ign_all | np.asarray(gt.ignore, bool)
         for c in categories:
             gsel = np.flatnonzero(gcls == c)
             gsel = gsel[np.argsort(gt_ign_all[gsel], kind="mergesort")]

@@ -76,7 +76,7 @@ def load_rgb(path: Path) -> NDArray[np.uint8]:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    scale: tuple[float, float] = (0.55, 1.5)  #: content zoom, log-uniform, relative to native pixels
+    scale: tuple[float, float] = (0.4, 1.3)  #: content zoom, log-uniform, relative to native pixels
     flip: float = 0.5
     rot90: float = 0.5  #: probability of a k·90° turn (k uniform in 1..3)
     hsv: tuple[float, float, float] = (0.015, 0.5, 0.35)
@@ -96,15 +96,23 @@ def _hsv_jitter(img: NDArray[np.uint8], rng: np.random.Generator, gains: tuple[f
 
 
 def augment(
-    img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_size: int, cfg: AugmentConfig
-) -> tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
-    """A random ``out_size``² view of one sample with its labels carried exactly."""
+    img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_size: int, cfg: AugmentConfig, base_size: int = 640
+) -> tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]:
+    """A random ``out_size``² view of one sample with its labels carried exactly.
+
+    The zoom is relative to the letterbox scale at ``base_size`` (what prediction uses), so a
+    1920×1080 image is seen at the scale its fruits have at inference. Returns the image,
+    boxes, keypoints, keypoint states, back flags and the boxes of ignored fruits.
+    """
     h, w = img.shape[:2]
-    scale = float(np.exp(rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1]))))
+    base = base_size / max(h, w)
+    scale = base * float(np.exp(rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1]))))
     nw, nh = max(int(round(w * scale)), 1), max(int(round(h * scale)), 1)
     img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     sx, sy = nw / w, nh / h
-    boxes = s.boxes * np.array([sx, sy, sx, sy])
+    ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+    nb = len(s.boxes)
+    boxes = np.concatenate([s.boxes.reshape(-1, 4), ign]) * np.array([sx, sy, sx, sy])
     kps = s.kps * np.array([sx, sy])
     state = s.kp_state.copy()
     if rng.random() < cfg.flip:
@@ -130,13 +138,18 @@ def augment(
     full_area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     boxes = boxes.clip(0, out_size)
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    keep = (area >= cfg.min_area_kept * np.maximum(full_area, 1e-9)) & (boxes[:, 2] - boxes[:, 0] >= 3) & (boxes[:, 3] - boxes[:, 1] >= 3)
+    big_enough = (boxes[:, 2] - boxes[:, 0] >= 3) & (boxes[:, 3] - boxes[:, 1] >= 3)
+    keep = (area >= cfg.min_area_kept * np.maximum(full_area, 1e-9)) & big_enough
+    # A fruit cut too much by the crop is neither taught as fruit nor as background.
+    ignore = np.concatenate([boxes[:nb][~keep[:nb] & big_enough[:nb]], boxes[nb:][big_enough[nb:]]])
+    keep = keep[:nb]
+    boxes = boxes[:nb]
     outside = ~((kps[..., 0] >= 0) & (kps[..., 0] <= out_size) & (kps[..., 1] >= 0) & (kps[..., 1] <= out_size))
     state = np.where(outside | ~np.isfinite(kps).all(-1), 0, state)
     if rng.random() < cfg.blur:
         canvas = cv2.GaussianBlur(canvas, (3, 3), 0)
     canvas = _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
-    return canvas, boxes[keep], kps[keep], state[keep], s.back[keep]
+    return canvas, boxes[keep], kps[keep], state[keep], s.back[keep], ignore
 
 
 def letterbox(img: NDArray[np.uint8], size: int, multiple: int = 32, square: bool = False) -> tuple[NDArray[np.uint8], float]:
@@ -174,10 +187,11 @@ class TrainDataset(torch.utils.data.Dataset):
         return len(self.samples)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        cv2.setNumThreads(1)  # the loader must not compete with the training threads
         s = self.samples[i]
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        img, boxes, kps, state, back = augment(load_rgb(s.image), s, rng, self.size, self.cfg)
-        t = encode(boxes, kps, state, back, (self.size, self.size), self.stride)
+        img, boxes, kps, state, back, ignore = augment(load_rgb(s.image), s, rng, self.size, self.cfg)
+        t = encode(boxes, kps, state, back, (self.size, self.size), self.stride, ignore=ignore)
         out = t.arrays()
         out["image"] = img
         out["count"] = np.float32(t.count)

@@ -89,8 +89,9 @@ def decode_batch(
             m = out[name][i].reshape(out[name].shape[1], -1)[:, ids]
             return m.T.double().numpy()
 
-        ltrb = decode_box(torch.from_numpy(gather("box"))).numpy()
-        kp = decode_kps(torch.from_numpy(gather("kps"))).numpy().reshape(-1, 2, 2)
+        ltrb_t = decode_box(torch.from_numpy(gather("box")))
+        kp = decode_kps(torch.from_numpy(gather("kps")), ltrb_t).numpy().reshape(-1, 2, 2)
+        ltrb = ltrb_t.numpy()
         boxes = np.stack([px - ltrb[:, 0], py - ltrb[:, 1], px + ltrb[:, 2], py + ltrb[:, 3]], axis=1)
         kps = kp + np.stack([px, py], axis=1)[:, None, :]
         p_back = 1 / (1 + np.exp(-gather("orient")[:, 0]))

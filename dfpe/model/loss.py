@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from .network import BOX_SCALE_PX, KP_SCALE_PX
+from .network import BOX_SCALE_PX
 
 #: Loss weights (heat, giou, box L1, keypoint L1, keypoint scale NLL, orientation, visibility).
 WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 10.0, "kp_nll": 0.1, "orient": 1.0, "vis": 0.5}
@@ -21,15 +21,21 @@ def decode_box(raw: Tensor) -> Tensor:
     return torch.exp(raw.clamp(-6.0, 6.0)) * BOX_SCALE_PX
 
 
-def decode_kps(raw: Tensor) -> Tensor:
-    return raw * KP_SCALE_PX
+def decode_kps(raw: Tensor, ltrb: Tensor) -> Tensor:
+    """Raw keypoint channels (…×4) → pixel offsets: in units of the cell's own predicted
+    half box size, so the target is a scale-free shape (where along the fruit the poles
+    lie) rather than a pixel distance; the box is detached so keypoints cannot bend it."""
+    half = torch.stack([(ltrb[..., 0] + ltrb[..., 2]) / 2, (ltrb[..., 1] + ltrb[..., 3]) / 2], dim=-1).detach()
+    return raw * torch.cat([half, half], dim=-1)
 
 
-def focal_heat(logits: Tensor, target: Tensor) -> Tensor:
+def focal_heat(logits: Tensor, target: Tensor, ignore: Tensor | None = None) -> Tensor:
     """CenterNet's penalty-reduced focal loss, summed (normalise by the fruit count)."""
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).float()
     neg = 1.0 - pos
+    if ignore is not None:
+        neg = neg * (1.0 - ignore)
     pos_loss = -torch.log(p) * (1 - p) ** 2 * pos
     neg_loss = -torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg
     return (pos_loss + neg_loss).sum()
@@ -57,14 +63,14 @@ def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, 
     nobj = t["count"].sum().clamp(min=1.0)
     w = t["weight"]  # B×h×w
     pos = w > 0
-    parts: dict[str, Tensor] = {"heat": focal_heat(out["heat"], t["heat"]) / nobj}
+    parts: dict[str, Tensor] = {"heat": focal_heat(out["heat"], t["heat"], t["ignore"][:, None]) / nobj}
     wp = w[pos]
     diag = t["diag"][pos]
     pb = decode_box(out["box"].permute(0, 2, 3, 1)[pos])
     gb = t["box"].permute(0, 2, 3, 1)[pos]
     parts["giou"] = ((1 - giou_ltrb(pb, gb)) * wp).sum() / nobj
     parts["box_l1"] = ((pb - gb).abs().sum(-1) / diag * wp).sum() / nobj
-    pk = decode_kps(out["kps"].permute(0, 2, 3, 1)[pos]).reshape(-1, 2, 2)
+    pk = decode_kps(out["kps"].permute(0, 2, 3, 1)[pos], pb).reshape(-1, 2, 2)
     gk = t["kps"].permute(0, 2, 3, 1)[pos].reshape(-1, 2, 2)
     km = t["kp_mask"].permute(0, 2, 3, 1)[pos]  # P×2
     err = (pk - gk).abs().sum(-1) / diag[:, None]  # P×2, L1 in units of the diagonal

@@ -5,8 +5,8 @@ Single-stage and anchor-free (CenterNet/TTFNet style). Every head position predi
 - ``heat``: the logit that a fruit centre lies here (one class: orientation is separate so
   that a front/back confusion can never split one fruit into two detections);
 - ``box``: log-distances (l, t, r, b) from the position to the box sides;
-- ``kps``: stem (dx, dy) and navel (dx, dy) offsets from the position, so each keypoint is
-  tied to its fruit;
+- ``kps``: stem (dx, dy) and navel (dx, dy) offsets from the position in units of the
+  position's own half box size, so each keypoint is tied to its fruit;
 - ``kp_logb``: the log Laplace scale of each keypoint's error (its own uncertainty);
 - ``orient``: the logit of *back* (0 = front, 1 = back, the LabelMe group_id);
 - ``vis``: stem and navel visible-vs-occluded logits.
@@ -27,7 +27,6 @@ from torch.nn import functional as F
 HEAD_CHANNELS = {"heat": 1, "box": 4, "kps": 4, "kp_logb": 2, "orient": 1, "vis": 2}
 #: Pixel scale of the raw box/keypoint regressions (keeps the initial outputs O(1)).
 BOX_SCALE_PX = 16.0
-KP_SCALE_PX = 16.0
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ class Targets:
     vis: F32  #: 2×h×w 1 visible, 0 occluded
     orient: F32  #: h×w 1 back, 0 front
     diag: F32  #: h×w diagonal of the owning box (pixels), the error scale
+    ignore: F32  #: h×w 1 inside ignored fruits (no background penalty there)
     count: int  #: fruits painted
 
     def arrays(self) -> dict[str, F32]:
@@ -44,11 +45,13 @@ def encode(
     back: NDArray[np.bool_],
     size: tuple[int, int],
     stride: int = 4,
+    ignore: NDArray[np.float64] | None = None,
 ) -> Targets:
     """Targets for one image of ``size`` (H, W).
 
     ``boxes`` N×4, ``kps`` N×2×2 (stem, navel; NaN where absent), ``kp_state`` N×2 in the
-    YOLO convention (2 visible, 1 occluded, 0 absent), ``back`` N.
+    YOLO convention (2 visible, 1 occluded, 0 absent), ``back`` N; ``ignore`` M×4 boxes of
+    fruits that are neither taught as fruit nor as background (heavily occluded, cut off).
     """
     hh, ww = size[0] // stride, size[1] // stride
     heat = np.zeros((1, hh, ww), np.float32)
@@ -59,6 +62,12 @@ def encode(
     vis = np.zeros((2, hh, ww), np.float32)
     orient = np.zeros((hh, ww), np.float32)
     diag = np.ones((hh, ww), np.float32)
+    ign = np.zeros((hh, ww), np.float32)
+    if ignore is not None:
+        for x1, y1, x2, y2 in np.asarray(ignore, np.float64).reshape(-1, 4):
+            j0, j1 = int(max(np.floor(x1 / stride), 0)), int(min(np.ceil(x2 / stride), ww))
+            i0, i1 = int(max(np.floor(y1 / stride), 0)), int(min(np.ceil(y2 / stride), hh))
+            ign[i0:i1, j0:j1] = 1.0
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     n = 0
     if len(boxes):
@@ -105,4 +114,4 @@ def encode(
             diag[sl] = np.where(own, float(np.hypot(w, h)), diag[sl])
             n += 1
         heat[0][heat[0] > 1 - 1e-6] = 1.0
-    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, n)
+    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, ign, n)

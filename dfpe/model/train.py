@@ -32,7 +32,7 @@ class TrainConfig:
     size: int = 416  #: training crop (pixels, multiple of 32)
     lr: float = 3e-3
     weight_decay: float = 5e-4
-    warmup_iters: int = 200
+    warmup_iters: int = 100
     ema_decay: float = 0.998
     seed: int = 0
     workers: int = 1
@@ -73,10 +73,14 @@ class ModelEMA:
                 v.copy_(msd[k])
 
 
-def _lr_at(it: int, total: int, cfg: TrainConfig) -> float:
+def _lr_at(it: int, total: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> float:
+    """Linear warm-up, then cosine to 2 %. With a time limit, progress is whichever of
+    iterations and time is further along, so the rate has annealed when time runs out."""
     if it < cfg.warmup_iters:
         return cfg.lr * (it + 1) / cfg.warmup_iters
     p = (it - cfg.warmup_iters) / max(total - cfg.warmup_iters, 1)
+    if cfg.time_limit_s:
+        p = max(p, elapsed_s / cfg.time_limit_s)
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
@@ -141,7 +145,7 @@ def train(
         for batch in bar:
             batch = {k: v.to(device) for k, v in batch.items()}
             for g in opt.param_groups:
-                g["lr"] = _lr_at(it, total_iters, cfg)
+                g["lr"] = _lr_at(it, total_iters, cfg, elapsed_before + time.perf_counter() - t_start)
             out = model(batch["image"])
             loss, parts = compute_loss(out, batch)
             opt.zero_grad(set_to_none=True)

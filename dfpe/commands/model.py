@@ -1,0 +1,255 @@
+"""``dfpe model-info``, ``dfpe train``, ``dfpe predict``, ``dfpe eval``: the pre-annotation model."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' for the shipped weights.")]
+
+
+def _fail(msg: str) -> None:
+    print(f"error: {msg}", file=sys.stderr)
+    raise typer.Exit(code=1)
+
+
+def model_info(
+    model: Annotated[str, typer.Argument(help="A checkpoint, 'default', or 'new' (an untrained network).")] = "default",
+    size: Annotated[int, typer.Option(help="Square input size for FLOPs and latency.")] = 640,
+    latency: Annotated[bool, typer.Option(help="Measure CPU latency (batch 1).")] = True,
+    runs: Annotated[int, typer.Option(help="Timed forward passes.")] = 30,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads (default: torch's).")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Parameters, FLOPs (= 2 × multiply-accumulates, the convention of YOLO's 'GFLOPs') and CPU latency."""
+    from dfpe.errors import DfpeError
+    from dfpe.model.info import model_info as info
+
+    try:
+        out = info(model, size=size, latency_runs=runs if latency else 0, threads=threads)
+    except DfpeError as exc:
+        _fail(str(exc))
+    if as_json:
+        json.dump(out, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return
+    print(f"model:       {out['model']}")
+    print(f"parameters:  {out['params']:,} ({out['params'] / 1e6:.3f} M; budget 2.65 M)")
+    print(f"GFLOPs:      {out['gflops']:.3f} at {size}x{size} (FLOPs = 2 x MACs = {out['gmacs']:.3f} GMACs; budget 6.6)")
+    if latency:
+        lat = out["latency_ms"]
+        print(f"CPU latency: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms (batch 1, {size}x{size}, {out['threads']} threads)")
+    for k, v in out.get("trained", {}).items():
+        print(f"{k + ':':<13}{v}")
+
+
+def train(
+    data: Annotated[list[Path], typer.Argument(help="Projects, YOLO datasets (data.yaml) or LabelMe/synth folders; several are merged.")],
+    out: Annotated[Path, typer.Option(help="Run folder: last.pt (resume), best.pt, history.json.")] = Path("runs/train"),
+    epochs: Annotated[int, typer.Option(help="Epochs at --size.")] = 30,
+    batch: Annotated[int, typer.Option()] = 16,
+    size: Annotated[int, typer.Option(help="Training crop (px, multiple of 32).")] = 416,
+    final_size: Annotated[int, typer.Option(help="Crop of a last phase (e.g. 640), 0 = none.")] = 0,
+    final_epochs: Annotated[int, typer.Option(help="Epochs of that last phase.")] = 0,
+    lr: Annotated[float, typer.Option()] = 3e-3,
+    seed: Annotated[int, typer.Option(help="Everything random derives from it.")] = 0,
+    workers: Annotated[int, typer.Option(help="Data-loader worker processes.")] = 1,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda (default: cuda when present).")] = None,
+    init: Annotated[str | None, typer.Option(help="Start from these weights ('default' to fine-tune the shipped ones).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue OUT/last.pt where it stopped.")] = False,
+    val_data: Annotated[list[Path] | None, typer.Option(help="Validation data (default: the val split of DATA).")] = None,
+    val_images: Annotated[int, typer.Option(help="At most this many validation images per epoch.")] = 100,
+    time_limit: Annotated[float | None, typer.Option(help="Stop cleanly after this many minutes of training.")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads (1 is fastest on a busy machine).")] = None,
+) -> None:
+    """Train the detector (from scratch, or fine-tune with --init default) on labelled images."""
+    import numpy as np
+
+    from dfpe.errors import DfpeError
+    from dfpe.model.sources import load_samples, split
+    from dfpe.model.train import TrainConfig
+    from dfpe.model.train import train as run_train
+    from dfpe.model.validate import make_validator
+
+    try:
+        items = [it for d in data for it in load_samples(d)]
+        tr, va = split(items)
+        if val_data:  # a separate validation set: all of DATA trains
+            tr = [s for s, _ in items]
+            va = [s for d in val_data for s, _ in load_samples(d)]
+    except DfpeError as exc:
+        _fail(str(exc))
+    if not tr:
+        _fail("no labelled training images in " + ", ".join(map(str, data)))
+    if va and len(va) > val_images:
+        pick = np.random.default_rng(seed).choice(len(va), val_images, replace=False)
+        va = [va[i] for i in sorted(pick)]
+    print(f"training on {len(tr)} images ({sum(len(s) for s in tr)} fruits), validating on {len(va)}", file=sys.stderr)
+    cfg = TrainConfig(
+        epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
+        final_size=final_size, final_epochs=final_epochs, threads=threads,
+        time_limit_s=time_limit * 60 if time_limit else None,
+    )
+    meta = {"trained_on": [str(d) for d in data], "train_images": len(tr), "val_images": len(va), "command": " ".join(sys.argv)}
+    try:
+        result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator())
+    except DfpeError as exc:
+        _fail(str(exc))
+    (out / "history.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
+    print(f"done in {result['wall_s'] / 60:.1f} min: {out / 'best.pt'} (best), {out / 'last.pt'} (last)", file=sys.stderr)
+
+
+def _expand(images: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in images:
+        if p.is_dir():
+            out += sorted(q for q in p.rglob("*") if q.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            out.append(p)
+    return out
+
+
+def predict(
+    model: ModelArg,
+    images: Annotated[list[Path] | None, typer.Argument(help="Image files or folders (with --into: default all project images).")] = None,
+    into: Annotated[Path | None, typer.Option(help="Store the predictions as model proposals in this project.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Write one LabelMe JSON per image into this folder.")] = None,
+    conf: Annotated[float, typer.Option(help="Keep fruits at least this confident.")] = 0.3,
+    size: Annotated[int, typer.Option(help="Inference size (long side).")] = 640,
+    batch: Annotated[int, typer.Option()] = 4,
+    device: Annotated[str | None, typer.Option()] = None,
+    name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
+) -> None:
+    """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals."""
+    from tqdm import tqdm
+
+    from dfpe.errors import DfpeError
+    from dfpe.model.decode import to_fruits
+    from dfpe.model.predict import Predictor
+
+    if into is None and out is None:
+        _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
+    try:
+        predictor = Predictor(model, size=size, device=device, score_threshold=conf)
+    except DfpeError as exc:
+        _fail(str(exc))
+    model_name = name or ("default" if model == "default" else Path(model).stem)
+    project = None
+    ids: dict[Path, int] = {}
+    if into is not None:
+        from dfpe.store import Project
+
+        try:
+            project = Project.open(into)
+        except DfpeError as exc:
+            _fail(str(exc))
+        rows, offset = [], 0
+        while page := project.page("all", offset=offset, limit=1000):
+            rows += page
+            offset += len(page)
+        by_path = {r.abs_path.resolve(): r.id for r in rows}
+        if images:
+            paths = _expand(images)
+            missing = [p for p in paths if p.resolve() not in by_path]
+            if missing:
+                _fail(f"{missing[0]} is not an image of project {into} (add it first: dfpe add-images)")
+        else:
+            paths = [r.abs_path for r in rows]
+        ids = {p: by_path[p.resolve()] for p in paths}
+    else:
+        paths = _expand(images or [])
+    if not paths:
+        _fail("no images to predict")
+    pending: list[tuple[int, list[Any]]] = []
+    written = failed = fruits = 0
+    bar = tqdm(total=len(paths), desc="predict", unit="img")
+    it = predictor.predict_paths(paths, batch=batch)
+    while True:
+        try:
+            path, (h, w), det = next(it)
+        except StopIteration:
+            break
+        except DfpeError as exc:  # one unreadable image: report, go on
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            bar.update(1)
+            continue
+        fr = to_fruits(det, annotator=model_name)
+        fruits += len(fr)
+        if out is not None:
+            _write_labelme(out, path, w, h, fr, model_name)
+            written += 1
+        if project is not None:
+            pending.append((ids[path], fr))
+            if len(pending) >= 64:
+                project.put_proposals_many(pending, model_name)
+                pending.clear()
+        bar.update(1)
+    bar.close()
+    if project is not None and pending:
+        project.put_proposals_many(pending, model_name)
+    print(f"{len(paths) - failed} images, {fruits} fruits" + (f", LabelMe JSON in {out}" if out else "") + (f", proposals in {into}" if into else ""), file=sys.stderr)
+    if failed:
+        raise typer.Exit(code=1)
+
+
+def _write_labelme(out: Path, image: Path, w: int, h: int, fruits: list[Any], annotator: str) -> None:
+    import os
+
+    from dfpe.formats.labelme import write_labelme
+    from dfpe.schema import Annotation, ImageRecord, Provenance
+
+    out.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(image.resolve(), out.resolve())
+    ann = Annotation(
+        image=ImageRecord(path=image.name, width=w, height=h), annotator=annotator, fruits=fruits, provenance=Provenance.model
+    )
+    write_labelme(out / (image.stem + ".json"), ann, Path(rel).as_posix())
+
+
+def evaluate(
+    model: ModelArg,
+    data: Annotated[Path, typer.Argument(help="A project, a YOLO dataset or a LabelMe/synth folder.")],
+    as_json: Annotated[bool, typer.Option("--json", help="The full report as JSON on stdout.")] = False,
+    conf: Annotated[float, typer.Option(help="Confidence for the per-fruit errors (mAP uses every detection).")] = 0.3,
+    size: Annotated[int, typer.Option(help="Inference size (long side).")] = 640,
+    m: Annotated[float | None, typer.Option("--m", help="Axis ratio for poses (default: true per fruit where known, else 1.4).")] = None,
+    split_name: Annotated[str, typer.Option("--split", help="all, train or val.")] = "all",
+    batch: Annotated[int, typer.Option()] = 4,
+    device: Annotated[str | None, typer.Option()] = None,
+) -> None:
+    """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
+    from dfpe.errors import DfpeError
+    from dfpe.model.evaluate import evaluate_model
+    from dfpe.model.predict import Predictor
+    from dfpe.model.report import format_report
+    from dfpe.model.sources import load_samples
+
+    try:
+        items = load_samples(data, progress=not as_json)
+        predictor = Predictor(model, size=size, device=device, score_threshold=0.001)
+    except DfpeError as exc:
+        _fail(str(exc))
+    samples = [s for s, sp in items if split_name == "all" or sp == split_name]
+    if not samples:
+        _fail(f"no labelled images in {data} (split {split_name})")
+    report = evaluate_model(predictor, samples, batch=batch, progress=not as_json, conf=conf, m=m)
+    report["model"] = model
+    report["data"] = str(data)
+    if as_json:
+        json.dump(report, sys.stdout, indent=1, default=float)
+        sys.stdout.write("\n")
+    else:
+        print(format_report(report))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("model-info")(model_info)
+    app.command("train")(train)
+    app.command("predict")(predict)
+    app.command("eval")(evaluate)

@@ -1,0 +1,61 @@
+"""Size, cost and speed of a model: what ``dfpe model-info`` and the benchmark print."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from .network import FruitNet, count_flops, count_params
+
+
+def latency_ms(model: FruitNet, size: int = 640, runs: int = 30, warmup: int = 5) -> dict[str, float]:
+    """Median and p95 wall time of one batch-1 forward pass on the CPU (network only)."""
+    model = model.cpu().eval()
+    x = torch.rand(1, 3, size, size)
+    times = []
+    with torch.inference_mode():
+        for _ in range(warmup):
+            model(x)
+        for _ in range(runs):
+            t = time.perf_counter()
+            model(x)
+            times.append((time.perf_counter() - t) * 1000)
+    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs}
+
+
+def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, threads: int | None = None) -> dict[str, Any]:
+    if threads:
+        torch.set_num_threads(threads)
+    if model == "new":
+        net, meta = FruitNet(), {}
+    else:
+        from .io import load_model, resolve
+
+        net, meta = load_model(model)
+        model = str(resolve(model))
+    flops = count_flops(net, (size, size))
+    out: dict[str, Any] = {
+        "model": model,
+        "params": count_params(net),
+        "gflops": flops / 1e9,
+        "gmacs": flops / 2e9,
+        "flops_convention": "FLOPs = 2 x multiply-accumulates (torch.utils.flop_counter; same as Ultralytics' GFLOPs)",
+        "size": size,
+        "threads": torch.get_num_threads(),
+        "config": net.config.to_dict(),
+    }
+    if latency_runs:
+        out["latency_ms"] = latency_ms(net, size, latency_runs)
+    trained: dict[str, Any] = {}
+    for key in ("trained_on", "train_images", "command"):
+        if key in meta:
+            trained[key] = meta[key]
+    hist = meta.get("history") or []
+    if hist:
+        trained["epochs"] = hist[-1].get("epoch")
+        trained["train_wall_min"] = round(float(hist[-1].get("elapsed_s", 0)) / 60, 1)
+    out["trained"] = trained
+    return out

@@ -1,0 +1,220 @@
+"""The detector: training reduces the loss, checkpoints round-trip, decoding gives valid
+fruits, evaluation of perfect predictions is perfect, augmentation keeps the labels exact,
+and the shipped weights load within the parameter/FLOP budget."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dfpe.model.data import AugmentConfig, Sample, TrainDataset, augment, collate, letterbox
+from dfpe.model.decode import Detections, decode_batch, to_fruits
+from dfpe.model.evaluate import evaluate_detections
+from dfpe.model.io import DEFAULT_WEIGHTS, load_model, save_checkpoint
+from dfpe.model.loss import compute_loss
+from dfpe.model.network import FruitNet, NetConfig, count_flops, count_params
+from dfpe.model.targets import encode
+from dfpe.schema import Annotation, Fruit, ImageRecord
+
+sys.path.insert(0, str(Path(__file__).parent))
+from model_standin import write_standin  # noqa: E402
+
+TINY = NetConfig(widths=(8, 16, 24, 32, 48), blocks=(1, 1, 1), neck=24, neck4=16)
+
+
+@pytest.fixture(scope="module")
+def standin(tmp_path_factory: pytest.TempPathFactory) -> list[Sample]:
+    return write_standin(tmp_path_factory.mktemp("standin"), 12, seed=3, size=192)
+
+
+def _rendered(tmp_path: Path, count: int) -> list[Sample]:
+    """A few real renders (dfpe.synth) at 320×320, read back through the training sources."""
+    synth = pytest.importorskip("dfpe.synth")
+    from dfpe.model.sources import load_samples
+
+    synth.write_dataset(tmp_path / "synth", count, seed=5, size=(320, 320), progress=False)
+    return [s for s, _ in load_samples(tmp_path / "synth", progress=False)]
+
+
+def _perfect(s: Sample) -> Detections:
+    n = len(s)
+    return Detections(
+        boxes=s.boxes.copy(), scores=np.linspace(0.99, 0.9, n), back=s.back.copy(), p_back=s.back.astype(float),
+        kps=s.kps.copy(), kp_visible=(s.kp_state == 2).astype(float), kp_confidence=np.ones((n, 2)), kp_spread=np.full((n, 2), 1e-3),
+    )
+
+
+def test_training_a_few_steps_reduces_the_loss(tmp_path: Path) -> None:
+    samples = _rendered(tmp_path, 6)
+    torch.manual_seed(0)
+    model = FruitNet(TINY)
+    ds = TrainDataset(samples, 192, seed=0, cfg=AugmentConfig(flip=0, rot90=0, hsv=(0, 0, 0), blur=0, scale=(0.5, 0.5)))
+    batch = collate([ds[i] for i in range(len(ds))])  # the same batch every step: the loss must fall
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss, _ = compute_loss(model(batch["image"]), batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3])
+
+
+def test_train_loop_checkpoints_resume_and_determinism(tmp_path: Path, standin: list[Sample]) -> None:
+    from dfpe.model.train import TrainConfig, train
+
+    cfg = TrainConfig(epochs=2, batch=4, size=128, workers=0, warmup_iters=2, seed=7)
+    r1 = train(standin, [], tmp_path / "a", cfg, net=TINY, progress=False)
+    r2 = train(standin, [], tmp_path / "b", cfg, net=TINY, progress=False)
+    assert [h["loss"] for h in r1["history"]] == [h["loss"] for h in r2["history"]]  # deterministic under the seed
+    assert (tmp_path / "a" / "last.pt").is_file() and (tmp_path / "a" / "best.pt").is_file()
+    # Resume a 2-epoch run to 3 epochs = the history so far plus one.
+    cfg3 = TrainConfig(epochs=3, batch=4, size=128, workers=0, warmup_iters=2, seed=7)
+    r3 = train(standin, [], tmp_path / "a", cfg3, net=TINY, resume=True, progress=False)
+    assert [h["epoch"] for h in r3["history"]] == [1, 2, 3]
+    assert r3["history"][:2] == r1["history"]
+
+
+def test_saved_model_reloads_to_identical_outputs(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = FruitNet(TINY).eval()
+    with torch.no_grad():  # make the batch-norm statistics non-trivial
+        for mod in model.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.uniform_(-0.1, 0.1)
+                mod.running_var.uniform_(0.5, 1.5)
+    save_checkpoint(tmp_path / "m.pt", model, {"note": "test"})
+    again, meta = load_model(tmp_path / "m.pt")
+    x = torch.rand(2, 3, 96, 128)
+    with torch.no_grad():
+        a, b = model(x), again(x)
+    assert meta["note"] == "test"
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_bad_checkpoint_names_the_file(tmp_path: Path) -> None:
+    from dfpe.errors import FormatError
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(FormatError, match="bad.pt"):
+        load_model(bad)
+    with pytest.raises(FormatError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_targets_decode_back_to_the_labels(standin: list[Sample]) -> None:
+    """Encoding then decoding the targets as if they were the network's output is exact."""
+    s = standin[0]
+    t = encode(s.boxes, s.kps, s.kp_state, s.back, (192, 192))
+    box_raw = torch.log(torch.from_numpy(np.maximum(t.box, 1e-3)) / 16.0)
+    out = {
+        "heat": torch.logit(torch.from_numpy(t.heat).clamp(1e-4, 1 - 1e-4))[None],
+        "box": box_raw[None],
+        "kps": torch.from_numpy(t.kps / 16.0)[None],
+        "kp_logb": torch.full((1, 2, 48, 48), -5.0),
+        "orient": torch.from_numpy(np.where(t.orient > 0.5, 9.0, -9.0).astype(np.float32))[None, None],
+        "vis": torch.from_numpy(np.where(t.vis > 0.5, 9.0, -9.0).astype(np.float32))[None],
+    }
+    det = decode_batch(out, 4, score_threshold=0.5)[0]
+    assert len(det) == len(s)
+    order = [int(np.argmin(np.abs(det.boxes - b).sum(1))) for b in s.boxes]
+    assert np.allclose(det.boxes[order], s.boxes, atol=1e-3)
+    assert np.allclose(det.kps[order], s.kps, atol=1e-3)
+    assert (det.back[order] == s.back).all()
+
+
+def test_predictions_decode_into_valid_fruits(standin: list[Sample]) -> None:
+    from dfpe.model.predict import Predictor
+
+    torch.manual_seed(2)
+    model = FruitNet(TINY)
+    with torch.no_grad():
+        model.out_det.bias[0] = 2.0  # an untrained net that fires everywhere: worst case for decoding
+    pred = Predictor(model, size=192, score_threshold=0.0)
+    img = (np.random.default_rng(0).random((150, 220, 3)) * 255).astype(np.uint8)
+    det = pred.predict([img])[0]
+    assert len(det) > 0
+    fruits = to_fruits(det, annotator="model-x")
+    ann = Annotation(image=ImageRecord(path="a.jpg", width=220, height=150), annotator="model-x", fruits=fruits)
+    for f in ann.fruits:
+        assert isinstance(f, Fruit) and f.provenance.value == "model"
+        assert 0.0 <= f.confidence <= 1.0
+        assert f.box.contains(f.stem) and f.box.contains(f.navel)
+        assert 0.0 <= f.stem.confidence <= 1.0
+
+
+def test_eval_of_ground_truth_is_perfect(tmp_path: Path) -> None:
+    samples = _rendered(tmp_path, 5)
+    assert sum(len(s) for s in samples) > 0 and all(s.truth is not None for s in samples if len(s))
+    r = evaluate_detections(samples, [_perfect(s) for s in samples])
+    for key in ("box", "box_class_agnostic", "pose_tight", "pose_yolo_sigma"):
+        assert r[key]["mAP50-95"] == pytest.approx(1.0), key
+    assert r["matched"]["orientation_accuracy"] == 1.0
+    assert r["matched"]["stem_error_frac_diag"]["max"] == 0.0
+    # The labels' own pose against the rendered truth: the geometry is exact under ortho,
+    # labels are rounded to 0.01 px, so the error is ~0 (a 45°-band fit falls back, hence a
+    # small tolerance on the max).
+    assert r["angles"]["roll_deg"]["max"] == pytest.approx(0.0, abs=0.05)
+    assert r["angles"]["yaw_deg"]["median"] == pytest.approx(0.0, abs=0.05)
+
+
+def test_eval_counts_a_flipped_orientation_as_a_miss(standin: list[Sample]) -> None:
+    dets = []
+    for s in standin:
+        d = _perfect(s)
+        d.back = ~d.back
+        dets.append(d)
+    r = evaluate_detections(standin, dets)
+    assert r["box"]["mAP50"] == pytest.approx(0.0)
+    assert r["box_class_agnostic"]["mAP50"] == pytest.approx(1.0)
+    assert r["matched"]["orientation_accuracy"] == 0.0
+
+
+def test_augmentation_keeps_labels_on_the_pixels() -> None:
+    """Paint each keypoint and box corner a unique colour, augment, and find them again."""
+    img = np.zeros((200, 300, 3), np.uint8)
+    boxes = np.array([[40.0, 30.0, 120.0, 150.0], [150.0, 60.0, 260.0, 140.0]])
+    kps = np.array([[[60.0, 40.0], [100.0, 140.0]], [[160.0, 100.0], [250.0, 70.0]]])
+    colours = [(255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0)]
+    for (x, y), c in zip(kps.reshape(-1, 2), colours):
+        img[int(y) - 2 : int(y) + 2, int(x) - 2 : int(x) + 2] = c
+    s = Sample(Path(), boxes, kps, np.full((2, 2), 2), np.array([False, True]))
+    cfg = AugmentConfig(scale=(1.0, 1.0), flip=0.5, rot90=0.75, hsv=(0, 0, 0), blur=0)
+    for seed in range(12):
+        out, b, k, st, back, _ = augment(img, s, np.random.default_rng(seed), 320, cfg, base_size=300)
+        assert len(b) == 2 and (back == s.back).all()
+        for (x, y), c in zip(k.reshape(-1, 2), colours):
+            patch = out[int(np.floor(y)) - 1 : int(np.floor(y)) + 1, int(np.floor(x)) - 1 : int(np.floor(x)) + 1].reshape(-1, 3)
+            assert (np.abs(patch.astype(int) - c).sum(1) < 60).any(), (seed, x, y, c)
+        # Stem and navel stay inside their box whatever the turn.
+        assert ((k[..., 0] >= b[:, None, 0] - 1e-6) & (k[..., 0] <= b[:, None, 2] + 1e-6)).all()
+        assert ((k[..., 1] >= b[:, None, 1] - 1e-6) & (k[..., 1] <= b[:, None, 3] + 1e-6)).all()
+
+
+def test_letterbox_scale_and_padding() -> None:
+    img = np.zeros((1080, 1920, 3), np.uint8)
+    out, scale = letterbox(img, 640)
+    assert out.shape == (384, 640, 3) and scale == pytest.approx(1 / 3)
+
+
+def test_network_budget() -> None:
+    model = FruitNet()
+    assert count_params(model) <= 2_650_000
+    assert count_flops(model, (640, 640)) <= 6.6e9
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="the shipped weights are not trained yet")
+def test_shipped_weights_load_and_meet_the_budget() -> None:
+    model, meta = load_model("default")
+    assert DEFAULT_WEIGHTS.stat().st_size <= 10 * 1024 * 1024
+    assert count_params(model) <= 2_650_000
+    assert count_flops(model, (640, 640)) <= 6.6e9
+    assert meta.get("trained_on")
