@@ -249,3 +249,27 @@ def test_vectorised_matching_equals_hungarian_per_image() -> None:
         want_oks = oks_matrix(a.kps[[m.a[p]]], a.vis[[m.a[p]]], a.area[[m.a[p]]], b.kps[[m.b[p]]], REVIEW_SIGMAS)[0, 0]
         assert m.oks[p] == pytest.approx(want_oks)
     assert set(m.a_only.tolist()) == set(range(len(a))) - set(m.a.tolist())
+
+
+def test_empty_sides() -> None:
+    assert compare_fruits([], [], TH).n_disputes == 0
+    c = compare_fruits([], _scene()[:2], TH)
+    assert [d.b_index for d in c.disputes()] == [0, 1] and all(d.cause == "missed_fruit" for d in c.disputes())
+    assert len(c.pairs) == 0 and c.pairs.iou.shape == (0,)
+
+
+def test_difference_lines_say_what_differs() -> None:
+    from dfpe.review.explain import difference_lines
+
+    a = spheroid_fruit(400, 300, 150, 40, 90, navel_visible=False)
+    (d,) = compare_fruits([a], [moved(a, "navel", 15.0, 0.0)], TH).disputes()
+    lines = difference_lines({**d.detail, "a_annotator": "alice", "b_annotator": "bob"})
+    assert lines[0].startswith("navel: 15.0 px apart") and "occluded" in lines[0]
+    (o,) = compare_fruits([a], [a.model_copy(update={"orientation": Orientation.back})], TH).disputes()
+    assert any(line.startswith("orientation") for line in difference_lines(o.detail))
+    (v,) = compare_fruits([a], [moved(a, "navel", 0, 0, visible=True)], TH).disputes()
+    assert difference_lines({**v.detail, "a_annotator": "alice", "b_annotator": "bob"})[0] == \
+        "navel: occluded for alice, visible for bob"
+    assert "only bob has this fruit" in difference_lines({"only_in": "b", "b_annotator": "bob"})[0]
+    (y,) = compare_fruits([spheroid_fruit(yaw_deg=60)], [spheroid_fruit(yaw_deg=66)], TH).disputes()
+    assert difference_lines(y.detail)[0].startswith("yaw: 60.0° vs 66.0°")

@@ -131,3 +131,17 @@ def test_cli_compare_disputes_resolve(project: Project, tmp_path: Path) -> None:
     assert res.exit_code == 1 and "already resolved" in res.output
     res = r.invoke(app, ["disputes", str(project.root), "--status", "resolved"])
     assert "lead" in res.output and "checked" in res.output
+
+
+def test_report_on_a_project_without_second_pass(tmp_path: Path) -> None:
+    img_dir = tmp_path / "p" / "images"
+    img_dir.mkdir(parents=True)
+    Image.fromarray(np.zeros((H, W, 3), np.uint8)).save(img_dir / "only.png")
+    with Project.init(tmp_path / "p", [img_dir], progress=False) as p:
+        s = agreement_summary(p)
+        assert s.pairs == [] and s.awaiting_second_pass == 0 and s.disputes["open"] == 0
+    res = CliRunner().invoke(app, ["review-report", str(tmp_path / "p"), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    assert "Annotator pairs" in (tmp_path / "r" / "index.html").read_text()
+    res = CliRunner().invoke(app, ["review-report", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "no such project" in res.output
