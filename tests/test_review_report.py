@@ -145,3 +145,21 @@ def test_report_on_a_project_without_second_pass(tmp_path: Path) -> None:
     assert "Annotator pairs" in (tmp_path / "r" / "index.html").read_text()
     res = CliRunner().invoke(app, ["review-report", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2")])
     assert res.exit_code == 2 and "no such project" in res.output
+
+
+def test_review_settings_command(project: Project) -> None:
+    r = CliRunner()
+    res = r.invoke(app, ["review-settings", str(project.root)])
+    assert res.exit_code == 0 and "second_pass_fraction = 1.0" in res.output and "→ 5 images selected" in res.output
+    res = r.invoke(app, ["review-settings", str(project.root), "--fraction", "0.4", "--seed", "3",
+                         "--reviewers", "carol, dave", "--dyaw", "4", "--by", "lead"])
+    assert res.exit_code == 0, res.output
+    s = project.settings
+    assert (s.second_pass_fraction, s.second_pass_seed, s.reviewers, s.dispute_dyaw_deg) == (0.4, 3, ["carol", "dave"], 4.0)
+    from dfpe.review import select_second_pass
+
+    want = int(select_second_pass([row.sha256 for row in project.page("all")], 0.4, 3).sum())
+    assert f"→ {want} images selected" in res.output
+    assert any(e["action"] == "settings" and e["actor"] == "lead" for e in project.audit_log())
+    res = r.invoke(app, ["review-settings", str(project.root), "--fraction", "1.5"])
+    assert res.exit_code == 1 and "second_pass_fraction" in res.output

@@ -126,15 +126,16 @@ class ReviewPanel(Panel):
             self.info.content = "_No one else's work on this image to cross-verify._"
             return
         fruits = self.rev.fruits
-        a = self._fruit()
-        context = [f for j, f in enumerate(fruits) if j != self.k]
+        new_fruit = self.editor.base is None and self.editor.fruit is not None  # a fruit they missed
+        a = None if new_fruit else self._fruit()
+        context = [f for j, f in enumerate(fruits) if new_fruit or j != self.k]
         draft = self.editor.proposal if self.editor.changed else None
         draw_versions(s, ROOT, [(f"{self.rev.annotator} #{(self.k or 0) + 1}", a, COLOUR_A),
                                 ("your proposal", draft, COLOUR_EDIT)], context)
         verdicts = self._verdicts()
         done = sum(1 for j in range(len(fruits)) if j in verdicts)
         where = (f"fruit **{self.k + 1} / {len(fruits)}**" if self.k is not None and a is not None
-                 else "**a fruit they missed**")
+                 else "**a fruit they missed**" if new_fruit else "no fruits (agree if the image has none)")
         self.info.content = (
             f"Reviewing **{html.escape(self.rev.annotator)}**'s revision {self.rev.id}: {where}; "
             f"your verdicts {done} / {len(fruits)}"
@@ -144,12 +145,18 @@ class ReviewPanel(Panel):
 
     def agree(self) -> None:
         s = self.s
-        if not s.require_annotator() or self.rev is None or self.k is None:
+        if not s.require_annotator() or self.rev is None:
             return
-        cross_verify(s.project, s.image.id, s.annotator, self.rev.id, self.k, "agreed")
+        if not self.rev.fruits:  # an image they found empty: one verdict on the whole revision
+            cross_verify(s.project, s.image.id, s.annotator, self.rev.id, None, "agreed")
+            s.notify("Agreed", f"{self.rev.annotator} labelled no fruit here, and you agree.")
+        elif self.k is not None:
+            cross_verify(s.project, s.image.id, s.annotator, self.rev.id, self.k, "agreed")
+            s.notify("Agreed", f"Fruit {self.k + 1} of {self.rev.annotator}.")
+        else:
+            return
         s.image = s.project.image(s.image.id)
         s.emit("on_progress")
-        s.notify("Agreed", f"Fruit {self.k + 1} of {self.rev.annotator}.")
         self._advance()
 
     def dispute(self) -> None:

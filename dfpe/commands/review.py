@@ -1,5 +1,5 @@
-"""Review commands: ``dfpe review-compare``, ``dfpe disputes``, ``dfpe resolve``,
-``dfpe review-report`` (DESIGN §7). The store and numpy are imported inside each command."""
+"""Review commands: ``dfpe review-settings``, ``review-compare``, ``disputes``, ``resolve``,
+``review-report`` (DESIGN §7). The store and numpy are imported inside each command."""
 
 from __future__ import annotations
 
@@ -152,7 +152,48 @@ def review_report(
           f"{s.awaiting_second_pass} images awaiting a second pass")
 
 
+REVIEW_SETTINGS = ("second_pass_fraction", "second_pass_seed", "reviewers", "dispute_iou", "dispute_kp_fraction",
+                   "dispute_droll_deg", "dispute_dyaw_deg", "dispute_match_iou")
+
+
+def review_settings(
+    project: ProjectArg,
+    fraction: Annotated[float | None, typer.Option("--fraction", help="Share of images that get a second pass (0–1).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the reproducible second-pass sample.")] = None,
+    reviewers: Annotated[str | None, typer.Option("--reviewers", help="Comma-separated names allowed to review and settle ('' = anyone but the author).")] = None,
+    iou: Annotated[float | None, typer.Option("--iou", help="Matched boxes below this IoU are a box dispute.")] = None,
+    kp_fraction: Annotated[float | None, typer.Option("--kp-fraction", help="Keypoint distance limit, as a fraction of the box diagonal.")] = None,
+    droll: Annotated[float | None, typer.Option("--droll", help="Δroll limit in degrees (widened for short stem–navel lines).")] = None,
+    dyaw: Annotated[float | None, typer.Option("--dyaw", help="Δyaw limit in degrees (only where the yaw intervals are disjoint).")] = None,
+    match_iou: Annotated[float | None, typer.Option("--match-iou", help="Below this IoU two boxes are different fruits.")] = None,
+    by: Annotated[str | None, typer.Option("--by", help="Who changed them (audit log).")] = None,
+) -> None:
+    """Show, or change, who gets a second pass, who may review, and the dispute thresholds."""
+    from pydantic import ValidationError
+
+    changes = {k: v for k, v in {
+        "second_pass_fraction": fraction, "second_pass_seed": seed, "dispute_iou": iou,
+        "dispute_kp_fraction": kp_fraction, "dispute_droll_deg": droll, "dispute_dyaw_deg": dyaw,
+        "dispute_match_iou": match_iou,
+    }.items() if v is not None}
+    if reviewers is not None:
+        changes["reviewers"] = [r.strip() for r in reviewers.split(",") if r.strip()]
+    p = _open(project)
+    try:
+        s = p.update_settings(actor=by, **changes) if changes else p.settings
+        selected = p.status_counts()["second_pass_selected"]
+    except ValidationError as exc:
+        _fail(ValueError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())))
+    finally:
+        p.close()
+    for k in REVIEW_SETTINGS:
+        v = getattr(s, k)
+        print(f"  {k} = {', '.join(v) or '(anyone but the author)' if isinstance(v, list) else v}")
+    print(f"  → {selected} images selected for a second pass")
+
+
 def register(app: typer.Typer) -> None:
+    app.command("review-settings")(review_settings)
     app.command("review-compare")(review_compare)
     app.command("disputes")(disputes)
     app.command("resolve")(resolve)
