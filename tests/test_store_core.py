@@ -88,6 +88,7 @@ def test_undo_redo_round_trip_and_history(project: Project) -> None:
     for k in range(15):
         assert project.redo(iid, "alice").id == revs[k].id
     assert project.redo(iid, "alice") is None
+    assert project.status_counts() == project.status_counts(exact=True)
     # undo twice then a new edit: the new edit is the redo target; nothing lost
     project.undo(iid, "alice")
     project.undo(iid, "alice")
@@ -250,6 +251,7 @@ def test_state_rule_and_filters(project: Project) -> None:
     with pytest.raises(DfpeError, match="already resolved"):
         project.resolve_dispute(did, "carol", [fruit(10.5)], "again")
     c = project.status_counts()
+    assert c == project.status_counts(exact=True)  # trigger-kept counts agree with a scan
     assert c["images"] == 4 and c["labelled_by"] == {"alice": 3, "bob": 1}
     assert c["double_annotated"] == 1 and c["consensus"] == 1 and c["disputed"] == 0
     assert c["states"] == {"unlabelled": 1, "labelled": 1, "second_pass": 0, "disputed": 0, "done": 2}
@@ -314,6 +316,7 @@ def test_settings_in_db_and_second_pass_sample(project: Project) -> None:
     sel1 = [r.second_pass for r in project.page()]
     project.update_settings(second_pass_fraction=0.5, second_pass_seed=3)
     assert [r.second_pass for r in project.page()] == sel1  # reproducible
+    assert project.status_counts() == project.status_counts(exact=True)
 
 
 def test_navigation_queries(tmp_path: Path) -> None:
@@ -391,6 +394,9 @@ def test_migration_from_v1(tmp_path: Path) -> None:
     assert d.conn.execute("SELECT sole_annotator, state FROM images").fetchone() == ("alice", "labelled")
     assert d.integrity_check() == "ok"
     d.close()
+    with Project.open(path) as p:
+        assert p.status_counts() == p.status_counts(exact=True)
+        assert p.status_counts()["labelled_by"] == {"alice": 1} and p.status_counts()["images"] == 1
     newer = sqlite3.connect(path)
     newer.execute(f"PRAGMA user_version = {dbmod.SCHEMA_VERSION + 1}")
     newer.close()
@@ -422,3 +428,36 @@ def test_writers_wait_for_the_lock_then_fail_clearly(tmp_path: Path, monkeypatch
     other.close()
     assert [f.box.x1 for f in q.head(iid, "alice").fruits] == [10]
     q.close()
+
+
+def test_kept_counts_agree_with_a_scan_after_random_work(tmp_path: Path) -> None:
+    import random
+
+    rng = random.Random(7)
+    p = Project.init(tmp_path / "p", [], progress=False)
+    p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(30)])
+    ids = [r.id for r in p.page()]
+    for step in range(300):
+        iid, who = rng.choice(ids), rng.choice(["alice", "bob", "carol"])
+        op = rng.random()
+        if op < 0.45:
+            head = p.head(iid, who)
+            p.save(iid, who, [fruit(rng.uniform(0, 100))], head.id if head else None)
+        elif op < 0.6:
+            p.undo(iid, who)
+        elif op < 0.7:
+            p.redo(iid, who)
+        elif op < 0.8 and p.head(iid, who):
+            p.open_dispute(iid, "iou", {}, p.head(iid, who).id, None, rng.randint(0, 3))
+        elif op < 0.88 and p.disputes(limit=1):
+            p.resolve_dispute(p.disputes(limit=1)[0].id, "dave", [fruit(5)], "settled", rng.random() < 0.5)
+        elif op < 0.95 and p.head(iid, who):
+            h = p.head(iid, who)
+            p.add_verdict(iid, "erin", h.id, None, "agreed")
+        else:
+            p.update_settings(second_pass_fraction=rng.choice([0.0, 0.3, 1.0]), second_pass_seed=rng.randint(0, 5))
+        if step % 50 == 0:
+            assert p.status_counts() == p.status_counts(exact=True), step
+    assert p.status_counts() == p.status_counts(exact=True)
+    assert p.integrity_check() == "ok"
+    p.close()

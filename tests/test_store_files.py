@@ -36,6 +36,7 @@ def test_plain_folder_opens_as_project(tmp_path: Path) -> None:
         assert p.head(rows[1].id, "bob") is None and p.head(rows[2].id, "bob") is not None
         c = p.status_counts()
         assert c["labelled_by"] == {"alice": 6, "bob": 3} and c["double_annotated"] == 3
+        assert c == p.status_counts(exact=True)
         # the DB is now the source of truth: an edit stays, the files are not re-read
         p.save(rows[0].id, "alice", [fruit(12)], alice.id)
     assert (folder / ".dfpe" / "project.sqlite").is_file()
@@ -187,7 +188,7 @@ def test_integrity_moved_changed_duplicate(tmp_path: Path) -> None:
         rep = p.check_integrity(progress=False)
         assert rep.missing == ["images/img_000.jpg"] and rep.changed == ["images/img_001.jpg"]
         c = p.status_counts()
-        assert c["missing"] == 1 and c["changed"] == 1
+        assert c["missing"] == 1 and c["changed"] == 1 and c == p.status_counts(exact=True)
         assert [r.id for r in p.page("problems")] == ids[:2]
         # re-adding finds the moved file by hash; annotations follow it
         shutil.copy(folder / "images" / "img_002.jpg", folder / "images" / "copy_of_2.jpg")
@@ -202,6 +203,7 @@ def test_integrity_moved_changed_duplicate(tmp_path: Path) -> None:
         p.accept_image_change(ids[1], actor="alice")
         assert p.image(ids[1]).integrity == "ok"
         assert p.check_integrity(rehash=True, progress=False).ok
+        assert p.status_counts() == p.status_counts(exact=True)
         # vanish and restore: verify_image flips the flag both ways
         data = (folder / "images" / "img_003.jpg").read_bytes()
         (folder / "images" / "img_003.jpg").unlink()

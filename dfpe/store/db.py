@@ -26,7 +26,7 @@ from dfpe.errors import DfpeError
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -162,8 +162,60 @@ def _v3() -> str:
         _STATE.replace("WHERE id = ?", "").strip() + ";\n"
 
 
+def _bump(key: str, delta: str, cond: str = "1") -> str:
+    return (f"INSERT INTO stats (key, n) SELECT {key}, {delta} WHERE {cond} "
+            "ON CONFLICT (key) DO UPDATE SET n = n + excluded.n;")
+
+
+def _flag_change(name: str, expr: str) -> str:
+    new, old = expr.format(r="NEW"), expr.format(r="OLD")
+    return _bump(f"'{name}'", f"({new}) - ({old})", f"({new}) IS NOT ({old})")
+
+
+# Version 4: project counts kept by triggers (``dfpe status`` reads a handful of rows
+# whatever the project's size), and a narrow index on id so that "all" pages by an
+# index-only walk instead of stepping over whole table rows.
+_V4 = "\n".join([
+    "CREATE TABLE stats (key TEXT PRIMARY KEY, n INTEGER NOT NULL) WITHOUT ROWID;",
+    "CREATE INDEX images_order ON images(id);",
+    "CREATE TRIGGER images_stats_insert AFTER INSERT ON images BEGIN",
+    _bump("'images'", "1"),
+    _bump("'state:' || NEW.state", "1"),
+    _bump("'integrity:' || NEW.integrity", "1"),
+    _bump("'double'", "1", "NEW.n_labelled >= 2"),
+    _bump("'consensus'", "1", "NEW.consensus"),
+    _bump("'second_pass'", "1", "NEW.second_pass"),
+    "END;",
+    "CREATE TRIGGER images_stats_update AFTER UPDATE OF state, n_labelled, consensus, second_pass, integrity "
+    "ON images BEGIN",
+    _bump("'state:' || OLD.state", "-1", "OLD.state IS NOT NEW.state"),
+    _bump("'state:' || NEW.state", "1", "OLD.state IS NOT NEW.state"),
+    _bump("'integrity:' || OLD.integrity", "-1", "OLD.integrity IS NOT NEW.integrity"),
+    _bump("'integrity:' || NEW.integrity", "1", "OLD.integrity IS NOT NEW.integrity"),
+    _flag_change("double", "{r}.n_labelled >= 2"),
+    _flag_change("consensus", "{r}.consensus != 0"),
+    _flag_change("second_pass", "{r}.second_pass != 0"),
+    "END;",
+    "CREATE TRIGGER heads_stats_insert AFTER INSERT ON heads "
+    "WHEN NEW.annotator != 'consensus' AND NEW.revision_id IS NOT NULL BEGIN",
+    _bump("'labelled_by:' || NEW.annotator", "1"),
+    "END;",
+    "CREATE TRIGGER heads_stats_update AFTER UPDATE OF revision_id ON heads "
+    "WHEN NEW.annotator != 'consensus' AND (OLD.revision_id IS NULL) != (NEW.revision_id IS NULL) BEGIN",
+    _bump("'labelled_by:' || NEW.annotator", "CASE WHEN NEW.revision_id IS NULL THEN -1 ELSE 1 END"),
+    "END;",
+    "INSERT INTO stats (key, n) SELECT 'images', count(*) FROM images;",
+    "INSERT INTO stats (key, n) SELECT 'state:' || state, count(*) FROM images GROUP BY state;",
+    "INSERT INTO stats (key, n) SELECT 'integrity:' || integrity, count(*) FROM images GROUP BY integrity;",
+    "INSERT INTO stats (key, n) SELECT 'double', count(*) FROM images WHERE n_labelled >= 2;",
+    "INSERT INTO stats (key, n) SELECT 'consensus', count(*) FROM images WHERE consensus;",
+    "INSERT INTO stats (key, n) SELECT 'second_pass', count(*) FROM images WHERE second_pass;",
+    "INSERT INTO stats (key, n) SELECT 'labelled_by:' || annotator, count(*) FROM heads "
+    "WHERE annotator != 'consensus' AND revision_id IS NOT NULL GROUP BY annotator;",
+])
+
 #: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
-MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3}
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4}
 
 
 class StoreError(DfpeError):

@@ -307,36 +307,31 @@ class ImagesMixin(StoreBase):
             last = rows[-1][0]
 
     # -- status ------------------------------------------------------------------------
-    def status_counts(self) -> dict[str, Any]:
-        """Project counts in a handful of aggregate queries (no per-image Python work)."""
+    def status_counts(self, exact: bool = False) -> dict[str, Any]:
+        """Project counts. Read from the trigger-kept ``stats`` table (a few rows, whatever the
+        project's size); ``exact`` recomputes them by scanning instead (they must agree)."""
         with self.db.read() as conn:
-            states = {s: 0 for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
-            # the covering state index for the states, one sequential scan for the rest
-            states.update(conn.execute("SELECT state, count(*) FROM images GROUP BY state").fetchall())
-            images = sum(states.values())
-            double, consensus, missing, changed, selected = (v or 0 for v in conn.execute(
-                "SELECT sum(n_labelled >= 2), sum(consensus), sum(integrity = 'missing'), "
-                "sum(integrity = 'changed'), sum(second_pass) FROM images NOT INDEXED").fetchone())
-            labelled_by = dict(
-                conn.execute(
-                    "SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL "
-                    f"AND annotator != '{CONSENSUS}' GROUP BY annotator ORDER BY annotator"
-                ).fetchall()
-            )
+            if exact:
+                stats = _scan_stats(conn)
+            else:
+                stats = dict(conn.execute("SELECT key, n FROM stats").fetchall())
             open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
             revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
+        states = {s: stats.get(f"state:{s}", 0) for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
+        labelled_by = {k.split(":", 1)[1]: n for k, n in sorted(stats.items()) if k.startswith("labelled_by:") and n}
+        images = stats.get("images", 0)
         return {
             "images": images,
             "states": states,
             "labelled": images - states["unlabelled"],
             "labelled_by": labelled_by,
-            "double_annotated": double,
+            "double_annotated": stats.get("double", 0),
             "disputed": states["disputed"],
             "open_disputes": open_disputes,
-            "consensus": consensus,
-            "second_pass_selected": selected,
-            "missing": missing,
-            "changed": changed,
+            "consensus": stats.get("consensus", 0),
+            "second_pass_selected": stats.get("second_pass", 0),
+            "missing": stats.get("integrity:missing", 0),
+            "changed": stats.get("integrity:changed", 0),
             "revisions": revisions,
         }
 
@@ -415,6 +410,19 @@ class ImagesMixin(StoreBase):
             audit(conn, "image_change_accepted", actor=actor, image_id=img.id,
                   detail={"old_sha256": img.sha256, "sha256": sha, "size": [w, h]})
         return self.image(image_id)
+
+
+def _scan_stats(conn: sqlite3.Connection) -> dict[str, int]:
+    """The ``stats`` table's numbers, recomputed from the rows."""
+    out: dict[str, int] = {"images": conn.execute("SELECT count(*) FROM images").fetchone()[0]}
+    out.update((f"state:{s}", n) for s, n in conn.execute("SELECT state, count(*) FROM images GROUP BY state"))
+    out.update((f"integrity:{s}", n) for s, n in conn.execute("SELECT integrity, count(*) FROM images GROUP BY integrity"))
+    d, c, sp = conn.execute("SELECT sum(n_labelled >= 2), sum(consensus != 0), sum(second_pass != 0) FROM images").fetchone()
+    out.update({"double": d or 0, "consensus": c or 0, "second_pass": sp or 0})
+    out.update((f"labelled_by:{a}", n) for a, n in conn.execute(
+        f"SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL AND annotator != '{CONSENSUS}' "
+        "GROUP BY annotator"))
+    return out
 
 
 def _check_file(path: Path, sha: str, size: int | None, mtime: int | None, rehash: bool, sha256_of, ImageError):
