@@ -48,9 +48,16 @@ def test_save_and_head_roundtrip_validated(project: Project) -> None:
     head = project.head(iid, "alice")
     assert head.id == r1.id and head.fruits == [fruit(10).model_copy(update={"annotator": "alice"})]
     assert head.author == "alice" and head.provenance == "manual" and head.parent_id is None
-    # outside the image: refused by the schema, nothing written
-    with pytest.raises(Exception, match="outside"):
+    # outside the image, or hostile values: refused by the schema, nothing written
+    from dfpe.store import AnnotationError
+
+    with pytest.raises(AnnotationError, match="outside"):
         project.save(iid, "alice", [fruit(300)], r1.id)
+    bad = {"box": {"x1": float("nan"), "y1": 1, "x2": 5, "y2": 5}, "orientation": "front"}
+    with pytest.raises(AnnotationError, match="box"):
+        project.save(iid, "alice", [bad], r1.id)
+    with pytest.raises(AnnotationError, match="orientation"):
+        project.save(iid, "alice", [{"box": {"x1": 1, "y1": 1, "x2": 5, "y2": 5}, "orientation": "sideways"}], r1.id)
     assert len(project.history(iid)) == 1
     with pytest.raises(TypeError):
         project.save(iid, "alice", [fruit(10)])  # base revision must be given

@@ -13,9 +13,10 @@ from dfpe.store.images import FILTERS, AddSummary, IntegrityReport, NewImage
 from dfpe.store.importexport import ExportItem, ExportReport, ImportReport
 from dfpe.store.models import CONSENSUS, STATES, Dispute, ImageRow, Proposal, Revision, Verdict
 from dfpe.store.project import Project, db_path_of
+from dfpe.store.revisions import AnnotationError
 
 __all__ = [
     "Project", "ImageRow", "Revision", "Proposal", "Verdict", "Dispute", "ConflictError", "NotFoundError",
     "StoreError", "AddSummary", "IntegrityReport", "NewImage", "ImportReport", "ExportReport", "ExportItem",
-    "FILTERS", "STATES", "CONSENSUS", "db_path_of",
+    "FILTERS", "STATES", "CONSENSUS", "db_path_of", "AnnotationError",
 ]

@@ -14,6 +14,8 @@ import sqlite3
 from collections.abc import Sequence
 from typing import Any
 
+from pydantic import ValidationError
+
 from dfpe.errors import ConflictError, DfpeError
 from dfpe.schema import Annotation, Fruit, ImageRecord, Provenance
 from dfpe.store.base import REVISION_COLS, NotFoundError, StoreBase, audit, now
@@ -24,12 +26,22 @@ from dfpe.store.state import refresh
 _UNSET: Any = object()
 
 
+class AnnotationError(DfpeError, ValueError):
+    """Fruits that fail the schema (outside the image, inverted box, NaN…); nothing was written."""
+
+
 def validate_fruits(fruits: Sequence[Fruit | dict], width: int, height: int, annotator: str) -> list[Fruit]:
     """Fruits as validated models, inside the image (the schema's own rules, with its errors);
-    a fruit without an author gets ``annotator``."""
-    ann = Annotation(
-        image=ImageRecord(path="image", width=width, height=height), annotator=annotator, fruits=list(fruits)
-    )
+    a fruit without an author gets ``annotator``. Raises :class:`AnnotationError`."""
+    try:
+        ann = Annotation(
+            image=ImageRecord(path="image", width=width, height=height), annotator=annotator, fruits=list(fruits)
+        )
+    except ValidationError as exc:
+        errs = exc.errors()
+        parts = [f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg')}" for e in errs[:3]]
+        more = f" (and {len(errs) - 3} more)" if len(errs) > 3 else ""
+        raise AnnotationError(f"{width}x{height} image: " + "; ".join(parts) + more) from None
     return [f if f.annotator else f.model_copy(update={"annotator": annotator}) for f in ann.fruits]
 
 
