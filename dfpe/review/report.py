@@ -178,7 +178,10 @@ td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
 annotator A's box area and labelled keypoints as the reference (pycocotools convention).
 Blind pairs are independent annotations matched by Hungarian assignment on IoU; cross pairs
 come from cross-verification verdicts (the reviewer saw A's work: biased towards agreement).
-Δyaw is B − A over pairs of the same orientation; orientation disagreement is in its κ.</p>
+Δyaw is B − A over pairs of the same orientation; orientation disagreement is in its κ.
+Visibility κ is over every keypoint of every matched pair, three categories (absent, occluded,
+visible); κ is n/a where both annotators used a single category throughout. The causes per
+pair are recomputed with the current thresholds; the dispute table counts what the store holds.</p>
 <h2>Annotator pairs</h2>
 <table><tr>{''.join(f'<th>{c}</th>' for c in PAIR_COLUMNS)}</tr>{rows}</table>
 {pair_sections}
