@@ -246,3 +246,25 @@ def test_blind_compare_all_equals_one_by_one(project: Project) -> None:
         assert [(d.cause, d.detail["a_index"], d.detail["b_index"], d.priority, d.detail["causes"]) for d in got] == want
         assert all(d.created_by == "lead" for d in got)
     assert all(o.already_compared for o in blind_compare_all(project))
+
+
+def test_a_fixed_disagreement_supersedes_its_old_dispute(project: Project) -> None:
+    img = _ids(project)[2]
+    a = _scene()
+    project.save(img, "alice", a, None)
+    rb = project.save(img, "bob", [a[0], moved(a[1], "stem", 25.0, 0.0), a[2]], None)
+    (old,) = blind_compare(project, img).dispute_ids
+    assert project.image(img).state == "disputed"
+    # bob looks again and agrees with alice: the next comparison closes the stale dispute
+    project.save(img, "bob", a, rb.id)
+    out = blind_compare(project, img, actor="lead")
+    assert out.dispute_ids == []
+    d = project.dispute(old)
+    assert d.status == "resolved" and d.resolution_revision_id is None and "superseded" in d.resolution_comment
+    assert project.image(img).state == "done" and project.head(img, CONSENSUS) is None
+    assert any(e["action"] == "dispute_superseded" for e in project.audit_log(img))
+    # a disagreement that remains is disputed anew, against the new revisions
+    rb2 = project.head(img, "bob")
+    project.save(img, "bob", [a[0], a[1]], rb2.id)
+    (new,) = blind_compare(project, img).dispute_ids
+    assert project.dispute(new).b_revision_id == project.head(img, "bob").id

@@ -73,6 +73,7 @@ def _open_blind(
 ) -> list[int]:
     """Open the disputes of one compared image and log the comparison (caller's transaction)."""
     (a, b), (ra, rb), (fa, fb) = names, revs, fruits
+    rq.supersede_blind_disputes(project, image_id, a, b, ra, rb, actor)
     ids = []
     for spec in specs:
         detail = {

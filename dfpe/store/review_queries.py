@@ -175,3 +175,38 @@ def double_annotated_fruits(project: Project) -> dict[str, Any]:
         else:  # None (absent) becomes NaN
             out[name] = np.array(col, dtype=np.float64)
     return out
+
+
+SUPERSEDE_ACTION = "dispute_superseded"
+
+
+def supersede_blind_disputes(
+    project: Project, image_id: int, a_annotator: str, b_annotator: str, a_revision_id: int, b_revision_id: int,
+    actor: str | None,
+) -> list[int]:
+    """Close the open blind disputes of this annotator pair on this image that were about
+    older revisions (inside the caller's write transaction, before the new comparison opens
+    its own). They are marked resolved without a consensus revision, the reason in
+    ``resolution_comment`` and the audit log: whatever still differs is disputed anew."""
+    from dfpe.store.base import now
+    from dfpe.store.state import refresh
+
+    conn = project.db.conn
+    ids = [r[0] for r in conn.execute(
+        "SELECT id FROM disputes WHERE image_id = ? AND status = 'open' "
+        "AND json_extract(detail, '$.mode') = 'blind' AND json_extract(detail, '$.a_annotator') = ? "
+        "AND json_extract(detail, '$.b_annotator') = ? "
+        "AND NOT (coalesce(a_revision_id, -1) = ? AND coalesce(b_revision_id, -1) = ?)",
+        (int(image_id), a_annotator, b_annotator, int(a_revision_id), int(b_revision_id)))]
+    if not ids:
+        return []
+    why = f"superseded: {a_annotator}/{b_annotator} revisions {a_revision_id}/{b_revision_id} compared anew"
+    stamp = now()
+    who = actor or f"blind:{a_annotator}/{b_annotator}"
+    for did in ids:
+        conn.execute("UPDATE disputes SET status = 'resolved', resolved_at = ?, resolved_by = ?, "
+                     "resolution_comment = ? WHERE id = ?", (stamp, who, why, did))
+        audit(conn, SUPERSEDE_ACTION, actor=who, image_id=int(image_id),
+              detail={"dispute": did, "a": int(a_revision_id), "b": int(b_revision_id)})
+    refresh(conn, [int(image_id)])
+    return ids
