@@ -263,6 +263,9 @@ def test_a_fixed_disagreement_supersedes_its_old_dispute(project: Project) -> No
     assert d.status == "resolved" and d.resolution_revision_id is None and "superseded" in d.resolution_comment
     assert project.image(img).state == "done" and project.head(img, CONSENSUS) is None
     assert any(e["action"] == "dispute_superseded" for e in project.audit_log(img))
+    from dfpe.review.summary import agreement_summary
+
+    assert agreement_summary(project).disputes["superseded"] == 1
     # a disagreement that remains is disputed anew, against the new revisions
     rb2 = project.head(img, "bob")
     project.save(img, "bob", [a[0], a[1]], rb2.id)

@@ -186,7 +186,8 @@ pair are recomputed with the current thresholds; the dispute table counts what t
 <table><tr>{''.join(f'<th>{c}</th>' for c in PAIR_COLUMNS)}</tr>{rows}</table>
 {pair_sections}
 <h2>Disputes</h2>
-<p>{d['open']} open, {d['resolved']} resolved. Verdicts: {verdicts}.</p>
+<p>{d['open']} open, {d['resolved']} resolved (of which {d.get('superseded', 0)} superseded by a newer
+comparison of the same pair, without consensus). Verdicts: {verdicts}.</p>
 <table><tr><th>cause</th><th>open (any)</th><th>resolved (any)</th><th>open (primary)</th><th>resolved (primary)</th></tr>{cause_rows}</table>
 <img src="disputes_by_cause.png" alt="disputes by cause">
 <h2>Awaiting a second pass</h2>

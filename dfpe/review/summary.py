@@ -314,8 +314,8 @@ def _disputes_summary(project: Project) -> dict[str, Any]:
             by_pair[label][r["status"]] += r["count"]
     total_open = sum(v["open"] for v in primary.values())
     total_resolved = sum(v["resolved"] for v in primary.values())
-    return {"open": total_open, "resolved": total_resolved, "by_cause": by_cause, "by_primary_cause": primary,
-            "by_pair": dict(by_pair)}
+    return {"open": total_open, "resolved": total_resolved, "superseded": rq.superseded_count(project),
+            "by_cause": by_cause, "by_primary_cause": primary, "by_pair": dict(by_pair)}
 
 
 def agreement_summary(project: Project, awaiting_limit: int = 200) -> AgreementSummary:

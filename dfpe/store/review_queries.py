@@ -210,3 +210,10 @@ def supersede_blind_disputes(
               detail={"dispute": did, "a": int(a_revision_id), "b": int(b_revision_id)})
     refresh(conn, [int(image_id)])
     return ids
+
+
+def superseded_count(project: Project) -> int:
+    """Disputes closed because a newer comparison of the same pair replaced them."""
+    return project.db.conn.execute(
+        "SELECT count(*) FROM disputes WHERE status = 'resolved' AND resolution_revision_id IS NULL "
+        "AND resolution_comment LIKE 'superseded:%'").fetchone()[0]
