@@ -273,3 +273,23 @@ def test_difference_lines_say_what_differs() -> None:
     assert "only bob has this fruit" in difference_lines({"only_in": "b", "b_annotator": "bob"})[0]
     (y,) = compare_fruits([spheroid_fruit(yaw_deg=60)], [spheroid_fruit(yaw_deg=66)], TH).disputes()
     assert difference_lines(y.detail)[0].startswith("yaw: 60.0° vs 66.0°")
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_comparison_is_symmetric_in_the_annotators(seed: int) -> None:
+    """Swapping A and B finds the same disagreements (Δyaw only changes sign)."""
+    rng = np.random.default_rng(seed)
+    a = [spheroid_fruit(float(rng.uniform(150, 800)), float(rng.uniform(150, 500)), float(rng.uniform(80, 200)),
+                        float(rng.uniform(-80, 80)) or 1.0, float(rng.uniform(-180, 180)),
+                        navel_visible=bool(rng.random() < 0.7)) for _ in range(int(rng.integers(0, 5)))]
+    b = [moved(f, "navel", float(rng.normal(0, 6)), float(rng.normal(0, 6)), visible=bool(rng.random() < 0.7))
+         for f in a if rng.random() < 0.85]
+    ab, ba = compare_fruits(a, b, TH), compare_fruits(b, a, TH)
+    assert ab.n_disputes == ba.n_disputes
+    assert sorted(int(c) for c in ab.pairs.causes) == sorted(int(c) for c in ba.pairs.causes)
+    np.testing.assert_allclose(np.sort(ab.pairs.iou), np.sort(ba.pairs.iou))
+    np.testing.assert_allclose(np.sort(np.nan_to_num(ab.pairs.dyaw)), np.sort(-np.nan_to_num(ba.pairs.dyaw)), atol=1e-9)

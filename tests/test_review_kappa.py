@@ -60,3 +60,20 @@ def test_kappa_rejects_bad_input() -> None:
         cohen_kappa([0, 1], [0], 2)
     with pytest.raises(ValueError, match="category codes"):
         cohen_kappa([0, 2], [0, 1], 2)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 2)), min_size=1, max_size=60))
+def test_kappa_properties(pairs: list[tuple[int, int]]) -> None:
+    a = np.array([p[0] for p in pairs])
+    b = np.array([p[1] for p in pairs])
+    k = cohen_kappa(a, b, 3)
+    if math.isnan(k):  # only when both raters used one and the same category
+        assert len(set(a.tolist()) | set(b.tolist())) == 1
+        return
+    assert -1.0 - 1e-9 <= k <= 1.0 + 1e-9
+    assert k == pytest.approx(cohen_kappa(b, a, 3))  # symmetric in the raters
+    assert (k == pytest.approx(1.0)) == bool((a == b).all())
