@@ -91,6 +91,7 @@ class Interaction:
         if uv is None:
             return
         u, v = uv
+        log.debug("client %s: click at image (%.1f, %.1f), tool %s", s.client.client_id, u, v, s.tool)
         if s.tool in ("stem", "navel"):
             self._place(s.tool, u, v)
             return

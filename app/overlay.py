@@ -182,12 +182,14 @@ class Overlay:
             seg = np.array([[[s.x, s.y, OVERLAY_Z], [n.x, n.y, OVERLAY_Z]]], dtype=np.float32)
             self.scene.add_line_segments(f"{base}/pose/sn", seg, (255, 255, 255), thickness=2.0,
                                          thickness_units="screen")
-        centre = np.array([pose.center[i, 0], pose.center[i, 1], 0.0])
         d = np.asarray(pose.axis[i], dtype=np.float64)
         semi_minor = float(pose.b[i])
         semi_major = opts.m * semi_minor  # the 3D spheroid: B = b (silhouette minor), A = m·B
         if semi_minor <= 0 or not np.isfinite(d).all() or np.linalg.norm(d) < 1e-9:
             return
+        # The spheroid is drawn standing just in front of the photo (not half inside it), so the
+        # whole 3D axis stays visible; seen from the top it projects onto the fruit all the same.
+        centre = np.array([pose.center[i, 0], pose.center[i, 1], -1.3 * semi_major])
         colour = FRONT if fruit.orientation is Orientation.front else BACK
         ends = np.stack([centre - semi_major * d, centre + 1.25 * semi_major * d])[None].astype(np.float32)
         self.scene.add_arrows(f"{base}/pose/axis", ends, (255, 255, 255),

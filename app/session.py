@@ -9,6 +9,7 @@ client run one at a time on its :class:`~app.worker.SerialWorker`); a reload los
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +34,8 @@ log = logging.getLogger("dfpe.app")
 #: Width the floating control panel covers on the right of the canvas (CSS px).
 PANEL_PX = 430
 LOCAL_STORAGE_NAME = "dfpe.annotator"
+#: A narrow field of view: nearly orthographic, so the 3D pose overlay reads like the photo.
+VIEW_FOV = math.radians(20.0)
 
 
 class Session:
@@ -263,11 +266,13 @@ class Session:
             w, h = self.image.width, self.image.height
         cam = self.client.camera
         try:
-            cw, ch, fov = cam.image_width, cam.image_height, cam.fov
+            cw, ch = cam.image_width, cam.image_height
         except AssertionError:
-            cw, ch, fov = 1280, 800, 1.309
+            cw, ch = 1280, 800
         if ch <= 0:
             cw, ch = 1280, 800
+        fov = VIEW_FOV
+        cam.fov = fov
         s = scale if scale is not None else fit_scale(w, h, cw, ch, PANEL_PX)
         cu = w / 2 + (PANEL_PX / 2) / s if cw - PANEL_PX > w * s else w / 2
         td = top_down(cu, h / 2, s, fov, ch)

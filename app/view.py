@@ -9,7 +9,9 @@ already has +x right and +y down). The viewer's camera sits at negative ``z`` lo
 fruit's stem→navel axis points toward the viewer (``z < 0``).
 
 Screen positions are viser's normalised OpenCV coordinates: ``(0, 0)`` the top-left of the
-canvas, ``(1, 1)`` its bottom-right.
+canvas, ``(1, 1)`` its bottom-right. (The camera's ``image_width/height`` are the canvas's
+*rendered* pixels, which viser's adaptive resolution scales; only their ratio is used here,
+and "1:1" means one image pixel per rendered canvas pixel.)
 """
 
 from __future__ import annotations
@@ -93,14 +95,20 @@ def screen_to_image(screen: tuple[float, float], cam: CameraState) -> tuple[floa
     return ray_to_image(tuple(origin), tuple(direction))
 
 
-def image_to_screen_px(u: float, v: float, cam: CameraState) -> tuple[float, float]:
-    """Canvas CSS pixel where image pixel (u, v) appears (for tests and benchmarks)."""
+def image_to_screen(u: float, v: float, cam: CameraState) -> tuple[float, float]:
+    """Normalised screen position of image pixel (u, v) (for tests and benchmarks)."""
     p_cam = cam.rotation().T @ (np.array([u, v, 0.0]) - cam.position)
     t = math.tan(cam.fov / 2.0)
     aspect = cam.width / max(cam.height, 1)
     sx = p_cam[0] / p_cam[2] / (2.0 * t * aspect) + 0.5
     sy = p_cam[1] / p_cam[2] / (2.0 * t) + 0.5
-    return (float(sx * cam.width), float(sy * cam.height))
+    return (float(sx), float(sy))
+
+
+def image_to_screen_px(u: float, v: float, cam: CameraState) -> tuple[float, float]:
+    """Canvas pixel (in the camera's own pixel units) where image pixel (u, v) appears."""
+    sx, sy = image_to_screen(u, v, cam)
+    return (sx * cam.width, sy * cam.height)
 
 
 def screen_scale(cam: CameraState) -> float:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from app.view import image_to_screen_px
+from app.view import image_to_screen
 from dfpe.geometry import pose_of_fruits
 
 from .app_harness import ARTIFACTS, AppUnderTest, launch_browser, make_project, wait_for
@@ -64,19 +64,35 @@ def field(page, label: str):
     return page.locator(f"xpath=//label[normalize-space(.)='{label}']/ancestor::*[.//input][1]//input").first
 
 
-def canvas_origin(page) -> tuple[float, float]:
+def canvas_box(page) -> dict:
     boxes = [c.bounding_box() for c in page.locator("canvas").all()]
-    best = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
-    return best["x"], best["y"]
+    return max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
 
 
 def to_page(page, session, u: float, v: float) -> tuple[float, float]:
-    ox, oy = canvas_origin(page)
-    x, y = image_to_screen_px(u, v, session.camera())
-    return ox + x, oy + y
+    """Page (CSS) pixel of image pixel (u, v). The camera reports the canvas in device pixels,
+    which viser's adaptive resolution changes, so go through normalised screen coordinates."""
+    box = canvas_box(page)
+    sx, sy = image_to_screen(u, v, session.camera())
+    return box["x"] + sx * box["width"], box["y"] + sy * box["height"]
+
+
+def clear_notifications(page) -> None:
+    """Notifications float over the top-left of the canvas; close them before pointing there."""
+    for btn in page.locator(".mantine-Notification-root button").all():
+        try:
+            btn.click(timeout=1000)
+        except Exception:  # noqa: BLE001 - it may have closed itself meanwhile
+            pass
+
+
+def click(page, xy: tuple[float, float]) -> None:
+    clear_notifications(page)
+    page.mouse.click(*xy)
 
 
 def drag(page, a: tuple[float, float], b: tuple[float, float], steps: int = 12) -> None:
+    clear_notifications(page)
     page.mouse.move(*a)
     page.mouse.down()
     page.mouse.move(a[0] + (b[0] - a[0]) * 0.1, a[1] + (b[1] - a[1]) * 0.1, steps=3)
@@ -109,9 +125,9 @@ def test_draw_box_and_keypoints_land_in_store_within_a_pixel(env):
     shot(page, "02_box")
     stem = (0.42 * w, 0.33 * h)
     navel = (0.44 * w, 0.64 * h)
-    page.mouse.click(*to_page(page, s, *stem))
+    click(page, to_page(page, s, *stem))
     rev = wait_head(env, s, "tester", lambda r: r.fruits[-1].stem is not None, "the stem")
-    page.mouse.click(*to_page(page, s, *navel))
+    click(page, to_page(page, s, *navel))
     rev = wait_head(env, s, "tester", lambda r: r.fruits[-1].navel is not None, "the navel")
     f = rev.fruits[-1]
     assert abs(f.stem.x - stem[0]) <= 1 and abs(f.stem.y - stem[1]) <= 1, f.stem
@@ -288,7 +304,125 @@ def test_export_writes_files(env, tmp_path):
     panel = next(p for p in s.panels if type(p).__name__ == "ExportPanel")
     panel.out.value = str(out)
     page = env["page1"]
-    page.get_by_role("button", name="Export", exact=True).click()
+    button = page.get_by_role("button", name="Export", exact=True)
+    if not button.is_visible():
+        page.get_by_text("Export", exact=True).first.click()  # the folder starts collapsed
+    button.click()
     wait_for(lambda: (out / "data.yaml").exists() or any(out.rglob("*.txt")), timeout=60, what="the YOLO export")
     wait_for(lambda: "exported as yolo" in panel.result.content, what="the export report")
     shot(page, "11_export")
+
+
+def test_proposals_accept_one_all_above_threshold_and_reject(env):
+    page, s = env["page1"], env["s1"]
+    project = env["app"].app.project
+    w, h = s.image.width, s.image.height
+    from dfpe.schema import Box, Fruit, Keypoint, Orientation, Provenance
+
+    def prop(x: float, conf: float) -> Fruit:
+        return Fruit(box=Box(x1=x, y1=0.1 * h, x2=x + 0.1 * w, y2=0.3 * h), orientation=Orientation.back,
+                     stem=Keypoint(x=x + 0.05 * w, y=0.12 * h, confidence=0.9),
+                     navel=Keypoint(x=x + 0.05 * w, y=0.28 * h, confidence=0.9),
+                     provenance=Provenance.model, confidence=conf)
+
+    project.put_proposals(s.image.id, "default", [prop(0.05 * w, 0.9), prop(0.25 * w, 0.6), prop(0.45 * w, 0.1)])
+    s.run(lambda: s.show(project.image(s.image.id)))
+    s.worker.idle()
+    n0 = len(s.fruits)
+    assert len(s.proposals) == 3 and s.visible_proposals() == [0, 1]  # threshold 0.3 hides the 0.1 one
+    assert s.client.scene.get_handle_by_name("/proposals/2/box") is None
+    # click inside the first proposal's box selects it; Enter accepts it
+    s.interaction.set_tool("edit")
+    s.worker.idle()
+    click(page, to_page(page, s, 0.07 * w, 0.2 * h))
+    wait_for(lambda: s.selected_proposal == 0,
+             what=f"the clicked proposal selected ({s.selected}, {s.tool}, {[f.box for f in s.fruits]})")
+    shot(page, "12_proposals")
+    page.keyboard.press("Enter")
+    rev = wait_head(env, s, "tester", lambda r: len(r.fruits) == n0 + 1, "one accepted proposal")
+    got = rev.fruits[-1]
+    assert got.provenance.value == "model" and got.annotator == "tester" and got.confidence == 0.9
+    assert rev.provenance == "model"
+    wait_for(lambda: len(s.proposals) == 2, what="the accepted proposal leaving the list")
+    page.keyboard.press("k")  # accept all ≥ threshold: only the 0.6 one is left above 0.3
+    rev = wait_head(env, s, "tester", lambda r: len(r.fruits) == n0 + 2, "accept all above threshold")
+    wait_for(lambda: len(s.proposals) == 1, what="the low-confidence proposal kept")
+    page.keyboard.press("x")
+    wait_for(lambda: s.proposals == [] and project.proposals(s.image.id)[-1].fruits == [], what="reject")
+    assert len(head(env, s, "tester").fruits) == n0 + 2
+    s.worker.idle()
+    shot(page, "13_accepted")
+
+
+def test_preannotate_runs_the_model_or_says_why_not(env):
+    page, s = env["page1"], env["s1"]
+    panel = next(p for p in s.panels if type(p).__name__ == "PreannotatePanel")
+    button = page.get_by_role("button", name="Run model on this image")
+    if not button.is_visible():
+        page.get_by_text("Pre-annotate", exact=True).first.click()
+    button.click()
+    from dfpe.model.io import DEFAULT_WEIGHTS
+
+    if DEFAULT_WEIGHTS.exists():
+        wait_for(lambda: env["app"].app.project.proposals(s.image.id), timeout=120, what="model proposals stored")
+    else:
+        wait_for(lambda: "no pre-annotation model" in panel.notice.content, what="the no-model notice")
+        assert s.app.model.status() is not None
+    s.worker.idle()
+    shot(page, "14_preannotate")
+
+
+def test_bad_values_floods_and_a_vanishing_client_leave_the_store_sound(env):
+    import asyncio
+    from types import SimpleNamespace
+
+    app = env["app"].app
+    a = env["s1"]
+    page_b, b = open_as(env, "tester3")
+    b.run(lambda: b.show(app.project.image(a.image.id)))
+    b.worker.idle()
+    revisions_before = len(app.project.history(a.image.id, "tester"))
+    nan = float("nan")
+    rect = a.handler(a.interaction.on_rect)
+    click = a.handler(a.interaction.on_click)
+    bad = [SimpleNamespace(client=a.client, screen_min=(nan, nan), screen_max=(0.5, 0.5)),
+           SimpleNamespace(client=a.client, screen_min=(-1e308, 0.1), screen_max=(1e308, 0.9))]
+    clicks = [SimpleNamespace(client=a.client, ray_origin=(nan, 0, 0), ray_direction=(0, 0, 1)),
+              SimpleNamespace(client=a.client, ray_origin=(0, 0, -10), ray_direction=(0, 0, -1))]
+
+    async def flood() -> None:
+        for _ in range(3000):
+            for e in bad:
+                await rect(e)
+            for e in clicks:
+                await click(e)
+
+    import threading
+
+    flooder = threading.Thread(target=lambda: asyncio.run(flood()))  # playwright owns this thread's loop
+    flooder.start()
+    # meanwhile the other annotator works normally, in the browser
+    w, h = b.image.width, b.image.height
+    b.interaction.set_tool("box")
+    drag(page_b, to_page(page_b, b, 0.6 * w, 0.6 * h), to_page(page_b, b, 0.7 * w, 0.75 * h))
+    wait_head(env, b, "tester3", lambda r: len(r.fruits) == 1, "tester3's box during the flood")
+    flooder.join(60)
+    assert a.worker.idle(60)
+    assert len(app.project.history(a.image.id, "tester")) == revisions_before  # nothing bad was saved
+    # a client that goes away in the middle of a drag
+    b.select(0)
+    b.worker.idle()
+    f = b.fruits[0]
+    start = to_page(page_b, b, f.box.x2, f.box.y2)
+    page_b.mouse.move(*start)
+    page_b.mouse.down()
+    page_b.mouse.move(start[0] + 40, start[1] + 30, steps=8)
+    page_b.context.close()
+    wait_for(lambda: b.closed, what="the vanished client's session closed")
+    rev = app.project.head(a.image.id, "tester3")
+    box = rev.fruits[0].box
+    assert 0 <= box.x1 < box.x2 <= w and 0 <= box.y1 < box.y2 <= h
+    assert app.project.db.integrity_check() == "ok"
+    # and the first client still answers
+    a.run(lambda: a.step(1))
+    assert a.worker.idle(20)
