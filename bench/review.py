@@ -11,8 +11,6 @@ memory (ru_maxrss) is its own.
 from __future__ import annotations
 
 import json
-import math
-import os
 import resource
 import subprocess
 import sys
