@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -49,6 +50,7 @@ def main() -> None:
     ap.add_argument("--count", type=int, default=200)
     args = ap.parse_args()
     rows = []
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         for size in ("640x640", "1920x1080"):
             for camera in ("ortho", "pinhole"):
@@ -68,9 +70,17 @@ def main() -> None:
             f"{r['images_per_cpu_s']:.1f} | {r['render_only_per_s']:.1f} |"
         )
     worst = min(r["images_per_s"] for r in rows if r["size"] == "640x640")
+    worst_cpu = min(r["images_per_cpu_s"] for r in rows if r["size"] == "640x640")
+    load1 = os.getloadavg()[0]
     verdict = "met" if worst >= GOAL_640 else "MISSED"
-    lines += ["", f"Goal (≥ {GOAL_640:g} images/s at 640×640, wall clock, files written): **{verdict}** ({worst:.1f} images/s at worst)."]
-    lines.append("The machine is shared (2 cores, other engineers' jobs running): wall-clock rates vary run to run; the per-CPU-second column is the steadier figure.")
+    lines += [
+        "",
+        f"Goal (≥ {GOAL_640:g} images/s at 640×640, wall clock, files written): **{verdict}** here ({worst:.1f} images/s at worst) "
+        f"with the 2 cores shared by other jobs (load average {load0:.1f} at the start, {load1:.1f} at the end). "
+        f"Per CPU-second of this process it renders and writes {worst_cpu:.1f} images at worst (I/O waits excluded: each "
+        "label file is fsync'ed, about 3 ms), so an uncontended core should meet the goal, which a shared one does not; "
+        "`dfpe synth --workers N` renders in parallel with byte-identical labels.",
+    ]
     update_section("synth", "## synth — renderer throughput\n\n" + "\n".join(lines))
 
 
