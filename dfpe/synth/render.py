@@ -112,13 +112,12 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
         silhouettes.append((y0, y1, x0, x1, hit))
         zpatch = zbuf[y0:y1, x0:x1]
         upd = hit & (depth < zpatch)
-        rows, cols = np.nonzero(upd)
-        rel_hits = tuple(np.broadcast_to(c, upd.shape)[rows, cols] for c in rel)
+        rel_hits = tuple(np.broadcast_to(c, upd.shape)[upd] for c in rel)
         view = cam.ray(float(pf.centre_px[0]), float(pf.centre_px[1]))
         rgb = shade(pf.spec, rel_hits, scene.light, view)
-        img[y0 + rows, x0 + cols] = (rgb * 255.0 + 0.5).astype(np.uint8)
-        zpatch[rows, cols] = depth[rows, cols] if depth.ndim == 2 else depth
-        mask[y0 + rows, x0 + cols] = k + 1
+        img[y0:y1, x0:x1][upd] = (rgb * 255.0 + 0.5).astype(np.uint8)
+        zpatch[upd] = depth[upd]
+        mask[y0:y1, x0:x1][upd] = k + 1
 
     # Pedicels of fruits whose stem faces the camera, over their own fruit only.
     for k, pf in enumerate(scene.fruits):
@@ -151,8 +150,8 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
     mask[occ_kind > 0] = OCCLUDER
     if scene.blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), scene.blur_sigma)
-    wb = scene.white_balance
-    img = cv2.multiply(img, (scene.gain * wb[0], scene.gain * wb[1], scene.gain * wb[2], 0.0))
+    levels = np.arange(256, dtype=np.float32)[:, None] * (scene.gain * np.asarray(scene.white_balance, np.float32))[None]
+    img = cv2.LUT(img, np.clip(levels + 0.5, 0, 255).astype(np.uint8).reshape(256, 1, 3))
     img = _add_noise(img, scene.noise, rng)
     return img, mask, occ_kind, silhouettes
 
