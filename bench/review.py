@@ -141,6 +141,7 @@ def measure(step: str, path: Path) -> None:
         files = write_report(s, OUT / "report", rq.awaiting_second_pass(p, limit=-1)[1])
         info = {"summary_s": round(t_sum, 3), "files": len(files),
                 "pairs": [(x.label, x.matched, x.kappa_orientation, x.kappa_visibility) for x in s.pairs],
+                "dyaw_by_yaw": {k: v["median"] for k, v in s.pairs[0].dyaw_by_yaw.items()} if s.pairs else {},
                 "open_disputes": s.disputes["open"], "awaiting": s.awaiting_second_pass}
     wall = time.perf_counter() - t0
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -185,7 +186,8 @@ def _table(r: dict) -> str:
 | agreement report after it (`agreement_summary` + `write_report`) | **{rep['wall_s']:.2f} s** (summary {rep['summary_s']:.2f} s) | {rep['cpu_s']:.2f} s | {rep['peak_rss_mb']:.0f} MB |
 | the whole command `dfpe review-report PROJECT --out DIR` (interpreter start and imports included) | **{r['cli_s']:.2f} s** | {r['cli_cpu_s']:.2f} s | {r['cli_rss_mb']:.0f} MB (max over child processes) |
 
-{pairs}; {rep['open_disputes']:,} open disputes; {rep['awaiting']:,} images awaiting a second pass."""
+{pairs}; {rep['open_disputes']:,} open disputes; {rep['awaiting']:,} images awaiting a second pass.
+Median |Δyaw| by |yaw| of A: {', '.join(f"{k}°: {'n/a' if v is None else f'{v:.1f}°'}" for k, v in rep['dyaw_by_yaw'].items())}."""
 
 
 def main(
@@ -193,6 +195,7 @@ def main(
     fraction: float = typer.Option(0.1, help="Second-pass fraction (realistic project)."),
     step: str = typer.Option("", help="Internal: run one measured step."),
     path: Path = typer.Option(OUT / "project", help="Internal: the project of --step."),
+    write: bool = typer.Option(True, help="Write the section of BENCHMARKS.md (--no-write for trial runs)."),
 ) -> None:
     if step:
         measure(step, path)
@@ -235,9 +238,10 @@ still awaits the second pass.
 
 {_table(noisy)}
 """
-    from bench.report import update_section
+    if write:
+        from bench.report import update_section
 
-    update_section("review", md)
+        update_section("review", md)
     print(md)
 
 

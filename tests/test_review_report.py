@@ -163,3 +163,13 @@ def test_review_settings_command(project: Project) -> None:
     assert any(e["action"] == "settings" and e["actor"] == "lead" for e in project.audit_log())
     res = r.invoke(app, ["review-settings", str(project.root), "--fraction", "1.5"])
     assert res.exit_code == 1 and "second_pass_fraction" in res.output
+
+
+def test_dyaw_is_broken_down_by_yaw(project: Project) -> None:
+    s = agreement_summary(project)
+    blind = next(x for x in s.pairs if x.mode == "blind")
+    bins = blind.dyaw_by_yaw
+    assert list(bins) == ["0-15", "15-30", "30-45", "45-60", "60-90"]
+    # five same-orientation pairs with a valid pose: yaws 40, -30, 20 (image 0 minus the flipped one) and image 1
+    assert sum(v["n"] for v in bins.values()) == blind.stats["dyaw"]["n"]
+    assert bins["15-30"]["n"] >= 1 and bins["30-45"]["n"] >= 1

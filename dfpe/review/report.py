@@ -133,6 +133,16 @@ def _stat_table(p: PairSummary) -> str:
     return f"<table>{head}{''.join(body)}</table>"
 
 
+def _yaw_table(p: PairSummary) -> str:
+    head = "<tr><th>|yaw| of A</th><th>n</th><th>median |Δyaw|</th><th>p95 |Δyaw|</th><th>max</th></tr>"
+    body = "".join(
+        f"<tr><td>{html.escape(k)}°</td><td>{v['n']}</td><td>{'' if v['median'] is None else v['median']}</td>"
+        f"<td>{'' if v['p95'] is None else v['p95']}</td><td>{'' if v['max'] is None else v['max']}</td></tr>"
+        for k, v in p.dyaw_by_yaw.items()
+    )
+    return f"<p>Δyaw by yaw (yaw is least determined side-on, near 0°):</p><table>{head}{body}</table>"
+
+
 def _fmt(v: Any) -> str:
     if v is None:
         return "n/a"
@@ -152,7 +162,7 @@ def render_html(s: AgreementSummary, figures: dict[str, bytes]) -> str:
         f"<p>κ orientation {_fmt(p.kappa_orientation)}, κ visibility {_fmt(p.kappa_visibility)}; "
         f"{p.matched} matched fruit pairs, {p.only_a} only in {e(p.a)}, {p.only_b} only in {e(p.b)}, "
         f"{p.disputed_pairs} matched pairs disputed.</p>"
-        f"{_stat_table(p)}<p>Causes found: "
+        f"{_stat_table(p)}{_yaw_table(p)}<p>Causes found: "
         + ", ".join(f"{e(k)} {v}" for k, v in p.causes.items() if v)
         + f"</p><img src='pair_{i}.png' alt='{e(p.label)}'>"
         for i, p in enumerate(s.pairs)

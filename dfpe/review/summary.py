@@ -56,6 +56,18 @@ def describe(x: F64) -> dict[str, float | int | None]:
     return {"n": int(x.size), "mean": r(x.mean()), "min": r(x.min()), "p5": r(p5), "median": r(med), "p95": r(p95), "max": r(x.max())}
 
 
+#: |yaw| bins (degrees) for the Δyaw breakdown.
+YAW_BINS: tuple[float, ...] = (0.0, 15.0, 30.0, 45.0, 60.0, 90.0)
+
+
+def _dyaw_by_yaw(yaw_a: F64, dyaw: F64) -> dict[str, dict[str, Any]]:
+    ya = np.abs(yaw_a)
+    return {
+        f"{lo:g}-{hi:g}": describe(np.abs(dyaw[(ya >= lo) & ((ya < hi) | (hi == YAW_BINS[-1]))]))
+        for lo, hi in zip(YAW_BINS[:-1], YAW_BINS[1:])
+    }
+
+
 def _nan_none(v: float) -> float | None:
     return None if not np.isfinite(v) else round(float(v), 4)
 
@@ -82,6 +94,8 @@ class PairSummary:
     confusion_visibility: list[list[int]]
     stats: dict[str, dict[str, Any]]
     causes: dict[str, int]
+    #: |Δyaw| by A's |yaw| (DESIGN §4.7: yaw is poorly determined near 0°, so expect more there).
+    dyaw_by_yaw: dict[str, dict[str, Any]]
     #: Raw per-pair values for the plots (not in the JSON).
     values: dict[str, F64] = field(default_factory=dict, repr=False)
 
@@ -296,6 +310,7 @@ def _summarise(
             agreement_visibility=_nan_none(np.trace(cm_v[k]) / n_v) if n_v else None,
             confusion_orientation=cm_o[k].tolist(), confusion_visibility=cm_v[k].tolist(),
             stats={key: describe(v) for key, v in vals.items()},
+            dyaw_by_yaw=_dyaw_by_yaw(pm.yaw_a[sel & same], pm.dyaw[sel & same]),
             causes=causes, values=vals,
         ))
     return out
