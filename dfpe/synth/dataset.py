@@ -66,6 +66,24 @@ def write_sample(out: Path, sample: SynthSample, quality: int = 90, label_dir: s
     write_labelme(out / label_dir / f"{sample.name}.json", sample.annotation, label_image_path(depth, sample.name))
 
 
+def tune_malloc() -> None:
+    """Let glibc keep freed blocks of up to 64 MB instead of unmapping them.
+
+    The renderer's per-fruit temporaries are a few hundred kB to a few MB; with glibc's
+    default they are mmap'ed and page-faulted afresh on every numpy operation, which costs
+    about a fifth of the render time. Process-wide, so it is done by the process that
+    renders a data set (``write_dataset`` and its workers), not on import. No-op elsewhere.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 64 << 20)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 128 << 20)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
 @dataclass(frozen=True)
 class _Job:
     out: str
@@ -88,7 +106,7 @@ def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int]]:
         for i in range(count):
             yield _one(job, i)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=tune_malloc) as pool:
         yield from pool.map(_one, [job] * count, range(count), chunksize=4)
 
 
@@ -119,6 +137,7 @@ def write_dataset(
     stale = out / MANIFEST
     if stale.exists():
         stale.unlink()  # the folder is incomplete until this run's manifest lands
+    tune_malloc()
     job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality))
     names: list[str] = []
     labelled = ignored = 0

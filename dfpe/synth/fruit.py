@@ -60,7 +60,7 @@ class FruitSpec:
 
     @cached_property
     def _basis(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        dx, dy, dz = self.axis
+        dx, dy, dz = (float(c) for c in self.axis)
         if abs(dz) < 0.9:  # e1 = d × z
             e1 = (dy, -dx, 0.0)
         else:  # e1 = d × x
@@ -95,8 +95,8 @@ def intersect(spec: FruitSpec, origin: tuple, direction: tuple) -> tuple[NDArray
     fruit and float32 keeps sub-pixel accuracy. Returns the hit mask, the hit's camera depth
     z and the hit point relative to the centre (per component).
     """
-    c = spec.centre
-    d = spec.axis
+    c = tuple(float(v) for v in spec.centre)
+    d = tuple(float(v) for v in spec.axis)  # Python floats keep the arithmetic in float32
     ib2 = 1.0 / spec.B**2
     k = 1.0 / spec.A**2 - ib2
     t0 = (c[2] - origin[2]) / direction[2]
@@ -144,7 +144,7 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     this is the renderer's inner loop.
     """
     s, alpha, _ = surface_coords(spec, rel)
-    d = spec.axis
+    d = spec.basis()[0]
     x, y, z = rel
     ib2 = np.float32(1.0 / spec.B**2)
     k = np.float32(1.0 / spec.A**2) - ib2
@@ -154,10 +154,10 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     nx *= inv
     ny *= inv
     nz *= inv
-    L = light.vector
-    V = -np.asarray(view, dtype=np.float64)
-    H = np.asarray(L) + V
-    H /= np.linalg.norm(H) + 1e-9
+    L = tuple(float(c) for c in light.vector)  # Python floats: numpy scalars would promote to float64
+    V = tuple(-float(c) for c in view)
+    hv = np.asarray(L) + np.asarray(V)
+    H = tuple(float(c) for c in hv / (np.linalg.norm(hv) + 1e-9))
     lam = np.clip(nx * L[0] + ny * L[1] + nz * L[2], 0.0, 1.0)
     nh = np.clip(nx * H[0] + ny * H[1] + nz * H[2], 0.0, 1.0)
     nv = np.abs(nx * V[0] + ny * V[1] + nz * V[2])
@@ -172,17 +172,23 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     fvc = np.clip(fv, 0.0, 1.0)
     width = 0.46 * fvc * (1.35 - 0.35 * fvc)  # a pointed tip, a broad base
     edge = width - np.abs(fu - 0.5)  # > 0 inside the bract
-    in_b = edge > 0
+    in_b = (edge > 0).astype(np.float32)  # blends below are arithmetic: np.where is slow here
     tipness = _smooth(0.45, 0.8, 1.0 - fv) * in_b
-    relief = np.where(in_b, 0.9 + 0.22 * fv - 0.25 * _smooth(0.04, 0.0, edge), 0.86 - 0.22 * _smooth(-0.05, 0.0, edge))
-    mottle = 1.0 + 0.05 * np.cos(alpha * 3 + s * 11)
+    gap = 0.86 - 0.22 * _smooth(-0.05, 0.0, edge)  # the skin between bracts, shadowed at their edges
+    relief = gap + in_b * (0.9 + 0.22 * fv - 0.25 * _smooth(0.04, 0.0, edge) - gap)
+    wave = (alpha * 3 + s * 11) * np.float32(1 / (2 * math.pi))
+    mottle = 0.95 + 0.2 * np.abs(wave - np.floor(wave) - 0.5)  # slow colour variation, no cos
     intensity = (light.ambient + light.diffuse * lam) * relief * mottle
-    gloss = light.specular * nh**24
-    rim = light.rim * (1.0 - nv) ** 3
+    nh2 = nh * nh
+    nh8 = nh2 * nh2
+    nh8 *= nh8
+    gloss = light.specular * (nh8 * nh8 * nh8)  # nh**24
+    nv1 = 1.0 - nv
+    rim = light.rim * (nv1 * nv1 * nv1)
     chans = []
     for c in range(3):
-        a = np.where(in_b, spec.bract[c] + (spec.tip[c] - spec.bract[c]) * tipness, spec.skin[c])
-        chans.append(a)
+        bract_c = spec.bract[c] + (spec.tip[c] - spec.bract[c]) * tipness
+        chans.append(spec.skin[c] + in_b * (bract_c - spec.skin[c]))
     # Navel: a ring of converging green bract tips around a dark cavity.
     nav = np.flatnonzero(s < s0)
     if nav.size:
