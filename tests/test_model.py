@@ -23,6 +23,15 @@ from dfpe.schema import Annotation, Fruit, ImageRecord
 sys.path.insert(0, str(Path(__file__).parent))
 from model_standin import write_standin  # noqa: E402
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a busy 2-core machine two threads wait on each other (3x slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 TINY = NetConfig(widths=(8, 16, 24, 32, 48), blocks=(1, 1, 1), neck=24, neck4=16)
 
 
@@ -110,19 +119,27 @@ def test_bad_checkpoint_names_the_file(tmp_path: Path) -> None:
         load_model(tmp_path / "missing.pt")
 
 
-def test_targets_decode_back_to_the_labels(standin: list[Sample]) -> None:
-    """Encoding then decoding the targets as if they were the network's output is exact."""
+@pytest.mark.parametrize("snap", [False, True])
+def test_targets_decode_back_to_the_labels(standin: list[Sample], snap: bool) -> None:
+    """Encoding then decoding the targets as if they were the network's output is exact,
+    through the keypoint regression alone or through the keypoint heatmaps (regression
+    perturbed, the snap to the heatmap peak must restore the exact point)."""
     s = standin[0]
     t = encode(s.boxes, s.kps, s.kp_state, s.back, (192, 192))
+    half = np.stack([(t.box[0] + t.box[2]) / 2, (t.box[1] + t.box[3]) / 2])
+    kps_raw = t.kps / np.concatenate([half, half]).clip(1e-3) * (1.03 if snap else 1.0)
     box_raw = torch.log(torch.from_numpy(np.maximum(t.box, 1e-3)) / 16.0)
     out = {
         "heat": torch.logit(torch.from_numpy(t.heat).clamp(1e-4, 1 - 1e-4))[None],
         "box": box_raw[None],
-        "kps": torch.from_numpy(t.kps / 16.0)[None],
+        "kps": torch.from_numpy(kps_raw.astype(np.float32))[None],
         "kp_logb": torch.full((1, 2, 48, 48), -5.0),
         "orient": torch.from_numpy(np.where(t.orient > 0.5, 9.0, -9.0).astype(np.float32))[None, None],
         "vis": torch.from_numpy(np.where(t.vis > 0.5, 9.0, -9.0).astype(np.float32))[None],
     }
+    if snap:
+        out["kp_heat"] = torch.logit(torch.from_numpy(t.kp_heat).clamp(1e-4, 1 - 1e-4))[None]
+        out["kp_off"] = torch.from_numpy(t.kp_off)[None]
     det = decode_batch(out, 4, score_threshold=0.5)[0]
     assert len(det) == len(s)
     order = [int(np.argmin(np.abs(det.boxes - b).sum(1))) for b in s.boxes]

@@ -99,6 +99,9 @@ def decode_batch(
         spread = np.exp(np.clip(gather("kp_logb"), -9, 3))
         # Laplace per coordinate: P(|e_x| < r)·P(|e_y| < r) = (1 − e^(−r/b))².
         conf = (1 - np.exp(-KP_CONFIDENCE_RADIUS / spread)) ** 2
+        if "kp_heat" in out:
+            kps, snapped_score = _snap(out, i, kps, boxes, stride)
+            conf = np.where(snapped_score > 0, snapped_score, conf)
         s = 1.0 if scales is None else scales[i]
         det = Detections(boxes / s, sc, p_back > 0.5, p_back, kps / s, vis, conf, spread)
         if sizes is not None:
@@ -108,6 +111,51 @@ def decode_batch(
         det = det.select(wh_ok)
         results.append(det.select(nms(det.boxes, det.scores, nms_iou)))
     return results
+
+
+#: Keypoint-heatmap peaks below this score are not used.
+SNAP_MIN_SCORE = 0.1
+#: Scale (fraction of the box diagonal) of the preference for peaks near the regressed point.
+SNAP_SCALE = 0.25
+
+
+def _snap(out: dict[str, Tensor], i: int, kps: NDArray[np.float64], boxes: NDArray[np.float64], stride: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Replace each regressed keypoint by a keypoint-heatmap peak (with its sub-cell offset):
+    among the peaks inside the fruit's box, the one with the best score × closeness to the
+    regressed point, exp(−d² / 2(SNAP_SCALE·diag)²). Returns the points and the chosen
+    peaks' scores (0 where the regression was kept)."""
+    n = len(kps)
+    score_out = np.zeros((n, 2))
+    if n == 0:
+        return kps, score_out
+    kps = kps.copy()
+    heat = torch.sigmoid(out["kp_heat"][i])  # 2×h×w
+    peaks = heat * (F.max_pool2d(heat[None], 3, 1, 1)[0] == heat)
+    ww = heat.shape[2]
+    diag = np.hypot(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    tol = stride / 2
+    for k in range(2):
+        flat = peaks[k].reshape(-1)
+        sc, idx = flat.topk(min(300, flat.numel()))
+        keep = sc >= SNAP_MIN_SCORE
+        sc, idx = sc[keep].double().numpy(), idx[keep]
+        if len(sc) == 0:
+            continue
+        off = out["kp_off"][i, 2 * k : 2 * k + 2].reshape(2, -1)[:, idx].double().numpy()
+        px = ((idx % ww).double().numpy() + 0.5 + off[0]) * stride
+        py = ((idx // ww).double().numpy() + 0.5 + off[1]) * stride
+        inside = (
+            (px[None] >= boxes[:, 0:1] - tol) & (px[None] <= boxes[:, 2:3] + tol)
+            & (py[None] >= boxes[:, 1:2] - tol) & (py[None] <= boxes[:, 3:4] + tol)
+        )  # N×P
+        d2 = (kps[:, k, 0:1] - px[None]) ** 2 + (kps[:, k, 1:2] - py[None]) ** 2
+        util = np.where(inside, sc[None] * np.exp(-d2 / (2 * (SNAP_SCALE * diag[:, None]) ** 2)), -1.0)
+        j = np.argmax(util, axis=1)
+        ok = util[np.arange(n), j] > 0
+        kps[ok, k, 0] = px[j[ok]]
+        kps[ok, k, 1] = py[j[ok]]
+        score_out[ok, k] = sc[j[ok]]
+    return kps, score_out
 
 
 def clip_to_image(det: Detections, size: tuple[int, int]) -> Detections:

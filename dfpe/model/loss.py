@@ -13,7 +13,7 @@ from torch.nn import functional as F
 from .network import BOX_SCALE_PX
 
 #: Loss weights (heat, giou, box L1, keypoint L1, keypoint scale NLL, orientation, visibility).
-WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 10.0, "kp_nll": 0.1, "orient": 1.0, "vis": 0.5}
+WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 10.0, "kp_nll": 0.1, "orient": 1.0, "vis": 0.5, "kp_heat": 1.0, "kp_off": 1.0}
 
 
 def decode_box(raw: Tensor) -> Tensor:
@@ -83,5 +83,9 @@ def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, 
     vl = out["vis"].permute(0, 2, 3, 1)[pos]
     vt = t["vis"].permute(0, 2, 3, 1)[pos]
     parts["vis"] = (F.binary_cross_entropy_with_logits(vl, vt, reduction="none") * km * wp[:, None]).sum() / nobj
+    npk = t["kp_off_mask"].sum().clamp(min=1.0)
+    parts["kp_heat"] = focal_heat(out["kp_heat"], t["kp_heat"]) / npk
+    off_err = (out["kp_off"] - t["kp_off"]).abs().reshape(out["kp_off"].shape[0], 2, 2, *out["kp_off"].shape[2:]).sum(2)
+    parts["kp_off"] = (off_err * t["kp_off_mask"]).sum() / npk
     total = sum(WEIGHTS[k] * v for k, v in parts.items())
     return total, {k: float(v.detach()) for k, v in parts.items()}

@@ -9,7 +9,11 @@ Single-stage and anchor-free (CenterNet/TTFNet style). Every head position predi
   position's own half box size, so each keypoint is tied to its fruit;
 - ``kp_logb``: the log Laplace scale of each keypoint's error (its own uncertainty);
 - ``orient``: the logit of *back* (0 = front, 1 = back, the LabelMe group_id);
-- ``vis``: stem and navel visible-vs-occluded logits.
+- ``vis``: stem and navel visible-vs-occluded logits;
+- ``kp_heat``: stem and navel heatmaps (logits), ``kp_off``: their sub-cell offsets. A
+  regressed keypoint is snapped to the nearest heatmap peak near it (CenterNet's pose
+  decoding): heatmaps localise far more precisely than regression, the regression says
+  which fruit a peak belongs to.
 
 Regular convolutions where channels are few (they are what CPUs run fastest), bottlenecks
 and depthwise-separable convolutions where resolution is high.
@@ -24,7 +28,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 #: Output channel layout of the dense head.
-HEAD_CHANNELS = {"heat": 1, "box": 4, "kps": 4, "kp_logb": 2, "orient": 1, "vis": 2}
+HEAD_CHANNELS = {"heat": 1, "box": 4, "kps": 4, "kp_logb": 2, "orient": 1, "vis": 2, "kp_heat": 2, "kp_off": 4}
 #: Pixel scale of the raw box/keypoint regressions (keeps the initial outputs O(1)).
 BOX_SCALE_PX = 16.0
 
@@ -99,16 +103,20 @@ class FruitNet(nn.Module):
         self.tower_geo = DWSep(n4, n4)
         self.out_det = nn.Conv2d(n4, HEAD_CHANNELS["heat"] + HEAD_CHANNELS["orient"] + HEAD_CHANNELS["vis"], 1)
         self.out_geo = nn.Conv2d(n4, HEAD_CHANNELS["box"] + HEAD_CHANNELS["kps"] + HEAD_CHANNELS["kp_logb"], 1)
+        self.out_kp = nn.Conv2d(n4, HEAD_CHANNELS["kp_heat"] + HEAD_CHANNELS["kp_off"], 1)
         self._init_head()
 
     def _init_head(self) -> None:
         nn.init.normal_(self.out_det.weight, std=0.01)
         nn.init.normal_(self.out_geo.weight, std=0.01)
+        nn.init.normal_(self.out_kp.weight, std=0.01)
         with torch.no_grad():
             self.out_det.bias.zero_()
             self.out_det.bias[0] = -4.6  # prior p = 0.01 that a position is a centre
             self.out_geo.bias.zero_()
             self.out_geo.bias[0:4] = 0.5  # boxes start ~26 px each side
+            self.out_kp.bias.zero_()
+            self.out_kp.bias[0:2] = -4.6
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """``x``: B×3×H×W RGB in [0, 1], H and W multiples of 32. Raw head maps at H/4×W/4."""
@@ -123,7 +131,9 @@ class FruitNet(nn.Module):
         p = self.fuse8(self.lat8(c8) + F.interpolate(p, scale_factor=2.0, mode="nearest"))
         p = self.fuse4(self.lat4(c4) + F.interpolate(self.down8(p), scale_factor=2.0, mode="nearest"))
         det = self.out_det(self.tower_det(p))
-        geo = self.out_geo(self.tower_geo(p))
+        g = self.tower_geo(p)
+        geo = self.out_geo(g)
+        kp = self.out_kp(g)
         return {
             "heat": det[:, 0:1],
             "orient": det[:, 1:2],
@@ -131,6 +141,8 @@ class FruitNet(nn.Module):
             "box": geo[:, 0:4],
             "kps": geo[:, 4:8],
             "kp_logb": geo[:, 8:10],
+            "kp_heat": kp[:, 0:2],
+            "kp_off": kp[:, 2:6],
         }
 
 

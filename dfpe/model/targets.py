@@ -19,6 +19,8 @@ F32 = NDArray[np.float32]
 
 #: Gaussian size relative to the box (σ = ALPHA·w/6), TTFNet's value.
 ALPHA = 0.54
+#: σ of a keypoint's heatmap peak as a fraction of its box diagonal (at least 0.7 cell).
+KP_SIGMA_FRACTION = 0.03
 
 
 @dataclass
@@ -32,6 +34,9 @@ class Targets:
     orient: F32  #: h×w 1 back, 0 front
     diag: F32  #: h×w diagonal of the owning box (pixels), the error scale
     ignore: F32  #: h×w 1 inside ignored fruits (no background penalty there)
+    kp_heat: F32  #: 2×h×w stem and navel heatmaps, 1 at the keypoint's cell
+    kp_off: F32  #: 4×h×w sub-cell offset (in cells, from the cell centre) at those cells
+    kp_off_mask: F32  #: 2×h×w 1 at the keypoint cells
     count: int  #: fruits painted
 
     def arrays(self) -> dict[str, F32]:
@@ -63,6 +68,9 @@ def encode(
     orient = np.zeros((hh, ww), np.float32)
     diag = np.ones((hh, ww), np.float32)
     ign = np.zeros((hh, ww), np.float32)
+    kp_heat = np.zeros((2, hh, ww), np.float32)
+    kp_off = np.zeros((4, hh, ww), np.float32)
+    kp_off_mask = np.zeros((2, hh, ww), np.float32)
     if ignore is not None:
         for x1, y1, x2, y2 in np.asarray(ignore, np.float64).reshape(-1, 4):
             j0, j1 = int(max(np.floor(x1 / stride), 0)), int(min(np.ceil(x2 / stride), ww))
@@ -111,7 +119,26 @@ def encode(
                     kps_t[2 * k][sl] = np.where(own, kps[i, k, 0] - px, kps_t[2 * k][sl])
                     kps_t[2 * k + 1][sl] = np.where(own, kps[i, k, 1] - py, kps_t[2 * k + 1][sl])
             orient[sl] = np.where(own, float(back[i]), orient[sl])
+            ks = max(KP_SIGMA_FRACTION * np.hypot(w, h) / stride, 0.7)
+            for k in range(2):
+                if not (kp_state[i, k] > 0 and np.isfinite(kps[i, k]).all()):
+                    continue
+                fx, fy = kps[i, k, 0] / stride, kps[i, k, 1] / stride
+                kj, ki = int(np.floor(fx)), int(np.floor(fy))
+                if not (0 <= ki < hh and 0 <= kj < ww):
+                    continue
+                r = int(np.ceil(3 * ks))
+                a0, a1 = max(ki - r, 0), min(ki + r + 1, hh)
+                b0, b1 = max(kj - r, 0), min(kj + r + 1, ww)
+                gy = (np.arange(a0, a1) - ki)[:, None]
+                gx = (np.arange(b0, b1) - kj)[None, :]
+                gk = np.exp(-(gx**2 + gy**2) / (2 * ks * ks)).astype(np.float32)
+                kp_heat[k, a0:a1, b0:b1] = np.maximum(kp_heat[k, a0:a1, b0:b1], gk)
+                kp_off[2 * k, ki, kj] = fx - kj - 0.5
+                kp_off[2 * k + 1, ki, kj] = fy - ki - 0.5
+                kp_off_mask[k, ki, kj] = 1.0
             diag[sl] = np.where(own, float(np.hypot(w, h)), diag[sl])
             n += 1
         heat[0][heat[0] > 1 - 1e-6] = 1.0
-    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, ign, n)
+        kp_heat[kp_heat > 1 - 1e-6] = 1.0
+    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, ign, kp_heat, kp_off, kp_off_mask, n)

@@ -115,7 +115,7 @@ def train(
     model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = ModelEMA(model, cfg.ema_decay)
-    start_epoch, it, history, best = 0, 0, [], -1.0
+    start_epoch, it, history, best = 0, 0, [], -math.inf
     last = out_dir / "last.pt"
     if resume:
         blob = load_checkpoint(last)

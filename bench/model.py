@@ -1,0 +1,137 @@
+"""Benchmark of the shipped detector: size, cost, CPU latency, and accuracy on a held-out render set.
+
+    python -m bench.model [--weights default] [--count 400] [--seed 20261212] [--data DIR]
+
+Renders the held-out set (a seed the default weights never saw) into a temporary folder
+unless --data is given, evaluates with ``dfpe eval``'s code, and writes the section
+"model" of BENCHMARKS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from bench.report import update_section
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--count", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=20261212)
+    ap.add_argument("--data", type=Path, default=None, help="an existing held-out dfpe synth folder")
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--no-report", action="store_true")
+    args = ap.parse_args()
+
+    import torch
+
+    from dfpe.model.evaluate import bars, evaluate_model
+    from dfpe.model.info import latency_ms, model_info
+    from dfpe.model.io import load_model
+    from dfpe.model.predict import Predictor
+    from dfpe.model.report import format_report
+    from dfpe.model.sources import load_samples
+
+    info = model_info(args.weights, 640, latency_runs=0)
+    net, meta = load_model(args.weights)
+    lat = {}
+    for threads in (2, 1):
+        torch.set_num_threads(threads)
+        lat[threads] = latency_ms(net, 640, args.runs)
+    torch.set_num_threads(2)
+
+    tmp = None
+    data = args.data
+    if data is None:
+        from dfpe.synth import write_dataset
+
+        tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_model_")
+        data = Path(tmp.name) / "heldout"
+        write_dataset(data, args.count, seed=args.seed, size=(640, 640), progress=True)
+    samples = [s for s, _ in load_samples(data)]
+    t = time.perf_counter()
+    report = evaluate_model(Predictor(args.weights, score_threshold=0.001), samples)
+    eval_s = time.perf_counter() - t
+    print(format_report(report))
+    print(json.dumps({"latency_ms": lat, "eval_s": eval_s}, indent=1))
+
+    hist = meta.get("history") or []
+    wall_min = float(hist[-1]["elapsed_s"]) / 60 if hist else float("nan")
+    b, kt, kl, mt, a = report["box"], report["pose_tight"], report["pose_yolo_sigma"], report["matched"], report["angles"]
+    rows = [
+        "| metric | value |",
+        "| --- | --- |",
+        f"| parameters | {info['params']:,} ({info['params'] / 1e6:.2f} M; budget 2.65 M) |",
+        f"| GFLOPs at 640×640 (FLOPs = 2 × MACs) | {info['gflops']:.2f} (budget 6.6) |",
+        f"| CPU latency 640×640 batch 1, 2 threads | median {lat[2]['median']:.1f} ms, p95 {lat[2]['p95']:.1f} ms |",
+        f"| CPU latency 640×640 batch 1, 1 thread | median {lat[1]['median']:.1f} ms, p95 {lat[1]['p95']:.1f} ms |",
+        "| YOLO11n-Pose (nc 2, kpt_shape [4,3]) same machine | ~125 ms (figure from the issue; ultralytics is not installed here, not re-measured) |",
+    ]
+    acc = [
+        "| held-out renders | P | R | mAP50 | mAP50-95 |",
+        "| --- | --- | --- | --- | --- |",
+        f"| boxes (B) | {b['P']:.3f} | {b['R']:.3f} | {b['mAP50']:.3f} | {b['mAP50-95']:.3f} |",
+        f"| keypoints (P), σ = {report['oks']['sigma_tight']:g} (tight) | {kt['P']:.3f} | {kt['R']:.3f} | {kt['mAP50']:.3f} | {kt['mAP50-95']:.3f} |",
+        f"| keypoints (P), σ = {report['oks']['sigma_yolo_default']:g} (YOLO-pose default) | {kl['P']:.3f} | {kl['R']:.3f} | {kl['mAP50']:.3f} | {kl['mAP50-95']:.3f} |",
+    ]
+    ang = [
+        "| error (degrees) | mean | median | p95 | max |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for k, name in (("roll_deg", "roll"), ("yaw_deg", "yaw (signed)"), ("abs_yaw_deg", "abs(yaw)")):
+        e = a[k]
+        ang.append(f"| {name} | {e['mean']:.2f} | {e['median']:.2f} | {e['p95']:.2f} | {e['max']:.2f} |")
+    binned = ["| true abs(yaw) | fruits | roll median | roll p95 | yaw median | yaw p95 |", "| --- | --- | --- | --- | --- | --- |"]
+    for row in a["by_true_yaw"]:
+        lo, hi = row["true_abs_yaw_deg"]
+        binned.append(
+            f"| {lo:.0f}–{hi:.0f}° | {row['count']} | {row['roll']['median']:.2f} | {row['roll']['p95']:.2f} | {row['yaw']['median']:.2f} | {row['yaw']['p95']:.2f} |"
+        )
+    bar_rows = ["| bar | measured | goal | |", "| --- | --- | --- | --- |"]
+    for name, v, c, goal, ok in bars(report):
+        bar_rows.append(f"| {name} | {v:.3f} | {c} {goal:g} | {'met' if ok else '**missed**'} |")
+    text = "\n".join(
+        [
+            "## model",
+            "",
+            f"Shipped weights `{info['model'].split('/dfpe/')[-1]}` ({Path(info['model']).stat().st_size / 1e6:.1f} MB). "
+            f"Held-out set: {len(samples)} renders `dfpe synth --seed {args.seed} --size 640x640` "
+            f"({report['fruits']} labelled fruits), never seen in training. Evaluation at 640, all detections for mAP "
+            f"(pycocotools-exact, max 100 boxes / 20 keypoint sets per image), conf ≥ {mt['conf']:g} for the per-fruit errors; "
+            "front/back are the two classes. OKS area = box w·h. Roll and yaw are `estimate_pose` on the predicted box and "
+            "keypoints with each fruit's true m, against the rendered truth.",
+            "",
+            *rows,
+            "",
+            *acc,
+            "",
+            f"Matched fruits: {mt['matched']}/{report['fruits']} (recall {100 * mt['recall']:.1f} %), mean IoU {mt['mean_iou']:.3f}, "
+            f"orientation accuracy {100 * mt['orientation_accuracy']:.2f} %, visibility accuracy {100 * mt['visibility_accuracy']:.1f} %; "
+            f"stem error median {mt['stem_error_frac_diag']['median']:.4f} / p95 {mt['stem_error_frac_diag']['p95']:.4f}, "
+            f"navel median {mt['navel_error_frac_diag']['median']:.4f} / p95 {mt['navel_error_frac_diag']['p95']:.4f} of the box diagonal.",
+            "",
+            *ang,
+            "",
+            *binned,
+            "",
+            *bar_rows,
+            "",
+            f"Training: `{meta.get('command', '?')}` — {wall_min:.1f} min wall on this machine's CPU "
+            f"({hist[-1]['epoch'] if hist else '?'} epochs), shared with other jobs (load average 5–10 on 2 cores during the run).",
+            "",
+            f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed}` (evaluation took {eval_s:.0f} s).",
+        ]
+    )
+    if not args.no_report:
+        update_section("model", text)
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
