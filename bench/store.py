@@ -151,9 +151,13 @@ def step_queries(out: Path, n: int) -> dict:
         def idx():
             p.index_of(rng.randint(1, total), flt, who)
 
+        def keyset():
+            p.page(flt, who, limit=50, after_id=rng.randint(1, total))
+
         key = flt if who is None else f"{flt}({who})"
         res[f"next {key}"] = list(_timed(nxt, 200))
         res[f"page {key}"] = list(_timed(page, 100))
+        res[f"page-after {key}"] = list(_timed(keyset, 100))
         res[f"index_of {key}"] = list(_timed(idx, 50))
         res[f"count {key}"] = [count]
     res["status_counts"] = list(_timed(p.status_counts, 10))
@@ -184,7 +188,12 @@ def step_status(out: Path, n: int) -> dict:
         t = time.perf_counter()
         subprocess.run([str(exe), "--help"], capture_output=True, text=True)
         help_ts.append(time.perf_counter() - t)
-    return {"status_s": sorted(ts), "help_s": min(help_ts), "output": r.stdout}
+    bare = []
+    for _ in range(3):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "pass"], capture_output=True)
+        bare.append(time.perf_counter() - t)
+    return {"status_s": sorted(ts), "help_s": min(help_ts), "python_s": min(bare), "output": r.stdout}
 
 
 def step_export(out: Path, n: int) -> dict:
@@ -297,11 +306,13 @@ def _markdown(r: dict, n: int) -> str:
         f"{g['total_s']:.1f} s (register {g['register_s']:.1f} s, saves {g['save_s']:.1f} s) | — | {g['peak_rss_mb']:.0f} MB |",
         f"| open (`Project.open` + count + first unlabelled + settings) | {o['open_s'] * 1000:.1f} ms "
         f"(+ {o['import_s'] * 1000:.0f} ms importing `dfpe.store`) | ≤ 1 s: {verdict(o['open_s'] + o['import_s'] <= 1)} | {o['peak_rss_mb']:.0f} MB |",
-        f"| `dfpe status` subprocess, median of 5 (`dfpe --help` alone: {s['help_s']:.2f} s) | "
+        f"| `dfpe status` subprocess, median of 5 (bare `python -c pass`: {s.get('python_s', float('nan')):.2f} s, "
+        f"`dfpe --help`: {s['help_s']:.2f} s) | "
         f"{status_med:.2f} s (max {max(s['status_s']):.2f} s) | ≤ 1 s: {verdict(status_med <= 1)} | — |",
         *(f"| {label}, worst over all filters: median / p95 / max | {m:.2f} / {p:.2f} / {x:.2f} ms (worst p95: {k}) | "
           f"≤ 20 ms: {verdict(p <= 20)} (p95) | {q['peak_rss_mb']:.0f} MB |"
-          for label, (m, p, x, k) in (("next-image", worst("next")), ("filtered page of 50, random offset", worst("page")))),
+          for label, (m, p, x, k) in (("next-image", worst("next ")), ("filtered page of 50 at a random offset", worst("page ")),
+                                       ("filtered page of 50 after a random id (keyset)", worst("page-after")))),
         f"| export all to YOLO (consensus, else latest; links) | {e['exported']:,} images in {e['export_s']:.1f} s = "
         f"{e['files_per_s']:,.0f} images/s | vs floor {f['files_per_s']:,.0f} files/s: "
         f"{e['files_per_s'] / f['files_per_s']:.2f}× of the floor | {e['peak_rss_mb']:.0f} MB |",
@@ -310,6 +321,10 @@ def _markdown(r: dict, n: int) -> str:
         f"Machine load (1-min load average on {os.cpu_count()} cores, shared with other jobs) during the steps: "
         + ", ".join(f"{k} {r[k].get('load', float('nan')):.1f}" for k in ("generate", "open", "queries", "status", "export", "floor"))
         + ". Latency tails (p95/max) on a loaded machine are mostly scheduling, not SQLite.",
+        "",
+        "A page at an offset walks the filter's index up to the offset (about 0.1 µs a skipped row on an "
+        "idle core): deep offsets into the 80,000-row filters are the slow rows below. `page(after_id=…)` "
+        "(keyset) costs the same at any depth.",
         "",
         "Query latencies, ms (median / p95 / max; random start positions; `count` = rows in the filter):",
         "",

@@ -103,14 +103,13 @@ class ExportItem:
         return fruits_from_json(self.payload)
 
     def annotation(self):
-        """The export's Annotation. The payload was validated against this image when it was
-        saved, so the whole-annotation checks are not run again (the fruits still are)."""
-        from dfpe.schema import Annotation, ImageRecord, Provenance
+        """The export's Annotation, validated again (pydantic's checked constructor measured
+        faster than ``model_construct`` here, so there is nothing to gain by skipping it)."""
+        from dfpe.schema import Annotation, ImageRecord
 
-        image = ImageRecord.model_construct(path=safe_relpath(self.path), width=self.width, height=self.height,
-                                            sha256=self.sha256, group=self.group)
-        return Annotation.model_construct(image=image, annotator=self.annotator, fruits=self.fruits,
-                                          provenance=Provenance(self.provenance))
+        image = ImageRecord(path=safe_relpath(self.path), width=self.width, height=self.height,
+                            sha256=self.sha256, group=self.group)
+        return Annotation(image=image, annotator=self.annotator, fruits=self.fruits, provenance=self.provenance)
 
 
 def safe_relpath(path: str) -> str:
