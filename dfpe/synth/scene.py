@@ -180,7 +180,8 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) 
         axis = d_ray
     else:
         A = float(rng.uniform(0.045, 0.06))
-        L = min(L, camera.f * 2 * A / PINHOLE_MIN_DISTANCE)
+        # no nearer than PINHOLE_MIN_DISTANCE, unless a very wide lens needs it to show a fruit lo px long
+        L = min(L, camera.f * 2 * A / min(PINHOLE_MIN_DISTANCE, camera.f * 2 * A / lo))
         depth = camera.f * 2 * A / L
         centre = camera.unproject_centre(u0, v0, depth)
         axis = rotate_z_to(d_ray, centre / np.linalg.norm(centre))
@@ -188,6 +189,8 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) 
     box = camera.ellipsoid_bbox(np.asarray(spec.centre), spec.shape_matrix())
     if box[0] < 1 or box[1] < 1 or box[2] > w - 1 or box[3] > h - 1:
         return None
+    if box[2] - box[0] < 4 or box[3] - box[1] < 4 or np.linalg.norm(spec.centre) < 1.5 * A:
+        return None  # degenerate silhouettes of extreme wide-angle views
     stem, navel = camera.project(np.stack(spec.poles()))
     centre_px = camera.project(np.asarray(spec.centre)[None])[0]
     seen = navel - stem
