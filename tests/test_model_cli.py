@@ -1,0 +1,104 @@
+"""The model commands end to end: predict to LabelMe and into a project, eval --json, model-info."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dfpe.cli import app
+from dfpe.model.io import save_checkpoint
+from dfpe.model.network import FruitNet, NetConfig
+
+TINY = NetConfig(widths=(8, 16, 24, 32, 48), blocks=(1, 1, 1), neck=24, neck4=16)
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """An untrained net that fires everywhere (decoding's worst case) and three renders."""
+    synth = pytest.importorskip("dfpe.synth")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # two threads on a busy 2-core machine wait on each other
+    root = tmp_path_factory.mktemp("modelcli")
+    torch.manual_seed(0)
+    net = FruitNet(TINY)
+    with torch.no_grad():
+        net.out_det.bias[0] = 1.0
+    save_checkpoint(root / "m.pt", net.eval(), {"trained_on": ["nothing"]})
+    synth.write_dataset(root / "synth", 3, seed=11, size=(256, 256), progress=False)
+    yield root / "m.pt", root / "synth"
+    torch.set_num_threads(threads)
+
+
+def test_predict_writes_labelme_that_reads_back(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    from dfpe.formats.labelme import read_labelme
+
+    model, synth = setup
+    res = runner.invoke(app, ["predict", str(model), str(synth / "images"), "--out", str(tmp_path / "pred"), "--conf", "0.2"])
+    assert res.exit_code == 0, res.output
+    files = sorted((tmp_path / "pred").glob("*.json"))
+    assert len(files) == 3
+    total = 0
+    for f in files:
+        r = read_labelme(f, roots=[tmp_path, synth], check_image=True)
+        assert r.image_exists
+        total += len(r.annotation.fruits)
+    assert total > 0
+
+
+def test_predict_into_project_stores_proposals(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    from dfpe.store import Project
+
+    model, synth = setup
+    proj = tmp_path / "proj"
+    shutil.copytree(synth / "images", proj / "images")
+    Project.init(proj, [proj / "images"], progress=False)
+    res = runner.invoke(app, ["predict", str(model), "--into", str(proj), "--conf", "0.2", "--name", "tiny"])
+    assert res.exit_code == 0, res.output
+    p = Project.open(proj)
+    rows = p.page("all", limit=10)
+    assert len(rows) == 3
+    props = [p.proposals(r.id, "tiny") for r in rows]
+    assert all(len(x) == 1 for x in props)
+    fruits = [f for x in props for f in x[0].fruits]
+    assert fruits and all(f.provenance.value == "model" and f.confidence is not None for f in fruits)
+
+
+def test_predict_refuses_without_a_destination(setup: tuple[Path, Path]) -> None:
+    model, synth = setup
+    res = runner.invoke(app, ["predict", str(model), str(synth / "images")])
+    assert res.exit_code == 1 and "--out" in res.output
+
+
+def test_eval_json_reports_every_figure(setup: tuple[Path, Path]) -> None:
+    model, synth = setup
+    res = runner.invoke(app, ["eval", str(model), str(synth), "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    for key in ("box", "pose_tight", "pose_yolo_sigma"):
+        assert {"P", "R", "mAP50", "mAP50-95"} <= set(r[key])
+    assert r["oks"]["sigma_tight"] == 0.025 and r["oks"]["sigma_yolo_default"] == 0.25
+    assert r["angles"]["reference"] == "rendered ground truth"
+    assert {"mean", "median", "p95", "max"} <= set(r["angles"]["yaw_deg"])
+
+
+def test_eval_names_a_bad_model_file(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    _, synth = setup
+    bad = tmp_path / "broken.pt"
+    bad.write_text("nope")
+    res = runner.invoke(app, ["eval", str(bad), str(synth)])
+    assert res.exit_code == 1 and "broken.pt" in res.output
+
+
+def test_model_info_prints_the_budget(setup: tuple[Path, Path]) -> None:
+    model, _ = setup
+    res = runner.invoke(app, ["model-info", str(model), "--json", "--runs", "2", "--size", "256"])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout)
+    assert info["params"] > 0 and info["gflops"] == pytest.approx(2 * info["gmacs"])
+    assert info["latency_ms"]["median"] > 0
