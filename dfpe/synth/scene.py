@@ -189,7 +189,7 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) 
     box = camera.ellipsoid_bbox(np.asarray(spec.centre), spec.shape_matrix())
     if box[0] < 1 or box[1] < 1 or box[2] > w - 1 or box[3] > h - 1:
         return None
-    if box[2] - box[0] < 4 or box[3] - box[1] < 4 or np.linalg.norm(spec.centre) < 1.5 * A:
+    if box[2] - box[0] < 4 or box[3] - box[1] < 4 or (not camera.ortho and np.linalg.norm(spec.centre) < 1.5 * A):
         return None  # degenerate silhouettes of extreme wide-angle views
     stem, navel = camera.project(np.stack(spec.poles()))
     centre_px = camera.project(np.asarray(spec.centre)[None])[0]
