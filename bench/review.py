@@ -138,7 +138,7 @@ def measure(step: str, path: Path) -> None:
     elif step == "report":
         s = agreement_summary(p)
         t_sum = time.perf_counter() - t0
-        files = write_report(s, OUT / "report", rq.awaiting_second_pass(p, limit=-1)[1])
+        files = write_report(s, OUT / "report", rq.awaiting_paths(p))
         info = {"summary_s": round(t_sum, 3), "files": len(files),
                 "pairs": [(x.label, x.matched, x.kappa_orientation, x.kappa_visibility) for x in s.pairs],
                 "dyaw_by_yaw": {k: v["median"] for k, v in s.pairs[0].dyaw_by_yaw.items()} if s.pairs else {},

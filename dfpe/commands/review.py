@@ -134,7 +134,7 @@ def review_report(
         if compare:
             blind_compare_all(p)
         s = agreement_summary(p)
-        waiting = rq.awaiting_second_pass(p, limit=-1)[1]
+        waiting = rq.awaiting_paths(p)
         files = write_report(s, out, waiting)
     except DfpeError as exc:
         _fail(exc)

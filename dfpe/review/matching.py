@@ -12,8 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
-
 from dfpe.metrics import TIGHT_SIGMA, iou_matrix, oks_matrix
 
 from .arrays import FruitArrays
@@ -45,6 +43,8 @@ def match_image(boxes_a: NDArray[np.float64], boxes_b: NDArray[np.float64], min_
     if len(boxes_a) == 0 or len(boxes_b) == 0:
         e = np.empty(0, np.intp)
         return e, e, np.empty(0)
+    from scipy.optimize import linear_sum_assignment  # only contested images need it (a slow import)
+
     iou = iou_matrix(boxes_a, boxes_b)
     ra, rb = linear_sum_assignment(np.where(iou >= min_iou, iou, 0.0), maximize=True)
     keep = iou[ra, rb] >= min_iou

@@ -236,7 +236,7 @@ def write_report(s: AgreementSummary, out: str | Path, awaiting_all: list[str] |
     ]
     put("disputes_by_cause.csv", _csv(cause_rows, ("cause", "open", "resolved", "open_primary", "resolved_primary")))
     waiting = awaiting_all if awaiting_all is not None else s.awaiting_paths
-    put("awaiting_second_pass.csv", _csv([{"path": p} for p in waiting], ("path",)))
+    put("awaiting_second_pass.csv", _csv_columns({"path": list(waiting)}))
     put("index.html", render_html(s, figures))
     return written
 

@@ -217,3 +217,8 @@ def superseded_count(project: Project) -> int:
     return project.db.conn.execute(
         "SELECT count(*) FROM disputes WHERE status = 'resolved' AND resolution_revision_id IS NULL "
         "AND resolution_comment LIKE 'superseded:%'").fetchone()[0]
+
+
+def awaiting_paths(project: Project) -> list[str]:
+    """Every image whose second pass is due, by path, in project order."""
+    return [r[0] for r in project.db.conn.execute("SELECT path FROM images WHERE state = 'second_pass' ORDER BY id")]
