@@ -102,3 +102,29 @@ def test_model_info_prints_the_budget(setup: tuple[Path, Path]) -> None:
     info = json.loads(res.stdout)
     assert info["params"] > 0 and info["gflops"] == pytest.approx(2 * info["gmacs"])
     assert info["latency_ms"]["median"] > 0
+
+
+def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """``dfpe train PROJECT``: the project's latest annotations train; --resume continues."""
+    from dfpe.model.io import load_model
+    from dfpe.model.sources import load_samples
+    from dfpe.store import Project
+
+    _, synth = setup
+    proj = tmp_path / "proj"
+    shutil.copytree(synth / "images", proj / "images")
+    shutil.copytree(synth / "labels", proj / "labels")
+    p = Project.init(proj, [proj / "images"], progress=False)
+    p.import_labelme(proj / "labels", annotator="alice", progress=False)
+    items = load_samples(proj)
+    assert len(items) == 3 and sum(len(s) for s, _ in items) > 0
+    out = tmp_path / "run"
+    common = ["--out", str(out), "--size", "128", "--batch", "2", "--workers", "0", "--threads", "1", "--val-images", "2"]
+    res = runner.invoke(app, ["train", str(proj), "--epochs", "1", *common])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["train", str(proj), "--epochs", "2", "--resume", *common])
+    assert res.exit_code == 0, res.output
+    hist = json.loads((out / "history.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2]
+    model, meta = load_model(out / "last.pt")
+    assert meta["trained_on"] == [str(proj)]
