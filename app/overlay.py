@@ -73,6 +73,9 @@ class Overlay:
         self.scene = client.scene
         self.on_drag = on_drag
         self._image_handle: Any = None
+        #: Live handles by scene name, so a drag preview updates nodes in place: creating a viser
+        #: handle costs milliseconds, assigning a prop a few microseconds.
+        self._live: dict[str, Any] = {}
 
     # -- the image -------------------------------------------------------------------------
     def show_image(self, rgb: np.ndarray, width: int, height: int, jpeg_quality: int = 88) -> None:
@@ -97,6 +100,33 @@ class Overlay:
     def clear(self) -> None:
         self.scene.remove_by_name("/fruits")
         self.scene.remove_by_name("/proposals")
+        self._live.clear()
+
+    def _lines(self, name: str, points: np.ndarray, colour: tuple[int, int, int], thickness: float) -> Any:
+        h = self._live.get(name)
+        if h is not None and h.points.shape == points.shape:
+            h.points = points
+            h.colors = np.broadcast_to(np.asarray(colour, np.uint8), points.shape).copy()
+            h.thickness = thickness
+            return h
+        h = self.scene.add_line_segments(name, points, colour, thickness=thickness, thickness_units="screen")
+        self._live[name] = h
+        return h
+
+    def _label(self, name: str, text: str, position: tuple[float, float, float], anchor: str) -> Any:
+        h = self._live.get(name)
+        if h is not None:
+            h.text = text
+            h.position = position
+            return h
+        h = self.scene.add_label(name, text, position=position, anchor=anchor)  # type: ignore[arg-type]
+        self._live[name] = h
+        return h
+
+    def _drop(self, prefix: str) -> None:
+        for name in [n for n in self._live if n == prefix or n.startswith(prefix + "/")]:
+            del self._live[name]
+        self.scene.remove_by_name(prefix)
 
     # -- fruits ----------------------------------------------------------------------------
     def draw(
@@ -128,10 +158,7 @@ class Overlay:
         b = fruit.box
         base = f"/fruits/{i}"
         colour = SELECTED if sel else (FRONT if fruit.orientation is Orientation.front else BACK)
-        self.scene.add_line_segments(
-            f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), colour,
-            thickness=3.0 if sel else 2.0, thickness_units="screen",
-        )
+        self._lines(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), colour, 3.0 if sel else 2.0)
         for which, col in (("stem", STEM), ("navel", NAVEL)):
             kp = getattr(fruit, which)
             if kp is None:
@@ -161,45 +188,55 @@ class Overlay:
         if pose is not None and i < len(pose) and (sel or opts.pose_all):
             self._draw_pose(base, i, fruit, pose, opts)
         elif pose is not None and i < len(pose) and pose.status_names[i] not in ("ok", "missing_keypoint"):
-            self.scene.add_label(f"{base}/label", f"#{i + 1} ⚠ {pose.status_names[i]}",
-                                 position=(b.x1, b.y1, OVERLAY_Z), anchor="bottom-left")
+            self._label(f"{base}/label", f"#{i + 1} ⚠ {pose.status_names[i]}", (b.x1, b.y1, OVERLAY_Z), "bottom-left")
 
     def _draw_pose(self, base: str, i: int, fruit: Fruit, pose: PoseResult, opts: DrawOptions, k: int | None = None) -> None:
         """Fruit ``i``'s pose; ``k`` is its row in ``pose`` when that is not ``i``."""
         label_i, i = i, (i if k is None else k)
         status = pose.status_names[i]
         b = fruit.box
-        self.scene.add_label(f"{base}/label", f"#{label_i + 1} {pose_line(pose, i)}",
-                             position=(b.x1, b.y1, OVERLAY_Z), anchor="bottom-left")
+        self._label(f"{base}/label", f"#{label_i + 1} {pose_line(pose, i)}", (b.x1, b.y1, OVERLAY_Z), "bottom-left")
         if status == "missing_keypoint":
+            self._drop(f"{base}/pose")
             return
         ring = ellipse_polylines(_one(pose, i), points=72)[0]
-        self.scene.add_line_segments(f"{base}/pose/ellipse", _loop_segments(ring),
-                                     WARN if status != "ok" else (255, 255, 255), thickness=1.5,
-                                     thickness_units="screen")
+        self._lines(f"{base}/pose/ellipse", _loop_segments(ring), WARN if status != "ok" else (255, 255, 255), 1.5)
         s, n = fruit.stem, fruit.navel
         if s is not None and n is not None:
             seg = np.array([[[s.x, s.y, OVERLAY_Z], [n.x, n.y, OVERLAY_Z]]], dtype=np.float32)
-            self.scene.add_line_segments(f"{base}/pose/sn", seg, (255, 255, 255), thickness=2.0,
-                                         thickness_units="screen")
+            self._lines(f"{base}/pose/sn", seg, (255, 255, 255), 2.0)
         d = np.asarray(pose.axis[i], dtype=np.float64)
         semi_minor = float(pose.b[i])
         semi_major = opts.m * semi_minor  # the 3D spheroid: B = b (silhouette minor), A = m·B
         if semi_minor <= 0 or not np.isfinite(d).all() or np.linalg.norm(d) < 1e-9:
+            self._drop(f"{base}/pose/axis")
+            self._drop(f"{base}/pose/spheroid")
             return
         # The spheroid is drawn standing just in front of the photo (not half inside it), so the
         # whole 3D axis stays visible; seen from the top it projects onto the fruit all the same.
         centre = np.array([pose.center[i, 0], pose.center[i, 1], -1.3 * semi_major])
         colour = FRONT if fruit.orientation is Orientation.front else BACK
         ends = np.stack([centre - semi_major * d, centre + 1.25 * semi_major * d])[None].astype(np.float32)
-        self.scene.add_arrows(f"{base}/pose/axis", ends, (255, 255, 255),
-                              shaft_radius=max(1.0, 0.03 * semi_minor), head_radius=max(2.5, 0.08 * semi_minor),
-                              head_length=max(6.0, 0.2 * semi_minor))
-        self.scene.add_icosphere(
-            f"{base}/pose/spheroid", radius=1.0, color=colour, subdivisions=3, opacity=0.22,
-            scale=(semi_major, semi_minor, semi_minor), wxyz=_rotation_x_to(d),
-            position=tuple(centre), cast_shadow=False, receive_shadow=False,
-        )
+        radii = dict(shaft_radius=max(1.0, 0.03 * semi_minor), head_radius=max(2.5, 0.08 * semi_minor),
+                     head_length=max(6.0, 0.2 * semi_minor))
+        name = f"{base}/pose/axis"
+        h = self._live.get(name)
+        if h is not None:
+            h.points = ends
+            for k, v in radii.items():
+                setattr(h, k, v)
+        else:
+            self._live[name] = self.scene.add_arrows(name, ends, (255, 255, 255), **radii)
+        name = f"{base}/pose/spheroid"
+        h = self._live.get(name)
+        scale = (semi_major, semi_minor, semi_minor)
+        if h is not None:
+            h.scale, h.wxyz, h.position, h.color = scale, _rotation_x_to(d), tuple(centre), colour
+        else:
+            self._live[name] = self.scene.add_icosphere(
+                name, radius=1.0, color=colour, subdivisions=3, opacity=0.22, scale=scale,
+                wxyz=_rotation_x_to(d), position=tuple(centre), cast_shadow=False, receive_shadow=False,
+            )
 
     def _draw_proposal(self, j: int, fruit: Fruit, selected: bool) -> None:
         b = fruit.box
@@ -222,27 +259,26 @@ class Overlay:
         with self.client.atomic():
             base = f"/fruits/{i}"
             b = fruit.box
-            self.scene.add_line_segments(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), SELECTED,
-                                         thickness=3.0, thickness_units="screen")
+            self._lines(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2), SELECTED, 3.0)
             for which in ("stem", "navel"):
                 kp = getattr(fruit, which)
-                h = self.scene.get_handle_by_name(f"{base}/{which}")
+                h = self._live.get(f"{base}/{which}")
                 if kp is not None and h is not None:
                     h.position = (kp.x, kp.y, 2 * OVERLAY_Z)
             corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
             for k, (x, y) in enumerate(corners):
-                h = self.scene.get_handle_by_name(f"{base}/corner{k}")
+                h = self._live.get(f"{base}/corner{k}")
                 if h is not None:
                     h.position = (x, y, 2 * OVERLAY_Z)
-            h = self.scene.get_handle_by_name(f"{base}/centre")
+            h = self._live.get(f"{base}/centre")
             if h is not None:
                 h.position = ((b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2, 2 * OVERLAY_Z)
-            self.scene.remove_by_name(f"{base}/pose")
-            self.scene.remove_by_name(f"{base}/label")
             if pose is not None and len(pose) == 1:
                 self._draw_pose(base, i, fruit, pose, opts, k=0)
 
     def _bind_drag(self, handle: Any, target: Target) -> None:
+        self._live[handle.name] = handle
+
         async def _drag(event: Any) -> None:  # async: runs in order on the loop, only posts
             self.on_drag(target, event)
 
