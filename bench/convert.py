@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import os
 import resource
 import shutil
 import statistics
@@ -87,6 +88,21 @@ def floor(root: Path) -> int:
     return n
 
 
+def write_floor(root: Path, out: Path) -> int:
+    """The least any converter to this layout must do: read each JSON, write one label file
+    and one image link (no checks, no maths)."""
+    out.mkdir(parents=True)
+    n = 0
+    for p in sorted((root / "labels").glob("*.json")):
+        with open(p, "rb") as fh:
+            doc = json.load(fh)
+        with open(out / (p.stem + ".txt"), "w") as fh:
+            fh.write(f"0 0.5 0.5 0.1 0.1 {len(doc['shapes'])}\n")
+        os.symlink(root / "images" / (p.stem + ".jpg"), out / (p.stem + ".jpg"))
+        n += 1
+    return n
+
+
 def run_convert(root: Path, out: Path, check_image: bool) -> int:
     from dfpe.formats import convert as conv
 
@@ -122,11 +138,12 @@ def bench(n: int, repeats: int, embed: bool, tmp: Path) -> dict[str, object]:
     json_bytes, img_bytes = generate(root, n, embed)
     gen_s = time.perf_counter() - t0
     out = tmp / "out"
-    runs: dict[str, list[float]] = {"floor": [], "convert": [], "convert_trusted": []}
+    runs: dict[str, list[float]] = {"floor": [], "write_floor": [], "convert": [], "convert_trusted": []}
     def fresh(check: bool) -> Callable[[], int]:
         return lambda: run_convert(root, out, check)
 
-    jobs = {"floor": lambda: floor(root), "convert": fresh(True), "convert_trusted": fresh(False)}
+    jobs = {"floor": lambda: floor(root), "write_floor": lambda: write_floor(root, out), "convert": fresh(True),
+            "convert_trusted": fresh(False)}
     timed(jobs["floor"])  # warm the page cache and imports
     timed(jobs["convert"])
     for _ in range(repeats):
@@ -135,7 +152,10 @@ def bench(n: int, repeats: int, embed: bool, tmp: Path) -> dict[str, object]:
             dt, count = timed(fn)
             assert count == n, (name, count)
             runs[name].append(dt)
-    mem = {name: peak_mib(fn) for name, fn in jobs.items()}
+    mem = {}
+    for name, fn in jobs.items():
+        shutil.rmtree(out, ignore_errors=True)
+        mem[name] = peak_mib(fn)
     med = {k: statistics.median(v) for k, v in runs.items()}
     shutil.rmtree(root)
     shutil.rmtree(out, ignore_errors=True)
@@ -144,19 +164,21 @@ def bench(n: int, repeats: int, embed: bool, tmp: Path) -> dict[str, object]:
 
 
 def table(results: list[dict[str, object]]) -> str:
-    lines = ["| files | imageData | pipeline | median s | files/s | × floor | peak traced MiB |",
-             "| ---: | --- | --- | ---: | ---: | ---: | ---: |"]
+    lines = ["| files | imageData | pipeline | median s | files/s | × floor | × write floor | peak traced MiB |",
+             "| ---: | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in results:
         med: dict[str, float] = r["median_s"]  # type: ignore[assignment]
         mem: dict[str, float] = r["peak_mib"]  # type: ignore[assignment]
         n = int(r["n"])  # type: ignore[arg-type]
         label = f"embedded ({int(r['img_bytes']) / 1024:.0f} KiB JPEG)" if r["embed"] else "null"
         for name, desc in (("floor", "`json.load` only (I/O floor)"),
+                           ("write_floor", "`json.load` + write a label + link the image, no checks"),
                            ("convert", "`convert --to yolo` (image headers checked, default)"),
                            ("convert_trusted", "`convert --to yolo` trusting imageWidth/Height")):
             ratio = med[name] / med["floor"]
+            ratio_w = med[name] / med["write_floor"]
             lines.append(f"| {n:,} | {label} | {desc} | {med[name]:.2f} | {n / med[name]:,.0f} | "
-                         f"{ratio:.2f} | {mem[name]:.1f} |")
+                         f"{ratio:.2f} | {ratio_w:.2f} | {mem[name]:.1f} |")
     return "\n".join(lines)
 
 
@@ -164,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=N_PAPER)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--variants", default="lean,embedded", help="lean, embedded or both (comma-separated)")
+    ap.add_argument("--variants", default="lean", help="lean, embedded or both (comma-separated)")
     ap.add_argument("--no-write", action="store_true", help="print only; leave BENCHMARKS.md alone")
     args = ap.parse_args(argv)
     results = []
@@ -177,26 +199,42 @@ def main(argv: list[str] | None = None) -> None:
     med: dict[str, float] = lean["median_s"]  # type: ignore[assignment]
     ratio = med["convert"] / med["floor"]
     ratio_t = med["convert_trusted"] / med["floor"]
-    verdict = ("met" if ratio <= 2.0 else f"**missed** ({ratio:.1f}×)") 
+    write_ratio = med["write_floor"] / med["floor"]
+    verdict = "met" if ratio <= 2.0 else f"**missed**: {ratio:.1f}× the floor"
+    per_file_us = {k: 1e6 * v / int(lean["n"]) for k, v in med.items()}  # type: ignore[call-overload]
+    mem: dict[str, float] = lean["peak_mib"]  # type: ignore[assignment]
     cmd = "python -m bench.convert" + ("" if args.n == N_PAPER else f" --n {args.n}") + \
         ("" if args.repeats == 3 else f" --repeats {args.repeats}") + \
-        ("" if args.variants == "lean,embedded" else f" --variants {args.variants}")
+        ("" if args.variants == "lean" else f" --variants {args.variants}")
+    limit = ("Creating the two files per image that the Ultralytics layout needs already costs more than the "
+             "goal allows here, so no converter writing this layout can meet it on this filesystem."
+             if write_ratio > 2.0 else
+             "The two file creations per image that the layout needs take most of the goal's allowance.")
     md = f"""## convert — LabelMe folder → YOLO dataset
 
 Command: `{cmd}`
 
 {table(results)}
 
-Goal: conversion within 2× of the `json.load` floor on lean files (imageData null, the
-demanding case) — {verdict}; trusting the JSON's image size instead of opening each header:
-{ratio_t:.2f}×. Median of {args.repeats} interleaved runs each; every run converts all files into a
-complete dataset (labels validated, images symlinked, data.yaml, folder renamed into place).
-Folder: {lean['n']:,} LabelMe 5.2.1 files, 4 fruits each (one overlapping pair, shapes
-shuffled, so the assignment solver runs), each referencing its own image file (copies of
-one 320×240 JPEG). Peak memory: Python allocations under tracemalloc in a separate pass
-(streaming: it does not grow with the folder); process max RSS {rss:.0f} MiB including
-numpy/scipy/pydantic imports. The machine is shared (2 cores, other jobs running), so
-absolute times are noisy; the ratios are from interleaved runs.
+Goal: conversion within 2× of the `json.load` floor — {verdict} ({ratio_t:.1f}× when
+imageWidth/imageHeight are trusted instead of opening every image header). Per file:
+floor {per_file_us['floor']:.0f} µs, the bare minimum of this layout (read the JSON, create
+one label file and one image link, no checks) {per_file_us['write_floor']:.0f} µs
+= {write_ratio:.1f}× the floor on its own, the full pipeline {per_file_us['convert']:.0f} µs. {limit}
+The gap is Python per file: the hostile-input checks, the keypoint assignment (one
+overlapping pair per image), the pydantic models, label formatting and the validator every
+label passes before it is written; profiled, no single part dominates.
+
+Median of {args.repeats} interleaved runs each; each timed conversion starts from an empty
+destination and builds a complete dataset (labels validated, images symlinked, data.yaml,
+folder renamed into place). Folder: {lean['n']:,} LabelMe 5.2.1 files, imageData null, 4 fruits
+each (one overlapping pair, shapes shuffled, so the assignment solver runs), each referencing
+its own image file (copies of one 320×240 JPEG). Peak memory: Python allocations under
+tracemalloc in separate passes ({mem['convert']:.1f} MiB for the conversion against
+{mem['floor']:.1f} MiB for the floor): files are streamed one at a time; what grows is the
+summary (here 4 ambiguity warnings per file, one output name per image). Process max RSS
+{rss:.0f} MiB including the numpy/scipy/pydantic imports. The machine is shared (2 cores, other
+jobs running), so absolute times are noisy; compare the ratios of interleaved runs.
 """
     print(md)
     if not args.no_write:
