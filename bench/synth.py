@@ -78,8 +78,9 @@ def main() -> None:
         f"Goal (≥ {GOAL_640:g} images/s at 640×640, wall clock, files written): **{verdict}** here ({worst:.1f} images/s at worst) "
         f"with the 2 cores shared by other jobs (load average {load0:.1f} at the start, {load1:.1f} at the end). "
         f"Per CPU-second of this process it renders and writes {worst_cpu:.1f} images at worst (I/O waits excluded: each "
-        "label file is fsync'ed, about 3 ms), so an uncontended core should meet the goal, which a shared one does not; "
-        "`dfpe synth --workers N` renders in parallel with byte-identical labels.",
+        "label file is fsync'ed by `write_labelme`, 3–10 ms on this busy disk); wall-clock rates here swing with how "
+        "busy the shared cores and disk are, so rerun on an idle machine to judge the goal. `dfpe synth --workers N` "
+        "renders in parallel with byte-identical labels.",
     ]
     update_section("synth", "## synth — renderer throughput\n\n" + "\n".join(lines))
 
