@@ -123,6 +123,24 @@ def test_single_class_and_bad_arguments(tmp_path: Path) -> None:
     assert _invoke(str(src), str(tmp_path / "o"), "--to", "yolo", "--val-fraction", "2").exit_code == 2
 
 
+def test_coco_to_yolo_single_file_and_trusted_sizes(tmp_path: Path) -> None:
+    src, anns = _project(tmp_path, 3)
+    assert _invoke(str(src), str(tmp_path / "c.json"), "--to", "coco").exit_code == 0
+    r = _invoke(str(tmp_path / "c.json"), str(tmp_path / "y"), "--to", "yolo", "--images", str(src))
+    assert r.exit_code == 0, r.output
+    back = {img.stem: a for a, img in read_yolo_dataset(tmp_path / "y")}
+    for k, ann in anns.items():
+        same_fruits(ann.fruits, back[k].fruits, 1e-6 * 800)
+    # A single LabelMe file as SRC.
+    r = _invoke(str(src / "labels" / "im0.json"), str(tmp_path / "one"), "--to", "labelme", "--root", str(src))
+    assert r.exit_code == 0 and "converted 1 image(s)" in r.output
+    # --trust-sizes skips the header check: a wrong imageWidth then goes through unnoticed by design.
+    doc = json.loads((src / "labels" / "im1.json").read_text())
+    (src / "labels" / "im1.json").write_text(json.dumps({**doc, "imageWidth": 700}))
+    assert _invoke(str(src), str(tmp_path / "t1"), "--to", "coco").exit_code == 1
+    assert _invoke(str(src), str(tmp_path / "t2"), "--to", "coco", "--trust-sizes").exit_code == 0
+
+
 @pytest.mark.slow
 def test_installed_command_runs(tmp_path: Path) -> None:
     src, _ = _project(tmp_path, 2)

@@ -32,6 +32,8 @@ def convert(
     images: Annotated[Path | None, typer.Option(help="COCO source: the folder file_name is relative to "
                                                      "(default: the COCO file's folder).")] = None,
     annotator: Annotated[str, typer.Option(help="Annotator name recorded for imported labels.")] = "imported",
+    trust_sizes: Annotated[bool, typer.Option(help="LabelMe: trust imageWidth/imageHeight instead of opening "
+                                                   "each image header to check them (faster).")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: the first 20).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -42,7 +44,7 @@ def convert(
     try:
         s = run(src, dst, to.value, from_.value if from_ else None, val_fraction=val_fraction,
                 single_class=single_class, copy_images=copy_images, roots=list(root or []), images_root=images,
-                annotator=annotator, progress=not quiet)
+                annotator=annotator, progress=not quiet, trust_sizes=trust_sizes)
     except (DfpeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(code=2) from None

@@ -252,8 +252,12 @@ def write_coco_file(sources: _Sized | Iterator[Source], dst: Path, summary: Conv
 def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format | None = None, *,
             val_fraction: float = 0.2, single_class: bool = False, copy_images: bool = False,
             roots: Sequence[Path] = (), images_root: Path | None = None, annotator: str = "imported",
-            progress: bool = True) -> ConvertSummary:
-    """Convert SRC (folder or file) into DST in format ``to``; never raises for a bad file."""
+            progress: bool = True, trust_sizes: bool = False) -> ConvertSummary:
+    """Convert SRC (folder or file) into DST in format ``to``; never raises for a bad file.
+
+    ``trust_sizes``: take LabelMe's imageWidth/imageHeight as they are instead of opening
+    every image header to check them (about a quarter faster on big folders).
+    """
     src, dst = Path(src).absolute(), Path(dst).absolute()
     if not src.exists():
         raise FormatError(src, "does not exist")
@@ -261,7 +265,7 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
     summary = ConvertSummary()
     sources: _Sized | Iterator[Source]
     if fmt == "labelme":
-        sources = iter_labelme(src, summary, roots, annotator)
+        sources = iter_labelme(src, summary, roots, annotator, check_image=not trust_sizes)
     elif fmt == "yolo":
         sources = iter_yolo(src, summary, annotator)
     elif fmt == "coco":
