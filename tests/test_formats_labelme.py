@@ -264,3 +264,13 @@ def test_subpixel_floats_survive_exactly(tmp_path: Path, img: Path) -> None:
               stem=Keypoint(x=xs[2], y=xs[3], visible=False), navel=Keypoint(x=xs[4], y=xs[5]))])
     write_labelme(tmp_path / "img.json", ann, "img.jpg")
     same_fruits(ann.fruits, read_labelme(tmp_path / "img.json").annotation.fruits, 0.0)
+
+
+def test_close_calls_are_reported(tmp_path: Path, img: Path) -> None:
+    # Two identical boxes and two pairs symmetric about their common centre: both pairings are
+    # equally good, so the reader must say it could not tell.
+    shapes = [_rect(100, 100, 300, 300, 0), _rect(100, 100, 300, 300, 1),
+              _pt("stem", 150, 200), _pt("navel", 250, 200), _pt("stem", 200, 150), _pt("navel", 200, 250)]
+    res = read_labelme(_write(tmp_path / "a.json", _doc(shapes)))
+    assert any("close call" in w and "shapes[0], shapes[1]" in w for w in res.warnings)
+    assert all(f.stem is not None and f.navel is not None for f in res.annotation.fruits)
