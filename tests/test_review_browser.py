@@ -167,6 +167,36 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     fruits = parse_yolo_labels(label.read_text(), w, h, label)
     assert fruits[k].navel.x == pytest.approx(moved.x, abs=0.01) and not fruits[k].navel.visible
     assert fruits[k].navel.x != pytest.approx(a_navel.x, abs=1.0)
+
+    # bob goes on: "not a fruit" for alice's first fruit, then a fruit she missed (drag + clicks)
+    bob.run(lambda: (setattr(rp, "k", 0), rp.editor.start(rp._fruit()), rp._redraw()))
+    bob.worker.idle()
+    bob_page.get_by_role("button", name="Not a fruit (remove)").first.click()
+    wait_for(lambda: rp.editor.removed, what="the removal draft")
+    field(bob_page, "Comment").fill("a flower bud, not a fruit")
+    bob.worker.idle()
+    bob_page.get_by_role("button", name="Dispute (with the draft)").click()
+    gone = wait_for(lambda: [x for x in project.disputes("open") if x.detail.get("only_in") == "a"], what="removal dispute")[0]
+    assert gone.cause == "missed_fruit" and gone.detail["a_index"] == 0 and gone.detail["b_fruit"] is None
+    bob_page.get_by_role("button", name="Draw a missed fruit (then drag)").first.click()
+    wait_for(lambda: rp.editor.armed == "box", what="box drawing armed")
+    nb = (0.05 * w, 0.80 * h, 0.15 * w, 0.95 * h)
+    drag(bob_page, to_page(bob_page, bob, nb[0], nb[1]), to_page(bob_page, bob, nb[2], nb[3]))
+    wait_for(lambda: rp.editor.fruit is not None and rp.editor.base is None and rp.editor.armed == "stem", what="new box")
+    bob_page.mouse.click(*to_page(bob_page, bob, 0.10 * w, 0.82 * h))
+    wait_for(lambda: rp.editor.fruit.stem is not None, what="its stem")
+    bob_page.get_by_role("button", name="Place navel (then click)").first.click()
+    wait_for(lambda: rp.editor.armed == "navel", what="navel armed")
+    bob_page.mouse.click(*to_page(bob_page, bob, 0.10 * w, 0.93 * h))
+    wait_for(lambda: rp.editor.fruit.navel is not None, what="its navel")
+    field(bob_page, "Comment").fill("one more fruit behind the stem")
+    bob.worker.idle()
+    bob_page.get_by_role("button", name="Dispute (with the draft)").click()
+    added = wait_for(lambda: [x for x in project.disputes("open") if x.detail.get("only_in") == "b"], what="missed fruit")[0]
+    nf = added.detail["b_fruit"]
+    assert abs(nf["box"]["x1"] - nb[0]) <= 1.5 and abs(nf["box"]["y2"] - nb[3]) <= 1.5
+    assert nf["stem"] is not None and nf["navel"] is not None
+    shot(bob_page, "04b_missed_fruit")
     bob_page.context.close()
     alice_page.context.close()
 
