@@ -168,12 +168,16 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     row = np.floor(rowc)
     fv = rowc - row  # 0 at a bract's tip (navel side), 1 at its base (stem side)
     colc = alpha * np.float32(spec.cols / (2 * math.pi)) + 0.5 * row + np.float32(spec.twist) * rowc + np.float32(spec.phase)
-    fu = colc - np.floor(colc)
+    cell = np.floor(colc)
+    fu = colc - cell
+    # one pseudo-random number per bract (integer hash of its cell): no two bracts alike
+    ci = np.mod(cell, spec.cols).astype(np.int32) * 19349663 ^ (row.astype(np.int32) + 7) * 73856093
+    rnd = (ci & 255).astype(np.float32) * np.float32(1 / 255)
     fvc = np.clip(fv, 0.0, 1.0)
-    width = 0.46 * fvc * (1.35 - 0.35 * fvc)  # a pointed tip, a broad base
+    width = (0.38 + 0.16 * rnd) * fvc * (1.35 - 0.35 * fvc)  # a pointed tip, a broad base
     edge = width - np.abs(fu - 0.5)  # > 0 inside the bract
     in_b = (edge > 0).astype(np.float32)  # blends below are arithmetic: np.where is slow here
-    tipness = _smooth(0.45, 0.8, 1.0 - fv) * in_b
+    tipness = _smooth(0.3 + 0.25 * rnd, 0.8, 1.0 - fv) * in_b
     gap = 0.86 - 0.22 * _smooth(-0.05, 0.0, edge)  # the skin between bracts, shadowed at their edges
     relief = gap + in_b * (0.9 + 0.22 * fv - 0.25 * _smooth(0.04, 0.0, edge) - gap)
     wave = (alpha * 3 + s * 11) * np.float32(1 / (2 * math.pi))
