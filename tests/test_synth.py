@@ -250,3 +250,13 @@ def test_sizes() -> None:
     picks = {size_for("mixed", 1, i) for i in range(40)}
     assert picks == {(640, 640), (1920, 1080)}
     assert [size_for("mixed", 1, i) for i in range(10)] == [size_for("mixed", 1, i) for i in range(10)]
+
+
+def test_parallel_workers_write_the_same_files(tmp_path: Path) -> None:
+    one, two = tmp_path / "one", tmp_path / "two"
+    m1 = write_dataset(one, 4, seed=9, size="mixed", progress=False)
+    m2 = write_dataset(two, 4, seed=9, size="mixed", progress=False, workers=2)
+    assert m1 == m2 and m1["size"] == "mixed"
+    for sub in ("labels", "truth"):
+        for p in sorted((one / sub).iterdir()):
+            assert p.read_bytes() == (two / sub / p.name).read_bytes()
