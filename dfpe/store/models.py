@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cache, cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pydantic import TypeAdapter
-
-from dfpe.schema import Fruit
+if TYPE_CHECKING:  # pydantic is imported on first use: `dfpe status` never needs it
+    from dfpe.schema import Fruit
 
 #: Image states, in workflow order (see ``dfpe.store.state`` for the rule).
 STATES = ("unlabelled", "labelled", "second_pass", "disputed", "done")
@@ -18,24 +17,29 @@ STATES = ("unlabelled", "labelled", "second_pass", "disputed", "done")
 #: The annotator name consensus revisions are written under.
 CONSENSUS = "consensus"
 
-_FRUITS = TypeAdapter(list[Fruit])
-_FRUIT = TypeAdapter(Fruit)
+@cache
+def _adapters():
+    from pydantic import TypeAdapter
+
+    from dfpe.schema import Fruit
+
+    return TypeAdapter(list[Fruit]), TypeAdapter(Fruit)
 
 
 def fruits_to_json(fruits: list[Fruit]) -> str:
-    return _FRUITS.dump_json(fruits, exclude_none=True).decode()
+    return _adapters()[0].dump_json(fruits, exclude_none=True).decode()
 
 
 def fruits_from_json(text: str) -> list[Fruit]:
-    return _FRUITS.validate_json(text)
+    return _adapters()[0].validate_json(text)
 
 
 def fruit_to_json(fruit: Fruit | None) -> str | None:
-    return None if fruit is None else _FRUIT.dump_json(fruit, exclude_none=True).decode()
+    return None if fruit is None else _adapters()[1].dump_json(fruit, exclude_none=True).decode()
 
 
 def fruit_from_json(text: str | None) -> Fruit | None:
-    return None if text is None else _FRUIT.validate_json(text)
+    return None if text is None else _adapters()[1].validate_json(text)
 
 
 @dataclass(frozen=True)

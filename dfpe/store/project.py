@@ -14,9 +14,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
-
-from dfpe.schema import ProjectSettings
+from typing import TYPE_CHECKING, Any
 from dfpe.store.base import StoreBase, audit, now
 from dfpe.store.db import Database, StoreError
 from dfpe.store.images import AddSummary, ImagesMixin
@@ -25,6 +23,9 @@ from dfpe.store.proposals import ProposalsMixin
 from dfpe.store.review import ReviewMixin
 from dfpe.store.revisions import RevisionsMixin
 from dfpe.store.state import refresh_all_states, second_pass_selected
+
+if TYPE_CHECKING:
+    from dfpe.schema import ProjectSettings
 
 DB_DIR = ".dfpe"
 DB_NAME = "project.sqlite"
@@ -79,6 +80,8 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
         db_file: Path | None = None,
     ) -> "Project":
         """Create a new project at ``path`` and register the images under ``image_dirs``."""
+        from dfpe.schema import ProjectSettings
+
         root = Path(path)
         root.mkdir(parents=True, exist_ok=True)
         dbp = db_file or db_path_of(root)
@@ -122,11 +125,15 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
     @property
     def settings(self) -> ProjectSettings:
         """The project's settings, read fresh (another process may have changed them)."""
+        from dfpe.schema import ProjectSettings
+
         row = self.db.conn.execute("SELECT value FROM meta WHERE key = 'settings'").fetchone()
         return ProjectSettings() if row is None else ProjectSettings.model_validate_json(row[0])
 
     def update_settings(self, actor: str | None = None, **changes: Any) -> ProjectSettings:
         """Validate and store changed settings; re-selects the second-pass sample when asked."""
+        from dfpe.schema import ProjectSettings
+
         with self.db.write() as conn:
             old = self.settings
             new = ProjectSettings.model_validate({**old.model_dump(), **changes})

@@ -8,11 +8,13 @@ set; ``proposals`` returns the newest set of each model.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-
-from dfpe.schema import Fruit
+from typing import TYPE_CHECKING
 from dfpe.store.base import StoreBase, audit, now
 from dfpe.store.models import Proposal, fruits_to_json
 from dfpe.store.revisions import validate_fruits
+
+if TYPE_CHECKING:
+    from dfpe.schema import Fruit
 
 _COLS = "id, image_id, model_name, created_at, payload"
 

@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dfpe.errors import DfpeError
-from dfpe.schema import Fruit
 from dfpe.store.base import NotFoundError, StoreBase, audit, now
 from dfpe.store.models import CONSENSUS, Dispute, Revision, Verdict, fruit_from_json, fruit_to_json
 from dfpe.store.revisions import _head_id, _save, validate_fruits
 from dfpe.store.state import refresh
+
+if TYPE_CHECKING:
+    from dfpe.schema import Fruit
 
 VERDICTS = ("agreed", "disputed")
 

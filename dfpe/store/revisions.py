@@ -12,15 +12,17 @@ from __future__ import annotations
 
 import sqlite3
 from collections.abc import Sequence
-from typing import Any
-
-from pydantic import ValidationError
+from typing import TYPE_CHECKING, Any
 
 from dfpe.errors import ConflictError, DfpeError
-from dfpe.schema import Annotation, Fruit, ImageRecord, Provenance
 from dfpe.store.base import REVISION_COLS, NotFoundError, StoreBase, audit, now
 from dfpe.store.models import CONSENSUS, Revision, fruits_to_json
 from dfpe.store.state import refresh
+
+if TYPE_CHECKING:
+    from dfpe.schema import Fruit, Provenance
+
+PROVENANCES = ("manual", "model", "consensus")
 
 #: Marker for "no base revision given" (distinct from None = "no revision yet").
 _UNSET: Any = object()
@@ -33,6 +35,10 @@ class AnnotationError(DfpeError, ValueError):
 def validate_fruits(fruits: Sequence[Fruit | dict], width: int, height: int, annotator: str) -> list[Fruit]:
     """Fruits as validated models, inside the image (the schema's own rules, with its errors);
     a fruit without an author gets ``annotator``. Raises :class:`AnnotationError`."""
+    from pydantic import ValidationError
+
+    from dfpe.schema import Annotation, ImageRecord
+
     try:
         ann = Annotation(
             image=ImageRecord(path="image", width=width, height=height), annotator=annotator, fruits=list(fruits)
@@ -127,7 +133,9 @@ class RevisionsMixin(StoreBase):
             raise TypeError("save() needs base_revision_id (None for an annotator's first revision)")
         if not annotator:
             raise DfpeError("save(): the annotator name must not be empty")
-        prov = Provenance(provenance).value
+        prov = getattr(provenance, "value", provenance)
+        if prov not in PROVENANCES:
+            raise DfpeError(f"provenance = {provenance!r} is not one of {', '.join(PROVENANCES)}")
         with self.db.write() as conn:
             rev = _save(conn, self, int(image_id), annotator, fruits, base_revision_id, prov, comment, author)
         return rev
