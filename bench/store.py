@@ -304,8 +304,9 @@ def _markdown(r: dict, n: int) -> str:
         "| --- | --- | --- | --- |",
         f"| generate (register {g['images']:,} rows, {g['fruits']:,} fruits through `save`) | "
         f"{g['total_s']:.1f} s (register {g['register_s']:.1f} s, saves {g['save_s']:.1f} s) | — | {g['peak_rss_mb']:.0f} MB |",
-        f"| open (`Project.open` + count + first unlabelled + settings) | {o['open_s'] * 1000:.1f} ms "
-        f"(+ {o['import_s'] * 1000:.0f} ms importing `dfpe.store`) | ≤ 1 s: {verdict(o['open_s'] + o['import_s'] <= 1)} | {o['peak_rss_mb']:.0f} MB |",
+        f"| open, in a fresh process: import `dfpe.store` + `Project.open` + count + first unlabelled + settings "
+        f"(the first settings read imports pydantic) | {(o['open_s'] + o['import_s']) * 1000:.0f} ms "
+        f"(import {o['import_s'] * 1000:.0f} ms) | ≤ 1 s: {verdict(o['open_s'] + o['import_s'] <= 1)} | {o['peak_rss_mb']:.0f} MB |",
         f"| `dfpe status` subprocess, median of 5 (bare `python -c pass`: {s.get('python_s', float('nan')):.2f} s, "
         f"`dfpe --help`: {s['help_s']:.2f} s) | "
         f"{status_med:.2f} s (max {max(s['status_s']):.2f} s) | ≤ 1 s: {verdict(status_med <= 1)} | — |",
