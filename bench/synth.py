@@ -45,6 +45,22 @@ def measure(size: str, camera: str, count: int, root: Path) -> dict[str, float]:
     }
 
 
+def label_write_ms(n: int = 50) -> float:
+    """Median wall time of one ``write_labelme`` call (atomic, fsync'ed) for a typical render."""
+    import statistics
+
+    from dfpe.formats.labelme import write_labelme
+
+    ann = render_sample(1, 1).annotation
+    times = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(n):
+            t = time.perf_counter()
+            write_labelme(Path(tmp) / f"{i}.json", ann, "../images/x.jpg")
+            times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--count", type=int, default=200)
@@ -72,13 +88,14 @@ def main() -> None:
     worst = min(r["images_per_s"] for r in rows if r["size"] == "640x640")
     worst_cpu = min(r["images_per_cpu_s"] for r in rows if r["size"] == "640x640")
     load1 = os.getloadavg()[0]
+    label_ms = label_write_ms()
     verdict = "met" if worst >= GOAL_640 else "MISSED"
     lines += [
         "",
         f"Goal (≥ {GOAL_640:g} images/s at 640×640, wall clock, files written): **{verdict}** here ({worst:.1f} images/s at worst) "
         f"with the 2 cores shared by other jobs (load average {load0:.1f} at the start, {load1:.1f} at the end). "
         f"Per CPU-second of this process it renders and writes {worst_cpu:.1f} images at worst (I/O waits excluded: each "
-        "label file is fsync'ed by `write_labelme`, 3–10 ms on this busy disk); wall-clock rates here swing with how "
+        f"label file is fsync'ed by `write_labelme`: median {label_ms:.1f} ms here); wall-clock rates swing with how "
         "busy the shared cores and disk are, so rerun on an idle machine to judge the goal. `dfpe synth --workers N` "
         "renders in parallel with byte-identical labels.",
     ]
