@@ -105,6 +105,7 @@ def bench_browser(reps: int) -> dict:
                     if ms >= 0:
                         browser_ms.append(ms)
                 server_ms = [1000 * t for t in s.timings.get("show", [])]
+                floor_ms = _floor(page, s, reps)
                 # drag: one fruit with stem and navel, selected, dragged by real mouse moves
                 w, h = s.image.width, s.image.height
                 fruit = Fruit(box=Box(x1=0.3 * w, y1=0.2 * h, x2=0.5 * w, y2=0.8 * h), orientation=Orientation.front,
@@ -124,7 +125,33 @@ def bench_browser(reps: int) -> dict:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"next_browser_ms": _stats(browser_ms), "next_server_ms": _stats(server_ms), "drag_server_ms": _stats(drag_ms),
-            "reps": reps}
+            "floor_ms": _stats(floor_ms), "reps": reps, "load": os.getloadavg()}
+
+
+def _floor(page, s, reps: int) -> list[float]:
+    """The harness's floor: a sphere moved by the server → that frame rendered (no image involved)."""
+    import threading
+
+    js = _JS_NEXT.replace(
+        "document.body.dispatchEvent(new KeyboardEvent('keydown', opts));\n  "
+        "document.body.dispatchEvent(new KeyboardEvent('keyup', opts));", "")
+    js = js.replace("const t0 = performance.now();", "const t0 = performance.now() + 50;")
+    assert "dispatchEvent" not in js
+    h = s.client.scene.add_icosphere("/bench_probe", radius=150, color=(255, 0, 0), position=(300, 300, -5))
+    out = []
+    for k in range(reps):
+        def move(k: int = k) -> None:
+            time.sleep(0.05)  # the page starts watching first; its clock starts at +50 ms
+            h.position = (300 + 400 * (k % 2 + 1), 300, -5)
+
+        th = threading.Thread(target=move)
+        th.start()
+        ms = page.evaluate(js, "x")
+        th.join()
+        if ms >= 0:
+            out.append(ms)
+    h.remove()
+    return out
 
 
 def _big_project(n: int) -> Path:
@@ -205,7 +232,12 @@ def _markdown(b: dict, m: dict | None) -> str:
         "| --- | --- | --- | --- | --- | --- |",
         row("next image → new image rendered (1920×1080 JPEG, in the browser)", nb, "p95 ≤ 150 ms", 150),
         row("  of which server: decode + JPEG encode + store + overlay", ns, "", None),
+        row("  harness floor: a sphere moved by the server → rendered (no image)", b["floor_ms"], "", None),
         row("keypoint drag event → updated overlay sent (server)", dr, "p95 ≤ 30 ms", 30),
+        "",
+        f"Load average during the browser runs: {b['load'][0]:.1f} on {os.cpu_count()} cores (the machine is "
+        "shared); the browser's software renderer, the server and the load share those cores, so the "
+        "floor row says how much of the image-switch time any scene update costs here.",
     ]
     if m is not None:
         verdict = "met" if m["peak_rss_mb"] <= 400 else "**missed**"

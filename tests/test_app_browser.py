@@ -426,3 +426,63 @@ def test_bad_values_floods_and_a_vanishing_client_leave_the_store_sound(env):
     # and the first client still answers
     a.run(lambda: a.step(1))
     assert a.worker.idle(20)
+
+
+def test_copy_previous_image(env):
+    page, s = env["page1"], env["s1"]
+    project = env["app"].app.project
+    mine = project.page("mine", "tester", 0, 100)
+    src = max(mine, key=lambda r: len(project.head(r.id, "tester").fruits))
+    dst = project.neighbour(src.id, 1, "all", "tester")
+    if project.head(dst.id, "tester") is not None:  # make the next image clean for this annotator
+        s.run(lambda: (s.show(dst), s.commit([])))
+        s.worker.idle()
+    s.run(lambda: s.show(dst))
+    s.worker.idle()
+    page.mouse.move(5, 5)
+    page.keyboard.press("r")
+    rev = wait_head(env, s, "tester", lambda r: len(r.fruits) > 0, "fruits copied from the previous image")
+    want = [f.box for f in project.head(src.id, "tester").fruits
+            if f.box.x2 <= dst.width and f.box.y2 <= dst.height]
+    assert [f.box for f in rev.fruits][: len(want)] == want
+    assert all(f.annotator == "tester" for f in rev.fruits)
+
+
+def test_preannotate_all_unlabelled_with_a_real_network(env, tmp_path):
+    """An untrained FruitNet checkpoint: nonsense boxes, but the whole real path (torch, decode,
+    proposals in the store, progress, cancel) runs."""
+    from dfpe.model.io import save_checkpoint
+    from dfpe.model.network import FruitNet, NetConfig
+
+    from app.model_runner import ModelRunner
+
+    import torch
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, FruitNet(NetConfig()), {"note": "untrained, for the app test"})
+    page, s = env["page1"], env["s1"]
+    app = env["app"].app
+    old = app.model
+    app.model = ModelRunner(str(ckpt))
+    try:
+        panel = next(p for p in s.panels if type(p).__name__ == "PreannotatePanel")
+        todo = [r.id for r in app.project.page("unlabelled", None, 0, 1000)]
+        assert todo, "the sample project has unlabelled images"
+        button = page.get_by_role("button", name="Run on all unlabelled")
+        if not button.is_visible():
+            page.get_by_text("Pre-annotate", exact=True).first.click()
+        button.click()
+        wait_for(lambda: panel._thread is not None and not panel._thread.is_alive(), timeout=180,
+                 what="the batch run to finish")
+        assert all(app.project.proposals(i) for i in todo)
+        for i in todo:
+            for f in app.project.proposals(i)[-1].fruits:
+                assert f.provenance.value == "model" and f.confidence is not None
+        # a second run, cancelled at once, stops
+        button.click()
+        page.get_by_role("button", name="Cancel run").click()
+        wait_for(lambda: not panel._thread.is_alive(), timeout=60, what="the cancelled run to stop")
+        shot(page, "15_preannotate_all")
+    finally:
+        app.model = old
