@@ -273,3 +273,24 @@ def test_failed_folder_build_leaves_nothing_half_built(tmp_path: Path, monkeypat
     monkeypatch.undo()
     with Project.open(folder) as p:
         assert p.image_count() == 2 and p.annotators() == ["alice", "bob"]
+
+
+def test_export_while_another_process_writes(tmp_path: Path) -> None:
+    folder = make_folder(tmp_path / "sample", n=6)
+    with Project.open(folder) as p:
+        iid = p.page()[0].id
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[2]); from store_fixtures import fruit; from dfpe.store import Project\n"
+        "p = Project.open(sys.argv[1]); h = p.head(1, 'alice')\n"
+        "for k in range(60):\n    h = p.save(1, 'alice', [fruit(10 + k)], h.id)\n"
+        "print('done', flush=True)\n"
+    )
+    writer = subprocess.Popen([sys.executable, "-c", code, str(folder), str(Path(__file__).parent)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with Project.open(folder) as p:
+        reports = [p.export("labelme", tmp_path / f"out{k}", progress=False) for k in range(4)]
+    out, err = writer.communicate(timeout=120)
+    assert writer.returncode == 0 and "done" in out, err
+    assert all(r.exported == 6 and not r.skipped for r in reports)
+    with Project.open(folder) as p:
+        assert p.head(iid, "alice").fruits[0].box.x1 == 69 and len(p.history(iid, "alice")) == 61
