@@ -486,3 +486,55 @@ def test_preannotate_all_unlabelled_with_a_real_network(env, tmp_path):
         shot(page, "15_preannotate_all")
     finally:
         app.model = old
+
+
+def test_box_corner_and_centre_handles(env):
+    page, s = env["page1"], env["s1"]
+    project = env["app"].app.project
+    s.interaction.set_tool("edit")
+    w, h = s.image.width, s.image.height
+    from dfpe.schema import Box, Fruit, Orientation
+
+    s.run(lambda: s.commit([*s.fruits, Fruit(box=Box(x1=0.6 * w, y1=0.4 * h, x2=0.8 * w, y2=0.6 * h),
+                                             orientation=Orientation.front)], select=len(s.fruits)))
+    s.worker.idle()
+    i = s.selected
+    b0 = s.fruits[i].box
+    a = to_page(page, s, b0.x2, b0.y2)  # bottom-right corner handle
+    scale = (to_page(page, s, b0.x2 + 100, b0.y2)[0] - a[0]) / 100
+    drag(page, a, (a[0] + 20, a[1] + 15))
+    rev = wait_head(env, s, "tester", lambda r: abs(r.fruits[i].box.x2 - b0.x2) > 2, "the resized box")
+    b1 = rev.fruits[i].box
+    assert abs(b1.x2 - (b0.x2 + 20 / scale)) <= 1 and abs(b1.y2 - (b0.y2 + 15 / scale)) <= 1, (b0, b1)
+    assert (b1.x1, b1.y1) == (b0.x1, b0.y1)
+    s.worker.idle()
+    c = to_page(page, s, (b1.x1 + b1.x2) / 2, (b1.y1 + b1.y2) / 2)  # the centre handle moves the box
+    drag(page, c, (c[0] - 30, c[1] - 10))
+    rev = wait_head(env, s, "tester", lambda r: abs(r.fruits[i].box.x1 - b1.x1) > 2, "the moved box")
+    b2 = rev.fruits[i].box
+    assert abs((b2.x1 - b1.x1) + 30 / scale) <= 1 and abs((b2.y1 - b1.y1) + 10 / scale) <= 1, (b1, b2)
+    assert abs(b2.width - b1.width) < 1e-6 and abs(b2.height - b1.height) < 1e-6
+    s.worker.idle()
+    shot(page, "16_box_handles")
+
+
+def test_same_name_in_two_windows_conflict_reloads_instead_of_overwriting(env):
+    app = env["app"].app
+    page_a, a = open_as(env, "twin")
+    page_b, b = open_as(env, "twin", context=env["browser"].new_context(viewport=VIEWPORT))
+    image = app.project.image(a.image.id)
+    b.run(lambda: b.show(image))
+    a.run(lambda: a.show(image))
+    a.worker.idle()
+    b.worker.idle()
+    w, h = image.width, image.height
+    drag(page_a, to_page(page_a, a, 0.1 * w, 0.1 * h), to_page(page_a, a, 0.2 * w, 0.3 * h))
+    wait_head(env, a, "twin", lambda r: len(r.fruits) == 1, "window A's box")
+    # window B still holds the older head: its edit must not silently overwrite A's
+    drag(page_b, to_page(page_b, b, 0.5 * w, 0.5 * h), to_page(page_b, b, 0.6 * w, 0.7 * h))
+    b.worker.idle()
+    rev = app.project.head(image.id, "twin")
+    assert len(rev.fruits) == 1 and abs(rev.fruits[0].box.x1 - 0.1 * w) <= 1  # A's work kept
+    assert b.fruits == rev.fruits  # B reloaded the latest version and said so
+    page_a.context.close()
+    page_b.context.close()
