@@ -128,3 +128,34 @@ def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path
     assert [h["epoch"] for h in hist] == [1, 2]
     model, meta = load_model(out / "last.pt")
     assert meta["trained_on"] == [str(proj)]
+
+
+def test_yolo_dataset_reads_with_its_split_and_the_same_fruits(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """Our YOLO export (pseudo four-keypoint) read back for training: same boxes, keypoints,
+    orientation and visibility as the LabelMe source; the dataset's own val split is kept."""
+    import numpy as np
+
+    from dfpe.formats.yolo import export_yolo_dataset
+    from dfpe.model.sources import load_samples
+
+    _, synth = setup
+    src = load_samples(synth, progress=False)
+    from dfpe.formats.labelme import read_labelme
+
+    items = []
+    for jp in sorted((synth / "labels").glob("*.json")):
+        r = read_labelme(jp, roots=[synth])
+        items.append((r.annotation, r.image_path))
+    summary = export_yolo_dataset(items, tmp_path / "yolo", val_fraction=0.5, images="copy", progress=False)
+    got = load_samples(tmp_path / "yolo" / "data.yaml")
+    assert len(got) == 3
+    assert sum(sp == "val" for _, sp in got) == summary.val
+    by_name = {Path(s.image).name: s for s, _ in src}
+    for s, _ in got:
+        ref = by_name[Path(s.image).name]
+        order = np.lexsort(ref.boxes.T[::-1])
+        order2 = np.lexsort(s.boxes.T[::-1])
+        assert np.allclose(s.boxes[order2], ref.boxes[order], atol=0.05)
+        assert np.allclose(s.kps[order2], ref.kps[order], atol=0.05)
+        assert (s.back[order2] == ref.back[order]).all()
+        assert (s.kp_state[order2] == ref.kp_state[order]).all()

@@ -88,6 +88,9 @@ def load_yolo(path: Path) -> list[tuple[Sample, str]]:
 
     yml, data, _ = read_data_yaml(path)
     val_dir = _inside(yml.parent.resolve(), data["val"], "val", yml) if "val" in data else None
+    train_dir = _inside(yml.parent.resolve(), data["train"], "train", yml) if "train" in data else None
+    if val_dir is not None and train_dir is not None and (train_dir == val_dir or train_dir.is_relative_to(val_dir)):
+        val_dir = None  # data.yaml validates on its training images: no held-out split
     out = []
     for ann, img in read_yolo_dataset(path):
         s = sample_from_annotation(img, ann)
