@@ -29,6 +29,14 @@ class Panel:
         b.on_click(self.s.handler(lambda _e: fn()))
         return b
 
+    def group(self, label: str, actions: dict[str, str]) -> Any:
+        """A row of buttons (``{button text: action name}``) running ``app.actions`` entries."""
+        from app.actions import run_action
+
+        g = self.gui.add_button_group(label, tuple(actions))
+        g.on_click(self.s.handler(lambda e: run_action(self.s, actions[g.value]), user_only=False))
+        return g
+
     # Hooks, all run on the client's worker.
     def on_image(self) -> None: ...
     def on_fruits(self) -> None: ...

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import html
 
-from app.actions import run_action
 from app.panels.base import Panel
 
 FILTERS = ("all", "unlabelled", "mine", "needs_second_pass", "disputed", "done")
@@ -18,9 +17,7 @@ class NavigationPanel(Panel):
         s = self.s
         self.where = self.gui.add_markdown("…")
         self.error = self.gui.add_html("", visible=False)
-        self.prev = self.button("◀ Prev (A)", lambda: run_action(s, "prev"))
-        self.next = self.button("Next ▶ (D)", lambda: run_action(s, "next"))
-        self.todo = self.button("Next unlabelled (U)", lambda: run_action(s, "next_todo"))
+        self.go = self.group("Go to", {"◀ Prev (A)": "prev", "Next ▶ (D)": "next", "Unlabelled ▶ (U)": "next_todo"})
         self.jump = self.gui.add_text("Jump to", initial_value="", hint="an index in the filter, or part of a file name")
         self.button("Go", lambda: s.jump(self.jump.value))
         self.filter = self.gui.add_dropdown("Filter", FILTERS, initial_value="all")

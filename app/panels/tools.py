@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-from app.actions import ACTIONS, key_text, run_action
+from app.actions import run_action
 from app.panels.base import Panel
 
 TOOL_LABELS = {"box": "Box", "stem": "Stem", "navel": "Navel", "edit": "Select"}
-
-
-def _label(name: str) -> str:
-    act = ACTIONS[name]
-    return f"{act.label} ({key_text(*act.keys[0])})" if act.keys else act.label
 
 
 class ToolsPanel(Panel):
@@ -26,14 +21,16 @@ class ToolsPanel(Panel):
         self.fruit = self.gui.add_dropdown("Fruit", ("none",), initial_value="none")
         self.fruit.on_update(s.handler(self._pick))
         self.detail = self.gui.add_markdown("")
-        for name in ("flip", "stem_vis", "navel_vis", "delete", "copy_prev", "undo", "redo"):
-            self.button(_label(name), lambda n=name: run_action(s, n))
+        for text, name in (("Front/back (F)", "flip"), ("Stem visible/occluded (1)", "stem_vis"),
+                           ("Navel visible/occluded (2)", "navel_vis")):
+            self.button(text, lambda n=name: run_action(s, n))
+        self.group("Fruits", {"Delete (Del)": "delete", "Copy previous (R)": "copy_prev"})
+        self.group("History", {"Undo (Ctrl+Z)": "undo", "Redo (Ctrl+Y)": "redo"})
         self.pose_all = self.gui.add_checkbox("Pose for all fruits (P)", initial_value=False)
         self.pose_all.on_update(s.handler(self._pose_all))
         self.visible = self.gui.add_checkbox("Show overlays (H)", initial_value=True)
         self.visible.on_update(s.handler(self._visible))
-        self.button(_label("fit"), lambda: run_action(s, "fit"))
-        self.button(_label("one_to_one"), lambda: run_action(s, "one_to_one"))
+        self.group("View", {"Fit (V)": "fit", "1:1 (0)": "one_to_one"})
         self.on_tool()
 
     def _pick(self, _e: object) -> None:
