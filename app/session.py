@@ -35,7 +35,7 @@ log = logging.getLogger("dfpe.app")
 PANEL_PX = 430
 LOCAL_STORAGE_NAME = "dfpe.annotator"
 #: A narrow field of view: nearly orthographic, so the 3D pose overlay reads like the photo.
-VIEW_FOV = math.radians(20.0)
+VIEW_FOV = math.radians(10.0)
 
 
 class Session:
