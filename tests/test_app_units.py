@@ -154,3 +154,12 @@ def test_annotate_serves_prints_address_and_warns_off_loopback(tmp_path, host, w
         proc.terminate()
         _, err = proc.communicate(timeout=20)
     assert ("no login" in err) is warned, err
+
+
+def test_annotate_refuses_a_folder_that_is_not_a_project(tmp_path):
+    (tmp_path / "empty").mkdir()
+    for target in (tmp_path / "missing", tmp_path / "empty"):
+        r = subprocess.run([sys.executable, "-m", "dfpe.cli", "annotate", str(target), "--port", str(free_port())],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2, (r.stdout, r.stderr)
+        assert str(target) in r.stderr and "error" in r.stderr
