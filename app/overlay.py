@@ -28,6 +28,9 @@ STEM = (235, 40, 40)
 NAVEL = (40, 120, 255)
 HANDLE = (250, 250, 250)
 WARN = (255, 60, 60)
+#: Swap the texture of the mounted image node when the size is unchanged (bench.app measured
+#: no latency difference either way under SwiftShader; it is less work for the browser).
+UPDATE_IN_PLACE = True
 
 #: A drag target: ("kp", fruit, "stem"|"navel"), ("corner", fruit, 0..3) or ("centre", fruit, 0).
 Target = tuple[str, int, Any]
@@ -81,6 +84,10 @@ class Overlay:
     def show_image(self, rgb: np.ndarray, width: int, height: int, jpeg_quality: int = 88) -> None:
         """The photo spans ``width × height`` scene units whatever the texture's own size."""
         w, h = width, height
+        old = self._image_handle
+        if UPDATE_IN_PLACE and old is not None and (old.render_width, old.render_height) == (float(w), float(h)):
+            old.image = rgb  # same size: swap the texture, keep the mounted node (much cheaper to draw)
+            return
         self._image_handle = self.scene.add_image(
             "/image",
             rgb,
