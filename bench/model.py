@@ -39,10 +39,13 @@ def main() -> None:
 
     info = model_info(args.weights, 640, latency_runs=0)
     net, meta = load_model(args.weights)
+    infer = int(meta.get("infer_size", 640))
     lat = {}
     for threads in (2, 1):
         torch.set_num_threads(threads)
         lat[threads] = latency_ms(net, 640, args.runs)
+        if infer != 640:
+            lat[f"{threads}@{infer}"] = latency_ms(net, infer, args.runs)
     torch.set_num_threads(2)
 
     tmp = None
@@ -70,6 +73,14 @@ def main() -> None:
         f"| GFLOPs at 640×640 (FLOPs = 2 × MACs) | {info['gflops']:.2f} (budget 6.6) |",
         f"| CPU latency 640×640 batch 1, 2 threads | median {lat[2]['median']:.1f} ms, p95 {lat[2]['p95']:.1f} ms |",
         f"| CPU latency 640×640 batch 1, 1 thread | median {lat[1]['median']:.1f} ms, p95 {lat[1]['p95']:.1f} ms |",
+        *(
+            [
+                f"| CPU latency {infer}×{infer} batch 1 (the weights' inference size), 2 threads | median {lat[f'2@{infer}']['median']:.1f} ms, p95 {lat[f'2@{infer}']['p95']:.1f} ms |",
+                f"| CPU latency {infer}×{infer} batch 1, 1 thread | median {lat[f'1@{infer}']['median']:.1f} ms, p95 {lat[f'1@{infer}']['p95']:.1f} ms |",
+            ]
+            if infer != 640
+            else []
+        ),
         "| YOLO11n-Pose (nc 2, kpt_shape [4,3]) same machine | ~125 ms (figure from the issue; ultralytics is not installed here, not re-measured) |",
     ]
     acc = [
@@ -101,7 +112,7 @@ def main() -> None:
             "",
             f"Shipped weights `{info['model'].split('/dfpe/')[-1]}` ({Path(info['model']).stat().st_size / 1e6:.1f} MB). "
             f"Held-out set: {len(samples)} renders `dfpe synth --seed {args.seed} --size 640x640` "
-            f"({report['fruits']} labelled fruits), never seen in training. Evaluation at 640, all detections for mAP "
+            f"({report['fruits']} labelled fruits), never seen in training. Evaluation at the weights' inference size ({infer} px long side), all detections for mAP "
             f"(pycocotools-exact, max 100 boxes / 20 keypoint sets per image), conf ≥ {mt['conf']:g} for the per-fruit errors; "
             "front/back are the two classes. OKS area = box w·h. Roll and yaw are `estimate_pose` on the predicted box and "
             "keypoints with each fruit's true m, against the rendered truth.",

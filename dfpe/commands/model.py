@@ -44,6 +44,9 @@ def model_info(
     if latency:
         lat = out["latency_ms"]
         print(f"CPU latency: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms (batch 1, {size}x{size}, {out['threads']} threads)")
+        if "latency_ms_at_infer_size" in out:
+            li, s_ = out["latency_ms_at_infer_size"], out["infer_size"]
+            print(f"             median {li['median']:.1f} ms, p95 {li['p95']:.1f} ms at {s_}x{s_}, the size these weights predict at")
     for k, v in out.get("trained", {}).items():
         print(f"{k + ':':<13}{v}")
 
@@ -66,11 +69,14 @@ def train(
     val_images: Annotated[int, typer.Option(help="At most this many validation images per epoch.")] = 100,
     time_limit: Annotated[float | None, typer.Option(help="Stop cleanly after this many minutes of training.")] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (1 is fastest on a busy machine).")] = None,
+    zoom: Annotated[tuple[float, float], typer.Option(help="Content zoom range relative to a 640 letterbox.")] = (0.3, 0.9),
+    infer_size: Annotated[int, typer.Option(help="Inference size stored with the weights (and used to validate).")] = 416,
 ) -> None:
     """Train the detector (from scratch, or fine-tune with --init default) on labelled images."""
     import numpy as np
 
     from dfpe.errors import DfpeError
+    from dfpe.model.data import AugmentConfig
     from dfpe.model.sources import load_samples, split
     from dfpe.model.train import TrainConfig
     from dfpe.model.train import train as run_train
@@ -93,11 +99,14 @@ def train(
     cfg = TrainConfig(
         epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
         final_size=final_size, final_epochs=final_epochs, threads=threads,
-        time_limit_s=time_limit * 60 if time_limit else None,
+        time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(scale=zoom),
     )
-    meta = {"trained_on": [str(d) for d in data], "train_images": len(tr), "val_images": len(va), "command": " ".join(sys.argv)}
+    meta = {
+        "trained_on": [str(d) for d in data], "train_images": len(tr), "val_images": len(va),
+        "command": " ".join(["dfpe", *sys.argv[1:]]), "infer_size": infer_size,
+    }
     try:
-        result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator())
+        result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator(size=infer_size))
     except DfpeError as exc:
         _fail(str(exc))
     (out / "history.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
@@ -120,7 +129,7 @@ def predict(
     into: Annotated[Path | None, typer.Option(help="Store the predictions as model proposals in this project.")] = None,
     out: Annotated[Path | None, typer.Option(help="Write one LabelMe JSON per image into this folder.")] = None,
     conf: Annotated[float, typer.Option(help="Keep fruits at least this confident.")] = 0.3,
-    size: Annotated[int, typer.Option(help="Inference size (long side).")] = 640,
+    size: Annotated[int | None, typer.Option(help="Inference size (long side; default: the one stored with the weights).")] = None,
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
@@ -217,7 +226,7 @@ def evaluate(
     data: Annotated[Path, typer.Argument(help="A project, a YOLO dataset or a LabelMe/synth folder.")],
     as_json: Annotated[bool, typer.Option("--json", help="The full report as JSON on stdout.")] = False,
     conf: Annotated[float, typer.Option(help="Confidence for the per-fruit errors (mAP uses every detection).")] = 0.3,
-    size: Annotated[int, typer.Option(help="Inference size (long side).")] = 640,
+    size: Annotated[int | None, typer.Option(help="Inference size (long side; default: the one stored with the weights).")] = None,
     m: Annotated[float | None, typer.Option("--m", help="Axis ratio for poses (default: true per fruit where known, else 1.4).")] = None,
     split_name: Annotated[str, typer.Option("--split", help="all, train or val.")] = "all",
     batch: Annotated[int, typer.Option()] = 4,

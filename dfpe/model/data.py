@@ -76,7 +76,7 @@ def load_rgb(path: Path) -> NDArray[np.uint8]:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    scale: tuple[float, float] = (0.4, 1.3)  #: content zoom, log-uniform, relative to native pixels
+    scale: tuple[float, float] = (0.3, 0.9)  #: content zoom, log-uniform, relative to native pixels
     flip: float = 0.5
     rot90: float = 0.5  #: probability of a k·90° turn (k uniform in 1..3)
     hsv: tuple[float, float, float] = (0.015, 0.5, 0.35)
@@ -186,10 +186,12 @@ class TrainDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+    def __getitem__(self, k: int) -> dict[str, np.ndarray]:
+        """``k`` = epoch · len + index (see ``EpochSampler``); a plain index is this epoch's."""
         cv2.setNumThreads(1)  # the loader must not compete with the training threads
+        epoch, i = divmod(k, len(self.samples)) if k >= len(self.samples) else (self.epoch, k)
         s = self.samples[i]
-        rng = np.random.default_rng([self.seed, self.epoch, i])
+        rng = np.random.default_rng([self.seed, epoch, i])
         img, boxes, kps, state, back, ignore = augment(load_rgb(s.image), s, rng, self.size, self.cfg)
         t = encode(boxes, kps, state, back, (self.size, self.size), self.stride, ignore=ignore)
         out = t.arrays()

@@ -49,6 +49,11 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
     }
     if latency_runs:
         out["latency_ms"] = latency_ms(net, size, latency_runs)
+    infer = meta.get("infer_size")
+    if infer:
+        out["infer_size"] = int(infer)
+        if latency_runs and int(infer) != size:
+            out["latency_ms_at_infer_size"] = latency_ms(net, int(infer), latency_runs)
     trained: dict[str, Any] = {}
     for key in ("trained_on", "train_images", "command"):
         if key in meta:

@@ -13,7 +13,7 @@ from torch.nn import functional as F
 from .network import BOX_SCALE_PX
 
 #: Loss weights (heat, giou, box L1, keypoint L1, keypoint scale NLL, orientation, visibility).
-WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 10.0, "kp_nll": 0.1, "orient": 1.0, "vis": 0.5, "kp_heat": 1.0, "kp_off": 1.0}
+WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 5.0, "kp_nll": 0.1, "orient": 2.0, "vis": 1.0, "kp_heat": 2.0, "kp_off": 1.0}
 
 
 def decode_box(raw: Tensor) -> Tensor:

@@ -22,7 +22,7 @@ class Predictor:
         self,
         model: FruitNet | str | Path = "default",
         *,
-        size: int = DEFAULT_SIZE,
+        size: int | None = None,
         device: str | None = None,
         score_threshold: float = 0.05,
         nms_iou: float = 0.6,
@@ -33,7 +33,8 @@ class Predictor:
             self.model, self.meta = load_model(model)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model.to(self.device).eval()
-        self.size = size
+        #: The weights say at which size they were validated (their training zoom).
+        self.size = int(size or self.meta.get("infer_size", DEFAULT_SIZE))
         self.score_threshold = score_threshold
         self.nms_iou = nms_iou
 

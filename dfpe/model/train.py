@@ -51,6 +51,22 @@ class TrainConfig:
         return d
 
 
+class EpochSampler(torch.utils.data.Sampler[int]):
+    """A seeded shuffle per epoch whose indices carry the epoch (``epoch · n + i``), so that
+    persistent workers draw that epoch's augmentation without being told."""
+
+    def __init__(self, n: int, seed: int) -> None:
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):  # noqa: ANN204
+        gen = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
+        for i in torch.randperm(self.n, generator=gen).tolist():
+            yield self.epoch * self.n + i
+
+
 class ModelEMA:
     """Exponential moving average of weights (with Ultralytics' ramp-up of the decay)."""
 
@@ -131,13 +147,22 @@ def train(
     t_start = time.perf_counter()
     elapsed_before = float(history[-1]["elapsed_s"]) if history else 0.0
     stopped_early = False
+    loaders: dict[int, tuple[torch.utils.data.DataLoader, EpochSampler]] = {}
     for epoch in range(start_epoch, total_epochs):
-        ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride)
-        ds.epoch = epoch
-        gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
-        loader = torch.utils.data.DataLoader(
-            ds, batch_size=cfg.batch, shuffle=True, generator=gen, collate_fn=collate, num_workers=cfg.workers, drop_last=False
-        )
+        if sizes[epoch] not in loaders:
+            # One loader per crop size, its workers kept for the whole run: re-forking workers
+            # after the validation has started threads can deadlock, so workers are spawned.
+            ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride)
+            sampler = EpochSampler(len(ds), cfg.seed)
+            loaders[sizes[epoch]] = (
+                torch.utils.data.DataLoader(
+                    ds, batch_size=cfg.batch, sampler=sampler, collate_fn=collate, num_workers=cfg.workers,
+                    persistent_workers=cfg.workers > 0, multiprocessing_context="spawn" if cfg.workers > 0 else None,
+                ),
+                sampler,
+            )
+        loader, sampler = loaders[sizes[epoch]]
+        sampler.epoch = epoch
         model.train()
         sums: dict[str, float] = {}
         n = 0
