@@ -86,7 +86,7 @@ def step_generate(out: Path, n: int) -> dict:
     fruits_written = 0
     with p.db.write():
         for k, iid in enumerate(labelled):
-            ra = p.save(iid, "alice", _fruits(k), None)
+            p.save(iid, "alice", _fruits(k), None)
             fruits_written += 2
             if iid in second:
                 p.save(iid, "bob", _fruits(k + 1), None)

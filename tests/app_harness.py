@@ -12,7 +12,8 @@ from __future__ import annotations
 import shutil
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -94,3 +95,24 @@ def wait_for(pred: Callable[[], Any], timeout: float = 20.0, what: str = "condit
 
 def launch_browser(pw: Any) -> Any:
     return pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+@contextmanager
+def app_and_browser(workdir: Path) -> Iterator[dict[str, Any]]:
+    """A temporary project, the real app serving it, and Debian's chromium driving it."""
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        raise RuntimeError("Debian's chromium is required for the browser tests: apt-get install -y chromium")
+    project = make_project(workdir / "proj")
+    app = AppUnderTest(project)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    try:
+        with sync_playwright() as pw:
+            browser = launch_browser(pw)
+            try:
+                yield {"app": app, "browser": browser, "project": project}
+            finally:
+                browser.close()
+    finally:
+        app.stop()

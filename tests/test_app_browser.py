@@ -8,34 +8,23 @@ store. Screenshots of each step go to artifacts/app/.
 from __future__ import annotations
 
 import re
-import shutil
-from pathlib import Path
 
 import pytest
 
 from app.view import image_to_screen
 from dfpe.geometry import pose_of_fruits
 
-from .app_harness import ARTIFACTS, AppUnderTest, launch_browser, make_project, wait_for
+from .app_harness import ARTIFACTS, app_and_browser, wait_for
 
 pytestmark = pytest.mark.browser
-playwright_api = pytest.importorskip("playwright.sync_api")
 
 VIEWPORT = {"width": 1400, "height": 900}
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    if not Path("/usr/bin/chromium").exists():
-        pytest.fail("Debian's chromium is required for the browser tests: apt-get install -y chromium")
-    project = make_project(tmp_path_factory.mktemp("app") / "proj")
-    app = AppUnderTest(project)
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with playwright_api.sync_playwright() as pw:
-        browser = launch_browser(pw)
-        yield {"app": app, "browser": browser, "project": project}
-        browser.close()
-    app.stop()
+    with app_and_browser(tmp_path_factory.mktemp("app")) as e:
+        yield e
 
 
 def shot(page, name: str) -> None:
@@ -490,7 +479,6 @@ def test_preannotate_all_unlabelled_with_a_real_network(env, tmp_path):
 
 def test_box_corner_and_centre_handles(env):
     page, s = env["page1"], env["s1"]
-    project = env["app"].app.project
     s.interaction.set_tool("edit")
     w, h = s.image.width, s.image.height
     from dfpe.schema import Box, Fruit, Orientation

@@ -12,26 +12,17 @@ from app.view import image_to_screen_px
 from dfpe.formats.yolo import parse_yolo_labels
 from dfpe.store import CONSENSUS
 
-from .app_harness import ARTIFACTS, AppUnderTest, launch_browser, make_project, wait_for
+from .app_harness import ARTIFACTS, app_and_browser, wait_for
 
 pytestmark = pytest.mark.browser
-playwright_api = pytest.importorskip("playwright.sync_api")
 
 VIEWPORT = {"width": 1400, "height": 900}
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    if not Path("/usr/bin/chromium").exists():
-        pytest.fail("Debian's chromium is required for the browser tests: apt-get install -y chromium")
-    project = make_project(tmp_path_factory.mktemp("review") / "proj")
-    app = AppUnderTest(project)
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with playwright_api.sync_playwright() as pw:
-        browser = launch_browser(pw)
-        yield {"app": app, "browser": browser, "project": project}
-        browser.close()
-    app.stop()
+    with app_and_browser(tmp_path_factory.mktemp("review")) as e:
+        yield e
 
 
 def shot(page, name: str) -> None:

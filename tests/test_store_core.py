@@ -10,7 +10,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from .store_fixtures import fruit, make_folder, write_image
+from .store_fixtures import fruit, write_image
 
 from dfpe.errors import ConflictError, DfpeError
 from dfpe.store import NewImage, Project, StoreError

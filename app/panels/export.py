@@ -16,7 +16,6 @@ class ExportPanel(Panel):
     expand = False
 
     def build(self) -> None:
-        s = self.s
         self.fmt = self.gui.add_dropdown("Format", FORMATS, initial_value="yolo")
         self.which = self.gui.add_dropdown("Annotations", ("consensus", "latest", "mine"), initial_value="consensus",
                                            hint="consensus (else the newest head), the newest head, or only yours")

@@ -7,28 +7,12 @@ so that ``dfpe status`` starts fast.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-ProjectArg = Annotated[Path, typer.Argument(help="Project folder (or a sample_data-like folder).")]
-
-
-def _open(path: Path, progress: bool = True):
-    from dfpe.store import Project, StoreError
-
-    try:
-        return Project.open(path, progress=progress)
-    except StoreError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise typer.Exit(code=2) from None
-
-
-def _fail(exc: Exception) -> None:
-    print(f"error: {exc}", file=sys.stderr)
-    raise typer.Exit(code=1)
+from dfpe.commands.common import ProjectArg, fail, open_project
 
 
 def init(
@@ -43,7 +27,7 @@ def init(
     try:
         p = Project.init(project, images, progress=not quiet)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     summary = p.last_add
     print(f"{project}: project created, {p.image_count()} images registered")
     if summary is not None:
@@ -59,11 +43,11 @@ def add_images(
     """Register more images; moved files are recognised by hash, duplicates are not added twice."""
     from dfpe.errors import DfpeError
 
-    p = _open(project)
+    p = open_project(project)
     try:
         summary = p.add_images(dirs, progress=not quiet)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     _print_add(summary)
     p.close()
     if summary.rejected:
@@ -89,7 +73,7 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable counts.")] = False,
 ) -> None:
     """Counts: images, labelled by whom, double-annotated, disputed, consensus (fast SQL counts)."""
-    p = _open(project, progress=False)
+    p = open_project(project, progress=False)
     report = p.check_integrity(rehash=rehash, progress=not as_json) if check else None
     c = p.status_counts()
     p.close()
@@ -136,7 +120,7 @@ def import_(
     chosen = [x for x in (labelme, yolo, coco) if x is not None]
     if len(chosen) != 1:
         raise typer.BadParameter("give exactly one of --labelme, --yolo, --coco")
-    p = _open(project)
+    p = open_project(project)
     try:
         if labelme is not None:
             r = p.import_labelme(labelme, annotator, strict=strict, progress=not quiet)
@@ -145,7 +129,7 @@ def import_(
         else:
             r = p.import_coco(coco, annotator, strict=strict, progress=not quiet)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     finally:
         p.close()
     print(r)
@@ -176,11 +160,11 @@ def export(
         options = {"val_fraction": val_fraction, "single_class": single_class, "images": "copy" if copy_images else "link"}
     elif to == "labelme":
         options = {"embed_image": embed_image}
-    p = _open(project)
+    p = open_project(project)
     try:
         r = p.export(to, out, which=which, progress=not quiet, **options)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     finally:
         p.close()
     print(r)

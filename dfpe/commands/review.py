@@ -3,28 +3,12 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-ProjectArg = Annotated[Path, typer.Argument(help="Project folder (or a sample_data-like folder).")]
-
-
-def _open(path: Path):
-    from dfpe.store import Project, StoreError
-
-    try:
-        return Project.open(path, progress=False)
-    except StoreError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise typer.Exit(code=2) from None
-
-
-def _fail(exc: Exception) -> None:
-    print(f"error: {exc}", file=sys.stderr)
-    raise typer.Exit(code=1)
+from dfpe.commands.common import ProjectArg, fail, open_project
 
 
 def review_compare(
@@ -39,11 +23,11 @@ def review_compare(
     from dfpe.errors import DfpeError
     from dfpe.review.workflow import blind_compare_all
 
-    p = _open(project)
+    p = open_project(project, progress=False)
     try:
         outcomes = blind_compare_all(p, actor=actor, progress=not quiet)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     finally:
         p.close()
     new = [o for o in outcomes if not o.already_compared]
@@ -63,7 +47,7 @@ def disputes(
 
     if status not in ("open", "resolved", "all"):
         raise typer.BadParameter("status must be open, resolved or all")
-    p = _open(project)
+    p = open_project(project, progress=False)
     try:
         rows = p.disputes(None if status == "all" else status, limit=limit)
         paths = {d.image_id: p.image(d.image_id).path for d in rows}
@@ -100,14 +84,14 @@ def resolve(
 
     if take not in ("a", "b"):
         raise typer.BadParameter("--take must be a or b")
-    p = _open(project)
+    p = open_project(project, progress=False)
     try:
         if whole_image:
             rev = resolve_image(p, p.dispute(dispute_id).image_id, by, take, comment)  # type: ignore[arg-type]
         else:
             rev = do_resolve(p, dispute_id, by, take, comment)  # type: ignore[arg-type]
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     finally:
         p.close()
     print(f"dispute {dispute_id} resolved by {by}: consensus revision {rev.id} ({rev.n_fruits} fruits)")
@@ -129,7 +113,7 @@ def review_report(
     from dfpe.store import review_queries as rq
 
     t0 = time.perf_counter()
-    p = _open(project)
+    p = open_project(project, progress=False)
     try:
         if compare:
             blind_compare_all(p)
@@ -137,7 +121,7 @@ def review_report(
         waiting = rq.awaiting_paths(p)
         files = write_report(s, out, waiting)
     except DfpeError as exc:
-        _fail(exc)
+        fail(exc)
     finally:
         p.close()
     print(f"{project}: agreement report in {out}/index.html ({len(files)} files, {time.perf_counter() - t0:.2f} s)")
@@ -178,12 +162,12 @@ def review_settings(
     }.items() if v is not None}
     if reviewers is not None:
         changes["reviewers"] = [r.strip() for r in reviewers.split(",") if r.strip()]
-    p = _open(project)
+    p = open_project(project, progress=False)
     try:
         s = p.update_settings(actor=by, **changes) if changes else p.settings
         selected = p.status_counts()["second_pass_selected"]
     except ValidationError as exc:
-        _fail(ValueError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())))
+        fail(ValueError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())))
     finally:
         p.close()
     for k in REVIEW_SETTINGS:

@@ -142,7 +142,7 @@ CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
 
 # Version 2: the sole labeller of a once-labelled image, so that "waiting for MY second
 # pass" is a covering-index scan instead of a per-row lookup in heads.
-_V2 = f"""
+_V2 = """
 ALTER TABLE images ADD COLUMN sole_annotator TEXT;
 DROP INDEX images_state;
 CREATE INDEX images_state ON images(state, id, sole_annotator);
