@@ -90,6 +90,17 @@ def test_train_loop_checkpoints_resume_and_determinism(tmp_path: Path, standin: 
     assert r3["history"][:2] == r1["history"]
 
 
+def test_same_run_with_a_loader_worker(tmp_path: Path, standin: list[Sample]) -> None:
+    """Augmentation draws come from (seed, epoch, image): a worker process changes nothing."""
+    from dfpe.model.train import TrainConfig, train
+
+    runs = []
+    for workers in (0, 1):
+        cfg = TrainConfig(epochs=2, batch=4, size=128, workers=workers, warmup_iters=2, seed=3)
+        runs.append([h["loss"] for h in train(standin[:8], [], tmp_path / str(workers), cfg, net=TINY, progress=False)["history"]])
+    assert runs[0] == runs[1]
+
+
 def test_saved_model_reloads_to_identical_outputs(tmp_path: Path) -> None:
     torch.manual_seed(1)
     model = FruitNet(TINY).eval()
