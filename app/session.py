@@ -167,8 +167,9 @@ class Session:
         return False
 
     # -- navigation -------------------------------------------------------------------------
-    def show(self, row: Any, keep_selection: bool = False) -> None:
-        """Switch to an image (None: the filter matched nothing)."""
+    def show(self, row: Any, keep_selection: bool = False, index: int | None = None) -> None:
+        """Switch to an image (None: the filter matched nothing); ``index``: its known position
+        in the filter (else it is counted, which costs more deep in a big filter)."""
         t0 = time.perf_counter()
         self.image = row
         self.selected = None if not keep_selection else self.selected
@@ -182,7 +183,7 @@ class Session:
             self.emit("on_image")
             return
         self.count = self.project.image_count(self.filter, self.annotator)
-        self.index = self.project.index_of(row.id, self.filter, self.annotator)
+        self.index = index if index is not None else self.project.index_of(row.id, self.filter, self.annotator)
         try:
             rgb = self.app.images.get(row.abs_path)
             if rgb.shape[0] <= 0:
@@ -210,7 +211,13 @@ class Session:
         if row is None:
             self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
             return
-        self.show(row)
+        # Carry the position: the neighbour before is one back; the one after is one on, unless
+        # the current image has just left the filter (then the next one took its place).
+        index = None
+        if self.index is not None:
+            here = self.project.contains(self.image.id, self.filter, self.annotator)
+            index = self.index - 1 if step < 0 else self.index + (1 if here else 0)
+        self.show(row, index=index)
 
     def next_needing_work(self) -> None:
         start = self.image.id if self.image is not None else None

@@ -272,10 +272,16 @@ def test_corrupt_image_shows_error_card_and_navigation_continues(env):
 def test_navigation_filter_and_progress(env):
     page, s = env["page1"], env["s1"]
     first = s.image.id
+    project = env["app"].app.project
     page.keyboard.press("d")
     wait_for(lambda: s.image.id != first, what="next image (D)")
+    s.worker.idle()
+    # the position is carried across steps, not recounted: it must still be the true one
+    assert s.index == project.index_of(s.image.id, s.filter, s.annotator)
     page.keyboard.press("a")
     wait_for(lambda: s.image.id == first, what="previous image (A)")
+    s.worker.idle()
+    assert s.index == project.index_of(s.image.id, s.filter, s.annotator)
     nav = next(p for p in s.panels if type(p).__name__ == "NavigationPanel")
     page.locator(f"[id='{nav.filter._impl.uuid}']").click()
     page.get_by_role("option", name="mine", exact=True).click()
@@ -461,10 +467,12 @@ def test_preannotate_all_unlabelled_with_a_real_network(env, tmp_path):
         button = page.get_by_role("button", name="Run on all unlabelled")
         if not button.is_visible():
             page.get_by_text("Pre-annotate", exact=True).first.click()
+        before = panel._thread  # an earlier run's finished thread must not count as this one
         button.click()
-        wait_for(lambda: panel._thread is not None and not panel._thread.is_alive(), timeout=180,
-                 what="the batch run to finish")
-        assert all(app.project.proposals(i) for i in todo)
+        wait_for(lambda: panel._thread is not before and panel._thread is not None and not panel._thread.is_alive(),
+                 timeout=180, what="the batch run to finish")
+        missing = [app.project.image(i).path for i in todo if not app.project.proposals(i)]
+        assert not missing, f"no proposals for {missing}"
         for i in todo:
             for f in app.project.proposals(i)[-1].fruits:
                 assert f.provenance.value == "model" and f.confidence is not None
@@ -520,6 +528,9 @@ def test_same_name_in_two_windows_conflict_reloads_instead_of_overwriting(env):
     wait_head(env, a, "twin", lambda r: len(r.fruits) == 1, "window A's box")
     # window B still holds the older head: its edit must not silently overwrite A's
     drag(page_b, to_page(page_b, b, 0.5 * w, 0.5 * h), to_page(page_b, b, 0.6 * w, 0.7 * h))
+    rev = app.project.head(image.id, "twin")
+    # B's drag reaches the server asynchronously: wait until B has reacted to the conflict
+    wait_for(lambda: b.fruits == rev.fruits, what="window B reloading the latest version")
     b.worker.idle()
     rev = app.project.head(image.id, "twin")
     assert len(rev.fruits) == 1 and abs(rev.fruits[0].box.x1 - 0.1 * w) <= 1  # A's work kept

@@ -342,6 +342,7 @@ def test_navigation_queries(tmp_path: Path) -> None:
     assert p.neighbour(None, -1).id == ids[-1]
     assert p.index_of(mine[4], "mine", "alice") == 4
     assert p.index_of(ids[1], "mine", "alice") is None
+    assert p.contains(mine[4], "mine", "alice") and not p.contains(ids[1], "mine", "alice")
     assert [r.id for r in p.page("mine", "alice", offset=2, limit=3)] == mine[2:5]
     assert [r.id for r in p.page("mine", "alice", after_id=mine[2], limit=2)] == mine[3:5]
     assert p.image_count("unlabelled") == 50 - len(mine)

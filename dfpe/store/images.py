@@ -276,13 +276,22 @@ class ImagesMixin(StoreBase):
             ).fetchone()
             return None if row is None else self._rows_by_id([row[0]])[0]
 
+    def contains(self, image_id: int, filter: str = "all", annotator: str | None = None) -> bool:
+        """Whether the image is in ``filter``'s list (one index probe, unlike ``index_of``)."""
+        src, where, args, idc = _filter_sql(filter, annotator)
+        sql = f"SELECT 1 FROM {src} WHERE {where} AND {idc} = ?"
+        return self.db.conn.execute(sql, (*args, int(image_id))).fetchone() is not None
+
     def index_of(self, image_id: int, filter: str = "all", annotator: str | None = None) -> int | None:
-        """Position (0-based) of the image in ``filter``'s list, None if it is not in it."""
+        """Position (0-based) of the image in ``filter``'s list, None if it is not in it.
+
+        It counts the rows before the image, so it costs more the deeper the image lies in a
+        big filter; callers that step through a list should carry the index instead.
+        """
+        if not self.contains(image_id, filter, annotator):
+            return None
         src, where, args, idc = _filter_sql(filter, annotator)
         conn = self.db.conn
-        present = conn.execute(f"SELECT 1 FROM {src} WHERE {where} AND {idc} = ?", (*args, int(image_id))).fetchone()
-        if present is None:
-            return None
         return conn.execute(f"SELECT count(*) FROM {src} WHERE {where} AND {idc} < ?", (*args, int(image_id))).fetchone()[0]
 
     def find(self, name_substring: str, limit: int = 50) -> list[ImageRow]:
