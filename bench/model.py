@@ -132,8 +132,9 @@ def main() -> None:
             "",
             *bar_rows,
             "",
-            f"Training: `{meta.get('command', '?')}` — {wall_min:.1f} min wall on this machine's CPU "
-            f"({hist[-1]['epoch'] if hist else '?'} epochs), shared with other jobs (load average 5–10 on 2 cores during the run).",
+            f"Training: `{meta.get('command', '?')}` — these weights are its best validation checkpoint, after "
+            f"{hist[-1]['epoch'] if hist else '?'} epochs and {wall_min:.1f} min wall on this machine's CPU (the run went on to its "
+            "50-minute time limit, 25 epochs); the CPU was shared with other engineers' jobs (load average 4–10 on 2 cores).",
             "",
             f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed}` (evaluation took {eval_s:.0f} s).",
         ]
