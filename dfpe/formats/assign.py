@@ -37,6 +37,22 @@ BRUTE_FORCE_LIMIT = 20_000
 _FORBIDDEN = 1e6
 
 
+def _injective_maps(choices: list[list[int]], n_boxes: int) -> list[tuple[tuple[int, ...], int]]:
+    """Every way to give each point one of its candidate boxes (−1: none) with no box taken
+    twice, as (point index per box, number of points left unassigned)."""
+    out = []
+    for combo in itertools.product(*choices):
+        used = [b for b in combo if b >= 0]
+        if len(used) != len(set(used)):
+            continue
+        per_box = [-1] * n_boxes
+        for i, b in enumerate(combo):
+            if b >= 0:
+                per_box[b] = i
+        out.append((tuple(per_box), len(combo) - len(used)))
+    return out
+
+
 @dataclass
 class Assignment:
     """Result for B boxes: the index of each box's stem / navel (−1: none), and the notes."""
@@ -96,24 +112,11 @@ class _Cluster:
         if total > BRUTE_FORCE_LIMIT:
             return None
 
-        def maps(choices: list[list[int]]) -> list[tuple[tuple[int, ...], int]]:
-            out = []
-            for combo in itertools.product(*choices):
-                used = [b for b in combo if b >= 0]
-                if len(used) != len(set(used)):
-                    continue
-                per_box = [-1] * nb
-                for i, b in enumerate(combo):
-                    if b >= 0:
-                        per_box[b] = i
-                out.append((tuple(per_box), len(combo) - len(used)))
-            return out
-
         pair = self.pair.tolist()
         best = (np.inf, (), ())
         second = np.inf
-        n_maps = maps(n_choices)
-        for s_box, s_un in maps(s_choices):
+        n_maps = _injective_maps(n_choices, nb)
+        for s_box, s_un in _injective_maps(s_choices, nb):
             for n_box, n_un in n_maps:
                 cost = UNASSIGNED_COST * (s_un + n_un)
                 for b in range(nb):
@@ -309,19 +312,6 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
             return None
         k = len(bl)
 
-        def maps(choices: list[list[int]]) -> list[tuple[tuple[int, ...], int]]:
-            out = []
-            for combo in itertools.product(*choices):
-                used = [b for b in combo if b >= 0]
-                if len(used) != len(set(used)):
-                    continue
-                per_box = [-1] * k
-                for i, b in enumerate(combo):
-                    if b >= 0:
-                        per_box[b] = i
-                out.append((tuple(per_box), len(combo) - len(used)))
-            return out
-
         pair: dict[tuple[int, int, int], float] = {}
         for i, sp in enumerate(sl):
             sx, sy = stems[sp]
@@ -332,8 +322,8 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
                     pair[i, j, lb] = math.hypot((sx + nx) / 2.0 - cx, (sy + ny) / 2.0 - cy) / diag
         best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
         second = math.inf
-        n_maps = maps(n_choices)
-        for s_box, s_un in maps(s_choices):
+        n_maps = _injective_maps(n_choices, k)
+        for s_box, s_un in _injective_maps(s_choices, k):
             for n_box, n_un in n_maps:
                 cost = UNASSIGNED_COST * (s_un + n_un)
                 for lb in range(k):
