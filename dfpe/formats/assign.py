@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,6 +52,34 @@ def _injective_maps(choices: list[list[int]], n_boxes: int) -> list[tuple[tuple[
                 per_box[b] = i
         out.append((tuple(per_box), len(combo) - len(used)))
     return out
+
+
+def _best_joint(
+    s_choices: list[list[int]], n_choices: list[list[int]], n_boxes: int, pair_cost: Callable[[int, int, int], float]
+) -> tuple[tuple[float, tuple[int, ...], tuple[int, ...]], float]:
+    """The cheapest joint (stem, navel) assignment by enumeration, and the runner-up's cost.
+
+    ``pair_cost(si, ni, b)``: stem ``si`` and navel ``ni`` both in box ``b``; a box with one
+    of them costs SINGLE_COST, an unassigned point UNASSIGNED_COST.
+    """
+    best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
+    second = math.inf
+    n_maps = _injective_maps(n_choices, n_boxes)
+    for s_box, s_un in _injective_maps(s_choices, n_boxes):
+        for n_box, n_un in n_maps:
+            cost = UNASSIGNED_COST * (s_un + n_un)
+            for b in range(n_boxes):
+                si, ni = s_box[b], n_box[b]
+                if si >= 0 and ni >= 0:
+                    cost += pair_cost(si, ni, b)
+                elif si >= 0 or ni >= 0:
+                    cost += SINGLE_COST
+            if cost < best[0] - 1e-12:
+                second = min(second, best[0])
+                best = (cost, s_box, n_box)
+            else:
+                second = min(second, cost)
+    return best, second
 
 
 @dataclass
@@ -113,23 +142,7 @@ class _Cluster:
             return None
 
         pair = self.pair.tolist()
-        best = (np.inf, (), ())
-        second = np.inf
-        n_maps = _injective_maps(n_choices, nb)
-        for s_box, s_un in _injective_maps(s_choices, nb):
-            for n_box, n_un in n_maps:
-                cost = UNASSIGNED_COST * (s_un + n_un)
-                for b in range(nb):
-                    si, ni = s_box[b], n_box[b]
-                    if si >= 0 and ni >= 0:
-                        cost += pair[si][ni][b]
-                    elif si >= 0 or ni >= 0:
-                        cost += SINGLE_COST
-                if cost < best[0] - 1e-12:
-                    second = min(second, best[0])
-                    best = (cost, s_box, n_box)
-                else:
-                    second = min(second, cost)
+        best, second = _best_joint(s_choices, n_choices, nb, lambda si, ni, b: pair[si][ni][b])
         return (np.array(best[1], dtype=np.int64), np.array(best[2], dtype=np.int64), float(best[0]), float(second))
 
     def _best_second(self, fixed: NDArray[np.int64], free_c: NDArray[np.bool_],
@@ -320,23 +333,7 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
                 for lb, b in enumerate(bl):
                     cx, cy, diag = centre[b]
                     pair[i, j, lb] = math.hypot((sx + nx) / 2.0 - cx, (sy + ny) / 2.0 - cy) / diag
-        best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
-        second = math.inf
-        n_maps = _injective_maps(n_choices, k)
-        for s_box, s_un in _injective_maps(s_choices, k):
-            for n_box, n_un in n_maps:
-                cost = UNASSIGNED_COST * (s_un + n_un)
-                for lb in range(k):
-                    si, ni = s_box[lb], n_box[lb]
-                    if si >= 0 and ni >= 0:
-                        cost += pair[si, ni, lb]
-                    elif si >= 0 or ni >= 0:
-                        cost += SINGLE_COST
-                if cost < best[0] - 1e-12:
-                    second = min(second, best[0])
-                    best = (cost, s_box, n_box)
-                else:
-                    second = min(second, cost)
+        best, second = _best_joint(s_choices, n_choices, k, lambda si, ni, b: pair[si, ni, b])
         if k > 1 and second - best[0] < CLOSE_CALL:
             result.close_calls.append((tuple(bl), float(second - best[0])))
         for lb, b in enumerate(bl):
