@@ -15,12 +15,10 @@ from typer.testing import CliRunner
 from dfpe.cli import app
 from dfpe.review.summary import agreement_summary
 from dfpe.review.workflow import blind_compare, cross_verify
-from dfpe.schema import Orientation, ProjectSettings
+from dfpe.schema import Orientation
 from dfpe.store import Project
 
-from .review_fixtures import moved, spheroid_fruit
-
-W, H = 960, 640
+from .review_fixtures import W, H, moved, noise_project, spheroid_fruit
 
 
 def _scene() -> list:
@@ -33,12 +31,7 @@ def _scene() -> list:
 
 @pytest.fixture()
 def project(tmp_path: Path) -> Project:
-    img_dir = tmp_path / "proj" / "images"
-    img_dir.mkdir(parents=True)
-    rng = np.random.default_rng(1)
-    for i in range(5):
-        Image.fromarray(rng.integers(0, 255, (H, W, 3), dtype=np.uint8)).save(img_dir / f"img_{i}.png")
-    p = Project.init(tmp_path / "proj", [img_dir], settings=ProjectSettings(second_pass_fraction=1.0), progress=False)
+    p = noise_project(tmp_path / "proj", 5, seed=1)
     ids = [r.id for r in p.page("all")]
     s = _scene()
     # image 0: bob flips fruit 0's orientation and calls fruit 2's navel occluded

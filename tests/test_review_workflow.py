@@ -7,29 +7,20 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
-from PIL import Image
 
 from dfpe.formats.yolo import parse_yolo_labels
 from dfpe.review import ReviewError
 from dfpe.review.workflow import blind_compare, blind_compare_all, cross_verify, resolve, resolve_image
-from dfpe.schema import Orientation, ProjectSettings
+from dfpe.schema import Orientation
 from dfpe.store import CONSENSUS, Project
 
-from .review_fixtures import moved, spheroid_fruit
-
-W, H = 960, 640
+from .review_fixtures import W, H, moved, noise_project, spheroid_fruit
 
 
 @pytest.fixture()
 def project(tmp_path: Path) -> Project:
-    img_dir = tmp_path / "proj" / "images"
-    img_dir.mkdir(parents=True)
-    rng = np.random.default_rng(0)
-    for i in range(3):
-        Image.fromarray(rng.integers(0, 255, (H, W, 3), dtype=np.uint8)).save(img_dir / f"img_{i}.png")
-    p = Project.init(tmp_path / "proj", [img_dir], settings=ProjectSettings(second_pass_fraction=1.0), progress=False)
+    p = noise_project(tmp_path / "proj", 3, seed=0)
     yield p
     p.close()
 
