@@ -31,7 +31,7 @@ def main() -> None:
     import torch
 
     from dfpe.model.evaluate import bars, evaluate_model
-    from dfpe.model.info import latency_ms, model_info
+    from dfpe.model.info import latency_ms, model_info, predict_latency_ms
     from dfpe.model.io import load_model
     from dfpe.model.predict import Predictor
     from dfpe.model.report import format_report
@@ -40,11 +40,14 @@ def main() -> None:
     info = model_info(args.weights, 640, latency_runs=0)
     net, meta = load_model(args.weights)
     infer = int(meta.get("infer_size", 640))
+    band = meta.get("fruit_px")
     lat = {}
     for threads in (2, 1):
         torch.set_num_threads(threads)
         lat[threads] = latency_ms(net, 640, args.runs)
-        if infer != 640:
+        if band:
+            lat[f"{threads}@predict"] = predict_latency_ms(net, meta, (640, 640), args.runs)
+        elif infer != 640:
             lat[f"{threads}@{infer}"] = latency_ms(net, infer, args.runs)
     torch.set_num_threads(2)
 
@@ -61,10 +64,18 @@ def main() -> None:
     report = evaluate_model(Predictor(args.weights, score_threshold=0.001), samples)
     eval_s = time.perf_counter() - t
     print(format_report(report))
+    from dfpe.model.plots import plot_errors_by_yaw, plot_history
+
+    plots = Path(__file__).resolve().parent / "plots"
+    plot_errors_by_yaw(report, plots / "model_errors_by_yaw.png")
+    if meta.get("history"):
+        plot_history(meta["history"], plots / "model_training.png")
     print(json.dumps({"latency_ms": lat, "eval_s": eval_s}, indent=1))
 
     hist = meta.get("history") or []
     wall_min = float(hist[-1]["elapsed_s"]) / 60 if hist else float("nan")
+    scored = [h for h in hist if "score" in h]
+    best_epoch = max(scored, key=lambda h: h["score"])["epoch"] if scored else "?"
     b, kt, kl, mt, a = report["box"], report["pose_tight"], report["pose_yolo_sigma"], report["matched"], report["angles"]
     rows = [
         "| metric | value |",
@@ -75,6 +86,11 @@ def main() -> None:
         f"| CPU latency 640×640 batch 1, 1 thread | median {lat[1]['median']:.1f} ms, p95 {lat[1]['p95']:.1f} ms |",
         *(
             [
+                f"| whole prediction of a 640×640 image (pyramid 640 + 320 + 160 px for fruits of {band[0]:g}–{band[1]:g} px, decoding and NMS included), 2 threads | median {lat['2@predict']['median']:.1f} ms, p95 {lat['2@predict']['p95']:.1f} ms |",
+                f"| the same, 1 thread | median {lat['1@predict']['median']:.1f} ms, p95 {lat['1@predict']['p95']:.1f} ms |",
+            ]
+            if band
+            else [
                 f"| CPU latency {infer}×{infer} batch 1 (the weights' inference size), 2 threads | median {lat[f'2@{infer}']['median']:.1f} ms, p95 {lat[f'2@{infer}']['p95']:.1f} ms |",
                 f"| CPU latency {infer}×{infer} batch 1, 1 thread | median {lat[f'1@{infer}']['median']:.1f} ms, p95 {lat[f'1@{infer}']['p95']:.1f} ms |",
             ]
@@ -97,11 +113,11 @@ def main() -> None:
     for k, name in (("roll_deg", "roll"), ("yaw_deg", "yaw (signed)"), ("abs_yaw_deg", "abs(yaw)")):
         e = a[k]
         ang.append(f"| {name} | {e['mean']:.2f} | {e['median']:.2f} | {e['p95']:.2f} | {e['max']:.2f} |")
-    binned = ["| true abs(yaw) | fruits | roll median | roll p95 | yaw median | yaw p95 |", "| --- | --- | --- | --- | --- | --- |"]
+    binned = ["| true abs(yaw) | fruits | orientation accuracy | roll median | roll p95 | yaw median | yaw p95 |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for row in a["by_true_yaw"]:
         lo, hi = row["true_abs_yaw_deg"]
         binned.append(
-            f"| {lo:.0f}–{hi:.0f}° | {row['count']} | {row['roll']['median']:.2f} | {row['roll']['p95']:.2f} | {row['yaw']['median']:.2f} | {row['yaw']['p95']:.2f} |"
+            f"| {lo:.0f}–{hi:.0f}° | {row['count']} | {100 * row['orientation_accuracy']:.1f} % | {row['roll']['median']:.2f} | {row['roll']['p95']:.2f} | {row['yaw']['median']:.2f} | {row['yaw']['p95']:.2f} |"
         )
     bar_rows = ["| bar | measured | goal | |", "| --- | --- | --- | --- |"]
     for name, v, c, goal, ok in bars(report):
@@ -112,7 +128,9 @@ def main() -> None:
             "",
             f"Shipped weights `{info['model'].split('/dfpe/')[-1]}` ({Path(info['model']).stat().st_size / 1e6:.1f} MB). "
             f"Held-out set: {len(samples)} renders `dfpe synth --seed {args.seed} --size 640x640` "
-            f"({report['fruits']} labelled fruits), never seen in training. Evaluation at the weights' inference size ({infer} px long side), all detections for mAP "
+            f"({report['fruits']} labelled fruits), never seen in training. Evaluation "
+            + (f"over the weights' image pyramid (fruits of {band[0]:g}–{band[1]:g} px per level)" if band else f"at the weights' inference size ({infer} px long side)")
+            + ", all detections for mAP "
             f"(pycocotools-exact, max 100 boxes / 20 keypoint sets per image), conf ≥ {mt['conf']:g} for the per-fruit errors; "
             "front/back are the two classes. OKS area = box w·h. Roll and yaw are `estimate_pose` on the predicted box and "
             "keypoints with each fruit's true m, against the rendered truth.",
@@ -130,11 +148,14 @@ def main() -> None:
             "",
             *binned,
             "",
+            "![roll and yaw errors by true yaw](bench/plots/model_errors_by_yaw.png)",
+            "",
+            "![training curves of the shipped weights](bench/plots/model_training.png)",
+            "",
             *bar_rows,
             "",
-            f"Training: `{meta.get('command', '?')}` — these weights are its best validation checkpoint, after "
-            f"{hist[-1]['epoch'] if hist else '?'} epochs and {wall_min:.1f} min wall on this machine's CPU (the run went on to its "
-            "50-minute time limit, 25 epochs); the CPU was shared with other engineers' jobs (load average 4–10 on 2 cores).",
+            f"Training: `{meta.get('command', '?')}` — these weights are the checkpoint of epoch {best_epoch} (best validation "
+            f"score), saved {wall_min:.1f} min into the run on this machine's CPU.",
             "",
             f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed}` (evaluation took {eval_s:.0f} s).",
         ]

@@ -146,7 +146,9 @@ def test_targets_decode_back_to_the_labels(standin: list[Sample], snap: bool) ->
         "kps": torch.from_numpy(kps_raw.astype(np.float32))[None],
         "kp_logb": torch.full((1, 2, 48, 48), -5.0),
         "orient": torch.from_numpy(np.where(t.orient > 0.5, 9.0, -9.0).astype(np.float32))[None, None],
+        "pol": torch.from_numpy(t.pol)[None],
         "vis": torch.from_numpy(np.where(t.vis > 0.5, 9.0, -9.0).astype(np.float32))[None],
+        "near": torch.from_numpy(np.where(t.near > 0.5, 9.0, -9.0).astype(np.float32))[None],
     }
     if snap:
         out["kp_heat"] = torch.logit(torch.from_numpy(t.kp_heat).clamp(1e-4, 1 - 1e-4))[None]
@@ -157,6 +159,89 @@ def test_targets_decode_back_to_the_labels(standin: list[Sample], snap: bool) ->
     assert np.allclose(det.boxes[order], s.boxes, atol=1e-3)
     assert np.allclose(det.kps[order], s.kps, atol=1e-3)
     assert (det.back[order] == s.back).all()
+
+
+def test_polarity_names_the_stem_whatever_order_the_poles_are_regressed_in(standin: list[Sample]) -> None:
+    """The regression's poles are an unordered pair: with stem and navel swapped in the
+    regression, the pooled polarity (and the nearness) still give the labelled stem,
+    navel and orientation back."""
+    s = standin[0]
+    t = encode(s.boxes, s.kps, s.kp_state, s.back, (192, 192))
+    half = np.stack([(t.box[0] + t.box[2]) / 2, (t.box[1] + t.box[3]) / 2])
+    kps_raw = (t.kps / np.concatenate([half, half]).clip(1e-3))[[2, 3, 0, 1]]  # navel first
+    out = {
+        "heat": torch.logit(torch.from_numpy(t.heat).clamp(1e-4, 1 - 1e-4))[None],
+        "box": torch.log(torch.from_numpy(np.maximum(t.box, 1e-3)) / 16.0)[None],
+        "kps": torch.from_numpy(kps_raw.astype(np.float32))[None],
+        "kp_logb": torch.full((1, 2, 48, 48), -5.0),
+        "orient": torch.zeros((1, 1, 48, 48)),  # no help from the core: nearness decides
+        "pol": torch.from_numpy(t.pol)[None],
+        "vis": torch.from_numpy(np.where(t.vis > 0.5, 9.0, -9.0).astype(np.float32))[None],
+        "near": torch.from_numpy(np.where(t.near > 0.5, 9.0, -9.0).astype(np.float32))[None],
+    }
+    det = decode_batch(out, 4, score_threshold=0.5)[0]
+    order = [int(np.argmin(np.abs(det.boxes - b).sum(1))) for b in s.boxes]
+    assert np.allclose(det.kps[order], s.kps, atol=1e-3)
+    assert (det.back[order] == s.back).all()
+    assert ((det.kp_visible[order] >= 0.5) == (s.kp_state == 2)).all()
+
+
+def test_pole_loss_takes_the_better_assignment(standin: list[Sample]) -> None:
+    """Swapping the two regressed poles leaves the keypoint loss unchanged, and a perfect
+    regression in either order costs nothing."""
+    items = [TrainDataset(standin, 192, 0, AugmentConfig(flip=0, rot90=0, hsv=(0, 0, 0), blur=0))[i] for i in range(2)]
+    batch = collate(items)
+    torch.manual_seed(0)
+    out = {k: v.detach() for k, v in FruitNet(TINY)(batch["image"]).items()}
+    _, parts = compute_loss(out, batch)
+    swapped = dict(out, kps=out["kps"][:, [2, 3, 0, 1]])
+    _, parts_s = compute_loss(swapped, batch)
+    assert parts["kp"] == pytest.approx(parts_s["kp"], rel=1e-6)
+    ltrb = torch.exp(out["box"].clamp(-6, 6)) * 16.0
+    half = torch.stack([(ltrb[:, 0] + ltrb[:, 2]) / 2, (ltrb[:, 1] + ltrb[:, 3]) / 2], 1)
+    exact = batch["kps"] / torch.cat([half, half], 1)
+    for raw in (exact, exact[:, [2, 3, 0, 1]]):
+        _, p = compute_loss(dict(out, kps=raw), batch)
+        assert p["kp"] < 1e-5
+
+
+def test_fruit_centred_views_hold_one_fruit_at_the_asked_size() -> None:
+    img = np.zeros((640, 640, 3), np.uint8)
+    boxes = np.array([[10.0, 10.0, 410.0, 330.0], [500.0, 500.0, 540.0, 560.0]])
+    kps = np.array([[[20.0, 20.0], [400.0, 320.0]], [[505.0, 505.0], [535.0, 555.0]]])
+    s = Sample(Path(), boxes, kps, np.full((2, 2), 2), np.array([False, True]))
+    cfg = AugmentConfig(fruit_centred=1.0, fruit_px=(40.0, 110.0), flip=0.5, rot90=0.5)
+    seen = set()
+    for seed in range(40):
+        _, b, _, _, back, _ = augment(img, s, np.random.default_rng(seed), 128, cfg)
+        diag = np.hypot(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1])
+        whole = (b[:, 0] > 0) & (b[:, 1] > 0) & (b[:, 2] < 128) & (b[:, 3] < 128)
+        hit = whole & (diag >= 40 - 1e-6) & (diag <= 110 + 1e-6)
+        assert hit.any(), seed  # the focus fruit: whole, and at the asked size
+        seen.update(back[hit].tolist())
+    assert seen == {False, True}  # both fruits get their turn
+
+
+def test_pyramid_levels_cover_every_fruit_size_once_merged() -> None:
+    from dfpe.model.predict import Predictor
+
+    pred = Predictor(FruitNet(TINY), fruit_px=(40.0, 110.0))
+    for shape in ((640, 640), (1080, 1920), (3000, 4000), (100, 90)):
+        lv = pred.levels(shape)
+        assert lv[0][1] == 0.0 and lv[-1][2] == np.inf
+        assert max(shape) * lv[0][0] <= 1920 + 1e-9
+        for (s1, _, hi1), (s2, lo2, _) in zip(lv, lv[1:]):
+            assert s2 == pytest.approx(s1 / 2)
+            assert lo2 / s2 < hi1 / s1  # the bands, in image pixels, overlap
+    torch.manual_seed(2)
+    model = FruitNet(TINY)
+    with torch.no_grad():
+        model.out_det.bias[0] = 2.0  # fires everywhere: every level contributes
+    img = (np.random.default_rng(0).random((300, 500, 3)) * 255).astype(np.uint8)
+    det = Predictor(model, fruit_px=(40.0, 110.0), score_threshold=0.0).predict([img])[0]
+    assert len(det) > 0
+    assert (det.boxes[:, [0, 2]] >= 0).all() and (det.boxes[:, [0, 2]] <= 500).all()
+    assert (det.boxes[:, [1, 3]] >= 0).all() and (det.boxes[:, [1, 3]] <= 300).all()
 
 
 def test_predictions_decode_into_valid_fruits(standin: list[Sample]) -> None:

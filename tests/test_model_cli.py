@@ -107,6 +107,7 @@ def test_model_info_prints_the_budget(setup: tuple[Path, Path]) -> None:
 def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path) -> None:
     """``dfpe train PROJECT``: the project's latest annotations train; --resume continues."""
     from dfpe.model.io import load_model
+    from dfpe.model.predict import Predictor
     from dfpe.model.sources import load_samples
     from dfpe.store import Project
 
@@ -119,7 +120,7 @@ def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path
     items = load_samples(proj)
     assert len(items) == 3 and sum(len(s) for s, _ in items) > 0
     out = tmp_path / "run"
-    common = ["--out", str(out), "--size", "128", "--batch", "2", "--workers", "0", "--threads", "1", "--val-images", "2"]
+    common = ["--out", str(out), "--size", "128", "--batch", "2", "--workers", "0", "--threads", "1", "--val-images", "2", "--fruit-px", "30", "90"]
     res = runner.invoke(app, ["train", str(proj), "--epochs", "1", *common])
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["train", str(proj), "--epochs", "2", "--resume", *common])
@@ -128,6 +129,9 @@ def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path
     assert [h["epoch"] for h in hist] == [1, 2]
     model, meta = load_model(out / "last.pt")
     assert meta["trained_on"] == [str(proj)]
+    assert meta["fruit_px"] == [30.0, 90.0]  # fruit-centred views: the weights predict over a pyramid
+    assert Predictor(out / "last.pt").fruit_px == (30.0, 90.0)
+    assert (out / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_yolo_dataset_reads_with_its_split_and_the_same_fruits(setup: tuple[Path, Path], tmp_path: Path) -> None:

@@ -47,6 +47,12 @@ def model_info(
         if "latency_ms_at_infer_size" in out:
             li, s_ = out["latency_ms_at_infer_size"], out["infer_size"]
             print(f"             median {li['median']:.1f} ms, p95 {li['p95']:.1f} ms at {s_}x{s_}, the size these weights predict at")
+        if "predict_latency_ms" in out:
+            lp = out["predict_latency_ms"]
+            print(
+                f"             median {lp['median']:.1f} ms, p95 {lp['p95']:.1f} ms for a whole prediction of a {size}x{size} image "
+                f"(image pyramid for fruits of {out['fruit_px'][0]:g}-{out['fruit_px'][1]:g} px, decoding included)"
+            )
     for k, v in out.get("trained", {}).items():
         print(f"{k + ':':<13}{v}")
 
@@ -67,10 +73,13 @@ def train(
     resume: Annotated[bool, typer.Option(help="Continue OUT/last.pt where it stopped.")] = False,
     val_data: Annotated[list[Path] | None, typer.Option(help="Validation data (default: the val split of DATA).")] = None,
     val_images: Annotated[int, typer.Option(help="At most this many validation images per epoch.")] = 100,
+    val_every: Annotated[int, typer.Option(help="Validate every this many epochs (and after the last).")] = 1,
     time_limit: Annotated[float | None, typer.Option(help="Stop cleanly after this many minutes of training.")] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (1 is fastest on a busy machine).")] = None,
     zoom: Annotated[tuple[float, float], typer.Option(help="Content zoom range relative to a 640 letterbox.")] = (0.3, 0.9),
-    infer_size: Annotated[int, typer.Option(help="Inference size stored with the weights (and used to validate).")] = 416,
+    infer_size: Annotated[int, typer.Option(help="Inference size stored with the weights (and used to validate); unused with --fruit-px.")] = 416,
+    fruit_px: Annotated[tuple[float, float] | None, typer.Option(help="Fruit-centred views: box diagonals LO HI (px) one fruit per view is scaled to; the weights then predict over an image pyramid.")] = None,
+    fruit_centred: Annotated[float, typer.Option(help="Share of fruit-centred views when --fruit-px is given (the rest use --zoom).")] = 1.0,
 ) -> None:
     """Train the detector (from scratch, or fine-tune with --init default) on labelled images."""
     import numpy as np
@@ -98,19 +107,26 @@ def train(
     print(f"training on {len(tr)} images ({sum(len(s) for s in tr)} fruits), validating on {len(va)}", file=sys.stderr)
     cfg = TrainConfig(
         epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
-        final_size=final_size, final_epochs=final_epochs, threads=threads,
-        time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(scale=zoom),
+        final_size=final_size, final_epochs=final_epochs, threads=threads, val_every=val_every,
+        time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(
+            scale=zoom, **({"fruit_centred": fruit_centred, "fruit_px": fruit_px} if fruit_px else {})
+        ),
     )
     meta = {
         "trained_on": [str(d) for d in data], "train_images": len(tr), "val_images": len(va),
-        "command": " ".join(["dfpe", *sys.argv[1:]]), "infer_size": infer_size,
+        "command": " ".join(["dfpe", *sys.argv[1:]]),
+        **({"fruit_px": list(fruit_px)} if fruit_px else {"infer_size": infer_size}),
     }
     try:
-        result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator(size=infer_size))
+        result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator(size=infer_size, fruit_px=fruit_px))
     except DfpeError as exc:
         _fail(str(exc))
     (out / "history.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
-    print(f"done in {result['wall_s'] / 60:.1f} min: {out / 'best.pt'} (best), {out / 'last.pt'} (last)", file=sys.stderr)
+    if result["history"]:
+        from dfpe.model.plots import plot_history
+
+        plot_history(result["history"], out / "history.png")
+    print(f"done in {result['wall_s'] / 60:.1f} min: {out / 'best.pt'} (best), {out / 'last.pt'} (last), curves in {out / 'history.png'}", file=sys.stderr)
 
 
 def _expand(images: list[Path]) -> list[Path]:
@@ -129,7 +145,7 @@ def predict(
     into: Annotated[Path | None, typer.Option(help="Store the predictions as model proposals in this project.")] = None,
     out: Annotated[Path | None, typer.Option(help="Write one LabelMe JSON per image into this folder.")] = None,
     conf: Annotated[float, typer.Option(help="Keep fruits at least this confident.")] = 0.3,
-    size: Annotated[int | None, typer.Option(help="Inference size (long side; default: the one stored with the weights).")] = None,
+    size: Annotated[int | None, typer.Option(help="One inference size (long side); default: the weights' image pyramid, or the size stored with them.")] = None,
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
@@ -226,7 +242,7 @@ def evaluate(
     data: Annotated[Path, typer.Argument(help="A project, a YOLO dataset or a LabelMe/synth folder.")],
     as_json: Annotated[bool, typer.Option("--json", help="The full report as JSON on stdout.")] = False,
     conf: Annotated[float, typer.Option(help="Confidence for the per-fruit errors (mAP uses every detection).")] = 0.3,
-    size: Annotated[int | None, typer.Option(help="Inference size (long side; default: the one stored with the weights).")] = None,
+    size: Annotated[int | None, typer.Option(help="One inference size (long side); default: the weights' image pyramid, or the size stored with them.")] = None,
     m: Annotated[float | None, typer.Option("--m", help="Axis ratio for poses (default: true per fruit where known, else 1.4).")] = None,
     split_name: Annotated[str, typer.Option("--split", help="all, train or val.")] = "all",
     batch: Annotated[int, typer.Option()] = 4,

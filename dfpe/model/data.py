@@ -82,6 +82,12 @@ class AugmentConfig:
     hsv: tuple[float, float, float] = (0.015, 0.5, 0.35)
     blur: float = 0.1
     min_area_kept: float = 0.4  #: a fruit cut by the crop is kept if this much of its box remains
+    #: Fruit-centred views: with this probability the view is scaled so that one fruit,
+    #: drawn at random, has a box diagonal in ``fruit_px`` (log-uniform) and the crop holds
+    #: it; otherwise ``scale`` applies. Telling the stem end from the navel end is learnt
+    #: far faster when fruits come at a steady size (prediction runs an image pyramid).
+    fruit_centred: float = 0.0
+    fruit_px: tuple[float, float] = (40.0, 120.0)
 
 
 def _hsv_jitter(img: NDArray[np.uint8], rng: np.random.Generator, gains: tuple[float, float, float]) -> NDArray[np.uint8]:
@@ -105,8 +111,14 @@ def augment(
     boxes, keypoints, keypoint states, back flags and the boxes of ignored fruits.
     """
     h, w = img.shape[:2]
-    base = base_size / max(h, w)
-    scale = base * float(np.exp(rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1]))))
+    focus = -1
+    if len(s.boxes) and rng.random() < cfg.fruit_centred:
+        focus = int(rng.integers(len(s.boxes)))
+        diag = float(np.hypot(*(s.boxes[focus, 2:] - s.boxes[focus, :2])))
+        scale = float(np.exp(rng.uniform(np.log(cfg.fruit_px[0]), np.log(cfg.fruit_px[1])))) / max(diag, 1.0)
+    else:
+        base = base_size / max(h, w)
+        scale = base * float(np.exp(rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1]))))
     nw, nh = max(int(round(w * scale)), 1), max(int(round(h * scale)), 1)
     img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     sx, sy = nw / w, nh / h
@@ -126,9 +138,17 @@ def augment(
         boxes = np.stack([boxes[:, 1], cw - boxes[:, 2], boxes[:, 3], cw - boxes[:, 0]], axis=1)
         kps = np.stack([kps[..., 1], cw - kps[..., 0]], axis=-1)
     ch, cw = img.shape[:2]
-    # Crop (or pad) to out_size: a random window over the content.
+    # Crop (or pad) to out_size: a random window over the content (holding the focus fruit).
     ox = int(rng.integers(0, cw - out_size + 1)) if cw > out_size else -int(rng.integers(0, out_size - cw + 1))
     oy = int(rng.integers(0, ch - out_size + 1)) if ch > out_size else -int(rng.integers(0, out_size - ch + 1))
+    if focus >= 0:
+        fx1, fy1, fx2, fy2 = boxes[focus]
+        lo_x, hi_x = int(np.ceil(fx2)) - out_size, int(np.floor(fx1))
+        lo_y, hi_y = int(np.ceil(fy2)) - out_size, int(np.floor(fy1))
+        if lo_x <= hi_x:
+            ox = int(rng.integers(lo_x, hi_x + 1))
+        if lo_y <= hi_y:
+            oy = int(rng.integers(lo_y, hi_y + 1))
     canvas = np.full((out_size, out_size, 3), PAD_VALUE, np.uint8)
     x0, y0 = max(ox, 0), max(oy, 0)
     x1, y1 = min(ox + out_size, cw), min(oy + out_size, ch)

@@ -13,6 +13,7 @@ from torch.nn import functional as F
 from dfpe.schema import Box, Fruit, Keypoint, Orientation, Provenance
 
 from .loss import decode_box, decode_kps
+from .targets import core_cells
 
 #: A keypoint is "confident" when it is likely within this fraction of the box diagonal.
 KP_CONFIDENCE_RADIUS = 0.05
@@ -94,14 +95,23 @@ def decode_batch(
         ltrb = ltrb_t.numpy()
         boxes = np.stack([px - ltrb[:, 0], py - ltrb[:, 1], px + ltrb[:, 2], py + ltrb[:, 3]], axis=1)
         kps = kp + np.stack([px, py], axis=1)[:, None, :]
-        p_back = 1 / (1 + np.exp(-gather("orient")[:, 0]))
-        vis = 1 / (1 + np.exp(-gather("vis")))
         spread = np.exp(np.clip(gather("kp_logb"), -9, 3))
+        pooled = core_means(torch.cat([out["orient"][i], out["pol"][i]]).double().numpy(), boxes, stride)
+        p_back = 1 / (1 + np.exp(-pooled[:, 0]))
+        # The regressed poles are unordered: the pooled polarity (navel → stem) names them.
+        swap = np.einsum("nd,nd->n", kps[:, 0] - kps[:, 1], pooled[:, 1:3]) < 0
+        kps[swap] = kps[swap][:, ::-1]
+        spread[swap] = spread[swap][:, ::-1]
         # Laplace per coordinate: P(|e_x| < r)·P(|e_y| < r) = (1 − e^(−r/b))².
         conf = (1 - np.exp(-KP_CONFIDENCE_RADIUS / spread)) ** 2
         if "kp_heat" in out:
             kps, snapped_score = _snap(out, i, kps, boxes, stride)
             conf = np.where(snapped_score > 0, snapped_score, conf)
+        kps = symmetrise(kps, boxes, conf, SYMMETRY)
+        vis = 1 / (1 + np.exp(-sample_at(out["vis"][i, 0].double().numpy(), kps, stride)))
+        if "near" in out:  # back ⇔ the stem is the nearer pole
+            near = sample_at(out["near"][i, 0].double().numpy(), kps, stride)
+            p_back = 1 / (1 + np.exp(-(pooled[:, 0] + near[:, 0] - near[:, 1])))
         s = 1.0 if scales is None else scales[i]
         det = Detections(boxes / s, sc, p_back > 0.5, p_back, kps / s, vis, conf, spread)
         if sizes is not None:
@@ -111,6 +121,46 @@ def decode_batch(
         det = det.select(wh_ok)
         results.append(det.select(nms(det.boxes, det.scores, nms_iou)))
     return results
+
+
+#: How far the poles are pulled onto a pair symmetric about the box centre (0: not at all);
+#: 0.75 was best on the validation renders (seed 7): tight keypoint mAP50 0.70 → 0.75.
+SYMMETRY = 0.75
+
+
+def symmetrise(kps: NDArray[np.float64], boxes: NDArray[np.float64], weight: NDArray[np.float64], strength: float) -> NDArray[np.float64]:
+    """A spheroid's poles project symmetrically about the centre of its silhouette, which is
+    the centre of its tight box (exactly under an orthographic camera): each pole is one
+    estimate of the half axis; their ``weight``-ed mean (the surer pole counts more) gives
+    both poles back, blended in by ``strength``."""
+    if strength <= 0 or len(kps) == 0:
+        return kps
+    c = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
+    w = np.clip(weight, 1e-3, None)
+    half = (w[:, 0:1] * (kps[:, 0] - c) + w[:, 1:2] * (c - kps[:, 1])) / (w[:, 0:1] + w[:, 1:2])
+    sym = np.stack([c + half, c - half], axis=1)
+    return (1 - strength) * kps + strength * sym
+
+
+def core_means(maps: NDArray[np.float64], boxes: NDArray[np.float64], stride: int) -> NDArray[np.float64]:
+    """C×h×w maps averaged over each box's core (``targets.core_cells``): N×C, through a
+    summed-area table so that every box costs four lookups."""
+    c, hh, ww = maps.shape
+    sat = np.zeros((c, hh + 1, ww + 1))
+    sat[:, 1:, 1:] = maps.cumsum(1).cumsum(2)
+    if len(boxes) == 0:
+        return np.zeros((0, c))
+    i0, i1, j0, j1 = core_cells(boxes, stride, (hh, ww)).T
+    total = sat[:, i1, j1] - sat[:, i0, j1] - sat[:, i1, j0] + sat[:, i0, j0]
+    return (total / ((i1 - i0) * (j1 - j0))).T
+
+
+def sample_at(m: NDArray[np.float64], pts: NDArray[np.float64], stride: int) -> NDArray[np.float64]:
+    """Values of an h×w map at the cells holding points (…×2, input pixels)."""
+    hh, ww = m.shape
+    j = np.clip(np.floor(pts[..., 0] / stride), 0, ww - 1).astype(np.int64)
+    i = np.clip(np.floor(pts[..., 1] / stride), 0, hh - 1).astype(np.int64)
+    return m[i, j]
 
 
 #: Keypoint-heatmap peaks below this score are not used.

@@ -153,6 +153,7 @@ def evaluate_detections(
                 "count": int(sel.sum()),
                 "roll": error_summary(p["roll"][sel]),
                 "yaw": error_summary(p["yaw"][sel]),
+                "orientation_accuracy": float(r["orient_ok"][sel].mean()) if sel.any() else float("nan"),
             }
         )
     report: dict[str, Any] = {

@@ -26,6 +26,25 @@ def latency_ms(model: FruitNet, size: int = 640, runs: int = 30, warmup: int = 5
     return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs}
 
 
+def predict_latency_ms(model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3) -> dict[str, float]:
+    """Median and p95 wall time of a whole ``Predictor.predict`` of one image (letterbox,
+    every pyramid level the weights use, decoding, NMS): what a user waits for."""
+    from .predict import Predictor
+
+    pred = Predictor(model.cpu(), device="cpu")
+    band = meta.get("fruit_px")
+    if band:
+        pred.fruit_px = (float(band[0]), float(band[1]))
+    img = (np.random.default_rng(0).random((*shape, 3)) * 255).astype(np.uint8)
+    times = []
+    for i in range(warmup + runs):
+        t = time.perf_counter()
+        pred.predict([img])
+        if i >= warmup:
+            times.append((time.perf_counter() - t) * 1000)
+    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs}
+
+
 def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, threads: int | None = None) -> dict[str, Any]:
     if threads:
         torch.set_num_threads(threads)
@@ -49,6 +68,10 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
     }
     if latency_runs:
         out["latency_ms"] = latency_ms(net, size, latency_runs)
+    if meta.get("fruit_px"):
+        out["fruit_px"] = [float(v) for v in meta["fruit_px"]]
+        if latency_runs:
+            out["predict_latency_ms"] = predict_latency_ms(net, meta, (size, size), latency_runs)
     infer = meta.get("infer_size")
     if infer:
         out["infer_size"] = int(infer)

@@ -1,4 +1,9 @@
-"""Training loss: focal heatmap + GIoU/L1 boxes + L1 keypoints (+ their own Laplace scale).
+"""Training loss: focal heatmap + GIoU/L1 boxes + L1 keypoints (+ their own Laplace scale),
+orientation and polarity over each fruit's core, visibility and nearness around each
+keypoint.
+
+The regressed poles are an unordered pair: their loss is the better of the two
+assignments, so that the regression need not tell the ends apart (the polarity does).
 
 Box and keypoint errors are divided by the box diagonal, since pose angles depend on
 errors relative to the fruit's size, not on pixels.
@@ -13,7 +18,7 @@ from torch.nn import functional as F
 from .network import BOX_SCALE_PX
 
 #: Loss weights (heat, giou, box L1, keypoint L1, keypoint scale NLL, orientation, visibility).
-WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 5.0, "kp_nll": 0.1, "orient": 2.0, "vis": 1.0, "kp_heat": 2.0, "kp_off": 1.0}
+WEIGHTS = {"heat": 1.0, "giou": 2.0, "box_l1": 5.0, "kp": 5.0, "kp_nll": 0.1, "orient": 2.0, "pol": 2.0, "vis": 1.0, "near": 1.0, "kp_heat": 2.0, "kp_off": 1.0}
 
 
 def decode_box(raw: Tensor) -> Tensor:
@@ -58,6 +63,31 @@ def giou_ltrb(pred: Tensor, gt: Tensor) -> Tensor:
     return iou - (enc - union) / enc
 
 
+def pool_cores(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Per fruit, the core averages of the orientation logit and the polarity vector, with
+    their targets (and which fruits have a polarity target)."""
+    fid = t["fid"]  # B×h×w
+    k = int(fid.max().item()) + 1 if fid.numel() else 0
+    cells = fid >= 0
+    b = torch.arange(fid.shape[0], device=fid.device)[:, None, None].expand_as(fid)
+    idx = (b * max(k, 1) + fid.long())[cells]
+    w = t["core"][cells]
+    n = fid.shape[0] * max(k, 1)
+
+    def pool(x: Tensor) -> Tensor:  # P×C values at the core cells → F×C weighted sums
+        return torch.zeros(n, x.shape[1], dtype=x.dtype, device=x.device).index_add_(0, idx, x * w[:, None])
+
+    wsum = pool(torch.ones_like(w)[:, None])[:, 0]
+    have = wsum > 0
+    norm = wsum[have][:, None]
+    po = pool(out["orient"][:, 0][cells][:, None])[have] / norm
+    to = pool(t["orient"][cells][:, None])[have] / norm
+    pp = pool(out["pol"].permute(0, 2, 3, 1)[cells])[have] / norm
+    tp = pool(t["pol"].permute(0, 2, 3, 1)[cells])[have] / norm
+    pm = pool(t["pol_mask"][cells][:, None])[have][:, 0] / norm[:, 0]
+    return po[:, 0], to[:, 0], pp, tp, (pm > 0.5).float()
+
+
 def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
     """Total loss and its parts; ``t`` holds the batched ``Targets`` arrays plus ``count``."""
     nobj = t["count"].sum().clamp(min=1.0)
@@ -73,16 +103,23 @@ def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, 
     pk = decode_kps(out["kps"].permute(0, 2, 3, 1)[pos], pb).reshape(-1, 2, 2)
     gk = t["kps"].permute(0, 2, 3, 1)[pos].reshape(-1, 2, 2)
     km = t["kp_mask"].permute(0, 2, 3, 1)[pos]  # P×2
-    err = (pk - gk).abs().sum(-1) / diag[:, None]  # P×2, L1 in units of the diagonal
+    direct = (pk - gk).abs().sum(-1) / diag[:, None]  # P×2, L1 in units of the diagonal
+    swapped = (pk - gk.flip(1)).abs().sum(-1) / diag[:, None]
+    cost_d = (direct * km).sum(-1)
+    cost_s = (swapped * km.flip(1)).sum(-1)
+    use_s = (cost_s < cost_d)[:, None]
+    err = torch.where(use_s, swapped, direct)
+    km = torch.where(use_s, km.flip(1), km)
     parts["kp"] = (err * km * wp[:, None]).sum() / nobj
     logb = out["kp_logb"].permute(0, 2, 3, 1)[pos].clamp(-9.0, 3.0)
     nll = err.detach() / torch.exp(logb) / 2 + logb  # Laplace scale per coordinate
     parts["kp_nll"] = (nll * km * wp[:, None]).sum() / nobj
-    ol = out["orient"][:, 0][pos]
-    parts["orient"] = (F.binary_cross_entropy_with_logits(ol, t["orient"][pos], reduction="none") * wp).sum() / nobj
-    vl = out["vis"].permute(0, 2, 3, 1)[pos]
-    vt = t["vis"].permute(0, 2, 3, 1)[pos]
-    parts["vis"] = (F.binary_cross_entropy_with_logits(vl, vt, reduction="none") * km * wp[:, None]).sum() / nobj
+    po, to, pp, tp, pm = pool_cores(out, t)
+    parts["orient"] = F.binary_cross_entropy_with_logits(po, to, reduction="sum") / nobj
+    parts["pol"] = ((pp - tp).square().sum(-1) * pm).sum() / nobj
+    vm = t["vis_mask"] > 0
+    parts["vis"] = F.binary_cross_entropy_with_logits(out["vis"][vm], t["vis"][vm], reduction="sum") / vm.sum().clamp(min=1)
+    parts["near"] = F.binary_cross_entropy_with_logits(out["near"][vm], t["near"][vm], reduction="sum") / vm.sum().clamp(min=1)
     npk = t["kp_off_mask"].sum().clamp(min=1.0)
     parts["kp_heat"] = focal_heat(out["kp_heat"], t["kp_heat"]) / npk
     off_err = (out["kp_off"] - t["kp_off"]).abs().reshape(out["kp_off"].shape[0], 2, 2, *out["kp_off"].shape[2:]).sum(2)

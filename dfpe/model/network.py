@@ -5,11 +5,16 @@ Single-stage and anchor-free (CenterNet/TTFNet style). Every head position predi
 - ``heat``: the logit that a fruit centre lies here (one class: orientation is separate so
   that a front/back confusion can never split one fruit into two detections);
 - ``box``: log-distances (l, t, r, b) from the position to the box sides;
-- ``kps``: stem (dx, dy) and navel (dx, dy) offsets from the position in units of the
-  position's own half box size, so each keypoint is tied to its fruit;
+- ``kps``: the two poles' (dx, dy) offsets from the position in units of the position's
+  own half box size, so each keypoint is tied to its fruit; an unordered pair (``pol``
+  says which is the stem);
 - ``kp_logb``: the log Laplace scale of each keypoint's error (its own uncertainty);
-- ``orient``: the logit of *back* (0 = front, 1 = back, the LabelMe group_id);
-- ``vis``: stem and navel visible-vs-occluded logits;
+- ``orient``: the logit of *back* (0 = front, 1 = back, the LabelMe group_id), and
+  ``pol``: the unit vector from navel to stem, both dense over the fruit (decoding pools
+  them over its core: the evidence lies at the poles, not at the centre);
+- ``vis``: the logit that a keypoint lying *here* is visible, ``near``: that the pole here
+  is the one nearer the camera (both read at each keypoint; orientation is decoded from
+  the stem's and the navel's nearness together with ``orient``);
 - ``kp_heat``: stem and navel heatmaps (logits), ``kp_off``: their sub-cell offsets. A
   regressed keypoint is snapped to the nearest heatmap peak near it (CenterNet's pose
   decoding): heatmaps localise far more precisely than regression, the regression says
@@ -28,7 +33,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 #: Output channel layout of the dense head.
-HEAD_CHANNELS = {"heat": 1, "box": 4, "kps": 4, "kp_logb": 2, "orient": 1, "vis": 2, "kp_heat": 2, "kp_off": 4}
+HEAD_CHANNELS = {"heat": 1, "orient": 1, "pol": 2, "box": 4, "kps": 4, "kp_logb": 2, "kp_heat": 2, "kp_off": 4, "vis": 1, "near": 1}
 #: Pixel scale of the raw box/keypoint regressions (keeps the initial outputs O(1)).
 BOX_SCALE_PX = 16.0
 
@@ -98,12 +103,12 @@ class FruitNet(nn.Module):
         self.fuse8 = DWSep(n, n)
         self.down8 = _cbr(n, n4, 1)
         self.fuse4 = DWSep(n4, n4)
-        # Two towers: detection (heat, orientation) and geometry (box, keypoints, visibility).
+        # Two towers: detection (heat, orientation, polarity) and geometry (box, keypoints).
         self.tower_det = DWSep(n4, n4)
         self.tower_geo = DWSep(n4, n4)
-        self.out_det = nn.Conv2d(n4, HEAD_CHANNELS["heat"] + HEAD_CHANNELS["orient"] + HEAD_CHANNELS["vis"], 1)
+        self.out_det = nn.Conv2d(n4, HEAD_CHANNELS["heat"] + HEAD_CHANNELS["orient"] + HEAD_CHANNELS["pol"], 1)
         self.out_geo = nn.Conv2d(n4, HEAD_CHANNELS["box"] + HEAD_CHANNELS["kps"] + HEAD_CHANNELS["kp_logb"], 1)
-        self.out_kp = nn.Conv2d(n4, HEAD_CHANNELS["kp_heat"] + HEAD_CHANNELS["kp_off"], 1)
+        self.out_kp = nn.Conv2d(n4, HEAD_CHANNELS["kp_heat"] + HEAD_CHANNELS["kp_off"] + HEAD_CHANNELS["vis"] + HEAD_CHANNELS["near"], 1)
         self._init_head()
 
     def _init_head(self) -> None:
@@ -137,12 +142,14 @@ class FruitNet(nn.Module):
         return {
             "heat": det[:, 0:1],
             "orient": det[:, 1:2],
-            "vis": det[:, 2:4],
+            "pol": det[:, 2:4],
             "box": geo[:, 0:4],
             "kps": geo[:, 4:8],
             "kp_logb": geo[:, 8:10],
             "kp_heat": kp[:, 0:2],
             "kp_off": kp[:, 2:6],
+            "vis": kp[:, 6:7],
+            "near": kp[:, 7:8],
         }
 
 

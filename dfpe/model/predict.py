@@ -1,4 +1,11 @@
-"""Batched inference: letterbox, forward, decode back to each image's own pixels."""
+"""Batched inference: letterbox, forward, decode back to each image's own pixels.
+
+Weights trained on fruit-centred views (``fruit_px`` in their metadata: the band of box
+diagonals they saw) predict over an image pyramid, SNIP-style: each level keeps the fruits
+whose size there lies in the band, so every fruit is judged at the size the network knows
+(the finest level keeps the small ones, the coarsest the large ones); the levels are
+merged by NMS. Other weights predict at one letterbox size.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +17,17 @@ import torch
 from numpy.typing import NDArray
 
 from .data import letterbox, to_tensor
-from .decode import Detections, decode_batch
+from .decode import Detections, decode_batch, nms
 from .io import load_model
 from .network import FruitNet
 
 DEFAULT_SIZE = 640
+#: The pyramid's finest level has at most this long side (pixels), its coarsest at least
+#: ``MIN_SIDE``; levels halve.
+MAX_SIDE = 1920
+MIN_SIDE = 96
+#: A level keeps fruits within the band widened by this factor either way.
+BAND_SLACK = 1.4
 
 
 class Predictor:
@@ -26,6 +39,8 @@ class Predictor:
         device: str | None = None,
         score_threshold: float = 0.05,
         nms_iou: float = 0.6,
+        fruit_px: tuple[float, float] | None = None,
+        max_side: int = MAX_SIDE,
     ) -> None:
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -37,13 +52,29 @@ class Predictor:
         self.size = int(size or self.meta.get("infer_size", DEFAULT_SIZE))
         self.score_threshold = score_threshold
         self.nms_iou = nms_iou
+        band = fruit_px or self.meta.get("fruit_px")
+        #: (lo, hi) box diagonals of the pyramid's band, or None for one letterbox size.
+        self.fruit_px: tuple[float, float] | None = (float(band[0]), float(band[1])) if band and size is None else None
+        self.max_side = max_side
 
-    @torch.no_grad()
-    def predict(self, images: Sequence[NDArray[np.uint8]]) -> list[Detections]:
-        """One batch of H×W×3 RGB uint8 images (any sizes) → detections in their pixels."""
-        if not images:
-            return []
-        boxed = [letterbox(im, self.size) for im in images]
+    def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
+        """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
+        assert self.fruit_px is not None
+        lo, hi = self.fruit_px
+        long_side = max(shape)
+        s = min(1.0, self.max_side / long_side)
+        out = []
+        while True:
+            out.append([s, lo / BAND_SLACK, hi * BAND_SLACK])
+            if hi / s >= float(np.hypot(*shape)) or long_side * s / 2 < MIN_SIDE:
+                break
+            s /= 2
+        out[0][1] = 0.0
+        out[-1][2] = np.inf
+        return [(a, b, c) for a, b, c in out]
+
+    def _forward(self, images: Sequence[NDArray[np.uint8]], sizes: Sequence[int]) -> list[Detections]:
+        boxed = [letterbox(im, sz) for im, sz in zip(images, sizes)]
         ph = max(b[0].shape[0] for b in boxed)
         pw = max(b[0].shape[1] for b in boxed)
         canvases = []
@@ -51,10 +82,7 @@ class Predictor:
             c = np.full((ph, pw, 3), 114, np.uint8)
             c[: img.shape[0], : img.shape[1]] = img
             canvases.append(c)
-        was_training = self.model.training
-        self.model.eval()
         out = self.model(to_tensor(canvases).to(self.device))
-        self.model.train(was_training)
         out = {k: v.float().cpu() for k, v in out.items()}
         return decode_batch(
             out,
@@ -64,6 +92,36 @@ class Predictor:
             scales=[b[1] for b in boxed],
             sizes=[im.shape[:2] for im in images],
         )
+
+    @torch.no_grad()
+    def predict(self, images: Sequence[NDArray[np.uint8]]) -> list[Detections]:
+        """One batch of H×W×3 RGB uint8 images (any sizes) → detections in their pixels."""
+        if not images:
+            return []
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            if self.fruit_px is None:
+                return self._forward(images, [self.size] * len(images))
+            return self._predict_pyramid(images)
+        finally:
+            self.model.train(was_training)
+
+    def _predict_pyramid(self, images: Sequence[NDArray[np.uint8]]) -> list[Detections]:
+        per_image: list[list[Detections]] = [[] for _ in images]
+        plans = [self.levels(im.shape[:2]) for im in images]
+        for k in range(max(len(p) for p in plans)):
+            which = [i for i, p in enumerate(plans) if k < len(p)]
+            sizes = [max(int(round(max(images[i].shape[:2]) * plans[i][k][0])), 32) for i in which]
+            for i, det in zip(which, self._forward([images[i] for i in which], sizes)):
+                scale, lo, hi = plans[i][k]
+                diag = np.hypot(det.boxes[:, 2] - det.boxes[:, 0], det.boxes[:, 3] - det.boxes[:, 1]) * scale
+                per_image[i].append(det.select((diag >= lo) & (diag <= hi)))
+        merged = []
+        for dets in per_image:
+            d = Detections(**{f: np.concatenate([getattr(x, f) for x in dets]) for f in Detections.empty().__dict__})
+            merged.append(d.select(nms(d.boxes, d.scores, self.nms_iou)))
+        return merged
 
     def predict_paths(self, paths: Iterable[Path], batch: int = 4) -> Iterator[tuple[Path, tuple[int, int], Detections]]:
         """Streams (path, (H, W), detections); images are read ``batch`` at a time."""

@@ -39,11 +39,11 @@ def format_report(r: dict[str, Any]) -> str:
     for k, label in (("roll_deg", "roll"), ("yaw_deg", "yaw (signed)"), ("abs_yaw_deg", "|yaw|")):
         e = a[k]
         lines.append(f"{label:14}{e['mean']:8.2f}{e['median']:8.2f}{e['p95']:8.2f}{e['max']:8.2f}")
-    lines.append("by true |yaw|:    n   roll med  roll p95   yaw med   yaw p95")
+    lines.append("by true |yaw|:    n   roll med  roll p95   yaw med   yaw p95  orientation")
     for b in a["by_true_yaw"]:
         lo, hi = b["true_abs_yaw_deg"]
         lines.append(
-            f"  {lo:4.0f}-{hi:<4.0f}° {b['count']:6d} {b['roll']['median']:9.2f} {b['roll']['p95']:9.2f} {b['yaw']['median']:9.2f} {b['yaw']['p95']:9.2f}"
+            f"  {lo:4.0f}-{hi:<4.0f}° {b['count']:6d} {b['roll']['median']:9.2f} {b['roll']['p95']:9.2f} {b['yaw']['median']:9.2f} {b['yaw']['p95']:9.2f} {100 * b.get('orientation_accuracy', float('nan')):10.1f} %"
         )
     lines += ["", "bars:"]
     for name, v, c, bar, ok in bars(r):

@@ -6,6 +6,22 @@ cell holding its box centre; every cell under that Gaussian and inside the box r
 fruit's box sides and keypoints *relative to itself*, weighted by the Gaussian, so that many
 cells learn from every fruit (faster convergence than one cell per object: that matters on
 a CPU budget). Where fruits overlap, the smaller one owns the cell.
+
+What tells one end of a fruit from the other (the navel's cavity, the stem's cap and
+branch) is small and lies at the poles, not at the centre, so the attributes that need it
+are taught densely where the evidence is and pooled at decoding:
+
+- orientation and the *polarity* (the unit vector from navel to stem) are averaged over
+  the fruit's core (its box shrunk to ``REGION`` about the centre) and the averages are
+  taught, as a classifier with global average pooling is: the cells that see the evidence
+  carry the decision, the others need not guess;
+- visibility at the cells around each keypoint (is the point *here* visible?), and
+  *nearness* there (is the pole here the one nearer the camera: the stem of a fruit seen
+  from the back, the navel of one seen from the front?). The near pole shows its own
+  face (cavity or cap), so this is local evidence; orientation is decoded from it.
+
+The centre cells regress the two poles as an unordered pair (the loss takes the better of
+the two assignments); the pooled polarity then says which one is the stem.
 """
 
 from __future__ import annotations
@@ -21,6 +37,27 @@ F32 = NDArray[np.float32]
 ALPHA = 0.54
 #: σ of a keypoint's heatmap peak as a fraction of its box diagonal (at least 0.7 cell).
 KP_SIGMA_FRACTION = 0.03
+#: The fruit's core, where orientation and polarity are taught and pooled: the box shrunk
+#: to this fraction about its centre (about the rectangle inscribed in the fruit's ellipse).
+REGION = 0.7
+#: Cells within this many keypoint-σ of a keypoint learn its visibility.
+VIS_RADIUS_SIGMAS = 1.5
+
+
+def core_cells(boxes: NDArray[np.float64], stride: int, shape: tuple[int, int]) -> NDArray[np.int64]:
+    """N×4 cell index ranges (i0, i1, j0, j1), half-open, of the boxes' cores: the cells
+    whose centres lie in the box shrunk to ``REGION``, and at least the centre cell."""
+    hh, ww = shape
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+    hx, hy = REGION * (b[:, 2] - b[:, 0]) / 2, REGION * (b[:, 3] - b[:, 1]) / 2
+    cj = np.clip(np.floor(cx / stride), 0, ww - 1)
+    ci = np.clip(np.floor(cy / stride), 0, hh - 1)
+    j0 = np.minimum(np.clip(np.ceil((cx - hx) / stride - 0.5), 0, None), cj)
+    j1 = np.maximum(np.clip(np.floor((cx + hx) / stride - 0.5) + 1, None, ww), cj + 1)
+    i0 = np.minimum(np.clip(np.ceil((cy - hy) / stride - 0.5), 0, None), ci)
+    i1 = np.maximum(np.clip(np.floor((cy + hy) / stride - 0.5) + 1, None, hh), ci + 1)
+    return np.stack([i0, i1, j0, j1], axis=1).astype(np.int64)
 
 
 @dataclass
@@ -30,8 +67,14 @@ class Targets:
     box: F32  #: 4×h×w distances l, t, r, b (pixels) from the cell centre
     kps: F32  #: 4×h×w stem dx, dy, navel dx, dy (pixels) from the cell centre
     kp_mask: F32  #: 2×h×w 1 where the keypoint is labelled
-    vis: F32  #: 2×h×w 1 visible, 0 occluded
-    orient: F32  #: h×w 1 back, 0 front
+    orient: F32  #: h×w 1 back, 0 front, over each fruit's core
+    core: F32  #: h×w weight of the core cells; sums to 1 per fruit
+    fid: F32  #: h×w index of the fruit whose core the cell is in, −1 if none
+    pol: F32  #: 2×h×w unit vector navel → stem over the core
+    pol_mask: F32  #: h×w 1 where both keypoints are labelled
+    vis: F32  #: 1×h×w 1 visible, 0 occluded, around each labelled keypoint
+    vis_mask: F32  #: 1×h×w 1 where ``vis`` (and ``near``) is taught
+    near: F32  #: 1×h×w 1 around the pole nearer the camera, 0 around the farther one
     diag: F32  #: h×w diagonal of the owning box (pixels), the error scale
     ignore: F32  #: h×w 1 inside ignored fruits (no background penalty there)
     kp_heat: F32  #: 2×h×w stem and navel heatmaps, 1 at the keypoint's cell
@@ -64,8 +107,14 @@ def encode(
     box_t = np.zeros((4, hh, ww), np.float32)
     kps_t = np.zeros((4, hh, ww), np.float32)
     kp_mask = np.zeros((2, hh, ww), np.float32)
-    vis = np.zeros((2, hh, ww), np.float32)
     orient = np.zeros((hh, ww), np.float32)
+    core = np.zeros((hh, ww), np.float32)
+    fid = np.full((hh, ww), -1.0, np.float32)
+    pol = np.zeros((2, hh, ww), np.float32)
+    pol_mask = np.zeros((hh, ww), np.float32)
+    vis = np.zeros((1, hh, ww), np.float32)
+    vis_mask = np.zeros((1, hh, ww), np.float32)
+    near = np.zeros((1, hh, ww), np.float32)
     diag = np.ones((hh, ww), np.float32)
     ign = np.zeros((hh, ww), np.float32)
     kp_heat = np.zeros((2, hh, ww), np.float32)
@@ -114,11 +163,19 @@ def encode(
             for k in range(2):
                 labelled = kp_state[i, k] > 0 and np.isfinite(kps[i, k]).all()
                 kp_mask[k][sl] = np.where(own, float(labelled), kp_mask[k][sl])
-                vis[k][sl] = np.where(own, float(kp_state[i, k] == 2), vis[k][sl])
                 if labelled:
                     kps_t[2 * k][sl] = np.where(own, kps[i, k, 0] - px, kps_t[2 * k][sl])
                     kps_t[2 * k + 1][sl] = np.where(own, kps[i, k, 1] - py, kps_t[2 * k + 1][sl])
-            orient[sl] = np.where(own, float(back[i]), orient[sl])
+            r0, r1, q0, q1 = (int(v) for v in core_cells(boxes[i], stride, (hh, ww))[0])
+            cs = (slice(r0, r1), slice(q0, q1))
+            core[cs] = 1.0 / ((r1 - r0) * (q1 - q0))
+            fid[cs] = float(n)
+            orient[cs] = float(back[i])
+            both = bool((kp_state[i] > 0).all() and np.isfinite(kps[i]).all())
+            axis = kps[i, 0] - kps[i, 1] if both else np.zeros(2)
+            length = float(np.hypot(*axis))
+            pol_mask[cs] = float(both and length > 1.0)
+            pol[(slice(None), *cs)] = (axis / length if length > 1.0 else np.zeros(2))[:, None, None]
             ks = max(KP_SIGMA_FRACTION * np.hypot(w, h) / stride, 0.7)
             for k in range(2):
                 if not (kp_state[i, k] > 0 and np.isfinite(kps[i, k]).all()):
@@ -134,6 +191,11 @@ def encode(
                 gx = (np.arange(b0, b1) - kj)[None, :]
                 gk = np.exp(-(gx**2 + gy**2) / (2 * ks * ks)).astype(np.float32)
                 kp_heat[k, a0:a1, b0:b1] = np.maximum(kp_heat[k, a0:a1, b0:b1], gk)
+                close = gk > np.exp(-(VIS_RADIUS_SIGMAS**2) / 2)
+                vis[0, a0:a1, b0:b1] = np.where(close, float(kp_state[i, k] == 2), vis[0, a0:a1, b0:b1])
+                vis_mask[0, a0:a1, b0:b1] = np.where(close, 1.0, vis_mask[0, a0:a1, b0:b1])
+                is_near = float(back[i]) if k == 0 else 1.0 - float(back[i])  # stem near ⇔ back
+                near[0, a0:a1, b0:b1] = np.where(close, is_near, near[0, a0:a1, b0:b1])
                 kp_off[2 * k, ki, kj] = fx - kj - 0.5
                 kp_off[2 * k + 1, ki, kj] = fy - ki - 0.5
                 kp_off_mask[k, ki, kj] = 1.0
@@ -141,4 +203,6 @@ def encode(
             n += 1
         heat[0][heat[0] > 1 - 1e-6] = 1.0
         kp_heat[kp_heat > 1 - 1e-6] = 1.0
-    return Targets(heat, weight, box_t, kps_t, kp_mask, vis, orient, diag, ign, kp_heat, kp_off, kp_off_mask, n)
+    return Targets(
+        heat, weight, box_t, kps_t, kp_mask, orient, core, fid, pol, pol_mask, vis, vis_mask, near, diag, ign, kp_heat, kp_off, kp_off_mask, n
+    )

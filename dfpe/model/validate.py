@@ -8,13 +8,13 @@ from .data import Sample
 from .network import FruitNet
 
 
-def make_validator(size: int = 640, conf: float = 0.3) -> Callable[[FruitNet, Sequence[Sample]], dict[str, float]]:
+def make_validator(size: int | None = 640, conf: float = 0.3, fruit_px: tuple[float, float] | None = None) -> Callable[[FruitNet, Sequence[Sample]], dict[str, float]]:
     def validate(model: FruitNet, samples: Sequence[Sample]) -> dict[str, float]:
         from .evaluate import evaluate_model
         from .predict import Predictor
 
         device = next(model.parameters()).device
-        pred = Predictor(model, size=size, device=str(device), score_threshold=0.001)
+        pred = Predictor(model, size=None if fruit_px else size, device=str(device), score_threshold=0.001, fruit_px=fruit_px)
         r = evaluate_model(pred, samples, progress=False, conf=conf)
         a, mt = r["angles"], r["matched"]
         return {

@@ -1,0 +1,76 @@
+"""Pictures of a training run and of an evaluation: curves read better than tables of epochs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _pyplot():  # noqa: ANN202
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_history(history: Sequence[dict[str, Any]], out: str | Path) -> Path:
+    """Training losses (left), validation keypoint mAP and orientation accuracy (middle),
+    validation roll and yaw medians (right), against training minutes."""
+    plt = _pyplot()
+    minutes = np.array([h["elapsed_s"] for h in history]) / 60
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    for key in ("loss", "kp", "orient", "pol", "near", "vis"):
+        if all(key in h for h in history):
+            ax[0].plot(minutes, [h[key] for h in history], label=key)
+    ax[0].set_yscale("log")
+    ax[0].set_title("training loss (per epoch)")
+    val = [h for h in history if "score" in h]
+    vm = np.array([h["elapsed_s"] for h in val]) / 60
+    for key, label in (("mAP50_P", "keypoint mAP50 (tight σ)"), ("mAP50_B", "box mAP50 (front/back classes)"), ("orient_acc", "orientation accuracy")):
+        ax[1].plot(vm, [h[key] for h in val], marker=".", label=label)
+    ax[1].set_ylim(0, 1)
+    ax[1].set_title("validation")
+    for key, label in (("roll_med", "roll median"), ("yaw_med", "yaw median"), ("yaw_p95", "yaw p95")):
+        ax[2].plot(vm, [h[key] for h in val], marker=".", label=label)
+    ax[2].set_yscale("log")
+    ax[2].set_title("validation angle errors (degrees)")
+    for a in ax:
+        a.set_xlabel("training minutes")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def plot_errors_by_yaw(report: dict[str, Any], out: str | Path, bars: tuple[float, float] = (8.0, 15.0)) -> Path:
+    """Roll and yaw error (median and p95) per bin of true |yaw|, with the issue's bars."""
+    plt = _pyplot()
+    rows = report["angles"]["by_true_yaw"]
+    mid = [(r["true_abs_yaw_deg"][0] + r["true_abs_yaw_deg"][1]) / 2 for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for key, colour in (("roll", "tab:blue"), ("yaw", "tab:orange")):
+        ax.plot(mid, [r[key]["median"] for r in rows], marker="o", color=colour, label=f"{key} median")
+        ax.plot(mid, [r[key]["p95"] for r in rows], marker="^", ls="--", color=colour, label=f"{key} p95")
+    ax.axhline(bars[0], color="grey", lw=0.8, ls=":", label=f"yaw median bar {bars[0]:g}°")
+    ax.axhline(bars[1], color="black", lw=0.8, ls=":", label=f"p95 bar {bars[1]:g}°")
+    ax.set_yscale("log")
+    ax.set_xlabel("true |yaw| (degrees)")
+    ax.set_ylabel("error (degrees)")
+    ax.set_title("detector pose errors by true |yaw|")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
