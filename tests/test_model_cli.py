@@ -132,6 +132,13 @@ def test_train_on_a_project_then_resume(setup: tuple[Path, Path], tmp_path: Path
     assert meta["fruit_px"] == [30.0, 90.0]  # fruit-centred views: the weights predict over a pyramid
     assert Predictor(out / "last.pt").fruit_px == (30.0, 90.0)
     assert (out / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Fine-tuning those weights keeps their fruit-centred views without being told.
+    tuned = tmp_path / "tuned"
+    plain = [a for a in common if a not in ("--fruit-px", "30", "90")]
+    plain[plain.index(str(out))] = str(tuned)
+    res = runner.invoke(app, ["train", str(proj), "--epochs", "1", "--init", str(out / "last.pt"), *plain])
+    assert res.exit_code == 0, res.output
+    assert load_model(tuned / "last.pt")[1]["fruit_px"] == [30.0, 90.0]
 
 
 def test_yolo_dataset_reads_with_its_split_and_the_same_fruits(setup: tuple[Path, Path], tmp_path: Path) -> None:

@@ -103,11 +103,16 @@ class PreannotatePanel(Panel):
                 except ImageError as exc:
                     failed += 1
                     log.warning("pre-annotate: %s", exc)
+                except ModelUnavailable:
+                    raise
+                except Exception:  # noqa: BLE001 - one image's failure must not end the run
+                    failed += 1
+                    log.exception("pre-annotate: %s failed", row.path)
                 done += 1
                 self.bar.value = round(100.0 * done / max(total, 1), 1)
             stopped = self._stop.is_set()
             s.notify("Pre-annotation " + ("cancelled" if stopped else "finished"),
-                     f"{done} images got proposals" + (f", {failed} could not be read" if failed else "") + ".")
+                     f"{done - failed} images got proposals" + (f", {failed} failed (see the server log)" if failed else "") + ".")
         except ModelUnavailable as exc:
             s.notify("No model", str(exc), error=True)
         except Exception:  # noqa: BLE001

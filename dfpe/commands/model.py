@@ -92,6 +92,11 @@ def train(
     from dfpe.model.validate import make_validator
 
     try:
+        if init is not None and fruit_px is None:  # fine-tuning keeps the views (and pyramid) of its weights
+            from dfpe.model.io import load_model
+
+            band = load_model(init)[1].get("fruit_px")
+            fruit_px = (float(band[0]), float(band[1])) if band else None
         items = [it for d in data for it in load_samples(d)]
         tr, va = split(items)
         if val_data:  # a separate validation set: all of DATA trains

@@ -59,7 +59,8 @@ class Predictor:
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
-        assert self.fruit_px is not None
+        if self.fruit_px is None:
+            raise ValueError("these weights predict at one size: they have no fruit_px band for a pyramid")
         lo, hi = self.fruit_px
         long_side = max(shape)
         s = min(1.0, self.max_side / long_side)
