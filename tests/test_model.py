@@ -277,6 +277,11 @@ def test_eval_of_ground_truth_is_perfect(tmp_path: Path) -> None:
     # small tolerance on the max).
     assert r["angles"]["roll_deg"]["max"] == pytest.approx(0.0, abs=0.05)
     assert r["angles"]["yaw_deg"]["median"] == pytest.approx(0.0, abs=0.05)
+    # Orientation per true-yaw bin is perfect too, and the binned errors plot.
+    assert all(b["orientation_accuracy"] == 1.0 for b in r["angles"]["by_true_yaw"] if b["count"])
+    from dfpe.model.plots import plot_errors_by_yaw
+
+    assert plot_errors_by_yaw(r, tmp_path / "by_yaw.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_eval_counts_a_flipped_orientation_as_a_miss(standin: list[Sample]) -> None:

@@ -18,6 +18,20 @@ def _pyplot():  # noqa: ANN202
     return plt
 
 
+def _finish(fig: Any, axes: Any, out: str | Path) -> Path:
+    """Grid and legend on every panel, then the PNG (its folder made)."""
+    plt = _pyplot()
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
 def plot_history(history: Sequence[dict[str, Any]], out: str | Path) -> Path:
     """Training losses (left), validation keypoint mAP and orientation accuracy (middle),
     validation roll and yaw medians (right), against training minutes."""
@@ -41,14 +55,7 @@ def plot_history(history: Sequence[dict[str, Any]], out: str | Path) -> Path:
     ax[2].set_title("validation angle errors (degrees)")
     for a in ax:
         a.set_xlabel("training minutes")
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return _finish(fig, ax, out)
 
 
 def plot_errors_by_yaw(report: dict[str, Any], out: str | Path, bars: tuple[float, float] = (8.0, 15.0)) -> Path:
@@ -66,11 +73,4 @@ def plot_errors_by_yaw(report: dict[str, Any], out: str | Path, bars: tuple[floa
     ax.set_xlabel("true |yaw| (degrees)")
     ax.set_ylabel("error (degrees)")
     ax.set_title("detector pose errors by true |yaw|")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return _finish(fig, [ax], out)
