@@ -23,11 +23,14 @@ from .network import FruitNet
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
-#: ``MIN_SIDE``; levels halve.
+#: ``MIN_SIDE``; each level is ``LEVEL_RATIO`` times smaller than the one before.
 MAX_SIDE = 1920
 MIN_SIDE = 96
-#: A level keeps fruits within the band widened by this factor either way.
-BAND_SLACK = 1.4
+LEVEL_RATIO = 2.0
+#: A level keeps fruits within the band widened by this factor either way. On the validation
+#: renders (seed 7, 120 images) the trained band itself did best: tight keypoint mAP50 0.79
+#: at 1.0 against 0.75 at 1.4; levels √2 apart (slack 0.8) gave 0.80 for 1.5× the time.
+BAND_SLACK = 1.0
 
 
 class Predictor:
@@ -67,9 +70,9 @@ class Predictor:
         out = []
         while True:
             out.append([s, lo / BAND_SLACK, hi * BAND_SLACK])
-            if hi / s >= float(np.hypot(*shape)) or long_side * s / 2 < MIN_SIDE:
+            if hi / s >= float(np.hypot(*shape)) or long_side * s / LEVEL_RATIO < MIN_SIDE:
                 break
-            s /= 2
+            s /= LEVEL_RATIO
         out[0][1] = 0.0
         out[-1][2] = np.inf
         return [(a, b, c) for a, b, c in out]
