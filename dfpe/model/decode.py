@@ -146,10 +146,10 @@ def core_means(maps: NDArray[np.float64], boxes: NDArray[np.float64], stride: in
     """C×h×w maps averaged over each box's core (``targets.core_cells``): N×C, through a
     summed-area table so that every box costs four lookups."""
     c, hh, ww = maps.shape
-    sat = np.zeros((c, hh + 1, ww + 1))
-    sat[:, 1:, 1:] = maps.cumsum(1).cumsum(2)
     if len(boxes) == 0:
         return np.zeros((0, c))
+    sat = np.zeros((c, hh + 1, ww + 1))
+    sat[:, 1:, 1:] = maps.cumsum(1).cumsum(2)
     i0, i1, j0, j1 = core_cells(boxes, stride, (hh, ww)).T
     total = sat[:, i1, j1] - sat[:, i0, j1] - sat[:, i1, j0] + sat[:, i0, j0]
     return (total / ((i1 - i0) * (j1 - j0))).T

@@ -31,10 +31,7 @@ def predict_latency_ms(model: FruitNet, meta: dict[str, Any], shape: tuple[int, 
     every pyramid level the weights use, decoding, NMS): what a user waits for."""
     from .predict import Predictor
 
-    pred = Predictor(model.cpu(), device="cpu")
-    band = meta.get("fruit_px")
-    if band:
-        pred.fruit_px = (float(band[0]), float(band[1]))
+    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"))
     img = (np.random.default_rng(0).random((*shape, 3)) * 255).astype(np.uint8)
     times = []
     for i in range(warmup + runs):
