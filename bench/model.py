@@ -31,14 +31,16 @@ def main() -> None:
     import torch
 
     from dfpe.model.evaluate import bars, evaluate_model
-    from dfpe.model.info import latency_ms, model_info, predict_latency_ms
-    from dfpe.model.io import load_model
+    from dfpe.model.info import TYPICAL_IMAGE, latency_ms, model_info, predict_latency_ms
+    from dfpe.model.io import load_model, load_refiner
     from dfpe.model.predict import Predictor
     from dfpe.model.report import format_report
     from dfpe.model.sources import load_samples
 
     info = model_info(args.weights, 640, latency_runs=0)
     net, meta = load_model(args.weights)
+    found = load_refiner(args.weights)
+    refiner = found[0] if found else None
     infer = int(meta.get("infer_size", 640))
     band = meta.get("fruit_px")
     lat = {}
@@ -46,7 +48,10 @@ def main() -> None:
         torch.set_num_threads(threads)
         lat[threads] = latency_ms(net, 640, args.runs)
         if band:
-            lat[f"{threads}@predict"] = predict_latency_ms(net, meta, (640, 640), args.runs)
+            lat[f"{threads}@predict"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner)
+            if refiner is not None:
+                lat[f"{threads}@detector"] = predict_latency_ms(net, meta, (640, 640), args.runs)
+                lat[f"{threads}@typical"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner, image_index=TYPICAL_IMAGE)
         elif infer != 640:
             lat[f"{threads}@{infer}"] = latency_ms(net, infer, args.runs)
     torch.set_num_threads(2)
@@ -63,6 +68,8 @@ def main() -> None:
     t = time.perf_counter()
     report = evaluate_model(Predictor(args.weights, score_threshold=0.001), samples)
     eval_s = time.perf_counter() - t
+    # The detector alone on the same images, in the same run: what the refiner adds.
+    alone = evaluate_model(Predictor(args.weights, score_threshold=0.001, refine=False), samples) if refiner is not None else None
     print(format_report(report))
     from dfpe.model.plots import plot_errors_by_yaw, plot_history
 
@@ -70,6 +77,10 @@ def main() -> None:
     plot_errors_by_yaw(report, plots / "model_errors_by_yaw.png")
     if meta.get("history"):
         plot_history(meta["history"], plots / "model_training.png")
+    if found and found[1].get("history"):
+        from dfpe.model.plots import plot_refiner_history
+
+        plot_refiner_history(found[1]["history"], plots / "model_refiner_training.png")
     print(json.dumps({"latency_ms": lat, "eval_s": eval_s}, indent=1))
 
     hist = meta.get("history") or []
@@ -86,7 +97,7 @@ def main() -> None:
         f"| CPU latency 640×640 batch 1, 1 thread | median {lat[1]['median']:.1f} ms, p95 {lat[1]['p95']:.1f} ms |",
         *(
             [
-                f"| whole prediction of a 640×640 image (pyramid 640 + 320 + 160 px for fruits of {band[0]:g}–{band[1]:g} px, decoding and NMS included), 2 threads | median {lat['2@predict']['median']:.1f} ms, p95 {lat['2@predict']['p95']:.1f} ms |",
+                f"| whole prediction of a 640×640 image (pyramid 640 + 320 + 160 px for fruits of {band[0]:g}–{band[1]:g} px, decoding and NMS included{', the refiner on every fruit' if refiner is not None else ''}), 2 threads | median {lat['2@predict']['median']:.1f} ms, p95 {lat['2@predict']['p95']:.1f} ms |",
                 f"| the same, 1 thread | median {lat['1@predict']['median']:.1f} ms, p95 {lat['1@predict']['p95']:.1f} ms |",
             ]
             if band
@@ -99,6 +110,19 @@ def main() -> None:
         ),
         "| YOLO11n-Pose (nc 2, kpt_shape [4,3]) same machine | ~125 ms (figure from the issue; ultralytics is not installed here, not re-measured) |",
     ]
+    if refiner is not None:
+        r = info["refiner"]
+        rows[3:3] = [
+            f"| pole refiner (second stage) | {r['params']:,} parameters (together {info['params'] + r['params']:,}, {(info['params'] + r['params']) / 1e6:.2f} M); "
+            f"{r['gflops_per_fruit']:.3f} GFLOPs per fruit per reading, two readings (the crop and its mirror) |",
+        ]
+        rows += [
+            f"| the whole prediction without the refiner (the detector alone), 2 threads | median {lat['2@detector']['median']:.1f} ms, p95 {lat['2@detector']['p95']:.1f} ms |",
+            f"| the same, 1 thread | median {lat['1@detector']['median']:.1f} ms, p95 {lat['1@detector']['p95']:.1f} ms |",
+            f"| (the latency image: render 5 of seed 20261212 at 640×640, 5 labelled fruits, {lat['2@predict']['fruits']} detections at conf ≥ 0.3) | |",
+            f"| whole prediction with the refiner of a typical image (render 1: 2 labelled fruits, {lat['2@typical']['fruits']} detections at conf ≥ 0.3), 2 threads | median {lat['2@typical']['median']:.1f} ms, p95 {lat['2@typical']['p95']:.1f} ms |",
+            f"| the same, 1 thread | median {lat['1@typical']['median']:.1f} ms, p95 {lat['1@typical']['p95']:.1f} ms |",
+        ]
     acc = [
         "| held-out renders | P | R | mAP50 | mAP50-95 |",
         "| --- | --- | --- | --- | --- |",
@@ -119,6 +143,24 @@ def main() -> None:
         binned.append(
             f"| {lo:.0f}–{hi:.0f}° | {row['count']} | {100 * row['orientation_accuracy']:.1f} % | {row['roll']['median']:.2f} | {row['roll']['p95']:.2f} | {row['yaw']['median']:.2f} | {row['yaw']['p95']:.2f} |"
         )
+    compare: list[str] = []
+    if alone is not None:
+        compare = [
+            "Side by side on the same images, in the same run — the detector alone (`dfpe eval --no-refine`) and with the pole refiner:",
+            "",
+            "| | keypoint mAP50 tight | keypoint mAP50-95 tight | box mAP50 | orientation | mean IoU | stem error median / p95 | navel error median / p95 | roll median / p95 | yaw median / p95 |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, rep in (("detector alone", alone), ("detector + refiner", report)):
+            m_, a_ = rep["matched"], rep["angles"]
+            compare.append(
+                f"| {name} | {rep['pose_tight']['mAP50']:.3f} | {rep['pose_tight']['mAP50-95']:.3f} | {rep['box']['mAP50']:.3f} | "
+                f"{100 * m_['orientation_accuracy']:.2f} % | {m_['mean_iou']:.3f} | "
+                f"{m_['stem_error_frac_diag']['median']:.4f} / {m_['stem_error_frac_diag']['p95']:.4f} | "
+                f"{m_['navel_error_frac_diag']['median']:.4f} / {m_['navel_error_frac_diag']['p95']:.4f} | "
+                f"{a_['roll_deg']['median']:.2f}° / {a_['roll_deg']['p95']:.2f}° | {a_['yaw_deg']['median']:.2f}° / {a_['yaw_deg']['p95']:.2f}° |"
+            )
+        compare.append("")
     bar_rows = ["| bar | measured | goal | |", "| --- | --- | --- | --- |"]
     for name, v, c, goal, ok in bars(report):
         bar_rows.append(f"| {name} | {v:.3f} | {c} {goal:g} | {'met' if ok else '**missed**'} |")
@@ -152,10 +194,22 @@ def main() -> None:
             "",
             "![training curves of the shipped weights](bench/plots/model_training.png)",
             "",
+            *compare,
             *bar_rows,
             "",
             f"Training: `{meta.get('command', '?')}` — these weights are the checkpoint of epoch {best_epoch} (best validation "
             f"score), saved {wall_min:.1f} min into the run on this machine's CPU.",
+            *(
+                [
+                    "",
+                    f"Refiner: `{found[1].get('command', '?')}` — {found[1]['history'][-1]['elapsed_s'] / 60:.1f} min of training "
+                    f"on {found[1].get('train_fruits', '?')} fruit crops; its training curves:",
+                    "",
+                    "![refiner training curves](bench/plots/model_refiner_training.png)",
+                ]
+                if found and found[1].get("history")
+                else []
+            ),
             "",
             f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed}` (evaluation took {eval_s:.0f} s).",
         ]

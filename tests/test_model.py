@@ -336,3 +336,10 @@ def test_shipped_weights_load_and_meet_the_budget() -> None:
     assert count_params(model) <= 2_650_000
     assert count_flops(model, (640, 640)) <= 6.6e9
     assert meta.get("trained_on")
+    from dfpe.model.info import refiner_flops
+    from dfpe.model.io import load_refiner
+
+    found = load_refiner("default")  # the shipped weights carry the pole refiner
+    assert found is not None and found[1].get("command", "").startswith("dfpe train-refiner")
+    assert count_params(model) + count_params(found[0]) <= 2_650_000
+    assert refiner_flops(found[0]) <= 0.2e9  # per fruit and reading

@@ -170,3 +170,39 @@ def test_yolo_dataset_reads_with_its_split_and_the_same_fruits(setup: tuple[Path
         assert np.allclose(s.kps[order2], ref.kps[order], atol=0.05)
         assert (s.back[order2] == ref.back[order]).all()
         assert (s.kp_state[order2] == ref.kp_state[order]).all()
+
+
+def test_train_refiner_then_eval_with_and_without_it(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """``dfpe train-refiner`` adds a second stage to a detector file; eval and model-info
+    see it, ``--no-refine`` reads the detector alone, and ``--init`` fine-tunes it."""
+    from dfpe.model.io import load_refiner
+
+    model, synth = setup
+    out = tmp_path / "ref"
+    common = ["--detector", str(model), "--steps", "4", "--batch", "8", "--threads", "1", "--val-every", "0.001"]
+    res = runner.invoke(app, ["train-refiner", str(synth), "--out", str(out), *common])
+    assert res.exit_code == 0, res.output
+    found = load_refiner(out / "model.pt")
+    assert found is not None and found[1]["history"][-1]["step"] == 4
+    assert found[1]["command"].startswith("dfpe train-refiner")
+    assert (out / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    reports = {}
+    for flag in ("--refine", "--no-refine"):
+        res = runner.invoke(app, ["eval", str(out / "model.pt"), str(synth), "--json", flag])
+        assert res.exit_code == 0, res.output
+        reports[flag] = json.loads(res.stdout)
+    # The refiner moves poles and boxes, never the detections themselves or their orientation.
+    assert reports["--refine"]["matched"]["detections"] == reports["--no-refine"]["matched"]["detections"]
+    assert reports["--refine"]["matched"]["stem_error_frac_diag"] != reports["--no-refine"]["matched"]["stem_error_frac_diag"]
+    res = runner.invoke(app, ["model-info", str(out / "model.pt"), "--json", "--runs", "1", "--size", "256"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["refiner"]["params"] > 0
+    res = runner.invoke(app, ["train-refiner", str(synth), "--out", str(tmp_path / "tuned"), "--init", *common[:1], str(out / "model.pt"), *common[2:]])
+    assert res.exit_code == 0, res.output
+    assert load_refiner(tmp_path / "tuned" / "model.pt") is not None
+
+
+def test_train_refiner_names_a_missing_detector(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    _, synth = setup
+    res = runner.invoke(app, ["train-refiner", str(synth), "--detector", str(tmp_path / "nope.pt"), "--steps", "1", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1 and "nope.pt" in res.output

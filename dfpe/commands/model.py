@@ -41,6 +41,12 @@ def model_info(
     print(f"model:       {out['model']}")
     print(f"parameters:  {out['params']:,} ({out['params'] / 1e6:.3f} M; budget 2.65 M)")
     print(f"GFLOPs:      {out['gflops']:.3f} at {size}x{size} (FLOPs = 2 x MACs = {out['gmacs']:.3f} GMACs; budget 6.6)")
+    if "refiner" in out:
+        r = out["refiner"]
+        print(
+            f"refiner:     {r['params']:,} parameters (with the detector {out['params'] + r['params']:,}), "
+            f"{r['gflops_per_fruit']:.3f} GFLOPs per fruit per reading (it reads each crop and its mirror: twice)"
+        )
     if latency:
         lat = out["latency_ms"]
         print(f"CPU latency: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms (batch 1, {size}x{size}, {out['threads']} threads)")
@@ -51,7 +57,8 @@ def model_info(
             lp = out["predict_latency_ms"]
             print(
                 f"             median {lp['median']:.1f} ms, p95 {lp['p95']:.1f} ms for a whole prediction of a {size}x{size} image "
-                f"(image pyramid for fruits of {out['fruit_px'][0]:g}-{out['fruit_px'][1]:g} px, decoding included)"
+                f"(image pyramid for fruits of {out['fruit_px'][0]:g}-{out['fruit_px'][1]:g} px, decoding included"
+                + (f", the refiner on its {lp['fruits']} detections" if "refiner" in out else "") + ", a rendered image)"
             )
     for k, v in out.get("trained", {}).items():
         print(f"{k + ':':<13}{v}")
@@ -134,6 +141,57 @@ def train(
     print(f"done in {result['wall_s'] / 60:.1f} min: {out / 'best.pt'} (best), {out / 'last.pt'} (last), curves in {out / 'history.png'}", file=sys.stderr)
 
 
+def train_refiner(
+    data: Annotated[list[Path], typer.Argument(help="Projects, YOLO datasets (data.yaml) or LabelMe/synth folders; several are merged.")],
+    detector: Annotated[str, typer.Option(help="The detector the refiner is added to ('default': the shipped one).")] = "default",
+    out: Annotated[Path, typer.Option(help="Run folder: model.pt (detector + refiner), history.json, history.png.")] = Path("runs/refiner"),
+    time_limit: Annotated[float, typer.Option(help="Minutes of training.")] = 9.0,
+    steps: Annotated[int | None, typer.Option(help="Stop after this many steps (default: the time limit alone).")] = None,
+    batch: Annotated[int, typer.Option()] = 64,
+    lr: Annotated[float, typer.Option()] = 3e-3,
+    seed: Annotated[int, typer.Option(help="Everything random derives from it.")] = 0,
+    val_data: Annotated[list[Path] | None, typer.Option(help="Validation data (default: the val split of DATA).")] = None,
+    val_every: Annotated[float, typer.Option(help="Validate every this many minutes.")] = 1.5,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    init: Annotated[bool, typer.Option(help="Start from the detector file's own refiner, if it has one (fine-tuning).")] = False,
+) -> None:
+    """Train the pole refiner, the second stage that re-reads each detected fruit from its crop."""
+    from dfpe.errors import DfpeError
+    from dfpe.model.io import load_refiner
+    from dfpe.model.refine_train import RefinerTrainConfig, build_bank, save_with_refiner
+    from dfpe.model.refine_train import train_refiner as run
+    from dfpe.model.sources import load_samples, split
+
+    from dfpe.model.io import load_model
+
+    try:
+        load_model(detector)  # a bad detector file is named before any training, not after
+        start = load_refiner(detector) if init else None
+        items = [it for d in data for it in load_samples(d)]
+        tr, va = split(items)
+        if val_data:
+            tr = [s for s, _ in items]
+            va = [s for d in val_data for s, _ in load_samples(d)]
+        train_bank = build_bank(tr)
+        val_bank = build_bank(va) if va else None
+    except (DfpeError, ValueError) as exc:
+        _fail(str(exc))
+    print(f"refiner: {len(train_bank)} training fruits, {len(val_bank) if val_bank else 0} validation fruits", file=sys.stderr)
+    cfg = RefinerTrainConfig(batch=batch, lr=lr, seed=seed, time_limit_s=time_limit * 60, max_steps=steps, val_every_s=val_every * 60, threads=threads)
+    model, history = run(train_bank, val_bank, cfg, init=start[0] if start else None)
+    meta = {"trained_on": [str(d) for d in data], "train_fruits": len(train_bank), "command": " ".join(["dfpe", *sys.argv[1:]]),
+            "train_config": cfg.to_dict(), "history": history}
+    try:
+        save_with_refiner(detector, model, out / "model.pt", meta)
+    except DfpeError as exc:
+        _fail(str(exc))
+    (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
+    from dfpe.model.plots import plot_refiner_history
+
+    plot_refiner_history(history, out / "history.png")
+    print(f"done in {history[-1]['elapsed_s'] / 60:.1f} min: {out / 'model.pt'} (the detector with this refiner)", file=sys.stderr)
+
+
 def _expand(images: list[Path]) -> list[Path]:
     out: list[Path] = []
     for p in images:
@@ -154,6 +212,7 @@ def predict(
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
+    refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
 ) -> None:
     """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals."""
     from tqdm import tqdm
@@ -165,7 +224,7 @@ def predict(
     if into is None and out is None:
         _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
     try:
-        predictor = Predictor(model, size=size, device=device, score_threshold=conf)
+        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine)
     except DfpeError as exc:
         _fail(str(exc))
     model_name = name or ("default" if model == "default" else Path(model).stem)
@@ -252,6 +311,7 @@ def evaluate(
     split_name: Annotated[str, typer.Option("--split", help="all, train or val.")] = "all",
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
+    refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
 ) -> None:
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
     from dfpe.errors import DfpeError
@@ -262,7 +322,7 @@ def evaluate(
 
     try:
         items = load_samples(data, progress=not as_json)
-        predictor = Predictor(model, size=size, device=device, score_threshold=0.001)
+        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine)
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]
@@ -281,5 +341,6 @@ def evaluate(
 def register(app: typer.Typer) -> None:
     app.command("model-info")(model_info)
     app.command("train")(train)
+    app.command("train-refiner")(train_refiner)
     app.command("predict")(predict)
     app.command("eval")(evaluate)

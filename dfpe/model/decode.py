@@ -31,6 +31,14 @@ class Detections:
     kp_visible: NDArray[np.float64]  #: N×2 probability the keypoint is visible
     kp_confidence: NDArray[np.float64]  #: N×2 probability the point lies within 5 % of the diagonal
     kp_spread: NDArray[np.float64]  #: N×2 predicted Laplace scale, fraction of the diagonal
+    #: N confidence of the fruit's whole pose (box, orientation and keypoints), which ranks
+    #: detections for keypoint mAP as COCO keypoint results are ranked; the fruit's
+    #: ``scores`` unless a second stage rescored it.
+    pose_scores: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pose_scores is None:
+            self.pose_scores = self.scores.copy()
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -41,7 +49,7 @@ class Detections:
     @classmethod
     def empty(cls) -> "Detections":
         z = np.zeros
-        return cls(z((0, 4)), z(0), z(0, bool), z(0), z((0, 2, 2)), z((0, 2)), z((0, 2)), z((0, 2)))
+        return cls(z((0, 4)), z(0), z(0, bool), z(0), z((0, 2, 2)), z((0, 2)), z((0, 2)), z((0, 2)), z(0))
 
 
 def nms(boxes: NDArray[np.float64], scores: NDArray[np.float64], iou: float) -> NDArray[np.int64]:

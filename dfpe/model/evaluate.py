@@ -52,8 +52,9 @@ def truths_of(samples: Sequence[Sample]) -> list[ImageTruth]:
     return out
 
 
-def detections_of(dets: Sequence[Detections]) -> list[ImageDetections]:
-    return [ImageDetections(d.boxes, d.scores, d.back.astype(np.int64), d.kps) for d in dets]
+def detections_of(dets: Sequence[Detections], pose: bool = False) -> list[ImageDetections]:
+    """``pose``: ranked by the pose score (keypoint mAP), else by the fruit's score."""
+    return [ImageDetections(d.boxes, d.pose_scores if pose else d.scores, d.back.astype(np.int64), d.kps) for d in dets]
 
 
 def match(gt_boxes: NDArray[np.float64], det_boxes: NDArray[np.float64], min_iou: float = 0.5) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -86,12 +87,12 @@ def evaluate_detections(
     fruit's true m where the data has it (isolating the detector's error), else 1.4.
     """
     truths = truths_of(samples)
-    dts = detections_of(dets)
+    dts, pose_dts = detections_of(dets), detections_of(dets, pose=True)
     tight = np.full(2, tight_sigma)
     loose = yolo_default_sigmas(4)[:2]
     box = evaluate_map(truths, dts, "box")
-    kp_tight = evaluate_map(truths, dts, "kps", sigmas=tight)
-    kp_loose = evaluate_map(truths, dts, "kps", sigmas=loose)
+    kp_tight = evaluate_map(truths, pose_dts, "kps", sigmas=tight)
+    kp_loose = evaluate_map(truths, pose_dts, "kps", sigmas=loose)
     box_agnostic = evaluate_map(truths, dts, "box", class_agnostic=True)
 
     # Per-fruit errors on matched pairs.

@@ -7,8 +7,25 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from .network import FruitNet, count_flops, count_params
+from .refiner import PoleRefiner
+
+
+def refiner_flops(refiner: PoleRefiner) -> int:
+    """FLOPs of the refiner on one fruit (2 × MACs, as for the detector)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from . import crops
+    from .refiner import IN_CHANNELS
+
+    was_training = refiner.training
+    refiner.eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        refiner(torch.zeros(1, IN_CHANNELS, crops.SIZE, crops.SIZE))
+    refiner.train(was_training)
+    return int(fc.get_total_flops())
 
 
 def latency_ms(model: FruitNet, size: int = 640, runs: int = 30, warmup: int = 5) -> dict[str, float]:
@@ -26,31 +43,54 @@ def latency_ms(model: FruitNet, size: int = 640, runs: int = 30, warmup: int = 5
     return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs}
 
 
-def predict_latency_ms(model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3) -> dict[str, float]:
-    """Median and p95 wall time of a whole ``Predictor.predict`` of one image (letterbox,
-    every pyramid level the weights use, decoding, NMS): what a user waits for."""
+#: Render 5 of seed 20261212 holds five fruits (a busy image: renders average 2.6, and the
+#: second stage costs per fruit); render 1 holds two.
+BUSY_IMAGE, TYPICAL_IMAGE = 5, 1
+
+
+def probe_image(shape: tuple[int, int] = (640, 640), index: int = BUSY_IMAGE) -> NDArray[np.uint8]:
+    """A rendered orchard image (render ``index`` of seed 20261212), else noise."""
+    try:
+        from dfpe.synth.render import render_sample
+
+        return render_sample(20261212, index, (shape[1], shape[0])).image
+    except ImportError:  # pragma: no cover - the renderer ships with the library
+        return (np.random.default_rng(0).random((*shape, 3)) * 255).astype(np.uint8)
+
+
+def predict_latency_ms(
+    model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3,
+    refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE,
+) -> dict[str, float]:
+    """Median and p95 wall time of a whole ``Predictor.predict`` of one rendered image
+    (letterbox, every pyramid level the weights use, decoding, NMS, the refiner on every
+    fruit it finds): what a user waits for."""
     from .predict import Predictor
 
-    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"))
-    img = (np.random.default_rng(0).random((*shape, 3)) * 255).astype(np.uint8)
+    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner)
+    img = probe_image(shape, image_index)
+    fruits = int((pred.predict([img])[0].scores >= 0.3).sum())
     times = []
     for i in range(warmup + runs):
         t = time.perf_counter()
         pred.predict([img])
         if i >= warmup:
             times.append((time.perf_counter() - t) * 1000)
-    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs}
+    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs, "fruits": fruits}
 
 
 def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, threads: int | None = None) -> dict[str, Any]:
     if threads:
         torch.set_num_threads(threads)
+    refiner: PoleRefiner | None = None
     if model == "new":
         net, meta = FruitNet(), {}
     else:
-        from .io import load_model, resolve
+        from .io import load_model, load_refiner, resolve
 
         net, meta = load_model(model)
+        found = load_refiner(model)
+        refiner = found[0] if found else None
         model = str(resolve(model))
     flops = count_flops(net, (size, size))
     out: dict[str, Any] = {
@@ -63,12 +103,18 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
         "threads": torch.get_num_threads(),
         "config": net.config.to_dict(),
     }
+    if refiner is not None:
+        out["refiner"] = {
+            "params": count_params(refiner),
+            "gflops_per_fruit": refiner_flops(refiner) / 1e9,
+            "config": refiner.config.to_dict(),
+        }
     if latency_runs:
         out["latency_ms"] = latency_ms(net, size, latency_runs)
     if meta.get("fruit_px"):
         out["fruit_px"] = [float(v) for v in meta["fruit_px"]]
         if latency_runs:
-            out["predict_latency_ms"] = predict_latency_ms(net, meta, (size, size), latency_runs)
+            out["predict_latency_ms"] = predict_latency_ms(net, meta, (size, size), latency_runs, refiner=refiner)
     infer = meta.get("infer_size")
     if infer:
         out["infer_size"] = int(infer)

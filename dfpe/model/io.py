@@ -5,13 +5,16 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from dfpe.errors import FormatError
 
 from .network import FruitNet, NetConfig
+
+if TYPE_CHECKING:
+    from .refiner import PoleRefiner
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.pt"
@@ -51,6 +54,22 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise FormatError(path, f"not a DFPE FruitNet checkpoint (expected format {FORMAT!r})")
     return blob
+
+
+def load_refiner(path: str | Path) -> tuple["PoleRefiner", dict[str, Any]] | None:
+    """The checkpoint's pole refiner (eval mode) and its metadata, or None if it has none."""
+    from .refiner import PoleRefiner, RefinerConfig
+
+    blob = load_checkpoint(path).get("refiner")
+    if blob is None:
+        return None
+    try:
+        model = PoleRefiner(RefinerConfig.from_dict(blob["config"]))
+        model.load_state_dict(blob["model"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        raise FormatError(resolve(path), f"refiner weights do not fit the refiner: {exc}") from None
+    model.eval()
+    return model, dict(blob.get("meta", {}))
 
 
 def load_model(path: str | Path) -> tuple[FruitNet, dict[str, Any]]:

@@ -74,3 +74,26 @@ def plot_errors_by_yaw(report: dict[str, Any], out: str | Path, bars: tuple[floa
     ax.set_ylabel("error (degrees)")
     ax.set_title("detector pose errors by true |yaw|")
     return _finish(fig, [ax], out)
+
+
+def plot_refiner_history(history: Sequence[dict[str, Any]], out: str | Path) -> Path:
+    """The refiner's training losses (left) and its crop-level validation (right: pole error
+    against the detector-like guess it was given, box IoU), by training minutes."""
+    plt = _pyplot()
+    minutes = np.array([h["elapsed_s"] for h in history]) / 60
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    for key in ("loss", "kp", "heat", "box"):
+        if all(key in h for h in history):
+            ax[0].plot(minutes, [h[key] for h in history], label=key)
+    ax[0].set_yscale("log")
+    ax[0].set_title("training loss")
+    val = [h for h in history if "oks50" in h]
+    vm = np.array([h["elapsed_s"] for h in val]) / 60
+    for key, label in (("oks50", "share at tight OKS ≥ 0.5"), ("box_iou", "box IoU"), ("prior_box_iou", "IoU of the guessed boxes")):
+        ax[1].plot(vm, [h[key] for h in val], marker=".", label=label)
+    ax[1].plot(vm, [1 - 10 * h["kp_err_median"] for h in val], marker=".", label="1 − 10 × median pole error (fraction of diagonal)")
+    ax[1].plot(vm, [1 - 10 * h["prior_err_median"] for h in val], ls=":", color="grey", label="the same for the guesses it is given")
+    ax[1].set_title("validation on crops")
+    for a in ax:
+        a.set_xlabel("training minutes")
+    return _finish(fig, ax, out)

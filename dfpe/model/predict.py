@@ -5,6 +5,9 @@ diagonals they saw) predict over an image pyramid, SNIP-style: each level keeps 
 whose size there lies in the band, so every fruit is judged at the size the network knows
 (the finest level keeps the small ones, the coarsest the large ones); the levels are
 merged by NMS. Other weights predict at one letterbox size.
+
+Weights with a pole refiner (a second stage, :mod:`refiner`) then re-read every confident
+fruit from its own crop: its poles and its box.
 """
 
 from __future__ import annotations
@@ -18,8 +21,10 @@ from numpy.typing import NDArray
 
 from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
-from .io import load_model
+from .io import load_model, load_refiner
 from .network import FruitNet
+from .refine import RefineSettings, refine
+from .refiner import PoleRefiner
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
@@ -44,13 +49,29 @@ class Predictor:
         nms_iou: float = 0.6,
         fruit_px: tuple[float, float] | None = None,
         max_side: int = MAX_SIDE,
+        refiner: PoleRefiner | None = None,
+        refine: bool = True,
+        refine_settings: RefineSettings | None = None,
     ) -> None:
+        """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one."""
+        ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
         else:
             self.model, self.meta = load_model(model)
+            if refiner is None and refine and (found := load_refiner(model)) is not None:
+                refiner, ref_meta = found
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model.to(self.device).eval()
+        #: The second stage, or None (detector readings only).
+        self.refiner = refiner.to(self.device).eval() if refine and refiner is not None else None
+        stored = ref_meta.get("settings")
+        try:
+            self.refine_settings = refine_settings or (RefineSettings(**stored) if isinstance(stored, dict) else RefineSettings())
+        except TypeError as exc:
+            from dfpe.errors import FormatError
+
+            raise FormatError(Path(str(model)), f"the refiner's stored settings are not understood: {exc}") from None
         #: The weights say at which size they were validated (their training zoom).
         self.size = int(size or self.meta.get("infer_size", DEFAULT_SIZE))
         self.score_threshold = score_threshold
@@ -106,8 +127,12 @@ class Predictor:
         self.model.eval()
         try:
             if self.fruit_px is None:
-                return self._forward(images, [self.size] * len(images))
-            return self._predict_pyramid(images)
+                dets = self._forward(images, [self.size] * len(images))
+            else:
+                dets = self._predict_pyramid(images)
+            if self.refiner is not None:
+                dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
+            return dets
         finally:
             self.model.train(was_training)
 

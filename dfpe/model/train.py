@@ -124,10 +124,14 @@ def train(
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = FruitNet(net)
+    #: A refiner stored with the initial weights travels on into every checkpoint of the run.
+    carried: dict[str, Any] = {}
     if init is not None:
         blob = load_checkpoint(init)
         model = FruitNet(NetConfig.from_dict(blob["config"]))
         model.load_state_dict(blob["model"])
+        if "refiner" in blob:
+            carried["refiner"] = blob["refiner"]
     model.to(device, memory_format=torch.channels_last)  # ~15 % faster convolutions on CPU
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = ModelEMA(model, cfg.ema_decay)
@@ -140,6 +144,8 @@ def train(
         ema.updates = blob["ema_updates"]
         opt.load_state_dict(blob["optimizer"])
         start_epoch, it, history, best = blob["epoch"] + 1, blob["iteration"], blob["history"], blob["best"]
+        if "refiner" in blob:
+            carried["refiner"] = blob["refiner"]
     total_epochs = cfg.epochs + cfg.final_epochs
     sizes = [cfg.size] * cfg.epochs + [cfg.final_size or cfg.size] * cfg.final_epochs
     steps_per_epoch = {s: math.ceil(len(train_samples) / cfg.batch) for s in set(sizes)}
@@ -206,10 +212,10 @@ def train(
             "history": history,
             "best": max(best, score),
         }
-        save_checkpoint(last, ema.ema, info, train_state)
+        save_checkpoint(last, ema.ema, info, {**train_state, **carried})
         if score > best:
             best = score
-            save_checkpoint(out_dir / "best.pt", ema.ema, info)
+            save_checkpoint(out_dir / "best.pt", ema.ema, info, carried or None)
         if stopped_early:
             break
     return {"history": history, "wall_s": elapsed_before + time.perf_counter() - t_start, "stopped_early": stopped_early}
