@@ -184,7 +184,7 @@ def test_train_refiner_then_eval_with_and_without_it(setup: tuple[Path, Path], t
     assert res.exit_code == 0, res.output
     found = load_refiner(out / "model.pt")
     assert found is not None and found[1]["history"][-1]["step"] == 4
-    assert found[1]["command"].startswith("dfpe train-refiner")
+    assert found[1]["train_fruits"] > 0 and found[1]["trained_on"] == [str(synth)]
     assert (out / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     reports = {}
     for flag in ("--refine", "--no-refine"):
@@ -193,7 +193,12 @@ def test_train_refiner_then_eval_with_and_without_it(setup: tuple[Path, Path], t
         reports[flag] = json.loads(res.stdout)
     # The refiner moves poles and boxes, never the detections themselves or their orientation.
     assert reports["--refine"]["matched"]["detections"] == reports["--no-refine"]["matched"]["detections"]
-    assert reports["--refine"]["matched"]["stem_error_frac_diag"] != reports["--no-refine"]["matched"]["stem_error_frac_diag"]
+    from dfpe.imageio import read_image
+    from dfpe.model.predict import Predictor
+
+    img = read_image(sorted((synth / "images").iterdir())[0])
+    with_it, alone = (Predictor(out / "model.pt", refine=r, device="cpu").predict([img])[0] for r in (True, False))
+    assert len(with_it) == len(alone) > 0 and not (with_it.kps == alone.kps).all()
     res = runner.invoke(app, ["model-info", str(out / "model.pt"), "--json", "--runs", "1", "--size", "256"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["refiner"]["params"] > 0
