@@ -146,7 +146,7 @@ def refiner_loss(out: dict[str, Tensor], b: dict[str, Tensor]) -> tuple[Tensor, 
     lab = (b["state"] > 0).float()
     kp = ((out["kps"] - b["kps"]).abs().sum(-1) * lab).sum() / lab.sum().clamp(min=1) / crops.SIZE
     prob = out["prob"]
-    hh, ww = prob.shape[2:]
+    ww = prob.shape[3]
     cell = crops.SIZE / ww
     g = (torch.arange(ww, dtype=prob.dtype) + 0.5) * cell
     d2 = (g[None, None, None, :] - b["kps"][..., 0, None, None]) ** 2 + (g[None, None, :, None] - b["kps"][..., 1, None, None]) ** 2
