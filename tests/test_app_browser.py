@@ -305,6 +305,7 @@ def test_export_writes_files(env, tmp_path):
     button.click()
     wait_for(lambda: (out / "data.yaml").exists() or any(out.rglob("*.txt")), timeout=60, what="the YOLO export")
     wait_for(lambda: "exported as yolo" in panel.result.content, what="the export report")
+    assert panel.bar.value == 100.0  # the bar was driven to the end
     shot(page, "11_export")
 
 

@@ -155,8 +155,10 @@ def test_export_labelme_round_trip_and_which(tmp_path: Path) -> None:
 def test_export_yolo_and_coco(tmp_path: Path) -> None:
     folder = make_folder(tmp_path / "sample", n=4)
     with Project.open(folder) as p:
-        r = p.export("yolo", tmp_path / "yolo", which="alice", progress=False, val_fraction=0.5)
+        calls: list[tuple[int, int]] = []
+        r = p.export("yolo", tmp_path / "yolo", which="alice", progress=False, val_fraction=0.5, on_progress=lambda d, t: calls.append((d, t)))
         assert r.exported == 4 and not r.skipped
+        assert calls == [(1, 4), (2, 4), (3, 4), (4, 4), (4, 4)]  # per image, then once at the end
         labels = sorted((tmp_path / "yolo" / "labels").rglob("*.txt"))
         assert len(labels) == 4 and all(len(f.read_text().splitlines()) == 2 for f in labels)
         assert (tmp_path / "yolo" / "data.yaml").is_file()

@@ -40,17 +40,20 @@ class ExportPanel(Panel):
                 return
             which = self.s.annotator
         out = self._target()
+        self.bar.value = 0.0
         self.bar.visible = True
-        self.bar.value = 100.0
         self.go.disabled = True
         self._thread = threading.Thread(target=self._run, args=(self.fmt.value, out, which), daemon=True)
         self._thread.start()
+
+    def _progress(self, done: int, total: int) -> None:
+        self.bar.value = 100.0 * done / max(total, 1)
 
     def _run(self, fmt: str, out: Path, which: str) -> None:
         s = self.s
         note = s.client.add_notification("Exporting", f"{fmt} → {out}", loading=True, with_close_button=False)
         try:
-            report = s.project.export(fmt, out, which=which, progress=False)
+            report = s.project.export(fmt, out, which=which, progress=False, on_progress=self._progress)
             text = str(report)
             self.result.content = f"✓ {text}"
             note.title, note.body, note.loading, note.with_close_button = "Exported", f"{text}", False, True

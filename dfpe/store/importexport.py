@@ -21,7 +21,7 @@ an empty label file would teach a detector that the image holds no fruit.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -290,8 +290,11 @@ class ImportExportMixin(StoreBase):
                 yield ExportItem(id_, path, Path(os.path.normpath(self.root / path)), w, h, sha, grp, ann, prov, payload)
 
     def export(self, to: str, out: str | Path, which: str = "consensus", progress: bool = True,
-               **options: Any) -> ExportReport:
+               on_progress: Callable[[int, int], None] | None = None, **options: Any) -> ExportReport:
         """Write the project's annotations as ``to`` = "yolo" | "labelme" | "coco" under ``out``.
+
+        ``on_progress(done, total)`` is called as images are read for writing (``total``:
+        the project's images), and once more with ``done == total`` at the end: a GUI's bar.
 
         Options: yolo — ``val_fraction`` (0.2), ``single_class`` (False), ``images``
         ("link" | "copy"); labelme — ``embed_image`` (False), one JSON per image mirroring
@@ -312,6 +315,8 @@ class ImportExportMixin(StoreBase):
         report = ExportReport(str(out), to, which)
         total = self.image_count()
         items = self.export_items(which, report)
+        if on_progress is not None:
+            items = _reporting(items, on_progress, total)
         if to == "yolo":  # the YOLO writer shows its own progress
             _export_yolo(items, out, report, options, progress)
         else:
@@ -322,6 +327,8 @@ class ImportExportMixin(StoreBase):
                 _export_coco(items, out, report, options)
         with self.db.write() as conn:
             audit(conn, "export", detail={"to": to, "out": str(out), "which": which, "exported": report.exported})
+        if on_progress is not None:
+            on_progress(total, total)
         return report
 
 
@@ -397,6 +404,15 @@ def _progress(items, enabled: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(items, desc=desc, unit="file")
+
+
+def _reporting(items, on_progress: Callable[[int, int], None], total: int):
+    """``items`` passed through, telling ``on_progress`` how many have gone (each 1 % or so)."""
+    step = max(total // 100, 1)
+    for done, it in enumerate(items, 1):
+        yield it
+        if done % step == 0:
+            on_progress(min(done, total), total)
 
 
 def _progress_iter(items, enabled: bool, total: int, desc: str):
