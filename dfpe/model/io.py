@@ -56,6 +56,17 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return blob
 
 
+def _build(blob: dict[str, Any], make: Any, path: str | Path, what: str) -> tuple[Any, dict[str, Any]]:
+    """``make(config dict)`` → a module loaded with the blob's state, in eval mode, and its meta."""
+    try:
+        model = make(blob["config"])
+        model.load_state_dict(blob["model"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        raise FormatError(resolve(path), f"{what}: {exc}") from None
+    model.eval()
+    return model, dict(blob.get("meta", {}))
+
+
 def load_refiner(path: str | Path) -> tuple["PoleRefiner", dict[str, Any]] | None:
     """The checkpoint's pole refiner (eval mode) and its metadata, or None if it has none."""
     from .refiner import PoleRefiner, RefinerConfig
@@ -63,22 +74,9 @@ def load_refiner(path: str | Path) -> tuple["PoleRefiner", dict[str, Any]] | Non
     blob = load_checkpoint(path).get("refiner")
     if blob is None:
         return None
-    try:
-        model = PoleRefiner(RefinerConfig.from_dict(blob["config"]))
-        model.load_state_dict(blob["model"])
-    except (TypeError, RuntimeError, KeyError) as exc:
-        raise FormatError(resolve(path), f"refiner weights do not fit the refiner: {exc}") from None
-    model.eval()
-    return model, dict(blob.get("meta", {}))
+    return _build(blob, lambda c: PoleRefiner(RefinerConfig.from_dict(c)), path, "refiner weights do not fit the refiner")
 
 
 def load_model(path: str | Path) -> tuple[FruitNet, dict[str, Any]]:
     """The network in eval mode and its metadata."""
-    blob = load_checkpoint(path)
-    try:
-        model = FruitNet(NetConfig.from_dict(blob["config"]))
-        model.load_state_dict(blob["model"])
-    except (TypeError, RuntimeError, KeyError) as exc:
-        raise FormatError(resolve(path), f"weights do not fit the network: {exc}") from None
-    model.eval()
-    return model, dict(blob.get("meta", {}))
+    return _build(load_checkpoint(path), lambda c: FruitNet(NetConfig.from_dict(c)), path, "weights do not fit the network")
