@@ -11,6 +11,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
+import torch
 
 from dfpe.model.data import Sample
 
@@ -70,3 +72,13 @@ def write_standin(out: Path, count: int, seed: int = 0, size: int = 256) -> list
         s.image = p
         samples.append(s)
     return samples
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One torch thread for a test module that imports this: on a busy 2-core machine two
+    threads wait on each other (3x slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

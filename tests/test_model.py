@@ -21,16 +21,7 @@ from dfpe.model.targets import encode
 from dfpe.schema import Annotation, Fruit, ImageRecord
 
 sys.path.insert(0, str(Path(__file__).parent))
-from model_standin import write_standin  # noqa: E402
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a busy 2-core machine two threads wait on each other (3x slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
+from model_standin import one_torch_thread, write_standin  # noqa: E402, F401 (the fixture applies to this module)
 
 TINY = NetConfig(widths=(8, 16, 24, 32, 48), blocks=(1, 1, 1), neck=24, neck4=16)
 

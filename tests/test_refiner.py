@@ -30,18 +30,10 @@ from dfpe.model.refiner import PoleRefiner, RefinerConfig
 from dfpe.schema import Annotation, ImageRecord
 
 sys.path.insert(0, str(Path(__file__).parent))
-from model_standin import write_standin  # noqa: E402
+from model_standin import one_torch_thread, write_standin  # noqa: E402, F401 (the fixture applies to this module)
 
 TINY_NET = NetConfig(widths=(8, 16, 24, 32, 48), blocks=(1, 1, 1), neck=24, neck4=16)
 TINY = RefinerConfig(widths=(8, 16, 24, 32), blocks=(1, 1), head=16)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

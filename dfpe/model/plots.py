@@ -32,17 +32,22 @@ def _finish(fig: Any, axes: Any, out: str | Path) -> Path:
     return out
 
 
+def _losses(ax: Any, history: Sequence[dict[str, Any]], minutes: Any, keys: Sequence[str], title: str) -> None:
+    """The loss terms every record has, on a log scale."""
+    for key in keys:
+        if all(key in h for h in history):
+            ax.plot(minutes, [h[key] for h in history], label=key)
+    ax.set_yscale("log")
+    ax.set_title(title)
+
+
 def plot_history(history: Sequence[dict[str, Any]], out: str | Path) -> Path:
     """Training losses (left), validation keypoint mAP and orientation accuracy (middle),
     validation roll and yaw medians (right), against training minutes."""
     plt = _pyplot()
     minutes = np.array([h["elapsed_s"] for h in history]) / 60
     fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
-    for key in ("loss", "kp", "orient", "pol", "near", "vis"):
-        if all(key in h for h in history):
-            ax[0].plot(minutes, [h[key] for h in history], label=key)
-    ax[0].set_yscale("log")
-    ax[0].set_title("training loss (per epoch)")
+    _losses(ax[0], history, minutes, ("loss", "kp", "orient", "pol", "near", "vis"), "training loss (per epoch)")
     val = [h for h in history if "score" in h]
     vm = np.array([h["elapsed_s"] for h in val]) / 60
     for key, label in (("mAP50_P", "keypoint mAP50 (tight σ)"), ("mAP50_B", "box mAP50 (front/back classes)"), ("orient_acc", "orientation accuracy")):
@@ -82,11 +87,7 @@ def plot_refiner_history(history: Sequence[dict[str, Any]], out: str | Path) -> 
     plt = _pyplot()
     minutes = np.array([h["elapsed_s"] for h in history]) / 60
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    for key in ("loss", "kp", "heat", "box"):
-        if all(key in h for h in history):
-            ax[0].plot(minutes, [h[key] for h in history], label=key)
-    ax[0].set_yscale("log")
-    ax[0].set_title("training loss")
+    _losses(ax[0], history, minutes, ("loss", "kp", "heat", "box"), "training loss")
     val = [h for h in history if "oks50" in h]
     vm = np.array([h["elapsed_s"] for h in val]) / 60
     for key, label in (("oks50", "share at tight OKS ≥ 0.5"), ("box_iou", "box IoU"), ("prior_box_iou", "IoU of the guessed boxes")):

@@ -27,6 +27,7 @@ from torch import Tensor
 from . import crops
 from .data import Sample, load_rgb
 from .refiner import PoleRefiner, RefinerConfig
+from .train import ModelEMA
 
 #: Detector-like errors drawn for the prior keypoints (per coordinate, fraction of the box
 #: diagonal): Laplace of scale ``PRIOR_NOISE``, for a share ``PRIOR_OUTLIER`` of points
@@ -234,13 +235,11 @@ def train_refiner(
     torch.manual_seed(cfg.seed)
     model = init if init is not None else PoleRefiner(RefinerConfig())
     model.train()
-    ema = copy.deepcopy(model).eval()
-    for p in ema.parameters():
-        p.requires_grad_(False)
+    ema = ModelEMA(model, cfg.ema_decay, ramp=200.0)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     history: list[dict[str, float]] = []
-    best, best_state = -math.inf, copy.deepcopy(ema.state_dict())
+    best, best_state = -math.inf, copy.deepcopy(ema.ema.state_dict())
     t0 = time.perf_counter()
     last_val = t0
     step, sums, count = 0, {}, 0
@@ -252,11 +251,11 @@ def train_refiner(
         if done or (val_bank is not None and time.perf_counter() - last_val >= cfg.val_every_s):
             rec: dict[str, float] = {"step": step, "elapsed_s": elapsed, **{k: v / max(count, 1) for k, v in sums.items()}}
             if val_bank is not None:
-                rec.update(evaluate_bank(ema, val_bank))
+                rec.update(evaluate_bank(ema.ema, val_bank))
             history.append(rec)
             score = rec.get("oks50", -rec.get("loss", 0.0)) + rec.get("box_iou", 0.0)
             if score > best:
-                best, best_state = score, copy.deepcopy(ema.state_dict())
+                best, best_state = score, copy.deepcopy(ema.ema.state_dict())
             if progress:
                 tqdm.write("refiner " + ", ".join(f"{k} {v:.4g}" for k, v in rec.items()))
             sums, count, last_val = {}, 0, time.perf_counter()
@@ -274,13 +273,7 @@ def train_refiner(
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
-        with torch.no_grad():
-            d = cfg.ema_decay * (1 - math.exp(-(step + 1) / 200))
-            for e, m in zip(ema.state_dict().values(), model.state_dict().values()):
-                if e.dtype.is_floating_point:
-                    e.mul_(d).add_(m.detach(), alpha=1 - d)
-                else:
-                    e.copy_(m)
+        ema.update(model)
         step += 1
         parts["loss"] = float(loss.detach())
         for k, v in parts.items():
@@ -289,8 +282,8 @@ def train_refiner(
         bar.update(1)
         bar.set_postfix(loss=f"{sums['loss'] / count:.3f}", kp=f"{sums['kp'] / count:.4f}")
     bar.close()
-    ema.load_state_dict(best_state)
-    return ema, history
+    ema.ema.load_state_dict(best_state)
+    return ema.ema, history
 
 
 def save_with_refiner(detector: str | Path, refiner: PoleRefiner, path: Path, meta: dict[str, Any]) -> None:

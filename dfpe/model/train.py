@@ -70,17 +70,18 @@ class EpochSampler(torch.utils.data.Sampler[int]):
 class ModelEMA:
     """Exponential moving average of weights (with Ultralytics' ramp-up of the decay)."""
 
-    def __init__(self, model: torch.nn.Module, decay: float, updates: int = 0) -> None:
+    def __init__(self, model: torch.nn.Module, decay: float, updates: int = 0, ramp: float = 500.0) -> None:
         self.ema = copy.deepcopy(model).eval()
         for p in self.ema.parameters():
             p.requires_grad_(False)
         self.decay = decay
         self.updates = updates
+        self.ramp = ramp  #: updates over which the decay rises to ``decay``
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
         self.updates += 1
-        d = self.decay * (1 - math.exp(-self.updates / 500))
+        d = self.decay * (1 - math.exp(-self.updates / self.ramp))
         msd = model.state_dict()
         for k, v in self.ema.state_dict().items():
             if v.dtype.is_floating_point:
