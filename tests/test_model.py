@@ -81,6 +81,18 @@ def test_train_loop_checkpoints_resume_and_determinism(tmp_path: Path, standin: 
     assert r3["history"][:2] == r1["history"]
 
 
+def test_bfloat16_training_is_finite_deterministic_and_differs_from_float32(tmp_path: Path, standin: list[Sample]) -> None:
+    from dfpe.model.train import TrainConfig, train
+
+    runs = {}
+    for name, precision in (("a", "bf16"), ("b", "bf16"), ("c", "fp32")):
+        cfg = TrainConfig(epochs=2, batch=4, size=128, workers=0, warmup_iters=2, seed=7, precision=precision)
+        runs[name] = [h["loss"] for h in train(standin, [], tmp_path / name, cfg, net=TINY, progress=False)["history"]]
+    assert np.isfinite(runs["a"]).all() and runs["a"] == runs["b"]
+    assert runs["a"] != runs["c"]  # the autocast really ran
+    assert runs["a"][-1] < runs["a"][0]
+
+
 def test_same_run_with_a_loader_worker(tmp_path: Path, standin: list[Sample]) -> None:
     """Augmentation draws come from (seed, epoch, image): a worker process changes nothing."""
     from dfpe.model.train import TrainConfig, train

@@ -211,3 +211,11 @@ def test_train_refiner_names_a_missing_detector(setup: tuple[Path, Path], tmp_pa
     _, synth = setup
     res = runner.invoke(app, ["train-refiner", str(synth), "--detector", str(tmp_path / "nope.pt"), "--steps", "1", "--out", str(tmp_path / "o")])
     assert res.exit_code == 1 and "nope.pt" in res.output
+
+
+def test_an_unknown_precision_is_refused_before_any_work(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    model, synth = setup
+    for cmd in (["train-refiner", str(synth), "--detector", str(model)], ["train", str(synth)]):
+        res = runner.invoke(app, [*cmd, "--precision", "fp16", "--out", str(tmp_path / "o")])
+        assert res.exit_code == 1 and "--precision must be one of fp32, bf16, got 'fp16'" in res.output
+    assert not (tmp_path / "o").exists()

@@ -120,6 +120,33 @@ def test_training_a_few_steps_reduces_the_loss(standin: list[Sample]) -> None:
         assert torch.equal(a, b)
 
 
+def test_bfloat16_training_learns_and_keeps_float32_coordinates(standin: list[Sample]) -> None:
+    from dfpe.model.precision import autocast
+
+    bank = build_bank(standin, progress=False)
+    gen = torch.Generator().manual_seed(1)
+    fixed = make_batch(bank, torch.arange(min(len(bank), 16)), gen, augment=False)
+    model = _seeded(TINY).eval()
+    with torch.no_grad():
+        before = float(refiner_loss(model(fixed["x"]), fixed)[0])
+        full = model(fixed["x"])
+        with autocast("bf16", "cpu"):
+            half = model(fixed["x"])
+    # The convolutions ran in bfloat16, the soft-argmaxes in float32: coordinates stay float32
+    # and within a small fraction of a view pixel of the float32 pass.
+    assert half["kps"].dtype == torch.float32 and half["box"].dtype == torch.float32
+    assert not torch.equal(half["kps"], full["kps"])
+    assert (half["kps"] - full["kps"]).abs().max() < 0.5 and (half["box"] - full["box"]).abs().max() < 0.5
+    cfg = RefinerTrainConfig(batch=16, lr=5e-3, max_steps=200, time_limit_s=600, val_every_s=1e9, precision="bf16")
+    model, hist = train_refiner(bank, bank, cfg, init=model.train(), progress=False)
+    with torch.no_grad():
+        after = float(refiner_loss(model(fixed["x"]), fixed)[0])
+    assert after < before * 0.7, (before, after)
+    assert np.isfinite(hist[-1]["loss"]) and 0 <= hist[-1]["oks50"] <= 1
+    with pytest.raises(ValueError, match="precision must be one of fp32, bf16"):
+        autocast("fp16", "cpu")  # type: ignore[arg-type]
+
+
 def _seeded(cfg: RefinerConfig) -> PoleRefiner:
     torch.manual_seed(7)
     return PoleRefiner(cfg)

@@ -5,17 +5,31 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+if TYPE_CHECKING:
+    from dfpe.model.precision import Precision
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' for the shipped weights.")]
 
 
+PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice the steps per minute on a CPU with AVX-512 BF16."
+
+
 def _fail(msg: str) -> None:
     print(f"error: {msg}", file=sys.stderr)
     raise typer.Exit(code=1)
+
+
+def _precision(value: str) -> Precision:
+    from dfpe.model.precision import PRECISIONS
+
+    if value not in PRECISIONS:
+        _fail(f"--precision must be one of {', '.join(PRECISIONS)}, got {value!r}")
+    return value  # type: ignore[return-value]
 
 
 def model_info(
@@ -87,6 +101,7 @@ def train(
     infer_size: Annotated[int, typer.Option(help="Inference size stored with the weights (and used to validate); unused with --fruit-px.")] = 416,
     fruit_px: Annotated[tuple[float, float] | None, typer.Option(help="Fruit-centred views: box diagonals LO HI (px) one fruit per view is scaled to; the weights then predict over an image pyramid.")] = None,
     fruit_centred: Annotated[float, typer.Option(help="Share of fruit-centred views when --fruit-px is given (the rest use --zoom).")] = 1.0,
+    precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
 ) -> None:
     """Train the detector (from scratch, or fine-tune with --init default) on labelled images."""
     import numpy as np
@@ -98,6 +113,7 @@ def train(
     from dfpe.model.train import train as run_train
     from dfpe.model.validate import make_validator
 
+    prec = _precision(precision)
     try:
         if init is not None and fruit_px is None:  # fine-tuning keeps the views (and pyramid) of its weights
             from dfpe.model.io import load_model
@@ -120,7 +136,7 @@ def train(
     cfg = TrainConfig(
         epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
         final_size=final_size, final_epochs=final_epochs, threads=threads, val_every=val_every,
-        time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(
+        precision=prec, time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(
             scale=zoom, **({"fruit_centred": fruit_centred, "fruit_px": fruit_px} if fruit_px else {})
         ),
     )
@@ -154,6 +170,7 @@ def train_refiner(
     val_every: Annotated[float, typer.Option(help="Validate every this many minutes.")] = 1.5,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
     init: Annotated[bool, typer.Option(help="Start from the detector file's own refiner, if it has one (fine-tuning).")] = False,
+    precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
 ) -> None:
     """Train the pole refiner, the second stage that re-reads each detected fruit from its crop."""
     from dfpe.errors import DfpeError
@@ -164,6 +181,7 @@ def train_refiner(
 
     from dfpe.model.io import load_model
 
+    prec = _precision(precision)
     try:
         load_model(detector)  # a bad detector file is named before any training, not after
         start = load_refiner(detector) if init else None
@@ -177,7 +195,8 @@ def train_refiner(
     except (DfpeError, ValueError) as exc:
         _fail(str(exc))
     print(f"refiner: {len(train_bank)} training fruits, {len(val_bank) if val_bank else 0} validation fruits", file=sys.stderr)
-    cfg = RefinerTrainConfig(batch=batch, lr=lr, seed=seed, time_limit_s=time_limit * 60, max_steps=steps, val_every_s=val_every * 60, threads=threads)
+    cfg = RefinerTrainConfig(batch=batch, lr=lr, seed=seed, time_limit_s=time_limit * 60, max_steps=steps, val_every_s=val_every * 60, threads=threads,
+                             precision=prec)
     model, history = run(train_bank, val_bank, cfg, init=start[0] if start else None)
     meta = {"trained_on": [str(d) for d in data], "train_fruits": len(train_bank), "command": " ".join(["dfpe", *sys.argv[1:]]),
             "train_config": cfg.to_dict(), "history": history}

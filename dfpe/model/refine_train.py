@@ -26,6 +26,7 @@ from torch import Tensor
 
 from . import crops
 from .data import Sample, load_rgb
+from .precision import Precision, as_float, autocast
 from .refiner import PoleRefiner, RefinerConfig
 from .train import ModelEMA
 
@@ -213,6 +214,7 @@ class RefinerTrainConfig:
     val_every_s: float = 90.0
     ema_decay: float = 0.999
     threads: int | None = None
+    precision: Precision = "fp32"  #: "bf16": bfloat16 autocast for the forward pass
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -267,8 +269,9 @@ def train_refiner(
             g["lr"] = lr
         idx = torch.randint(len(train_bank), (cfg.batch,), generator=gen)
         b = make_batch(train_bank, idx, gen)
-        out = model(b["x"].contiguous(memory_format=torch.channels_last))
-        loss, parts = refiner_loss(out, b)
+        with autocast(cfg.precision, "cpu"):
+            out = model(b["x"].contiguous(memory_format=torch.channels_last))
+        loss, parts = refiner_loss(as_float(out), b)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)

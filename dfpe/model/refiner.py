@@ -69,7 +69,7 @@ class PoleRefiner(nn.Module):
         c8 = self.s8(c4)
         p = self.fuse4(self.lat4(c4) + F.interpolate(self.lat8(c8), scale_factor=2.0, mode="nearest"))
         p = self.fuse2(self.lat2(c2) + F.interpolate(p, scale_factor=2.0, mode="nearest"))
-        heat = self.heat(p)  # N×2×h×w
+        heat = self.heat(p).float()  # N×2×h×w; the soft-argmaxes run in float32 even under autocast
         n, k, hh, ww = heat.shape
         prob = heat.reshape(n, k, -1).softmax(-1).reshape(n, k, hh, ww)
         stride = crops.SIZE / ww
@@ -77,7 +77,7 @@ class PoleRefiner(nn.Module):
         gy = (torch.arange(hh, dtype=heat.dtype, device=heat.device) + 0.5) * stride
         kps = torch.stack([(prob.sum(2) * gx).sum(-1), (prob.sum(3) * gy).sum(-1)], dim=-1)  # N×2×2
         # Each side: its logits pooled (log-sum-exp) across the other axis, then a 1-D soft-argmax.
-        e = self.edges(p)
+        e = self.edges(p).float()
         ex = torch.logsumexp(e[:, 0::2], dim=2).softmax(-1)  # N×2×w: x1, x2
         ey = torch.logsumexp(e[:, 1::2], dim=3).softmax(-1)  # N×2×h: y1, y2
         sx, sy = (ex * gx).sum(-1), (ey * gy).sum(-1)

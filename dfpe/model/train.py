@@ -23,6 +23,7 @@ from .data import AugmentConfig, Sample, TrainDataset, collate
 from .io import load_checkpoint, save_checkpoint
 from .loss import compute_loss
 from .network import FruitNet, NetConfig
+from .precision import Precision, as_float, autocast
 
 
 @dataclass
@@ -45,6 +46,7 @@ class TrainConfig:
     threads: int | None = None
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     time_limit_s: float | None = None  #: stop cleanly after this much training time
+    precision: Precision = "fp32"  #: "bf16": bfloat16 autocast for the forward pass
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -178,8 +180,9 @@ def train(
             batch = {k: v.to(device) for k, v in batch.items()}
             for g in opt.param_groups:
                 g["lr"] = _lr_at(it, total_iters, cfg, elapsed_before + time.perf_counter() - t_start)
-            out = model(batch["image"].contiguous(memory_format=torch.channels_last))
-            loss, parts = compute_loss(out, batch)
+            with autocast(cfg.precision, device):
+                out = model(batch["image"].contiguous(memory_format=torch.channels_last))
+            loss, parts = compute_loss(as_float(out), batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
