@@ -108,7 +108,7 @@ def main() -> None:
             if infer != 640
             else []
         ),
-        "| YOLO11n-Pose (nc 2, kpt_shape [4,3]) same machine | ~125 ms (figure from the issue; ultralytics is not installed here, not re-measured) |",
+        "| YOLO11n-Pose (nc 2, kpt_shape [4,3]) same machine | measured side by side with ours in section \"yolo_baseline\" (`python -m bench.yolo_baseline`, in a venv that has ultralytics); the issue's figure: ~125 ms |",
     ]
     if refiner is not None:
         r = info["refiner"]

@@ -21,6 +21,7 @@ so that the shared machine's load falls on both alike. Writes the section
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import time
@@ -73,11 +74,14 @@ def main() -> None:
     yolo.model = PoseModel("yolo11n-pose.yaml", nc=2, data_kpt_shape=(4, 3), verbose=False)
     yolo.model.names = {0: "front", 1: "back"}
     ynet = yolo.model.eval()
+    # Its predict() fuses each convolution with its batch norm; time the network the same way.
+    yfused = copy.deepcopy(ynet).fuse(verbose=False).eval()
     net, meta = load_model(args.weights)
     found = load_refiner(args.weights)
     refiner = found[0] if found else None
     ours = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner)
     ours_alone = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"))
+    ours_bf16 = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision="bf16")
 
     sizes = {
         "yolo": {"params": count_params(ynet), "gflops": count_flops(ynet) / 1e9},
@@ -91,7 +95,7 @@ def main() -> None:
     for threads in (2, 1):
         torch.set_num_threads(threads)
         with torch.inference_mode():
-            rows[f"{threads}@network"] = _alternate({"yolo": lambda: ynet(x), "ours": lambda: net(x)}, args.runs)
+            rows[f"{threads}@network"] = _alternate({"yolo": lambda: yfused(x), "ours": lambda: net(x)}, args.runs)
         for label, index in (("busy", BUSY_IMAGE), ("typical", TYPICAL_IMAGE)):
             img = probe_image((640, 640), index)
             bgr = np.ascontiguousarray(img[..., ::-1])  # Ultralytics reads numpy images as BGR
@@ -99,6 +103,7 @@ def main() -> None:
                 "yolo": lambda bgr=bgr: yolo.predict(bgr, imgsz=640, device="cpu", verbose=False),
                 "ours": lambda img=img: ours.predict([img]),
                 "ours_alone": lambda img=img: ours_alone.predict([img]),
+                "ours_bf16": lambda img=img: ours_bf16.predict([img]),
             }
             rows[f"{threads}@{label}"] = _alternate(fns, args.runs)
     torch.set_num_threads(2)
@@ -131,26 +136,28 @@ def main() -> None:
             "alternation on the same rendered 640×640 image, batch 1, CPU. Milliseconds, median / p95."
         ),
         "",
-        "| | YOLO11n-Pose | ours (detector + refiner) | ours, detector alone | ours ÷ YOLO (medians) |",
-        "| --- | --- | --- | --- | --- |",
-        f"| parameters | {sizes['yolo']['params']:,} | {sizes['ours']['params']:,} | {count_params(net):,} | |",
+        "| | YOLO11n-Pose | ours (detector + refiner) | ours ÷ YOLO (medians) | ours, detector alone | ours in bf16 (`--precision bf16`) | ours in bf16 ÷ YOLO |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+        f"| parameters | {sizes['yolo']['params']:,} | {sizes['ours']['params']:,} | | {count_params(net):,} | | |",
         (
             f"| GFLOPs at 640×640 (network; same counter for both) | {sizes['yolo']['gflops']:.2f} | "
-            f"{sizes['ours']['gflops']:.2f} + 0.09 per fruit per refiner reading | {sizes['ours']['gflops']:.2f} | |"
+            f"{sizes['ours']['gflops']:.2f} + 0.09 per fruit per refiner reading | | {sizes['ours']['gflops']:.2f} | | |"
         ),
     ]
     for threads in (2, 1):
         t = "2 threads" if threads == 2 else "1 thread"
         n = rows[f"{threads}@network"]
         lines.append(
-            f"| network forward pass, {t} | {cell(n['yolo'])} | — | {cell(n['ours'])} | {ratio(n['ours'], n['yolo'])} (alone) |"
+            f"| network forward pass (fp32; YOLO's fused as its predict runs it), {t} | {cell(n['yolo'])} | — | "
+            f"{ratio(n['ours'], n['yolo'])} (detector alone) | {cell(n['ours'])} | | |"
         )
         for label in ("typical", "busy"):
             r = rows[f"{threads}@{label}"]
             what = "render 1, two fruits" if label == "typical" else "render 5, a busy image"
             lines.append(
                 f"| whole prediction ({what}: YOLO's `predict`, our `Predictor.predict`), {t} | "
-                f"{cell(r['yolo'])} | {cell(r['ours'])} | {cell(r['ours_alone'])} | {ratio(r['ours'], r['yolo'])} |"
+                f"{cell(r['yolo'])} | {cell(r['ours'])} | {ratio(r['ours'], r['yolo'])} | {cell(r['ours_alone'])} | "
+                f"{cell(r['ours_bf16'])} | {ratio(r['ours_bf16'], r['yolo'])} |"
             )
     lines += [
         "",
@@ -158,7 +165,7 @@ def main() -> None:
             "Whole prediction: for YOLO, its letterbox, forward pass and NMS at 640; for ours, the "
             "letterbox, every pyramid level the weights use (640 + 320 + 160 px), decoding, NMS and "
             'the refiner on every fruit found. The issue\'s goal is "no slower" than YOLO11n-Pose: a ratio '
-            "of at most 1 in the last column."
+            "of at most 1. YOLO runs in float32: its predict offers half precision on CUDA only."
         ),
     ]
     update_section("yolo_baseline", "\n".join(lines))

@@ -346,3 +346,22 @@ def test_shipped_weights_load_and_meet_the_budget() -> None:
     assert found is not None and found[1].get("command", "").startswith("dfpe train-refiner")
     assert count_params(model) + count_params(found[0]) <= 2_650_000
     assert refiner_flops(found[0]) <= 0.2e9  # per fruit and reading
+
+
+def test_bfloat16_prediction_finds_the_same_fruits_at_nearly_the_same_places() -> None:
+    from dfpe.model.evaluate import match
+    from dfpe.model.info import TYPICAL_IMAGE, probe_image
+    from dfpe.model.predict import Predictor
+
+    img = probe_image((640, 640), TYPICAL_IMAGE)
+    full, half = (Predictor("default", device="cpu", precision=p).predict([img])[0] for p in ("fp32", "bf16"))
+    full, half = full.select(full.scores >= 0.3), half.select(half.scores >= 0.3)
+    assert len(full) == len(half) > 0
+    gi, di = match(full.boxes, half.boxes, min_iou=0.9)
+    assert len(gi) == len(full)
+    diag = np.hypot(*(full.boxes[gi, 2:] - full.boxes[gi, :2]).T)
+    assert (np.linalg.norm(full.kps[gi] - half.kps[di], axis=-1) / diag[:, None]).max() < 0.02
+    assert (full.back[gi] == half.back[di]).all()
+    assert not np.array_equal(full.kps[gi], half.kps[di])  # bfloat16 really ran
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Predictor("default", device="cpu", precision="fp16")  # type: ignore[arg-type]

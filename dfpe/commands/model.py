@@ -16,7 +16,8 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' for the shipped weights.")]
 
 
-PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice the steps per minute on a CPU with AVX-512 BF16."
+PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice as fast passes on a CPU with AVX-512 BF16."
+INFER_PRECISION_HELP = "fp32, or bf16: both networks under bfloat16 autocast (about 1.25x faster here, see BENCHMARKS.md)."
 
 
 def _fail(msg: str) -> None:
@@ -232,6 +233,7 @@ def predict(
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
+    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "fp32",
 ) -> None:
     """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals."""
     from tqdm import tqdm
@@ -243,7 +245,7 @@ def predict(
     if into is None and out is None:
         _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
     try:
-        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine)
+        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine, precision=_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     model_name = name or ("default" if model == "default" else Path(model).stem)
@@ -331,6 +333,7 @@ def evaluate(
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
+    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "fp32",
 ) -> None:
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
     from dfpe.errors import DfpeError
@@ -341,7 +344,7 @@ def evaluate(
 
     try:
         items = load_samples(data, progress=not as_json)
-        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine)
+        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine, precision=_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]

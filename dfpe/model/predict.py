@@ -23,6 +23,7 @@ from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
 from .io import load_model, load_refiner
 from .network import FruitNet
+from .precision import Precision, autocast
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
 
@@ -52,8 +53,10 @@ class Predictor:
         refiner: PoleRefiner | None = None,
         refine: bool = True,
         refine_settings: RefineSettings | None = None,
+        precision: Precision = "fp32",
     ) -> None:
-        """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one."""
+        """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
+        ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32)."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -80,6 +83,8 @@ class Predictor:
         #: (lo, hi) box diagonals of the pyramid's band, or None for one letterbox size.
         self.fruit_px: tuple[float, float] | None = (float(band[0]), float(band[1])) if band and size is None else None
         self.max_side = max_side
+        autocast(precision, self.device)  # an unknown precision is refused here, not mid-batch
+        self.precision: Precision = precision
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
@@ -107,7 +112,8 @@ class Predictor:
             c = np.full((ph, pw, 3), 114, np.uint8)
             c[: img.shape[0], : img.shape[1]] = img
             canvases.append(c)
-        out = self.model(to_tensor(canvases).to(self.device))
+        with autocast(self.precision, self.device):
+            out = self.model(to_tensor(canvases).to(self.device))
         out = {k: v.float().cpu() for k, v in out.items()}
         return decode_batch(
             out,
@@ -131,7 +137,8 @@ class Predictor:
             else:
                 dets = self._predict_pyramid(images)
             if self.refiner is not None:
-                dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
+                with autocast(self.precision, self.device):
+                    dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
             return dets
         finally:
             self.model.train(was_training)
