@@ -1,9 +1,10 @@
-"""Mixed-precision training: bfloat16 autocast for the convolutions, float32 for the rest.
+"""Mixed precision: bfloat16 autocast for the convolutions, float32 for the rest.
 
 On CPUs with AVX-512 BF16 (this project's machines) the forward and backward passes of
-either network take about half the time in bfloat16 (``python -m bench.precision``); the master
-weights, the optimiser, the losses and every soft-argmax stay in float32, and prediction
-always runs in float32.
+either network take about half the time in bfloat16 (``python -m bench.precision``). The
+master weights, the optimiser, the losses, every soft-argmax and the decoding stay float32.
+Training opts in with ``precision="bf16"``; prediction too (``Predictor(precision=...)``),
+where it costs a little accuracy (BENCHMARKS.md), so float32 is the default everywhere.
 """
 
 from __future__ import annotations
