@@ -26,9 +26,9 @@ from torch import Tensor
 
 from . import crops
 from .data import Sample, load_rgb
-from .precision import Precision, as_float, autocast
+from .precision import Precision
 from .refiner import PoleRefiner, RefinerConfig
-from .train import ModelEMA
+from .train import ModelEMA, optimise
 
 #: Detector-like errors drawn for the prior keypoints (per coordinate, fraction of the box
 #: diagonal): Laplace of scale ``PRIOR_NOISE``, for a share ``PRIOR_OUTLIER`` of points
@@ -269,16 +269,8 @@ def train_refiner(
             g["lr"] = lr
         idx = torch.randint(len(train_bank), (cfg.batch,), generator=gen)
         b = make_batch(train_bank, idx, gen)
-        with autocast(cfg.precision, "cpu"):
-            out = model(b["x"].contiguous(memory_format=torch.channels_last))
-        loss, parts = refiner_loss(as_float(out), b)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
-        ema.update(model)
+        parts = optimise(model, opt, ema, b["x"], lambda out, b=b: refiner_loss(out, b), cfg.precision, "cpu")
         step += 1
-        parts["loss"] = float(loss.detach())
         for k, v in parts.items():
             sums[k] = sums.get(k, 0.0) + v
         count += 1

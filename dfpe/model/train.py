@@ -69,6 +69,25 @@ class EpochSampler(torch.utils.data.Sampler[int]):
             yield self.epoch * self.n + i
 
 
+def optimise(
+    model: torch.nn.Module, opt: torch.optim.Optimizer, ema: ModelEMA, x: torch.Tensor,
+    loss_fn: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, dict[str, float]]],
+    precision: Precision, device: torch.device | str,
+) -> dict[str, float]:
+    """One optimiser step (forward under ``precision``, float32 loss, clipped gradients, EMA
+    update), shared by both stages' trainers; returns the loss parts and "loss"."""
+    with autocast(precision, device):
+        out = model(x.contiguous(memory_format=torch.channels_last))
+    loss, parts = loss_fn(as_float(out))
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    ema.update(model)
+    parts["loss"] = float(loss.detach())
+    return parts
+
+
 class ModelEMA:
     """Exponential moving average of weights (with Ultralytics' ramp-up of the decay)."""
 
@@ -180,17 +199,9 @@ def train(
             batch = {k: v.to(device) for k, v in batch.items()}
             for g in opt.param_groups:
                 g["lr"] = _lr_at(it, total_iters, cfg, elapsed_before + time.perf_counter() - t_start)
-            with autocast(cfg.precision, device):
-                out = model(batch["image"].contiguous(memory_format=torch.channels_last))
-            loss, parts = compute_loss(as_float(out), batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
-            ema.update(model)
+            parts = optimise(model, opt, ema, batch["image"], lambda out, b=batch: compute_loss(out, b), cfg.precision, device)
             it += 1
             n += 1
-            parts["loss"] = float(loss.detach())
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}", heat=f"{sums['heat'] / n:.3f}", kp=f"{sums['kp'] / n:.4f}")
