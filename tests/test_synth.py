@@ -200,6 +200,9 @@ def test_interrupted_run_leaves_only_whole_files(tmp_path: Path) -> None:
         [sys.executable, "-m", "dfpe.cli", "synth", str(out), "--count", "400", "--seed", "1", "--quiet"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        # A shell's background job (CI started with `&`) ignores SIGINT, and a child inherits
+        # that: give it the default, as an interactive Ctrl-C would find it.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         def written() -> int:
@@ -208,6 +211,7 @@ def test_interrupted_run_leaves_only_whole_files(tmp_path: Path) -> None:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and written() < 5 and proc.poll() is None:
             time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be interrupted"
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
     finally:
