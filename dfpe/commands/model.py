@@ -17,7 +17,7 @@ ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' f
 
 
 PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice as fast passes on a CPU with AVX-512 BF16."
-INFER_PRECISION_HELP = "fp32, or bf16: both networks under bfloat16 autocast (about 1.25x faster here, see BENCHMARKS.md)."
+INFER_PRECISION_HELP = "fp32, or bf16: both networks under bfloat16 autocast (1.3-1.5x faster here, slightly less accurate; BENCHMARKS.md)."
 
 
 def _fail(msg: str) -> None:
