@@ -27,10 +27,13 @@ and depthwise-separable convolutions where resolution is high.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
+
+_C = TypeVar("_C", bound="DictConfig")
 
 #: Output channel layout of the dense head.
 HEAD_CHANNELS = {"heat": 1, "orient": 1, "pol": 2, "box": 4, "kps": 4, "kp_logb": 2, "kp_heat": 2, "kp_off": 4, "vis": 1, "near": 1}
@@ -38,20 +41,25 @@ HEAD_CHANNELS = {"heat": 1, "orient": 1, "pol": 2, "box": 4, "kps": 4, "kp_logb"
 BOX_SCALE_PX = 16.0
 
 
+class DictConfig:
+    """A dataclass config that round-trips through a checkpoint's JSON-like dict (lists
+    come back as tuples)."""
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)  # type: ignore[call-overload]
+
+    @classmethod
+    def from_dict(cls: type[_C], d: dict[str, object]) -> _C:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
 @dataclass(frozen=True)
-class NetConfig:
+class NetConfig(DictConfig):
     widths: tuple[int, int, int, int, int] = (16, 32, 64, 128, 192)  #: strides 2, 4, 8, 16, 32
     blocks: tuple[int, int, int] = (2, 2, 2)  #: bottlenecks at strides 8, 16, 32
     neck: int = 64  #: FPN width at strides 32..8
     neck4: int = 48  #: width at stride 4 (the head's resolution)
     stride: int = 4
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, object]) -> "NetConfig":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})  # type: ignore[arg-type]
 
 
 def _cbr(cin: int, cout: int, k: int = 3, s: int = 1, groups: int = 1) -> nn.Sequential:

@@ -18,30 +18,23 @@ bottom): pooled features cannot say where an edge is.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from . import crops
-from .network import Bottleneck, DWSep, _cbr
+from .network import Bottleneck, DictConfig, DWSep, _cbr
 
 IN_CHANNELS = 6  #: RGB, stem prior, navel prior, box prior
 
 
 @dataclass(frozen=True)
-class RefinerConfig:
+class RefinerConfig(DictConfig):
     widths: tuple[int, int, int, int] = (24, 32, 64, 128)  #: strides 2 (the heatmap), 2, 4, 8
     blocks: tuple[int, int] = (2, 2)  #: bottlenecks at strides 4 and 8
     head: int = 48
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, object]) -> "RefinerConfig":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})  # type: ignore[arg-type]
 
 
 class PoleRefiner(nn.Module):
