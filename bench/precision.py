@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-
-import numpy as np
 
 from bench.report import update_section
+from bench.timing import alternate
 
 
 def main() -> None:
@@ -42,17 +40,13 @@ def main() -> None:
     for name, (net, x) in nets.items():
         net.train().to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)
-        times: dict[str, list[float]] = {"fp32": [], "bf16": []}
-        for i in range(args.runs + 3):
-            for precision in ("fp32", "bf16"):
-                t = time.perf_counter()
-                with autocast(precision, "cpu"):  # type: ignore[arg-type]
-                    out = net(x)
-                loss = sum(v.abs().mean() for v in as_float(out).values())
-                loss.backward()
-                if i >= 3:
-                    times[precision].append((time.perf_counter() - t) * 1000)
-        results[name] = {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in times.items()}
+
+        def step(precision: str, net=net, x=x) -> None:  # noqa: ANN001
+            with autocast(precision, "cpu"):  # type: ignore[arg-type]
+                out = net(x)
+            sum(v.abs().mean() for v in as_float(out).values()).backward()
+
+        results[name] = alternate({p: (lambda p=p: step(p)) for p in ("fp32", "bf16")}, args.runs)
     print(json.dumps(results, indent=1))
     if args.no_report:
         return

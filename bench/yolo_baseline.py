@@ -24,31 +24,11 @@ import argparse
 import copy
 import json
 import os
-import time
-from collections.abc import Callable
 
 import numpy as np
 
 from bench.report import update_section
-
-
-def _alternate(fns: dict[str, Callable[[], object]], runs: int, warmup: int = 3) -> dict[str, dict[str, float]]:
-    """Median and p95 (ms) of each callable, timed in turn, round after round."""
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for i in range(warmup + runs):
-        for name, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            if i >= warmup:
-                times[name].append((time.perf_counter() - t) * 1000)
-    return {
-        k: {
-            "median": float(np.median(v)),
-            "p95": float(np.percentile(v, 95)),
-            "runs": runs,
-        }
-        for k, v in times.items()
-    }
+from bench.timing import alternate
 
 
 def main() -> None:
@@ -95,7 +75,7 @@ def main() -> None:
     for threads in (2, 1):
         torch.set_num_threads(threads)
         with torch.inference_mode():
-            rows[f"{threads}@network"] = _alternate({"yolo": lambda: yfused(x), "ours": lambda: net(x)}, args.runs)
+            rows[f"{threads}@network"] = alternate({"yolo": lambda: yfused(x), "ours": lambda: net(x)}, args.runs)
         for label, index in (("busy", BUSY_IMAGE), ("typical", TYPICAL_IMAGE)):
             img = probe_image((640, 640), index)
             bgr = np.ascontiguousarray(img[..., ::-1])  # Ultralytics reads numpy images as BGR
@@ -105,7 +85,7 @@ def main() -> None:
                 "ours_alone": lambda img=img: ours_alone.predict([img]),
                 "ours_bf16": lambda img=img: ours_bf16.predict([img]),
             }
-            rows[f"{threads}@{label}"] = _alternate(fns, args.runs)
+            rows[f"{threads}@{label}"] = alternate(fns, args.runs)
     torch.set_num_threads(2)
     out = {
         "versions": {
