@@ -97,7 +97,8 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     alice_page.mouse.click(*to_page(alice_page, alice, *navel))
     rev = wait_for(lambda: (r := project.head(img.id, "alice")) and r.fruits[-1].navel is not None and r,
                    what="alice's navel in the store")
-    alice.select(len(rev.fruits) - 1)
+    # Through the client's own queue, as a browser event would: the click's redraw may still be running.
+    alice.run(lambda: alice.select(len(rev.fruits) - 1))
     alice.worker.idle()
     alice_page.get_by_role("button", name="Navel visible/occluded (2)").click()
     rev = wait_for(lambda: (r := project.head(img.id, "alice")) and not r.fruits[-1].navel.visible and r,
@@ -231,7 +232,7 @@ def test_blind_pass_submit_edit_resolution_and_agreement_panel(env):
     wait_for(lambda: rp.mode == "blind" and "hidden" in rp.info.content, what="blind mode, carol's work hidden")
     assert dave.fruits == [] and dave.client.scene.get_handle_by_name("/review/cross/v0/box") is None
     _label_fruit(dave_page, dave, project, "dave", box, stem, navel)
-    dave.select(0)
+    dave.run(lambda: dave.select(0))
     dave.worker.idle()
     dave_page.mouse.move(5, 5)
     dave_page.keyboard.press("f")  # dave calls it a back view
