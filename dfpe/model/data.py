@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -64,9 +65,11 @@ def sample_from_annotation(image: Path, annotation: Annotation, truth: dict[str,
     return Sample(Path(image), boxes, kps, state, back, truth)
 
 
-def load_rgb(path: Path) -> NDArray[np.uint8]:
-    """Fast path for training (OpenCV applies EXIF orientation as our labels expect)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+def load_rgb(path: Path, reduced: int = 1) -> NDArray[np.uint8]:
+    """Fast path for training (OpenCV applies EXIF orientation as our labels expect);
+    ``reduced`` 2, 4 or 8 has the JPEG decoder shrink the image by that factor."""
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduced]
+    img = cv2.imread(str(path), flag)
     if img is None:
         from dfpe.imageio import read_image
 
@@ -101,16 +104,69 @@ def _hsv_jitter(img: NDArray[np.uint8], rng: np.random.Generator, gains: tuple[f
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
-def augment(
-    img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_size: int, cfg: AugmentConfig, base_size: int = 640
-) -> tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]:
-    """A random ``out_size``² view of one sample with its labels carried exactly.
+def _orient(p: NDArray[np.float64], size: tuple[int, int], flip: bool, turns: int) -> NDArray[np.float64]:
+    """Points (…×2) of a ``size`` = (w, h) image into its mirrored (first) and turned frame.
 
-    The zoom is relative to the letterbox scale at ``base_size`` (what prediction uses), so a
-    1920×1080 image is seen at the scale its fruits have at inference. Returns the image,
-    boxes, keypoints, keypoint states, back flags and the boxes of ignored fruits.
-    """
-    h, w = img.shape[:2]
+    A turn is 90° counter-clockwise: (x, y) → (y, W − x)."""
+    w, h = size
+    if flip:
+        p = np.stack([w - p[..., 0], p[..., 1]], axis=-1)
+    for _ in range(turns):
+        p = np.stack([p[..., 1], w - p[..., 0]], axis=-1)
+        w, h = h, w
+    return p
+
+
+def _unorient(p: NDArray[np.float64], size: tuple[int, int], flip: bool, turns: int) -> NDArray[np.float64]:
+    """The inverse of ``_orient`` (``size`` is the image's own, before mirroring and turning)."""
+    w, h = size
+    widths = [w if t % 2 == 0 else h for t in range(turns)]  # the width before each turn
+    for wt in reversed(widths):
+        p = np.stack([wt - p[..., 1], p[..., 0]], axis=-1)
+    if flip:
+        p = np.stack([w - p[..., 0], p[..., 1]], axis=-1)
+    return p
+
+
+def _orient_boxes(b: NDArray[np.float64], size: tuple[int, int], flip: bool, turns: int) -> NDArray[np.float64]:
+    c = _orient(b.reshape(-1, 2, 2), size, flip, turns)
+    return np.concatenate([c.min(1), c.max(1)], axis=1)
+
+
+@dataclass(frozen=True)
+class View:
+    """One augmented view's geometry, drawn before any pixel is touched: the source is
+    scaled to ``scaled`` = (w, h), mirrored, turned ``turns`` × 90° and cut at ``origin``."""
+
+    source: tuple[int, int]  #: the image's (w, h)
+    scaled: tuple[int, int]
+    flip: bool
+    turns: int
+    origin: tuple[int, int]  #: the crop's top-left corner in the turned frame (negative: padding)
+    out_size: int
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        return self.scaled[0] / self.source[0], self.scaled[1] / self.source[1]
+
+    def window(self) -> tuple[int, int, int, int]:
+        """The part of the scaled (unturned) image that lands on the canvas: x0, y0, x1, y1."""
+        cw, ch = self.scaled if self.turns % 2 == 0 else self.scaled[::-1]
+        ox, oy = self.origin
+        x0, y0, x1, y1 = max(ox, 0), max(oy, 0), min(ox + self.out_size, cw), min(oy + self.out_size, ch)
+        c = _unorient(np.array([[x0, y0], [x1, y1]], np.float64), self.scaled, self.flip, self.turns)
+        lo, hi = np.rint(c.min(0)).astype(int), np.rint(c.max(0)).astype(int)
+        return int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])
+
+    def reduction(self) -> int:
+        """The JPEG decoder's own downscale (1, 2, 4 or 8) that the view can afford."""
+        s = max(self.scale)
+        return next((r for r in (8, 4, 2) if s * r <= 1.0), 1)
+
+
+def plan_view(s: Sample, source: tuple[int, int], rng: np.random.Generator, out_size: int, cfg: AugmentConfig, base_size: int = 640) -> View:
+    """Draw a view's zoom, mirror, turn and crop (in this order, from ``rng``)."""
+    w, h = source
     focus = -1
     if len(s.boxes) and rng.random() < cfg.fruit_centred:
         focus = int(rng.integers(len(s.boxes)))
@@ -119,42 +175,68 @@ def augment(
     else:
         base = base_size / max(h, w)
         scale = base * float(np.exp(rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1]))))
-    nw, nh = max(int(round(w * scale)), 1), max(int(round(h * scale)), 1)
-    img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    sx, sy = nw / w, nh / h
-    ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
-    nb = len(s.boxes)
-    boxes = np.concatenate([s.boxes.reshape(-1, 4), ign]) * np.array([sx, sy, sx, sy])
-    kps = s.kps * np.array([sx, sy])
-    state = s.kp_state.copy()
-    if rng.random() < cfg.flip:
-        img = img[:, ::-1]
-        boxes = np.stack([nw - boxes[:, 2], boxes[:, 1], nw - boxes[:, 0], boxes[:, 3]], axis=1)
-        kps = np.stack([nw - kps[..., 0], kps[..., 1]], axis=-1)
-    k = int(rng.integers(1, 4)) if rng.random() < cfg.rot90 else 0
-    for _ in range(k):  # 90° counter-clockwise: (x, y) → (y, W − x)
-        cw = img.shape[1]
-        img = np.rot90(img)
-        boxes = np.stack([boxes[:, 1], cw - boxes[:, 2], boxes[:, 3], cw - boxes[:, 0]], axis=1)
-        kps = np.stack([kps[..., 1], cw - kps[..., 0]], axis=-1)
-    ch, cw = img.shape[:2]
-    # Crop (or pad) to out_size: a random window over the content (holding the focus fruit).
+    scaled = max(int(round(w * scale)), 1), max(int(round(h * scale)), 1)
+    flip = bool(rng.random() < cfg.flip)
+    turns = int(rng.integers(1, 4)) if rng.random() < cfg.rot90 else 0
+    cw, ch = scaled if turns % 2 == 0 else scaled[::-1]
+    # A random window over the content (holding the focus fruit), or padding around it.
     ox = int(rng.integers(0, cw - out_size + 1)) if cw > out_size else -int(rng.integers(0, out_size - cw + 1))
     oy = int(rng.integers(0, ch - out_size + 1)) if ch > out_size else -int(rng.integers(0, out_size - ch + 1))
     if focus >= 0:
-        fx1, fy1, fx2, fy2 = boxes[focus]
+        sx, sy = scaled[0] / w, scaled[1] / h
+        fx1, fy1, fx2, fy2 = _orient_boxes(s.boxes[focus : focus + 1] * np.array([sx, sy, sx, sy]), scaled, flip, turns)[0]
         lo_x, hi_x = int(np.ceil(fx2)) - out_size, int(np.floor(fx1))
         lo_y, hi_y = int(np.ceil(fy2)) - out_size, int(np.floor(fy1))
         if lo_x <= hi_x:
             ox = int(rng.integers(lo_x, hi_x + 1))
         if lo_y <= hi_y:
             oy = int(rng.integers(lo_y, hi_y + 1))
-    canvas = np.full((out_size, out_size, 3), PAD_VALUE, np.uint8)
-    x0, y0 = max(ox, 0), max(oy, 0)
-    x1, y1 = min(ox + out_size, cw), min(oy + out_size, ch)
-    canvas[y0 - oy : y1 - oy, x0 - ox : x1 - ox] = img[y0:y1, x0:x1]
-    boxes = boxes - np.array([ox, oy, ox, oy])
-    kps = kps - np.array([ox, oy])
+    return View((w, h), scaled, flip, turns, (ox, oy), out_size)
+
+
+def render_view(img: NDArray[Any], view: View, reduced: int = 1) -> tuple[NDArray[Any], NDArray[np.float64]]:
+    """The view's canvas, resampling only the source pixels that land on it.
+
+    ``img`` is the source decoded at 1/``reduced`` of its size. The resampled patch starts
+    on the source's pixel grid, so it sits up to half a pixel off the scaled image's grid:
+    that shift (x, y, in scaled pixels) is returned for the labels to follow it exactly.
+    """
+    sx, sy = view.scale
+    fx, fy = sx * reduced, sy * reduced
+    x0, y0, x1, y1 = view.window()
+    hr, wr = img.shape[:2]
+    xs0, ys0 = max(int(np.floor(x0 / fx)) - 1, 0), max(int(np.floor(y0 / fy)) - 1, 0)
+    xs1, ys1 = min(int(np.ceil(x1 / fx)) + 1, wr), min(int(np.ceil(y1 / fy)) + 1, hr)
+    interp = cv2.INTER_AREA if max(fx, fy) < 1 else cv2.INTER_LINEAR
+    patch = cv2.resize(img[ys0:ys1, xs0:xs1], None, fx=fx, fy=fy, interpolation=interp)
+    jx, jy = int(round(x0 - xs0 * fx)), int(round(y0 - ys0 * fy))
+    shift = np.array([xs0 * fx + jx - x0, ys0 * fy + jy - y0])
+    patch = patch[jy : jy + y1 - y0, jx : jx + x1 - x0]
+    if patch.shape[:2] != (y1 - y0, x1 - x0):  # a rounding short at the far edge: repeat it
+        patch = np.pad(patch, ((0, y1 - y0 - patch.shape[0]), (0, x1 - x0 - patch.shape[1]), (0, 0)), mode="edge")
+    if view.flip:
+        patch = patch[:, ::-1]
+    patch = np.rot90(patch, view.turns)
+    canvas = np.full((view.out_size, view.out_size, img.shape[2]), PAD_VALUE, img.dtype)
+    ox, oy = view.origin
+    cx, cy = max(-ox, 0), max(-oy, 0)
+    canvas[cy : cy + patch.shape[0], cx : cx + patch.shape[1]] = patch
+    return canvas, shift
+
+
+def carry_labels(
+    s: Sample, view: View, shift: NDArray[np.float64], cfg: AugmentConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]:
+    """The sample's labels on the view's canvas: boxes, keypoints, states, back flags (of the
+    fruits kept) and the boxes of fruits cut too much by the crop, to be ignored."""
+    out_size = view.out_size
+    sx, sy = view.scale
+    o = np.asarray(view.origin, np.float64)
+    ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+    nb = len(s.boxes)
+    boxes = np.concatenate([s.boxes.reshape(-1, 4), ign]) * np.array([sx, sy, sx, sy]) - np.tile(shift, 2)
+    boxes = _orient_boxes(boxes, view.scaled, view.flip, view.turns) - np.tile(o, 2)
+    kps = _orient(s.kps * np.array([sx, sy]) - shift, view.scaled, view.flip, view.turns) - o
     full_area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     boxes = boxes.clip(0, out_size)
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
@@ -165,11 +247,50 @@ def augment(
     keep = keep[:nb]
     boxes = boxes[:nb]
     outside = ~((kps[..., 0] >= 0) & (kps[..., 0] <= out_size) & (kps[..., 1] >= 0) & (kps[..., 1] <= out_size))
-    state = np.where(outside | ~np.isfinite(kps).all(-1), 0, state)
+    state = np.where(outside | ~np.isfinite(kps).all(-1), 0, s.kp_state)
+    return boxes[keep], kps[keep], state[keep], s.back[keep], ignore
+
+
+def _photometric(canvas: NDArray[np.uint8], rng: np.random.Generator, cfg: AugmentConfig) -> NDArray[np.uint8]:
     if rng.random() < cfg.blur:
         canvas = cv2.GaussianBlur(canvas, (3, 3), 0)
-    canvas = _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
-    return canvas, boxes[keep], kps[keep], state[keep], s.back[keep], ignore
+    return _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
+
+
+Augmented = tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]
+
+
+def augment(img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_size: int, cfg: AugmentConfig, base_size: int = 640) -> Augmented:
+    """A random ``out_size``² view of one sample with its labels carried exactly.
+
+    The zoom is relative to the letterbox scale at ``base_size`` (what prediction uses), so a
+    1920×1080 image is seen at the scale its fruits have at inference. Returns the image,
+    boxes, keypoints, keypoint states, back flags and the boxes of ignored fruits.
+    """
+    view = plan_view(s, (img.shape[1], img.shape[0]), rng, out_size, cfg, base_size)
+    canvas, shift = render_view(img, view)
+    labels = carry_labels(s, view, shift, cfg)
+    return (_photometric(canvas, rng, cfg), *labels)
+
+
+def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConfig, base_size: int = 640) -> Augmented:
+    """``augment`` of the sample's image file, read no larger than the view needs: where the
+    sample knows its image size, a view that shrinks a JPEG to half or less has the decoder
+    shrink it (its scaled IDCT keeps the pixel grid: pixel i covers source pixels
+    [r·i, r·i + r)). The same draws as ``augment`` of the whole decoded image."""
+    rng = np.random.default_rng(seed)
+    size = s.extra.get("size")
+    if size is not None and Path(s.image).suffix.lower() in (".jpg", ".jpeg"):
+        h, w = (int(v) for v in size)  # type: ignore[union-attr]
+        view = plan_view(s, (w, h), rng, out_size, cfg, base_size)
+        r = view.reduction()
+        img = load_rgb(s.image, r)
+        if img.shape[:2] == (-(-h // r), -(-w // r)):
+            canvas, shift = render_view(img, view, r)
+            labels = carry_labels(s, view, shift, cfg)
+            return (_photometric(canvas, rng, cfg), *labels)
+        rng = np.random.default_rng(seed)  # the record's size is not the file's: start again
+    return augment(load_rgb(s.image), s, rng, out_size, cfg, base_size)
 
 
 def letterbox(img: NDArray[np.uint8], size: int, multiple: int = 32, square: bool = False) -> tuple[NDArray[np.uint8], float]:
@@ -211,8 +332,7 @@ class TrainDataset(torch.utils.data.Dataset):
         cv2.setNumThreads(1)  # the loader must not compete with the training threads
         epoch, i = divmod(k, len(self.samples)) if k >= len(self.samples) else (self.epoch, k)
         s = self.samples[i]
-        rng = np.random.default_rng([self.seed, epoch, i])
-        img, boxes, kps, state, back, ignore = augment(load_rgb(s.image), s, rng, self.size, self.cfg)
+        img, boxes, kps, state, back, ignore = augment_file(s, [self.seed, epoch, i], self.size, self.cfg)
         t = encode(boxes, kps, state, back, (self.size, self.size), self.stride, ignore=ignore)
         out = t.arrays()
         out["image"] = img

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -43,7 +44,7 @@ class TrainConfig:
     #: A last phase at a larger crop (e.g. 640 for the last epochs), 0 = none.
     final_size: int = 0
     final_epochs: int = 0
-    threads: int | None = None
+    threads: int | None = None  #: training threads; validation adds the loader workers' cores (idle then)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     time_limit_s: float | None = None  #: stop cleanly after this much training time
     precision: Precision = "fp32"  #: "bf16": bfloat16 autocast for the forward pass
@@ -210,7 +211,12 @@ def train(
                 break
         record: dict[str, Any] = {"epoch": epoch + 1, "size": sizes[epoch], **{k: v / max(n, 1) for k, v in sums.items()}}
         if validate is not None and val_samples and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == total_epochs or stopped_early):
-            record.update(validate(ema.ema, val_samples))
+            threads = torch.get_num_threads()
+            torch.set_num_threads(min(threads + cfg.workers, os.cpu_count() or 1))
+            try:
+                record.update(validate(ema.ema, val_samples))
+            finally:
+                torch.set_num_threads(threads)
         record["elapsed_s"] = elapsed_before + time.perf_counter() - t_start
         history.append(record)
         if progress:
