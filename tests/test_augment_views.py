@@ -14,7 +14,16 @@ import cv2
 import numpy as np
 import pytest
 
-from dfpe.model.data import AugmentConfig, Sample, augment, augment_file, carry_labels, load_rgb, plan_view, render_view
+from dfpe.model.data import (
+    AugmentConfig,
+    Sample,
+    augment,
+    augment_file,
+    carry_labels,
+    load_rgb,
+    plan_view,
+    render_view,
+)
 
 
 def _probes(w: int, h: int, margin: float, n: int = 16) -> Sample:
@@ -81,7 +90,7 @@ def test_a_jpeg_decoded_shrunk_keeps_its_labels_on_the_pixels(tmp_path: Path) ->
     for seed in range(16):
         view = plan_view(s, (640, 480), np.random.default_rng([seed]), 128, cfg)
         reductions.add(view.reduction())
-        out, b, k, _, _, _ = augment_file(s, [seed], 128, cfg)
+        out, _, k, _, _, _ = augment_file(s, [seed], 128, cfg)
         pts = k.reshape(-1, 2)
         inside = ((pts >= 2) & (pts <= 126)).all(1)
         assert inside.sum() >= 4
@@ -89,7 +98,7 @@ def test_a_jpeg_decoded_shrunk_keeps_its_labels_on_the_pixels(tmp_path: Path) ->
         assert (bright > 180).all(), (seed, bright.min())
         # The whole decoded image gives the same draws and the same labels, to the half
         # pixel each by which either resampled grid may sit off the scaled image's.
-        _, b2, k2, _, _, _ = augment(load_rgb(s.image), s, np.random.default_rng([seed]), 128, cfg)
+        _, _, k2, _, _, _ = augment(load_rgb(s.image), s, np.random.default_rng([seed]), 128, cfg)
         np.testing.assert_allclose(k, k2, atol=1.0 + 1e-9)
     assert {2, 4} <= reductions
 

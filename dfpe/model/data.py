@@ -5,7 +5,9 @@ rotations by multiples of 90°. A mirror keeps which end is the stem and which e
 nearer the camera, so slots and orientation stay; a rotation moves the roll. Small-angle
 rotations are not used, since the tight box of a rotated fruit is not the rotated box.
 Every random draw comes from ``(seed, epoch, index)``, so a run is reproducible whatever
-the number of loader workers.
+the number of loader workers. A view's geometry is drawn first (``plan_view``) and only the
+source pixels that land on its crop are resampled (``render_view``): a 3× zoom of a 640 px
+render would otherwise resample 1920² pixels to keep 128² of them.
 """
 
 from __future__ import annotations
