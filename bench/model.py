@@ -25,6 +25,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=20261212)
     ap.add_argument("--data", type=Path, default=None, help="an existing held-out dfpe synth folder")
     ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
+                    help="prediction precision (fp32: the reference readings; auto is what dfpe predict uses)")
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
 
@@ -48,10 +50,11 @@ def main() -> None:
         torch.set_num_threads(threads)
         lat[threads] = latency_ms(net, 640, args.runs)
         if band:
-            lat[f"{threads}@predict"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner)
+            p = args.precision
+            lat[f"{threads}@predict"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner, precision=p)
             if refiner is not None:
-                lat[f"{threads}@detector"] = predict_latency_ms(net, meta, (640, 640), args.runs)
-                lat[f"{threads}@typical"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner, image_index=TYPICAL_IMAGE)
+                lat[f"{threads}@detector"] = predict_latency_ms(net, meta, (640, 640), args.runs, precision=p)
+                lat[f"{threads}@typical"] = predict_latency_ms(net, meta, (640, 640), args.runs, refiner=refiner, image_index=TYPICAL_IMAGE, precision=p)
         elif infer != 640:
             lat[f"{threads}@{infer}"] = latency_ms(net, infer, args.runs)
     torch.set_num_threads(2)
@@ -66,10 +69,10 @@ def main() -> None:
         write_dataset(data, args.count, seed=args.seed, size=(640, 640), progress=True)
     samples = [s for s, _ in load_samples(data)]
     t = time.perf_counter()
-    report = evaluate_model(Predictor(args.weights, score_threshold=0.001), samples)
+    report = evaluate_model(Predictor(args.weights, score_threshold=0.001, precision=args.precision), samples)
     eval_s = time.perf_counter() - t
     # The detector alone on the same images, in the same run: what the refiner adds.
-    alone = evaluate_model(Predictor(args.weights, score_threshold=0.001, refine=False), samples) if refiner is not None else None
+    alone = evaluate_model(Predictor(args.weights, score_threshold=0.001, refine=False, precision=args.precision), samples) if refiner is not None else None
     print(format_report(report))
     from dfpe.model.plots import plot_errors_by_yaw, plot_history
 
@@ -211,7 +214,9 @@ def main() -> None:
                 else []
             ),
             "",
-            f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed}` (evaluation took {eval_s:.0f} s).",
+            f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed} --precision {args.precision}` "
+            f"(evaluation took {eval_s:.0f} s). Prediction ran in {args.precision}; `dfpe predict`'s default, `auto`, is bf16 on a CPU "
+            "with native bfloat16 (as here) and fp32 elsewhere (section \"yolo_baseline\" times both).",
         ]
     )
     if not args.no_report:

@@ -59,8 +59,8 @@ def main() -> None:
     net, meta = load_model(args.weights)
     found = load_refiner(args.weights)
     refiner = found[0] if found else None
-    ours = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner)
-    ours_alone = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"))
+    ours = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision="fp32")
+    ours_alone = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), precision="fp32")
     ours_bf16 = Predictor(net.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision="bf16")
 
     sizes = {

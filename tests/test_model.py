@@ -365,3 +365,19 @@ def test_bfloat16_prediction_finds_the_same_fruits_at_nearly_the_same_places() -
     assert not np.array_equal(full.kps[gi], half.kps[di])  # bfloat16 really ran
     with pytest.raises(ValueError, match="precision must be one of"):
         Predictor("default", device="cpu", precision="fp16")  # type: ignore[arg-type]
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_computes_it() -> None:
+    from dfpe.model.precision import _cpu_bf16, cpu_flags_have_bf16, resolve
+    from dfpe.model.predict import Predictor
+
+    sapphire = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_tile\n"
+    haswell = "processor\t: 0\nflags\t\t: fpu sse2 avx2 fma\nbugs\t\t: avx512_bf16_is_not_a_flag_here\n"
+    assert cpu_flags_have_bf16(sapphire) and not cpu_flags_have_bf16(haswell) and not cpu_flags_have_bf16("")
+    assert resolve("fp32", "cpu") == "fp32" and resolve("bf16", "cpu") == "bf16"
+    native = cpu_flags_have_bf16(Path("/proc/cpuinfo").read_text()) if Path("/proc/cpuinfo").exists() else False
+    assert _cpu_bf16() is native
+    assert resolve("auto", "cpu") == ("bf16" if native else "fp32")
+    assert Predictor(FruitNet(TINY), device="cpu").precision == resolve("auto", "cpu")
+    with pytest.raises(ValueError, match="precision must be one of auto, fp32, bf16"):
+        resolve("fp16", "cpu")

@@ -85,6 +85,11 @@ def test_eval_json_reports_every_figure(setup: tuple[Path, Path]) -> None:
     assert r["oks"]["sigma_tight"] == 0.025 and r["oks"]["sigma_yolo_default"] == 0.25
     assert r["angles"]["reference"] == "rendered ground truth"
     assert {"mean", "median", "p95", "max"} <= set(r["angles"]["yaw_deg"])
+    from dfpe.model.precision import resolve
+
+    assert r["precision"] == resolve("auto", "cpu")  # the default, resolved, is stated
+    res = runner.invoke(app, ["eval", str(model), str(synth), "--json", "--precision", "fp32"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["precision"] == "fp32"
 
 
 def test_eval_names_a_bad_model_file(setup: tuple[Path, Path], tmp_path: Path) -> None:
@@ -218,4 +223,6 @@ def test_an_unknown_precision_is_refused_before_any_work(setup: tuple[Path, Path
     for cmd in (["train-refiner", str(synth), "--detector", str(model)], ["train", str(synth)]):
         res = runner.invoke(app, [*cmd, "--precision", "fp16", "--out", str(tmp_path / "o")])
         assert res.exit_code == 1 and "--precision must be one of fp32, bf16, got 'fp16'" in res.output
+    res = runner.invoke(app, ["predict", str(model), str(synth), "--precision", "fp16", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1 and "--precision must be one of auto, fp32, bf16, got 'fp16'" in res.output
     assert not (tmp_path / "o").exists()

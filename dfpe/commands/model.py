@@ -10,14 +10,17 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 if TYPE_CHECKING:
-    from dfpe.model.precision import Precision
+    from dfpe.model.precision import InferencePrecision, Precision
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' for the shipped weights.")]
 
 
 PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice as fast passes on a CPU with AVX-512 BF16."
-INFER_PRECISION_HELP = "fp32, or bf16: both networks under bfloat16 autocast (1.3-1.5x faster here, slightly less accurate; BENCHMARKS.md)."
+INFER_PRECISION_HELP = (
+    "auto: bf16 where the CPU or GPU computes it natively, else fp32; fp32; or bf16: both networks under bfloat16 "
+    "autocast (1.3-1.5x faster here, within 0.002 tight mAP; BENCHMARKS.md)."
+)
 
 
 def _fail(msg: str) -> None:
@@ -30,6 +33,14 @@ def _precision(value: str) -> Precision:
 
     if value not in PRECISIONS:
         _fail(f"--precision must be one of {', '.join(PRECISIONS)}, got {value!r}")
+    return value  # type: ignore[return-value]
+
+
+def _inference_precision(value: str) -> InferencePrecision:
+    from dfpe.model.precision import INFERENCE_PRECISIONS
+
+    if value not in INFERENCE_PRECISIONS:
+        _fail(f"--precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {value!r}")
     return value  # type: ignore[return-value]
 
 
@@ -73,7 +84,7 @@ def model_info(
             print(
                 f"             median {lp['median']:.1f} ms, p95 {lp['p95']:.1f} ms for a whole prediction of a {size}x{size} image "
                 f"(image pyramid for fruits of {out['fruit_px'][0]:g}-{out['fruit_px'][1]:g} px, decoding included"
-                + (f", the refiner on its {lp['fruits']} detections" if "refiner" in out else "") + ", a rendered image)"
+                + (f", the refiner on its {lp['fruits']} detections" if "refiner" in out else "") + f", a rendered image, {lp['precision']})"
             )
     for k, v in out.get("trained", {}).items():
         print(f"{k + ':':<13}{v}")
@@ -233,7 +244,7 @@ def predict(
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
-    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "fp32",
+    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
 ) -> None:
     """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals."""
     from tqdm import tqdm
@@ -245,7 +256,7 @@ def predict(
     if into is None and out is None:
         _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
     try:
-        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine, precision=_precision(precision))
+        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine, precision=_inference_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     model_name = name or ("default" if model == "default" else Path(model).stem)
@@ -333,7 +344,7 @@ def evaluate(
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
-    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "fp32",
+    precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
 ) -> None:
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
     from dfpe.errors import DfpeError
@@ -344,7 +355,7 @@ def evaluate(
 
     try:
         items = load_samples(data, progress=not as_json)
-        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine, precision=_precision(precision))
+        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine, precision=_inference_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]
@@ -353,10 +364,12 @@ def evaluate(
     report = evaluate_model(predictor, samples, batch=batch, progress=not as_json, conf=conf, m=m)
     report["model"] = model
     report["data"] = str(data)
+    report["precision"] = predictor.precision
     if as_json:
         json.dump(report, sys.stdout, indent=1, default=float)
         sys.stdout.write("\n")
     else:
+        print(f"precision: {predictor.precision} (--precision {precision})")
         print(format_report(report))
 
 

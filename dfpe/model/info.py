@@ -60,14 +60,14 @@ def probe_image(shape: tuple[int, int] = (640, 640), index: int = BUSY_IMAGE) ->
 
 def predict_latency_ms(
     model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3,
-    refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE,
-) -> dict[str, float]:
+    refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE, precision: str = "auto",
+) -> dict[str, Any]:
     """Median and p95 wall time of a whole ``Predictor.predict`` of one rendered image
     (letterbox, every pyramid level the weights use, decoding, NMS, the refiner on every
     fruit it finds): what a user waits for."""
     from .predict import Predictor
 
-    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner)
+    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision=precision)  # type: ignore[arg-type]
     img = probe_image(shape, image_index)
     fruits = int((pred.predict([img])[0].scores >= 0.3).sum())
     times = []
@@ -76,7 +76,7 @@ def predict_latency_ms(
         pred.predict([img])
         if i >= warmup:
             times.append((time.perf_counter() - t) * 1000)
-    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs, "fruits": fruits}
+    return {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)), "runs": runs, "fruits": fruits, "precision": pred.precision}
 
 
 def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, threads: int | None = None) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
 from .io import load_model, load_refiner
 from .network import FruitNet
-from .precision import Precision, autocast
+from .precision import InferencePrecision, Precision, autocast, resolve
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
 
@@ -53,10 +53,11 @@ class Predictor:
         refiner: PoleRefiner | None = None,
         refine: bool = True,
         refine_settings: RefineSettings | None = None,
-        precision: Precision = "fp32",
+        precision: InferencePrecision = "auto",
     ) -> None:
         """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
-        ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32)."""
+        ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32);
+        "auto" (default): bf16 where the device computes it natively, else fp32."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -83,8 +84,8 @@ class Predictor:
         #: (lo, hi) box diagonals of the pyramid's band, or None for one letterbox size.
         self.fruit_px: tuple[float, float] | None = (float(band[0]), float(band[1])) if band and size is None else None
         self.max_side = max_side
-        autocast(precision, self.device)  # an unknown precision is refused here, not mid-batch
-        self.precision: Precision = precision
+        #: The precision in use ("auto" resolved for this device).
+        self.precision: Precision = resolve(precision, self.device)  # refuses an unknown one here, not mid-batch
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""

@@ -14,7 +14,8 @@ def make_validator(size: int | None = 640, conf: float = 0.3, fruit_px: tuple[fl
         from .predict import Predictor
 
         device = next(model.parameters()).device
-        pred = Predictor(model, size=None if fruit_px else size, device=str(device), score_threshold=0.001, fruit_px=fruit_px)
+        pred = Predictor(model, size=None if fruit_px else size, device=str(device), score_threshold=0.001, fruit_px=fruit_px,
+                         precision="fp32")  # the checkpoint choice must not depend on the CPU
         r = evaluate_model(pred, samples, progress=False, conf=conf)
         a, mt = r["angles"], r["matched"]
         return {
