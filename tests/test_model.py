@@ -368,7 +368,7 @@ def test_bfloat16_prediction_finds_the_same_fruits_at_nearly_the_same_places() -
 
 
 def test_auto_precision_is_bf16_only_where_the_cpu_computes_it() -> None:
-    from dfpe.model.precision import _cpu_bf16, cpu_flags_have_bf16, resolve
+    from dfpe.model.precision import _cpu_bf16, cpu_flags_have_bf16, resolve_precision as resolve
     from dfpe.model.predict import Predictor
 
     sapphire = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_tile\n"

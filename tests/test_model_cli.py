@@ -85,7 +85,7 @@ def test_eval_json_reports_every_figure(setup: tuple[Path, Path]) -> None:
     assert r["oks"]["sigma_tight"] == 0.025 and r["oks"]["sigma_yolo_default"] == 0.25
     assert r["angles"]["reference"] == "rendered ground truth"
     assert {"mean", "median", "p95", "max"} <= set(r["angles"]["yaw_deg"])
-    from dfpe.model.precision import resolve
+    from dfpe.model.precision import resolve_precision as resolve
 
     assert r["precision"] == resolve("auto", "cpu")  # the default, resolved, is stated
     res = runner.invoke(app, ["eval", str(model), str(synth), "--json", "--precision", "fp32"])

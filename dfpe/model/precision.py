@@ -22,7 +22,7 @@ from torch import Tensor
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
-#: What prediction accepts: a precision, or "auto" (see ``resolve``).
+#: What prediction accepts: a precision, or "auto" (see ``resolve_precision``).
 InferencePrecision = Literal["auto", "fp32", "bf16"]
 INFERENCE_PRECISIONS: tuple[InferencePrecision, ...] = ("auto", "fp32", "bf16")
 #: /proc/cpuinfo flags of native bfloat16 arithmetic.
@@ -45,7 +45,7 @@ def _cpu_bf16() -> bool:
         return False
 
 
-def resolve(choice: str, device: torch.device | str) -> Precision:
+def resolve_precision(choice: str, device: torch.device | str) -> Precision:
     """The precision ``choice`` means on ``device``: "auto" is bf16 where it is native."""
     if choice not in INFERENCE_PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {choice!r}")

@@ -23,7 +23,7 @@ from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
 from .io import load_model, load_refiner
 from .network import FruitNet
-from .precision import InferencePrecision, Precision, autocast, resolve
+from .precision import InferencePrecision, Precision, autocast, resolve_precision
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
 
@@ -85,7 +85,7 @@ class Predictor:
         self.fruit_px: tuple[float, float] | None = (float(band[0]), float(band[1])) if band and size is None else None
         self.max_side = max_side
         #: The precision in use ("auto" resolved for this device).
-        self.precision: Precision = resolve(precision, self.device)  # refuses an unknown one here, not mid-batch
+        self.precision: Precision = resolve_precision(precision, self.device)  # refuses an unknown one here, not mid-batch
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
