@@ -28,20 +28,20 @@ def _fail(msg: str) -> None:
     raise typer.Exit(code=1)
 
 
-def _precision(value: str) -> Precision:
+def _precision(value: str, allowed: tuple[str, ...] | None = None) -> Precision:
+    """``--precision`` checked before any work (training's choices unless ``allowed``)."""
     from dfpe.model.precision import PRECISIONS
 
-    if value not in PRECISIONS:
-        _fail(f"--precision must be one of {', '.join(PRECISIONS)}, got {value!r}")
+    allowed = allowed or PRECISIONS
+    if value not in allowed:
+        _fail(f"--precision must be one of {', '.join(allowed)}, got {value!r}")
     return value  # type: ignore[return-value]
 
 
 def _inference_precision(value: str) -> InferencePrecision:
     from dfpe.model.precision import INFERENCE_PRECISIONS
 
-    if value not in INFERENCE_PRECISIONS:
-        _fail(f"--precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {value!r}")
-    return value  # type: ignore[return-value]
+    return _precision(value, INFERENCE_PRECISIONS)  # type: ignore[return-value]
 
 
 def model_info(

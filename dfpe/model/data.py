@@ -262,6 +262,13 @@ def _photometric(canvas: NDArray[np.uint8], rng: np.random.Generator, cfg: Augme
 Augmented = tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]
 
 
+def _make_view(img: NDArray[np.uint8], s: Sample, view: View, rng: np.random.Generator, cfg: AugmentConfig, reduced: int = 1) -> Augmented:
+    """Pixels, labels, then colour (its draws come last, after the geometry's)."""
+    canvas, shift = render_view(img, view, reduced)
+    labels = carry_labels(s, view, shift, cfg)
+    return (_photometric(canvas, rng, cfg), *labels)
+
+
 def augment(img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_size: int, cfg: AugmentConfig, base_size: int = 640) -> Augmented:
     """A random ``out_size``² view of one sample with its labels carried exactly.
 
@@ -270,9 +277,7 @@ def augment(img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_siz
     boxes, keypoints, keypoint states, back flags and the boxes of ignored fruits.
     """
     view = plan_view(s, (img.shape[1], img.shape[0]), rng, out_size, cfg, base_size)
-    canvas, shift = render_view(img, view)
-    labels = carry_labels(s, view, shift, cfg)
-    return (_photometric(canvas, rng, cfg), *labels)
+    return _make_view(img, s, view, rng, cfg)
 
 
 def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConfig, base_size: int = 640) -> Augmented:
@@ -288,9 +293,7 @@ def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConf
         r = view.reduction()
         img = load_rgb(s.image, r)
         if img.shape[:2] == (-(-h // r), -(-w // r)):
-            canvas, shift = render_view(img, view, r)
-            labels = carry_labels(s, view, shift, cfg)
-            return (_photometric(canvas, rng, cfg), *labels)
+            return _make_view(img, s, view, rng, cfg, r)
         rng = np.random.default_rng(seed)  # the record's size is not the file's: start again
     return augment(load_rgb(s.image), s, rng, out_size, cfg, base_size)
 

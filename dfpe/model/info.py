@@ -10,6 +10,7 @@ import torch
 from numpy.typing import NDArray
 
 from .network import FruitNet, count_flops, count_params
+from .precision import InferencePrecision
 from .refiner import PoleRefiner
 
 
@@ -60,14 +61,14 @@ def probe_image(shape: tuple[int, int] = (640, 640), index: int = BUSY_IMAGE) ->
 
 def predict_latency_ms(
     model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3,
-    refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE, precision: str = "auto",
+    refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE, precision: InferencePrecision = "auto",
 ) -> dict[str, Any]:
     """Median and p95 wall time of a whole ``Predictor.predict`` of one rendered image
     (letterbox, every pyramid level the weights use, decoding, NMS, the refiner on every
     fruit it finds): what a user waits for."""
     from .predict import Predictor
 
-    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision=precision)  # type: ignore[arg-type]
+    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision=precision)
     img = probe_image(shape, image_index)
     fruits = int((pred.predict([img])[0].scores >= 0.3).sum())
     times = []
