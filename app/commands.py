@@ -16,6 +16,9 @@ def register(app: typer.Typer) -> None:
         project: Path = typer.Argument(..., help="Project folder (a plain folder like sample_data/ works)."),
         port: int = typer.Option(8080, "--port", "-p", help="Port to serve on."),
         host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback is reachable by others."),
+        model: str = typer.Option("default", "--model", "-m", help="Pre-annotation model: 'default', a model registered in "
+                                  "the project (dfpe models), a DFPE checkpoint, or an Ultralytics YOLO-pose .onnx/.pt."),
+        device: str = typer.Option("cpu", "--device", help="Where the model runs: cpu or cuda."),
     ) -> None:
         """Open the annotation app in the browser (label, edit, pre-annotate, see the pose)."""
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -28,8 +31,21 @@ def register(app: typer.Typer) -> None:
                 f"WARNING: serving on {host}: anyone who can reach this address can read and edit the "
                 "project. There is no login.", fg=typer.colors.YELLOW, err=True,
             )
+        if device not in ("cpu", "cuda"):
+            typer.secho(f"error: --device must be cpu or cuda, got {device!r}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2)
+        from app.model_runner import ModelUnavailable
+
         try:
-            server = AnnotateApp(project, host=host, port=port).start()
+            server = AnnotateApp(project, host=host, port=port, model=model, device=device)
+            if model != "default":  # a bad model file is named now, not at the first pre-annotation
+                try:
+                    typer.echo(f"Pre-annotation model: {server.model.use(model)}")
+                except ModelUnavailable as exc:
+                    server.project.close()
+                    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+                    raise typer.Exit(2) from None
+            server.start()
         except DfpeError as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from None

@@ -1,19 +1,23 @@
-"""The pre-annotation model, loaded once on first use and shared by every client.
+"""The pre-annotation model, loaded on first use and shared by every client.
 
-It is optional: without torch weights (or with a broken file) :meth:`ModelRunner.status`
-says why and every panel shows that notice instead of failing. Inference is serialised
-(one forward at a time) so that two clients pre-annotating do not double the memory.
+It is optional: without weights (or with a broken file) :meth:`ModelRunner.status` says why
+and every panel shows that notice instead of failing. Inference is serialised (one forward
+at a time) so that two clients pre-annotating do not double the memory. Switching models
+(:meth:`use`) loads the new one first and keeps the previous one when that fails.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dfpe.schema import Fruit
+
+if TYPE_CHECKING:
+    from dfpe.model.registry import LoadedModel
 
 log = logging.getLogger("dfpe.app")
 
@@ -25,39 +29,74 @@ class ModelUnavailable(RuntimeError):
 
 
 class ModelRunner:
-    def __init__(self, model: str = MODEL_NAME) -> None:
+    def __init__(self, model: str = MODEL_NAME, device: str | None = "cpu", project: Any = None) -> None:
+        #: The reference in use (what the user picked: 'default', a registered name, a file).
         self.model = model
-        self._predictor: Any = None
+        self.device = device
+        self.project = project
+        #: The reference given on the command line, offered in the picker beside the project's models.
+        self.initial = model
+        self._loaded: LoadedModel | None = None
         self._error: str | None = None
         self._lock = threading.Lock()
+
+    @property
+    def name(self) -> str:
+        """The name proposals are recorded under (the registered name or the file's stem)."""
+        return self._loaded.name if self._loaded is not None else self.model
 
     def status(self) -> str | None:
         """None when usable (or not tried yet); otherwise why not."""
         return self._error
 
-    def _load(self) -> Any:
-        if self._predictor is not None:
-            return self._predictor
+    def describe(self) -> str:
+        return self._loaded.describe() if self._loaded is not None else f"{self.model} (loaded on first use)"
+
+    def choices(self) -> list[str]:
+        """What the picker offers: the shipped weights, the command line's model, the project's models."""
+        out = ["default"]
+        if self.initial not in out:
+            out.append(self.initial)
+        if self.project is not None:
+            try:
+                out += [m.name for m in self.project.models() if m.name not in out]
+            except Exception:  # noqa: BLE001 - a listing failure must not break the panel
+                log.exception("listing the project's models failed")
+        if self.model not in out:
+            out.append(self.model)
+        return out
+
+    def _open(self, ref: str) -> LoadedModel:
+        from dfpe.model.registry import load
+
+        return load(ref, self.project, device=self.device, score_threshold=0.05)
+
+    def _load(self) -> LoadedModel:
+        if self._loaded is not None:
+            return self._loaded
         if self._error is not None:
             raise ModelUnavailable(self._error)
         try:
-            from dfpe.model.predict import Predictor
-
-            self._predictor = Predictor(self.model, device="cpu")
+            self._loaded = self._open(self.model)
         except Exception as exc:  # noqa: BLE001 - missing weights, missing torch, corrupt file
             self._error = f"no pre-annotation model available ({exc})"
             log.warning("pre-annotation disabled: %s", self._error)
             raise ModelUnavailable(self._error) from exc
-        return self._predictor
+        return self._loaded
+
+    def use(self, ref: str) -> str:
+        """Make ``ref`` the pre-annotation model for every client; returns its description.
+        Raises ``ModelUnavailable`` (the previous model stays) when it cannot be loaded."""
+        try:
+            loaded = self._open(ref)
+        except Exception as exc:  # noqa: BLE001 - any broken file: say why, keep the old one
+            raise ModelUnavailable(f"cannot use model {ref!r}: {exc}") from exc
+        with self._lock:
+            self.model, self._loaded, self._error = ref, loaded, None
+        log.info("pre-annotation model: %s", loaded.describe())
+        return loaded.describe()
 
     def predict(self, rgb: np.ndarray) -> list[Fruit]:
         """Proposals for one RGB image, in its own pixels, provenance ``model`` with confidences."""
         with self._lock:
-            predictor = self._load()
-            from dfpe.model.decode import clip_to_image, to_fruits
-
-            det = predictor.predict([rgb])[0]
-        det = clip_to_image(det, rgb.shape[:2])
-        b = det.boxes
-        keep = ((b[:, 2] - b[:, 0]) >= 2.0) & ((b[:, 3] - b[:, 1]) >= 2.0)
-        return to_fruits(det.select(keep))
+            return self._load().predict_fruits(rgb)

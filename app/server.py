@@ -10,6 +10,7 @@ from typing import Any
 
 from .images import ImageCache
 from .model_runner import ModelRunner
+from .training import TrainingJob
 
 log = logging.getLogger("dfpe.app")
 
@@ -19,13 +20,15 @@ _APPS: list["AnnotateApp"] = []
 class AnnotateApp:
     """``start()`` serves in the background (tests, benchmarks); ``serve_forever()`` for the CLI."""
 
-    def __init__(self, project_path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+    def __init__(self, project_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
+                 model: str = "default", device: str | None = "cpu") -> None:
         from dfpe.store import Project
 
         self.project = Project.open(project_path, progress=True)
         self.host, self.port = host, port
         self.images = ImageCache()
-        self.model = ModelRunner()
+        self.model = ModelRunner(model, device=device, project=self.project)
+        self.training = TrainingJob(self.project.root, on_change=lambda: self.broadcast("on_training"))
         self.sessions: dict[int, Any] = {}
         self._lock = threading.Lock()
         self._counts: tuple[float, dict[str, Any]] | None = None
@@ -62,6 +65,7 @@ class AnnotateApp:
             self.stop()
 
     def stop(self) -> None:
+        self.training.stop()
         for s in list(self.sessions.values()):
             s.close()
         self.sessions.clear()
@@ -94,6 +98,13 @@ class AnnotateApp:
         if session is not None:
             session.close()
         log.info("client %s disconnected", client.client_id)
+
+    def broadcast(self, hook: str) -> None:
+        """Run a panel hook (e.g. ``on_model``) on every client's own worker."""
+        with self._lock:
+            sessions = list(self.sessions.values())
+        for s in sessions:
+            s.run(lambda s=s: s.emit(hook))
 
     # -- shared, cached project facts ---------------------------------------------------------
     def counts(self, max_age: float = 1.0) -> dict[str, Any]:

@@ -311,8 +311,8 @@ class Session:
         if self.image is None:
             return
         props = self.project.proposals(self.image.id)
-        if props:
-            self.proposals = list(props[-1].fruits)
+        if props:  # the newest set, whichever model made it
+            self.proposals = list(max(props, key=lambda p: p.id).fruits)
 
     def settings(self) -> Any:
         return self.app.settings()
@@ -445,8 +445,8 @@ class Session:
         """Replace this image's pending proposals (in the store, so every client sees the same)."""
         if self.image is None:
             return
-        name = model_name or (self.project.proposals(self.image.id)[-1].model_name
-                              if self.project.proposals(self.image.id) else "default")
+        props = self.project.proposals(self.image.id)
+        name = model_name or (max(props, key=lambda p: p.id).model_name if props else self.app.model.name)
         self.project.put_proposals(self.image.id, name, list(fruits))
         self.proposals = list(fruits)
         self.selected_proposal = None

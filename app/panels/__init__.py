@@ -22,6 +22,7 @@ PANEL_MODULES: list[str] = [
     "app.panels.tools",
     "app.panels.pose",
     "app.panels.preannotate",
+    "app.panels.train",
     "app.panels.export",
     "app.panels.review",
     "app.panels.disputes",

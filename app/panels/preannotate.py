@@ -11,7 +11,7 @@ import logging
 import threading
 
 from app.actions import run_action
-from app.model_runner import MODEL_NAME, ModelUnavailable
+from app.model_runner import ModelUnavailable
 from app.panels.base import Panel
 
 log = logging.getLogger("dfpe.app")
@@ -25,6 +25,10 @@ class PreannotatePanel(Panel):
     def build(self) -> None:
         s = self.s
         self.notice = self.gui.add_markdown(self._notice_text())
+        runner = s.app.model
+        self.picker = self.gui.add_dropdown("Model", tuple(runner.choices()), initial_value=runner.model,
+                                            hint="The pre-annotation model for everybody on this project.")
+        self.picker.on_update(s.handler(self._pick_model))
         self.button("Run model on this image", self._run_here)
         self.button("Run on all unlabelled", self._start_batch)
         self.cancel = self.button("Cancel run", self._cancel, visible=False, color="red")
@@ -41,7 +45,28 @@ class PreannotatePanel(Panel):
 
     def _notice_text(self) -> str:
         err = self.s.app.model.status()
-        return f"⚠ {err}. Pre-annotation is off; everything else works." if err else "Model: `default` (CPU)."
+        return f"⚠ {err}. Pre-annotation is off; everything else works." if err else f"Model: `{self.s.app.model.describe()}`."
+
+    def _pick_model(self, _e: object) -> None:
+        s, runner = self.s, self.s.app.model
+        ref = str(self.picker.value)
+        if ref == runner.model:
+            return
+        s.notify("Loading model", f"Loading {ref} …", seconds=2.0)
+        try:
+            desc = runner.use(ref)
+        except ModelUnavailable as exc:
+            self.picker.value = runner.model
+            s.notify("Model not changed", f"{exc}. Still using {runner.describe()}.", error=True, seconds=8.0)
+            return
+        s.notify("Model", f"Pre-annotation now uses {desc}.")
+        s.app.broadcast("on_model")
+
+    def on_model(self) -> None:
+        runner = self.s.app.model
+        self.picker.options = tuple(runner.choices())
+        self.picker.value = runner.model
+        self.notice.content = self._notice_text()
 
     def _threshold(self, _e: object) -> None:
         self.s.threshold = float(self.threshold.value)
@@ -64,7 +89,7 @@ class PreannotatePanel(Panel):
             self.notice.content = self._notice_text()
             s.notify("No model", str(exc), error=True)
             return
-        s.set_proposals(fruits, MODEL_NAME)
+        s.set_proposals(fruits, s.app.model.name)
         shown = len(s.visible_proposals())
         s.notify("Proposals", f"{len(fruits)} proposals, {shown} at or above {s.threshold:.2f}.")
 
@@ -99,7 +124,7 @@ class PreannotatePanel(Panel):
                 after = row.id
                 try:
                     fruits = s.app.model.predict(read_image(row.abs_path))
-                    s.project.put_proposals(row.id, MODEL_NAME, fruits)
+                    s.project.put_proposals(row.id, s.app.model.name, fruits)
                 except ImageError as exc:
                     failed += 1
                     log.warning("pre-annotate: %s", exc)

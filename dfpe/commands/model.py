@@ -13,7 +13,9 @@ if TYPE_CHECKING:
     from dfpe.model.precision import InferencePrecision, Precision
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
-ModelArg = Annotated[str, typer.Argument(help="A checkpoint file, or 'default' for the shipped weights.")]
+ModelArg = Annotated[str, typer.Argument(help=(
+    "'default' (the shipped weights), a model registered in the project (dfpe models), a DFPE checkpoint (.pt), "
+    "or an Ultralytics YOLO-pose model (.onnx; .pt with the ultralytics extra)."))]
 
 
 PRECISION_HELP = "fp32, or bf16: bfloat16 autocast, about twice as fast passes on a CPU with AVX-512 BF16."
@@ -114,9 +116,19 @@ def train(
     fruit_px: Annotated[tuple[float, float] | None, typer.Option(help="Fruit-centred views: box diagonals LO HI (px) one fruit per view is scaled to; the weights then predict over an image pyramid.")] = None,
     fruit_centred: Annotated[float, typer.Option(help="Share of fruit-centred views when --fruit-px is given (the rest use --zoom).")] = 1.0,
     precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
+    register: Annotated[str | None, typer.Option(help="With one PROJECT: fine-tune both stages (detector and refiner) on its labels "
+                                                 "within --time-limit (default 10 min), measure them on a held-out split, and "
+                                                 "register the result in the project under this name.")] = None,
+    progress_json: Annotated[bool, typer.Option("--progress-json", help="Progress as JSON lines on stdout (for the app).")] = False,
 ) -> None:
-    """Train the detector (from scratch, or fine-tune with --init default) on labelled images."""
+    """Train the detector (from scratch, or fine-tune with --init default) on labelled images;
+    with --register, fine-tune detector and refiner on a project and register the model."""
     import numpy as np
+
+    if register is not None:
+        _train_project(data, register, init or "default", out, time_limit or 10.0, batch, 1e-3 if lr == 3e-3 else lr,  # fine-tuning: gentler
+                       seed, threads, _precision(precision), progress_json)
+        return
 
     from dfpe.errors import DfpeError
     from dfpe.model.data import AugmentConfig
@@ -167,6 +179,53 @@ def train(
 
         plot_history(result["history"], out / "history.png")
     print(f"done in {result['wall_s'] / 60:.1f} min: {out / 'best.pt'} (best), {out / 'last.pt'} (last), curves in {out / 'history.png'}", file=sys.stderr)
+
+
+def _train_project(data: list[Path], name: str, init: str, out: Path, minutes: float, batch: int, lr: float, seed: int,
+                   threads: int | None, precision: Precision, progress_json: bool) -> None:
+    """``dfpe train PROJECT --register NAME``: :func:`dfpe.model.finetune.finetune_project`."""
+    from dfpe.errors import DfpeError
+    from dfpe.model.finetune import FinetuneConfig, finetune_project
+    from dfpe.model.sources import kind_of
+
+    try:
+        if len(data) != 1 or kind_of(data[0]) != "project":
+            _fail("--register trains on exactly one project (give its folder)")
+    except DfpeError as exc:
+        _fail(str(exc))
+    from dfpe.commands.common import open_project
+
+    project = open_project(data[0])
+    if out == Path("runs/train"):
+        out = project.root / "runs" / name
+    cfg = FinetuneConfig(init=init, time_limit_s=minutes * 60, batch=batch, lr=lr, seed=seed, threads=threads, precision=precision)
+    bar: Any = None
+    if progress_json:
+        def report(e: dict[str, Any]) -> None:
+            sys.stdout.write(json.dumps(e, default=float) + "\n")
+            sys.stdout.flush()
+    else:
+        from tqdm import tqdm
+
+        bar = tqdm(total=1000, desc="train", bar_format="{l_bar}{bar}| {elapsed}<{remaining} {postfix}", mininterval=1.0)
+
+        def report(e: dict[str, Any]) -> None:
+            bar.set_postfix_str(f"{e['stage']}" + (f" epoch {e['epoch']}" if "epoch" in e else "")
+                                + (f" loss {e['loss']:.3f}" if "loss" in e else ""), refresh=False)
+            bar.update(int(1000 * e.get("fraction", 0.0)) - bar.n)
+    try:
+        summary = finetune_project(project, out, cfg, register=name, on_progress=report, command=" ".join(["dfpe", *sys.argv[1:]]))
+    except DfpeError as exc:
+        _fail(str(exc))
+    finally:
+        if bar is not None:
+            bar.close()
+    if not progress_json:
+        from dfpe.model.finetune import format_before_after
+
+        print(format_before_after(summary), file=sys.stderr)
+        print(f"registered {name!r} in {project.root} ({summary['model_path']}); use it with: dfpe annotate {project.root} --model {name}",
+              file=sys.stderr)
 
 
 def train_refiner(
@@ -250,18 +309,11 @@ def predict(
     from tqdm import tqdm
 
     from dfpe.errors import DfpeError
-    from dfpe.model.decode import to_fruits
-    from dfpe.model.predict import Predictor
+    from dfpe.model.registry import load
 
     if into is None and out is None:
         _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
-    try:
-        predictor = Predictor(model, size=size, device=device, score_threshold=conf, refine=refine, precision=_inference_precision(precision))
-    except DfpeError as exc:
-        _fail(str(exc))
-    model_name = name or ("default" if model == "default" else Path(model).stem)
     project = None
-    ids: dict[Path, int] = {}
     if into is not None:
         from dfpe.store import Project
 
@@ -269,6 +321,15 @@ def predict(
             project = Project.open(into)
         except DfpeError as exc:
             _fail(str(exc))
+    try:
+        loaded = load(model, project, size=size, device=device, score_threshold=conf, refine=refine,
+                      precision=_inference_precision(precision))
+    except DfpeError as exc:
+        _fail(str(exc))
+    predictor = loaded.detector
+    model_name = name or loaded.name
+    ids: dict[Path, int] = {}
+    if project is not None:
         rows, offset = [], 0
         while page := project.page("all", offset=offset, limit=1000):
             rows += page
@@ -300,7 +361,7 @@ def predict(
             failed += 1
             bar.update(1)
             continue
-        fr = to_fruits(det, annotator=model_name)
+        fr = loaded.fruits(det, (h, w))
         fruits += len(fr)
         if out is not None:
             _write_labelme(out, path, w, h, fr, model_name)
@@ -349,13 +410,19 @@ def evaluate(
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
     from dfpe.errors import DfpeError
     from dfpe.model.evaluate import evaluate_model
-    from dfpe.model.predict import Predictor
+    from dfpe.model.registry import load
     from dfpe.model.report import format_report
-    from dfpe.model.sources import load_samples
+    from dfpe.model.sources import kind_of, load_samples
 
     try:
         items = load_samples(data, progress=not as_json)
-        predictor = Predictor(model, size=size, device=device, score_threshold=0.001, refine=refine, precision=_inference_precision(precision))
+        project = None
+        if kind_of(data) == "project":  # its registered models are names here
+            from dfpe.store import Project
+
+            project = Project.open(data)
+        predictor = load(model, project, size=size, device=device, score_threshold=0.001, refine=refine,
+                         precision=_inference_precision(precision)).detector
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]

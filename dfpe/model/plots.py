@@ -98,3 +98,23 @@ def plot_refiner_history(history: Sequence[dict[str, Any]], out: str | Path) -> 
     for a in ax:
         a.set_xlabel("training minutes")
     return _finish(fig, ax, out)
+
+
+def plot_before_after(before: dict[str, float], after: dict[str, float], out: str | Path, title: str = "held-out") -> Path:
+    """The held-out figures of the initial and the fine-tuned model side by side: shares
+    (recall, mAP, orientation; higher is better) left, angle errors (lower is better) right."""
+    plt = _pyplot()
+    shares = [k for k in ("box_recall", "box_mAP50", "kp_mAP50_tight", "orientation_accuracy") if k in before]
+    angles = [k for k in ("roll_median_deg", "yaw_median_deg", "yaw_p95_deg") if k in before]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [len(shares), len(angles)]})
+    for a, keys, label in ((ax[0], shares, "share (higher is better)"), (ax[1], angles, "degrees (lower is better)")):
+        x = np.arange(len(keys))
+        for dx, vals, name in ((-0.2, before, "before"), (0.2, after, "after")):
+            v = np.nan_to_num(np.array([vals[k] for k in keys], float), nan=0.0)
+            bars = a.bar(x + dx, v, 0.4, label=name)
+            a.bar_label(bars, fmt="%.2f", fontsize=7)
+        a.set_xticks(x, [k.replace("_deg", "").replace("_", " ") for k in keys], fontsize=8)
+        a.set_ylabel(label)
+    ax[0].set_ylim(0, 1.1)
+    fig.suptitle(title)
+    return _finish(fig, ax, out)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -227,6 +227,7 @@ def train_refiner(
     *,
     init: PoleRefiner | None = None,
     progress: bool = True,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
 ) -> tuple[PoleRefiner, list[dict[str, float]]]:
     """AdamW with warm-up and a cosine over the time limit; returns the best EMA weights
     (by validation tight-OKS share plus box IoU, else the last) and the history."""
@@ -276,6 +277,8 @@ def train_refiner(
         count += 1
         bar.update(1)
         bar.set_postfix(loss=f"{sums['loss'] / count:.3f}", kp=f"{sums['kp'] / count:.4f}")
+        if on_step is not None:
+            on_step({"step": step, "loss": sums["loss"] / count})
     bar.close()
     ema.ema.load_state_dict(best_state)
     return ema.ema, history

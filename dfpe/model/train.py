@@ -135,11 +135,12 @@ def train(
     meta: dict[str, Any] | None = None,
     validate: Callable[[FruitNet, Sequence[Sample]], dict[str, float]] | None = None,
     progress: bool = True,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Train and write ``last.pt`` (every epoch) and ``best.pt`` into ``out_dir``.
 
-    ``init``: weights to start from (fine-tuning); ``resume``: continue ``out_dir/last.pt``.
-    Returns the history (per-epoch losses and validation metrics) and the wall time.
+    ``init``: weights to start from (fine-tuning); ``resume``: continue ``out_dir/last.pt``;
+    ``on_step`` hears every step (epoch, step, running loss) and every validation. Returns the history (per-epoch losses and validation metrics) and the wall time.
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -206,6 +207,8 @@ def train(
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}", heat=f"{sums['heat'] / n:.3f}", kp=f"{sums['kp'] / n:.4f}")
+            if on_step is not None:
+                on_step({"epoch": epoch + 1, "step": it, "loss": sums["loss"] / n})
             if cfg.time_limit_s and elapsed_before + time.perf_counter() - t_start > cfg.time_limit_s:
                 stopped_early = True
                 break
@@ -219,6 +222,8 @@ def train(
                 torch.set_num_threads(threads)
         record["elapsed_s"] = elapsed_before + time.perf_counter() - t_start
         history.append(record)
+        if on_step is not None and "score" in record:
+            on_step({"epoch": epoch + 1, "step": it, "loss": record["loss"], "validation": record})
         if progress:
             shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in record.items()}
             tqdm.write(f"epoch {epoch + 1}: {shown}")

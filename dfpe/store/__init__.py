@@ -11,12 +11,13 @@ from dfpe.store.base import NotFoundError
 from dfpe.store.db import StoreError
 from dfpe.store.images import FILTERS, AddSummary, IntegrityReport, NewImage
 from dfpe.store.importexport import ExportItem, ExportReport, ImportReport
-from dfpe.store.models import CONSENSUS, STATES, Dispute, ImageRow, Proposal, Revision, Verdict
+from dfpe.store.models import CONSENSUS, STATES, Dispute, ImageRow, ImageScore, ModelRow, Proposal, Revision, Verdict
+from dfpe.store.modelstore import ModelNameError
 from dfpe.store.project import Project, db_path_of
 from dfpe.store.revisions import AnnotationError
 
 __all__ = [
     "Project", "ImageRow", "Revision", "Proposal", "Verdict", "Dispute", "ConflictError", "NotFoundError",
     "StoreError", "AddSummary", "IntegrityReport", "NewImage", "ImportReport", "ExportReport", "ExportItem",
-    "FILTERS", "STATES", "CONSENSUS", "db_path_of", "AnnotationError",
+    "FILTERS", "STATES", "CONSENSUS", "db_path_of", "AnnotationError", "ModelRow", "ImageScore", "ModelNameError",
 ]

@@ -26,7 +26,7 @@ from dfpe.errors import DfpeError
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -214,8 +214,35 @@ _V4 = "\n".join([
     "WHERE annotator != 'consensus' AND revision_id IS NOT NULL GROUP BY annotator;",
 ])
 
+# Version 5: the project's models (registered by name, their files kept in the project) and
+# the per-image scores a model's background pass leaves behind (its doubt on unlabelled
+# images, its disagreement with the saved labels), so that "most uncertain next" and label QC
+# are an index walk.
+_V5 = """
+CREATE TABLE models (
+    name TEXT PRIMARY KEY,
+    kind TEXT NOT NULL,
+    path TEXT NOT NULL,
+    sha256 TEXT NOT NULL,
+    source TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    created_by TEXT,
+    info TEXT
+);
+CREATE TABLE image_scores (
+    kind TEXT NOT NULL,
+    model_name TEXT NOT NULL,
+    image_id INTEGER NOT NULL REFERENCES images(id),
+    score REAL NOT NULL,
+    detail TEXT,
+    computed_at TEXT NOT NULL,
+    PRIMARY KEY (kind, model_name, image_id)
+) WITHOUT ROWID;
+CREATE INDEX image_scores_rank ON image_scores(kind, model_name, score DESC, image_id);
+"""
+
 #: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
-MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4}
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5}
 
 
 class StoreError(DfpeError):

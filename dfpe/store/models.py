@@ -134,3 +134,28 @@ class Dispute:
         values = list(row)
         values[3] = json.loads(values[3]) if values[3] else {}
         return cls(*values)
+
+
+@dataclass(frozen=True)
+class ModelRow:
+    """A model registered in the project: its file lives under the project's ``models/``."""
+
+    name: str
+    kind: str  #: "dfpe", "yolo-onnx" or "yolo-pt"
+    path: str  #: POSIX, relative to the project root
+    abs_path: Path
+    sha256: str
+    source: str  #: "trained" (by ``dfpe train PROJECT``) or "added" (a file brought in)
+    created_at: str
+    created_by: str | None
+    #: Training data, initial weights, command, held-out figures before and after.
+    info: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class ImageScore:
+    """One image's score from a model's background pass ("uncertainty" or "qc")."""
+
+    image_id: int
+    score: float
+    detail: dict[str, Any]

@@ -19,6 +19,7 @@ from dfpe.store.base import StoreBase, audit, now
 from dfpe.store.db import Database, StoreError
 from dfpe.store.images import AddSummary, ImagesMixin
 from dfpe.store.importexport import ImportExportMixin
+from dfpe.store.modelstore import ModelsMixin
 from dfpe.store.proposals import ProposalsMixin
 from dfpe.store.review import ReviewMixin
 from dfpe.store.revisions import RevisionsMixin
@@ -35,7 +36,7 @@ def db_path_of(root: Path) -> Path:
     return Path(root) / DB_DIR / DB_NAME
 
 
-class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, StoreBase):
+class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, ModelsMixin, StoreBase):
     """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
 
     def __init__(self, root: Path, db: Database) -> None:

@@ -1,0 +1,136 @@
+"""Models registered in a project, and the per-image scores their background passes leave.
+
+A registered model is a file copied into ``PROJECT/models/`` (so the project carries the
+weights its proposals came from) with its hash and what it was trained on. Scores are
+replaced per (kind, model) by each pass: they are a cache of a model's opinion, not work
+anybody did, so they are not revisioned; the pass itself is audited.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from dfpe.errors import DfpeError
+from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.models import ImageScore, ModelRow
+
+MODELS_DIR = "models"
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+#: Names that mean something else wherever a model is asked for.
+RESERVED = {"default", "none"}
+_COLS = "name, kind, path, sha256, source, created_at, created_by, info"
+
+
+class ModelNameError(DfpeError):
+    """A model name that cannot be registered (taken, reserved or malformed)."""
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class ModelsMixin(StoreBase):
+    def _model_row(self, row: tuple) -> ModelRow:
+        name, kind, path, sha, source, created_at, created_by, info = row
+        return ModelRow(name, kind, path, Path(os.path.normpath(self.root / path)), sha, source, created_at,
+                        created_by, json.loads(info) if info else {})
+
+    def register_model(
+        self, name: str, file: str | Path, kind: str, *, source: str = "added", info: dict[str, Any] | None = None,
+        actor: str | None = None, replace: bool = False,
+    ) -> ModelRow:
+        """Copy ``file`` into ``models/`` and register it under ``name`` (refused if taken,
+        unless ``replace``). The copy is written beside its final name and renamed in."""
+        if not _NAME.match(name) or name.lower() in RESERVED:
+            raise ModelNameError(
+                f"{name!r} cannot name a model: use letters, digits, '.', '_' or '-' (at most 64), and not "
+                + ", ".join(sorted(RESERVED)))
+        src = Path(file)
+        if not src.is_file():
+            raise ModelNameError(f"{src}: no such model file")
+        if not replace and self.model(name) is not None:
+            raise ModelNameError(f"a model named {name!r} is already registered in {self.root} (choose another name)")
+        dest_dir = self.root / MODELS_DIR
+        dest_dir.mkdir(parents=True, exist_ok=True)
+        dest = dest_dir / f"{name}{src.suffix.lower()}"
+        if src.resolve() != dest.resolve():
+            tmp = dest.with_name(dest.name + ".tmp")
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dest)
+        sha = file_sha256(dest)
+        rel = dest.relative_to(self.root).as_posix()
+        stamp = now()
+        with self.db.write() as conn:
+            conn.execute(
+                f"INSERT INTO models ({_COLS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (name) DO UPDATE SET "
+                "kind = excluded.kind, path = excluded.path, sha256 = excluded.sha256, source = excluded.source, "
+                "created_at = excluded.created_at, created_by = excluded.created_by, info = excluded.info",
+                (name, kind, rel, sha, source, stamp, actor, json.dumps(info or {}, default=str)),
+            )
+            audit(conn, "register_model", actor=actor, detail={"name": name, "kind": kind, "sha256": sha, "source": source})
+        found = self.model(name)
+        assert found is not None
+        return found
+
+    def model(self, name: str) -> ModelRow | None:
+        row = self.db.conn.execute(f"SELECT {_COLS} FROM models WHERE name = ?", (name,)).fetchone()
+        return None if row is None else self._model_row(row)
+
+    def models(self) -> list[ModelRow]:
+        """Every registered model, newest first."""
+        rows = self.db.conn.execute(f"SELECT {_COLS} FROM models ORDER BY created_at DESC, name").fetchall()
+        return [self._model_row(r) for r in rows]
+
+    def remove_model(self, name: str, actor: str | None = None) -> None:
+        """Unregister (the file stays in ``models/``: proposals still name it)."""
+        with self.db.write() as conn:
+            if conn.execute("DELETE FROM models WHERE name = ?", (name,)).rowcount == 0:
+                raise ModelNameError(f"no model named {name!r} in {self.root}")
+            audit(conn, "remove_model", actor=actor, detail={"name": name})
+
+    # -- scores of a model's background pass ------------------------------------------
+    def put_image_scores(self, kind: str, model_name: str, scores: Iterable[tuple[int, float, dict[str, Any]]],
+                         *, clear: bool = False) -> int:
+        """Store (image id, score, detail) rows of one pass; ``clear`` drops the pass's old rows first."""
+        stamp = now()
+        rows = [(kind, model_name, int(i), float(s), json.dumps(d, default=float) if d else None, stamp) for i, s, d in scores]
+        with self.db.write() as conn:
+            if clear:
+                conn.execute("DELETE FROM image_scores WHERE kind = ? AND model_name = ?", (kind, model_name))
+            conn.executemany(
+                "INSERT INTO image_scores (kind, model_name, image_id, score, detail, computed_at) VALUES (?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT (kind, model_name, image_id) DO UPDATE SET score = excluded.score, "
+                "detail = excluded.detail, computed_at = excluded.computed_at",
+                rows,
+            )
+        return len(rows)
+
+    def image_scores(self, kind: str, model_name: str, limit: int = 100, offset: int = 0,
+                     state: str | None = None) -> list[ImageScore]:
+        """Highest score first; ``state`` keeps images in that state now (e.g. still unlabelled)."""
+        join, args = "", [kind, model_name]
+        if state is not None:
+            join = " JOIN images i ON i.id = s.image_id AND i.state = ?"
+            args = [state, *args]
+        rows = self.db.conn.execute(
+            f"SELECT s.image_id, s.score, s.detail FROM image_scores s{join} WHERE s.kind = ? AND s.model_name = ? "
+            "ORDER BY s.score DESC, s.image_id LIMIT ? OFFSET ?",
+            [*args, int(limit), int(offset)],
+        ).fetchall()
+        return [ImageScore(i, s, json.loads(d) if d else {}) for i, s, d in rows]
+
+    def scored_image_ids(self, kind: str, model_name: str) -> set[int]:
+        rows = self.db.conn.execute("SELECT image_id FROM image_scores WHERE kind = ? AND model_name = ?",
+                                    (kind, model_name)).fetchall()
+        return {r[0] for r in rows}

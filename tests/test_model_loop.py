@@ -1,0 +1,162 @@
+"""The model loop without a browser: models registered in a project, one model reference
+for every command, fine-tuning on a project's labels (both stages, held out by hash), and the
+app's background training job as a real process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dfpe.errors import FormatError
+from dfpe.model.io import DEFAULT_WEIGHTS
+from dfpe.model.registry import kind_of_file, load, resolve_ref
+from dfpe.store import ModelNameError, Project
+
+from .app_harness import make_project, wait_for
+
+
+@pytest.fixture()
+def project(tmp_path):
+    p = Project.open(make_project(tmp_path / "proj"))
+    yield p
+    p.close()
+
+
+def dfpe(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dfpe.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+
+
+def test_register_list_and_remove_keep_a_copy_and_refuse_bad_names(project, tmp_path):
+    row = project.register_model("v1", DEFAULT_WEIGHTS, "dfpe", info={"note": "x"}, actor="alice")
+    assert row.abs_path == project.root / "models" / "v1.pt" and row.abs_path.read_bytes() == DEFAULT_WEIGHTS.read_bytes()
+    assert [m.name for m in project.models()] == ["v1"] and project.model("v1").info == {"note": "x"}
+    for bad in ("default", "none", "../x", "", "a b"):
+        with pytest.raises(ModelNameError):
+            project.register_model(bad, DEFAULT_WEIGHTS, "dfpe")
+    with pytest.raises(ModelNameError, match="already registered"):
+        project.register_model("v1", DEFAULT_WEIGHTS, "dfpe")
+    with pytest.raises(ModelNameError, match="no such model file"):
+        project.register_model("v2", tmp_path / "missing.pt", "dfpe")
+    project.remove_model("v1")
+    assert project.models() == [] and row.abs_path.exists()  # proposals may still name it
+    actions = [e["action"] for e in project.audit_log()]
+    assert "register_model" in actions and "remove_model" in actions
+
+
+def test_references_resolve_default_names_and_files_and_refuse_the_rest(project, tmp_path):
+    assert resolve_ref("default").kind == "dfpe" and resolve_ref("default").path == DEFAULT_WEIGHTS
+    project.register_model("mine", DEFAULT_WEIGHTS, "dfpe")
+    ref = resolve_ref("mine", project)
+    assert ref.name == "mine" and ref.path == project.root / "models" / "mine.pt"
+    with pytest.raises(FormatError, match="nor a model registered"):
+        resolve_ref("mine2", project)
+    assert resolve_ref(str(DEFAULT_WEIGHTS)).name == "default"  # the file's stem
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a model at all")
+    with pytest.raises(FormatError, match="junk.pt: neither a DFPE checkpoint nor an Ultralytics"):
+        kind_of_file(junk)
+    text = tmp_path / "notes.txt"
+    text.write_text("hi")
+    with pytest.raises(FormatError, match="not a model file"):
+        kind_of_file(text)
+
+
+def test_loaded_model_proposals_are_clipped_and_named(project):
+    from dfpe.imageio import read_image
+
+    loaded = load("default", project, device="cpu", score_threshold=0.3)
+    row = project.page("all", None, 0, 1)[0]
+    rgb = read_image(row.abs_path)
+    fruits = loaded.predict_fruits(rgb)
+    assert fruits, "the shipped weights find the sample's fruits"
+    h, w = rgb.shape[:2]
+    assert all(0 <= f.box.x1 < f.box.x2 <= w and 0 <= f.box.y1 < f.box.y2 <= h for f in fruits)
+    assert {f.annotator for f in fruits} == {"default"} and all(f.provenance.value == "model" for f in fruits)
+
+
+def test_cli_models_add_list_remove_and_predict_by_registered_name(project, tmp_path):
+    root = str(project.root)
+    r = dfpe("models", root, "--add", str(DEFAULT_WEIGHTS), "--name", "shipped-copy")
+    assert r.returncode == 0, r.stderr
+    r = dfpe("models", root)
+    assert r.returncode == 0 and "shipped-copy" in r.stdout and "added" in r.stdout
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x00" * 64)
+    r = dfpe("models", root, "--add", str(junk))
+    assert r.returncode == 1 and "junk.onnx" in r.stderr
+    assert [m["name"] for m in json.loads(dfpe("models", root, "--json").stdout)] == ["shipped-copy"]
+    row = project.page("all", None, 0, 1)[0]
+    r = dfpe("predict", "shipped-copy", row.abs_path.as_posix(), "--into", root)
+    assert r.returncode == 0, r.stderr
+    props = project.proposals(row.id)
+    assert [p.model_name for p in props] == ["shipped-copy"]
+    assert all(f.annotator == "shipped-copy" for f in props[0].fruits)
+    r = dfpe("predict", "nonesuch", "--into", root)
+    assert r.returncode == 1 and "nonesuch" in r.stderr and "dfpe models" in r.stderr
+    r = dfpe("models", root, "--remove", "shipped-copy")
+    assert r.returncode == 0 and project.models() == []
+
+
+def test_train_project_registers_both_stages_with_held_out_figures(project, tmp_path):
+    """``dfpe train PROJECT --register``: a real, short fine-tune of the shipped weights."""
+    from dfpe.model.finetune import FinetuneConfig, project_samples
+    from dfpe.model.io import load_refiner
+
+    root = str(project.root)
+    r = dfpe("train", root, "--init", "default", "--register", "ft", "--time-limit", "0.6", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "held-out" in r.stderr and "registered 'ft'" in r.stderr
+    m = project.model("ft")
+    assert m is not None and m.source == "trained" and m.kind == "dfpe" and m.abs_path.is_file()
+    assert load_refiner(m.abs_path) is not None, "one file holds the detector and the refiner"
+    info = m.info
+    for key in ("box_recall", "kp_mAP50_tight", "roll_median_deg", "yaw_p95_deg"):
+        assert key in info["before"] and key in info["after"]
+    assert info["train_images"] + info["heldout_images"] == len(list(project.export_items()))
+    # The held-out images are decided by hash alone and none of them was trained on.
+    data = project_samples(project, FinetuneConfig())
+    held = {str(s.image) for s in data.heldout}
+    assert held and not held & {str(s.image) for s in data.train}
+    shas = {it.sha256 for it in project.export_items() if str(it.abs_path) in held}
+    assert shas == set(info["heldout_sha256"])
+    assert Path(info["plot"]).is_file()
+    # A taken name is refused before any training.
+    t0 = time.monotonic()
+    r = dfpe("train", root, "--register", "ft", "--time-limit", "5")
+    assert r.returncode == 1 and "already registered" in r.stderr and time.monotonic() - t0 < 60
+
+
+def test_train_project_needs_labels_and_a_project(tmp_path):
+    from .app_harness import write_jpeg
+
+    write_jpeg(tmp_path / "bare" / "images" / "a.jpg", 320, 240, 0)
+    r = dfpe("train", str(tmp_path / "bare"), "--register", "x", "--time-limit", "1")
+    assert r.returncode == 1 and "labelled images" in r.stderr
+    r = dfpe("train", str(tmp_path / "bare"), str(tmp_path / "bare"), "--register", "x")
+    assert r.returncode == 1 and "exactly one project" in r.stderr
+
+
+def test_training_job_runs_as_a_process_and_cancels_cleanly(project):
+    from app.training import TrainingJob
+
+    told = []
+    job = TrainingJob(project.root, on_change=lambda: told.append(job.state.status), min_interval_s=0.0)
+    job.start("bg", "default", 0.5, actor="alice")
+    with pytest.raises(RuntimeError, match="already running"):
+        job.start("bg2", "default", 0.5)
+    wait_for(lambda: job.state.status != "running", timeout=300, what="the training process to finish")
+    assert job.state.status == "finished", job.state.error
+    assert job.state.summary["registered"] == "bg" and project.model("bg") is not None
+    assert any(e == "running" for e in told) and told[-1] == "finished"
+    # A cancelled job registers nothing and leaves no run folder.
+    job.start("cancelled", "default", 5.0)
+    wait_for(lambda: job.state.last.get("stage") in ("detector", "refiner"), timeout=120, what="training under way")
+    assert job.cancel()
+    wait_for(lambda: job.state.status == "cancelled" and not (project.root / "runs" / "cancelled").exists()
+             and job._proc.poll() is not None, timeout=60, what="the cancelled process to go")
+    assert project.model("cancelled") is None
