@@ -96,6 +96,20 @@ class ModelRunner:
         log.info("pre-annotation model: %s", loaded.describe())
         return loaded.describe()
 
+    def rank(self, project: Any, **kw: Any) -> dict[str, int]:
+        """A ranking pass (:func:`dfpe.model.uncertainty.score_project`) with the current model;
+        one batch at a time under the lock, so single-image pre-annotation interleaves."""
+        from dfpe.model.uncertainty import score_project
+
+        with self._lock:
+            loaded = self._load()
+
+        def predict(images: Any) -> Any:  # the pass's forwards take turns with every client's
+            with self._lock:
+                return loaded.detector.predict(images)
+
+        return score_project(project, loaded.name, predict, **kw)
+
     def predict(self, rgb: np.ndarray) -> list[Fruit]:
         """Proposals for one RGB image, in its own pixels, provenance ``model`` with confidences."""
         with self._lock:

@@ -64,6 +64,8 @@ class Session:
         self.proposals: list[Fruit] = []
         self.selected_proposal: int | None = None
         self.threshold = 0.3
+        #: Images each ranked walk ("uncertainty", "qc") has shown.
+        self.ranked_seen: dict[str, set[int]] = {}
         # the view
         self._view_size: tuple[int, int] | None = None
         self.timings: dict[str, list[float]] = {}
@@ -228,6 +230,30 @@ class Session:
             self.notify("Nothing left", "Every image has at least one annotation.")
             return
         self.show(row)
+
+    def next_ranked(self, kind: str) -> None:
+        """The next image of a model pass's ranking ("uncertainty": the most doubtful image
+        still unlabelled; "qc": the labels the model disagrees with most), skipping those
+        this walk has shown."""
+        name = self.app.model.name
+        state = "unlabelled" if kind == "uncertainty" else None
+        seen = self.ranked_seen.setdefault(kind, set())
+        offset = 0
+        while rows := self.project.image_scores(kind, name, limit=50, offset=offset, state=state):
+            for r in rows:
+                if r.image_id not in seen and (self.image is None or r.image_id != self.image.id):
+                    seen.add(r.image_id)
+                    self.show(self.project.image(r.image_id))
+                    what = r.detail.get("reason") or ", ".join(sorted({d["kind"] for d in r.detail.get("disagreements", [])}))
+                    self.notify("Most doubtful next" if kind == "uncertainty" else "Label check",
+                                f"{self.image.name}: score {r.score:.2f}" + (f" ({what})" if what else ""))
+                    return
+            offset += len(rows)
+        if not self.project.image_scores(kind, name, limit=1):
+            self.notify("No ranking yet", f"Press “Rank images” in Pre-annotate: model {name} has not ranked this project.")
+        else:
+            seen.clear()
+            self.notify("End of the ranking", "Every ranked image has been shown; the walk starts again.")
 
     def jump(self, text: str) -> None:
         text = (text or "").strip()

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dfpe.errors import FormatError
@@ -160,3 +161,66 @@ def test_training_job_runs_as_a_process_and_cancels_cleanly(project):
     wait_for(lambda: job.state.status == "cancelled" and not (project.root / "runs" / "cancelled").exists()
              and job._proc.poll() is not None, timeout=60, what="the cancelled process to go")
     assert project.model("cancelled") is None
+
+
+def _dets(scores, p_back, kp_conf):
+    from dfpe.model.decode import Detections
+
+    n = len(scores)
+    boxes = np.array([[10.0 + 50 * i, 10.0, 50.0 + 50 * i, 60.0] for i in range(n)]).reshape(-1, 4)
+    kps = np.stack([boxes[:, [0, 1]] + 5, boxes[:, [2, 3]] - 5], axis=1)
+    return Detections(boxes, np.array(scores, float), np.array(p_back) >= 0.5, np.array(p_back, float), kps,
+                      np.ones((n, 2)), np.array(kp_conf, float).reshape(n, 2), np.zeros((n, 2)))
+
+
+def test_image_doubt_ranks_undecided_fruits_above_sure_ones():
+    from dfpe.model.uncertainty import image_doubt
+
+    sure = image_doubt(_dets([0.97, 0.95], [0.02, 0.98], [[0.95, 0.9], [0.9, 0.92]]))[0]
+    half = image_doubt(_dets([0.97, 0.5], [0.02, 0.98], [[0.95, 0.9], [0.9, 0.92]]))
+    flip = image_doubt(_dets([0.97], [0.55], [[0.95, 0.9]]))
+    kp = image_doubt(_dets([0.97], [0.02], [[0.2, 0.9]]))
+    empty = image_doubt(_dets([0.08], [0.1], [[0.5, 0.5]]))
+    assert sure < 0.2
+    assert half[0] > 0.9 and half[1]["reason"] == "box"
+    assert flip[0] > 0.8 and flip[1]["reason"] == "orientation"
+    assert kp[0] > 0.7 and kp[1]["reason"] == "keypoint"
+    assert empty[0] > 0.9 and empty[1]["reason"] == "no_confident_fruit"
+
+
+def test_label_qc_finds_a_flipped_orientation_and_a_missing_fruit(project):
+    """Real shipped weights on the sample's images: labels the model agrees with score ~0;
+    a flipped front/back and a deleted fruit make those images the first to check."""
+    from dfpe.model.uncertainty import score_project
+    from dfpe.schema import Orientation
+
+    loaded = load("default", project, device="cpu", score_threshold=0.01)
+    items = {it.image_id: it for it in project.export_items()}
+    rows = [project.image(i) for i in sorted(items)[:6]]
+    score_project(project, "default", loaded.detector.predict, images=rows)
+    calm = [r.image_id for r in project.image_scores("qc", "default", limit=50) if r.score < 0.05]
+    multi = [i for i in calm if len(items[i].fruits) >= 2]
+    assert len(calm) >= 2 and multi, "the model agrees with most of alice's labels"
+    flip_id, drop_id = multi[0], next(i for i in calm if i != multi[0])
+    fr = items[flip_id].fruits
+    target = max(range(len(fr)), key=lambda j: (fr[j].box.x2 - fr[j].box.x1) * (fr[j].box.y2 - fr[j].box.y1))
+    other = Orientation.back if fr[target].orientation is Orientation.front else Orientation.front
+    fr[target] = fr[target].model_copy(update={"orientation": other})
+    head = project.head(flip_id, items[flip_id].annotator)
+    project.save(flip_id, items[flip_id].annotator, fr, base_revision_id=head.id)
+    dr = items[drop_id].fruits
+    head = project.head(drop_id, items[drop_id].annotator)
+    project.save(drop_id, items[drop_id].annotator, dr[1:], base_revision_id=head.id)
+    score_project(project, "default", loaded.detector.predict, images=[project.image(flip_id), project.image(drop_id)])
+    top = project.image_scores("qc", "default", limit=2)
+    assert {t.image_id for t in top} == {flip_id, drop_id}
+    kinds = {t.image_id: {d["kind"] for d in t.detail["disagreements"]} for t in top}
+    assert "front_back" in kinds[flip_id] and "missed_fruit" in kinds[drop_id]
+    flipped = [d for d in next(t for t in top if t.image_id == flip_id).detail["disagreements"] if d["kind"] == "front_back"]
+    assert flipped[0]["fruit"] == target
+    # The unlabelled images are ranked by doubt, apart from the labelled ones.
+    unl = project.page("unlabelled", None, 0, 2)
+    score_project(project, "default", loaded.detector.predict, images=unl)
+    ranked = project.image_scores("uncertainty", "default", state="unlabelled")
+    assert {r.image_id for r in ranked} == {r.id for r in unl}
+    assert all(0.0 <= r.score <= 1.0 and r.detail["reason"] for r in ranked)

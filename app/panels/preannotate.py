@@ -31,6 +31,10 @@ class PreannotatePanel(Panel):
         self.picker.on_update(s.handler(self._pick_model))
         self.button("Run model on this image", self._run_here)
         self.button("Run on all unlabelled", self._start_batch)
+        self.button("Rank images (uncertainty, label QC)", self._start_rank,
+                    hint="The model's doubt orders the unlabelled images (M); its disagreement with saved labels the labelled ones (Q).")
+        with self.gui.add_folder("Walk the ranking", expand_by_default=True):
+            self.group("", {"Most doubtful (M)": "next_uncertain", "Check labels (Q)": "next_qc"})
         self.cancel = self.button("Cancel run", self._cancel, visible=False, color="red")
         self.bar = self.gui.add_progress_bar(0.0, visible=False, animated=True)
         self.threshold = self.gui.add_slider("Confidence ≥", min=0.0, max=1.0, step=0.05, initial_value=s.threshold)
@@ -106,6 +110,41 @@ class PreannotatePanel(Panel):
 
     def _cancel(self) -> None:
         self._stop.set()
+
+    def _start_rank(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            self.s.notify("Already running", "A model run is in progress; cancel it first.")
+            return
+        self._stop.clear()
+        self.cancel.visible = True
+        self.bar.visible = True
+        self.bar.value = 0.0
+        self._thread = threading.Thread(target=self._rank, name="dfpe-rank", daemon=True)
+        self._thread.start()
+
+    def _rank(self) -> None:
+        """Off the worker: one model pass over every image, scores stored for the walks."""
+        s = self.s
+        from app.model_runner import ModelUnavailable
+
+        def progress(done: int, total: int) -> None:
+            self.bar.value = round(100.0 * done / max(total, 1), 1)
+
+        try:
+            counts = s.app.model.rank(s.project, on_progress=progress, stop=lambda: self._stop.is_set() or s.closed)
+            s.notify("Ranking " + ("cancelled" if self._stop.is_set() else "finished"),
+                     f"{counts['uncertainty']} unlabelled images by doubt (M), {counts['qc']} labelled by disagreement (Q)"
+                     + (f", {counts['failed']} unreadable" if counts["failed"] else "") + ".", seconds=8.0)
+            s.ranked_seen.clear()
+        except ModelUnavailable as exc:
+            s.notify("No model", str(exc), error=True)
+        except Exception:  # noqa: BLE001
+            log.exception("ranking failed")
+            s.notify("Ranking failed", "See the server log.", error=True)
+        finally:
+            if not s.closed:
+                self.cancel.visible = False
+                self.bar.visible = False
 
     def _batch(self) -> None:
         """Off the worker (it takes minutes): reads only, writes proposals, checks cancel each image."""

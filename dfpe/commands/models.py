@@ -64,5 +64,40 @@ def models(
         print("  ".join(str(x).ljust(w) for x, w in zip(line, widths)).rstrip())
 
 
+def rank(
+    project: ProjectArg,
+    model: Annotated[str, typer.Option("--model", "-m", help="'default', a registered model, or a model file.")] = "default",
+    top: Annotated[int, typer.Option(help="Show this many of each list.")] = 10,
+    batch: Annotated[int, typer.Option()] = 4,
+    device: Annotated[str | None, typer.Option()] = None,
+) -> None:
+    """Rank images by the model's doubt (unlabelled: label these first) and by its disagreement
+    with the saved labels (labelled: check these first); kept in the project for the app."""
+    from tqdm import tqdm
+
+    from dfpe.errors import DfpeError
+    from dfpe.model.registry import load
+    from dfpe.model.uncertainty import score_project
+
+    p = open_project(project, progress=False)
+    try:
+        loaded = load(model, p, device=device, score_threshold=0.01)
+    except DfpeError as exc:
+        fail(exc)
+    bar = tqdm(total=p.image_count(), desc=f"rank ({loaded.name})", unit="img")
+    counts = score_project(p, loaded.name, loaded.detector.predict, batch=batch, on_progress=lambda d, _t: bar.update(d - bar.n))
+    bar.close()
+    print(f"{counts['uncertainty']} unlabelled images ranked by doubt, {counts['qc']} labelled images by disagreement"
+          + (f", {counts['failed']} unreadable" if counts["failed"] else "") + f" (model {loaded.name})")
+    for kind, title in (("uncertainty", "label these first (most doubtful)"), ("qc", "check these labels first")):
+        rows = p.image_scores(kind, loaded.name, limit=top)
+        if rows:
+            print(f"\n{title}:")
+        for r in rows:
+            what = r.detail.get("reason") or ", ".join(sorted({d["kind"] for d in r.detail.get("disagreements", [])})) or "-"
+            print(f"  {r.score:6.3f}  {p.image(r.image_id).path}  ({what})")
+
+
 def register(app: typer.Typer) -> None:
     app.command("models")(models)
+    app.command("rank")(rank)
