@@ -15,15 +15,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnx
 import pytest
+from onnx import TensorProto, helper, numpy_helper
 
-onnx = pytest.importorskip("onnx")
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
-
-from dfpe.errors import FormatError  # noqa: E402
-from dfpe.model.decode import to_fruits  # noqa: E402
-from dfpe.model.yolo import YoloPose, is_ultralytics_checkpoint  # noqa: E402
-from dfpe.schema import Orientation  # noqa: E402
+from dfpe.errors import FormatError
+from dfpe.model.decode import to_fruits
+from dfpe.model.yolo import YoloPose, is_ultralytics_checkpoint
+from dfpe.schema import Orientation
 
 FIX = Path(__file__).parent / "fixtures" / "yolo"
 ONNX = FIX / "dfpe_pose.onnx"
