@@ -224,3 +224,31 @@ def test_label_qc_finds_a_flipped_orientation_and_a_missing_fruit(project):
     ranked = project.image_scores("uncertainty", "default", state="unlabelled")
     assert {r.image_id for r in ranked} == {r.id for r in unl}
     assert all(0.0 <= r.score <= 1.0 and r.detail["reason"] for r in ranked)
+
+
+YOLO_ONNX = Path(__file__).parent / "fixtures" / "yolo" / "dfpe_pose.onnx"
+YOLO_PT = Path(__file__).parent / "fixtures" / "yolo" / "dfpe_pose.pt"
+
+
+def test_a_yolo_model_goes_wherever_a_model_is_asked_for(project, tmp_path):
+    """The real Ultralytics-trained fixture: registered by --add, then used by name."""
+    root = str(project.root)
+    assert kind_of_file(YOLO_ONNX) == "yolo-onnx" and kind_of_file(YOLO_PT) == "yolo-pt"
+    r = dfpe("models", root, "--add", str(YOLO_ONNX), "--name", "yolo-v1")
+    assert r.returncode == 0, r.stderr
+    assert project.model("yolo-v1").kind == "yolo-onnx"
+    loaded = load("yolo-v1", project, score_threshold=0.05)
+    assert loaded.describe().startswith("yolo-v1 (YOLO-pose ONNX")
+    rows = project.page("all", None, 0, 2)
+    r = dfpe("predict", "yolo-v1", *[x.abs_path.as_posix() for x in rows], "--into", root, "--conf", "0.05")
+    assert r.returncode == 0, r.stderr
+    assert all([p.model_name for p in project.proposals(x.id)] == ["yolo-v1"] for x in rows)
+    r = dfpe("eval", "yolo-v1", root, "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["images"] == len(list(project.export_items()))
+    # Without ultralytics a YOLO .pt is named as such, with the extra to install.
+    r = dfpe("models", root, "--add", str(YOLO_PT))
+    assert r.returncode == 1 and "dfpe_pose.pt" in r.stderr and "ultralytics" in r.stderr
+    # Fine-tuning is for DFPE weights; a YOLO model is trained with Ultralytics.
+    r = dfpe("train", root, "--init", "yolo-v1", "--register", "nope", "--time-limit", "1")
+    assert r.returncode == 1 and "yolo pose train" in r.stderr

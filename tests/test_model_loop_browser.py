@@ -4,6 +4,8 @@ the uncertainty ranking with its hotkey."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from dfpe.model.io import DEFAULT_WEIGHTS
@@ -22,6 +24,7 @@ def env(tmp_path_factory):
         broken = tmp_path_factory.mktemp("bad") / "broken.pt"
         broken.write_bytes(b"\x00not a checkpoint")
         project.register_model("broken", broken, "dfpe")
+        project.register_model("yolo", Path(__file__).parent / "fixtures" / "yolo" / "dfpe_pose.onnx", "yolo-onnx")
         page, s = open_as(e, "tester")
         e.update(page=page, s=s)
         yield e
@@ -57,6 +60,26 @@ def test_pick_a_registered_model_and_a_broken_one_keeps_the_previous(env):
     assert app.model.model == "copy" and app.model.status() is None
     page.get_by_text("Model not changed").first.wait_for(timeout=10_000)
     page.screenshot(path=str(ARTIFACTS / "loop_01_picker.png"))
+
+
+def test_a_users_yolo_onnx_model_pre_annotates_in_the_app(env):
+    page, s = env["page"], env["s"]
+    app = env["app"].app
+    pre = panel(s, "PreannotatePanel")
+    open_folder(page, "Pre-annotate", "Run model on this image")
+    choose(page, pre.picker, "yolo")
+    wait_for(lambda: app.model.model == "yolo" and "YOLO-pose ONNX" in pre.notice.content, timeout=60,
+             what="the YOLO model in use")
+    s.run(lambda: s.step(1))
+    s.worker.idle()
+    page.get_by_role("button", name="Run model on this image").click()
+    wait_for(lambda: [p.model_name for p in app.project.proposals(s.image.id)] == ["yolo"], timeout=120,
+             what="YOLO proposals stored")
+    fruits = app.project.proposals(s.image.id)[0].fruits
+    assert fruits and all(f.annotator == "yolo" and f.confidence is not None for f in fruits)
+    page.screenshot(path=str(ARTIFACTS / "loop_01b_yolo.png"))
+    choose(page, pre.picker, "copy")
+    wait_for(lambda: app.model.model == "copy", timeout=60, what="back to model 'copy'")
 
 
 def test_train_from_the_app_then_use_the_new_model(env):

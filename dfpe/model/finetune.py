@@ -36,7 +36,8 @@ class FinetuneConfig:
     time_limit_s: float = 600.0
     #: Share of the budget for the refiner (the rest trains the detector).
     refiner_share: float = 0.3
-    #: Share of the labelled images held out (by SHA-256), at least ``min_heldout``.
+    #: Share of the labelled images held out (by SHA-256), at least ``min_heldout``; 0 and 0
+    #: train on every image (for a caller that measures on held-out data of its own).
     heldout_fraction: float = 0.2
     min_heldout: int = 2
     batch: int = 16
@@ -140,7 +141,7 @@ def finetune_project(
     data = project_samples(project, cfg)
     emit({"stage": "evaluate", "what": "before", "fraction": 0.0, "elapsed_s": 0.0,
           "train_images": len(data.train), "heldout_images": len(data.heldout)})
-    before = evaluate_on(init.path, data.heldout)
+    before = evaluate_on(init.path, data.heldout) if data.heldout else {}
     eval_s = time.perf_counter() - t0  # the closing evaluation will take about as long
 
     def left() -> float:
@@ -181,7 +182,7 @@ def finetune_project(
     save_with_refiner(det_run / "last.pt", refiner, model_path, {"trained_on": [str(project.root)], "train_fruits": len(train_bank),
                                                             "train_config": rcfg.to_dict(), "history": ref_history})
     step_event("evaluate")({"what": "after"})
-    after = evaluate_on(model_path, data.heldout)
+    after = evaluate_on(model_path, data.heldout) if data.heldout else {}
     summary: dict[str, Any] = {
         "init": init.name,
         "init_sha256": file_sha256(init.path),
@@ -200,8 +201,9 @@ def finetune_project(
     }
     from .plots import plot_before_after
 
-    plot_before_after(before, after, out_dir / "before_after.png", title=f"held-out ({len(data.heldout)} images)")
-    summary["plot"] = str(out_dir / "before_after.png")
+    if data.heldout:
+        plot_before_after(before, after, out_dir / "before_after.png", title=f"held-out ({len(data.heldout)} images)")
+        summary["plot"] = str(out_dir / "before_after.png")
     if register is not None:
         row = project.register_model(register, model_path, "dfpe", source="trained", info=summary, actor=actor)
         summary["registered"] = row.name
