@@ -6,7 +6,7 @@ from dfpe.geometry import PoseResult
 
 STATUS_TEXT = {
     "ok": "ok",
-    "keypoint_outside_box": "a keypoint lies outside its box",
+    "keypoint_outside_box": "a keypoint lies outside its box (beyond the tolerance): exports skip this image",
     "missing_keypoint": "stem or navel not placed yet",
     "ill_conditioned": "stem–navel line near 45°: the ellipse fit is ill-conditioned",
     "box_contradicts_axis": "the box's aspect contradicts the stem–navel direction",

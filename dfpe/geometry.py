@@ -13,7 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .schema import EDGE_TOLERANCE_PX, CameraIntrinsics, Fruit, Orientation
+from .keypoints import FRACTION as KEYPOINT_FRACTION
+from .keypoints import MIN_PX as KEYPOINT_MIN_PX
+from .schema import CameraIntrinsics, Fruit, Orientation
 
 F64 = NDArray[np.float64]
 
@@ -132,13 +134,16 @@ def estimate_pose(
     *,
     intrinsics: CameraIntrinsics | None = None,
     pixel_sigma: ArrayLike = 1.0,
-    tolerance: float = EDGE_TOLERANCE_PX,
+    tolerance: float | None = None,
 ) -> PoseResult:
     """Roll, yaw, fitted ellipse and 3D axis for N fruits.
 
     ``boxes`` N×4 (x1, y1, x2, y2); ``stems``/``navels`` N×2 with NaN where absent;
     ``front`` N booleans; ``m`` the 3D major/minor ratio (scalar or N); ``pixel_sigma``
     the per-coordinate label uncertainty in pixels, propagated into the yaw interval.
+    ``tolerance``: how far (px) a keypoint may lie outside its box; default the keypoint
+    rule's (``dfpe.keypoints``: 2 % of the box diagonal, at least 2 px). A point within it
+    is taken on the box edge, as the YOLO export writes it.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     count = boxes.shape[0]
@@ -165,7 +170,7 @@ def _estimate_block(
     m: F64,
     intrinsics: CameraIntrinsics | None,
     sigma: F64,
-    tolerance: float,
+    tolerance: float | None,
 ) -> PoseResult:
     count = boxes.shape[0]
     m = np.where(np.isfinite(m) & (m > 1.0 + 1e-6), m, 1.0 + 1e-6)
@@ -201,17 +206,20 @@ def _estimate_block(
         )
         s_rel = np.where(kp_present[:, None], s_rel, 0.0)
         n_rel = np.where(kp_present[:, None], n_rel, 0.0)
-        tol = tolerance / scale
+        # The keypoint rule (dfpe.keypoints) in box-normalised units: the diagonal is 2.
+        tol = (np.maximum(KEYPOINT_MIN_PX / scale, 2.0 * KEYPOINT_FRACTION) if tolerance is None
+               else tolerance / scale)
         inside = (
             (np.abs(s_rel[:, 0]) <= w + tol)
             & (np.abs(s_rel[:, 1]) <= h + tol)
             & (np.abs(n_rel[:, 0]) <= w + tol)
             & (np.abs(n_rel[:, 1]) <= h + tol)
         )
-        # Outside the box the normalised coordinates may be huge: clamp so the maths stays
-        # finite (the status already says the number means nothing).
-        s_rel = np.clip(s_rel, -4.0, 4.0)
-        n_rel = np.clip(n_rel, -4.0, 4.0)
+        # A kept point goes onto the box edge (as exported); one outside may be far away:
+        # clamped too, so the maths stays finite (the status says the number means nothing).
+        wh = np.stack([w, h], axis=1)
+        s_rel = np.clip(s_rel, -wh, wh)
+        n_rel = np.clip(n_rel, -wh, wh)
 
         du = n_rel[:, 0] - s_rel[:, 0]
         dv = n_rel[:, 1] - s_rel[:, 1]

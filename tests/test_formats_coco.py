@@ -108,7 +108,7 @@ PER_IMAGE = [
     ("kp count", lambda a: a.update(keypoints=[1, 2, 2]), "expected 3 per declared keypoint"),
     ("kp v", lambda a: a.update(keypoints=a["keypoints"][:2] + [5] + a["keypoints"][3:]), "visibility 5"),
     ("kp outside", lambda a: a.update(keypoints=[a["bbox"][0] - 50, a["bbox"][1], 2] + a["keypoints"][3:]),
-     "stem .* lies outside its bbox"),
+     "stem .* lies 50 px outside its box"),
     ("category", lambda a: a.update(category_id=7), "category_id 7 is not a declared category"),
     ("contradiction", lambda a: a.update(attributes={"orientation": "back" if a["category_id"] == 1 else "front"}),
      "contradicts its category"),

@@ -86,20 +86,36 @@ def test_skips_are_reported_and_set_the_exit_status(tmp_path: Path) -> None:
     (src / "labels" / "escape_img.json").write_text(json.dumps({**doc, "imagePath": "../images/im9.jpg"}))
     write_image(tmp_path / "outside.jpg", 800, 600)
     (src / "images" / "im9.jpg").symlink_to(tmp_path / "outside.jpg")
-    r = _invoke(str(src), str(tmp_path / "yolo"), "--to", "yolo")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = _invoke(str(src), str(tmp_path / "out" / "yolo"), "--to", "yolo")
     assert r.exit_code == 1, r.output
-    assert "converted 3 image(s)" in r.output and "skipped 4 file(s)" in r.output
+    assert "refused 4 file(s)" in r.output and "nothing written" in r.output
     assert f"{src / 'labels' / 'broken.json'}: not valid JSON" in r.output
     assert f"{src / 'labels' / 'escape.json'}: imagePath '../../../etc/passwd' resolves to" in r.output
+    assert "--root" in r.output  # the refusal names the fix
     assert "escape_img.json: imagePath '../images/im9.jpg' resolves to" in r.output  # the symlink escape
     assert "wrong_size.json: imageWidth x imageHeight = 1000x600" in r.output
-    # Nothing was written for the failed files: only the three good images are in the dataset.
-    assert sorted(p.stem for p in (tmp_path / "yolo" / "labels").glob("*/*.txt")) == ["im0", "im1", "im2"]
+    # A failed convert leaves nothing behind: not the dataset, not the folder made for it.
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    for to, dst in (("labelme", "lm"), ("coco", "c/coco.json")):
+        r = _invoke(str(src), str(tmp_path / dst), "--to", to)
+        assert r.exit_code == 1 and "nothing written" in r.output, r.output
+        assert sorted(p.name for p in tmp_path.iterdir()) == before
+    # --skip-invalid writes the good files and exits 0.
     r = _invoke(str(src), str(tmp_path / "yolo"), "--to", "yolo", "--skip-invalid")
-    assert r.exit_code == 0 and "skipped 4 file(s)" in r.output
-    r = _invoke(str(src), str(tmp_path / "lm"), "--to", "labelme")
-    assert r.exit_code == 1
+    assert r.exit_code == 0 and "skipped 4 file(s)" in r.output and "converted 3 image(s)" in r.output
+    assert sorted(p.stem for p in (tmp_path / "yolo" / "labels").glob("*/*.txt")) == ["im0", "im1", "im2"]
+    r = _invoke(str(src), str(tmp_path / "lm"), "--to", "labelme", "--skip-invalid")
+    assert r.exit_code == 0
     assert sorted(p.name for p in (tmp_path / "lm").rglob("*.json")) == ["im0.json", "im1.json", "im2.json"]
+    assert not list((tmp_path / "lm").glob(".dfpe-partial-*"))
+
+
+def test_nothing_to_convert_writes_nothing(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    r = _invoke(str(tmp_path / "empty"), str(tmp_path / "out" / "yolo"), "--to", "yolo")
+    assert r.exit_code == 1 and "nothing to convert" in r.output and "train with" not in r.output
+    assert not (tmp_path / "out").exists()
 
 
 def test_yolo_import_skips_bad_labels(tmp_path: Path) -> None:
@@ -109,7 +125,9 @@ def test_yolo_import_skips_bad_labels(tmp_path: Path) -> None:
     bad.write_text("0 0.5 0.5 0.2 0.2 1.5 0.5 2 0 0 0 0 0 0 0 0 0\n")
     r = _invoke(str(tmp_path / "yolo"), str(tmp_path / "coco.json"), "--to", "coco")
     assert r.exit_code == 1 and f"{bad}: line 1: keypoint coordinate 1.5 > 1.01" in r.output
-    assert len(read_coco(tmp_path / "coco.json")) == 3
+    assert not (tmp_path / "coco.json").exists()
+    r = _invoke(str(tmp_path / "yolo"), str(tmp_path / "coco.json"), "--to", "coco", "--skip-invalid")
+    assert r.exit_code == 0 and len(read_coco(tmp_path / "coco.json")) == 3
 
 
 def test_single_class_and_bad_arguments(tmp_path: Path) -> None:

@@ -101,15 +101,13 @@ def test_corner_orders_and_four_point_rectangles(tmp_path: Path, img: Path) -> N
 
 def test_warnings_for_stray_points_unknown_labels_and_extra_points(tmp_path: Path, img: Path) -> None:
     shapes = [_rect(100, 100, 200, 200), _pt("stem", 150, 120), _pt("navel", 150, 180),
-              _pt("stem", 600, 20),  # in no box
               _pt("stem", 160, 130),  # a second stem for the only box
               {"label": "leaf", "points": [[1, 1], [5, 5], [1, 5]], "group_id": None, "shape_type": "polygon"},
               {**_rect(10, 10, 50, 50), "shape_type": "circle"}]
     res = read_labelme(_write(tmp_path / "a.json", _doc(shapes)))
     assert len(res.annotation.fruits) == 1 and res.annotation.fruits[0].stem.y == 120  # midpoint picks (150,120)
     text = "\n".join(res.warnings)
-    assert "a.json: shapes[3] stem at (600, 20) lies in no dragon_fruit box" in text
-    assert "shapes[4] stem at (160, 130) not used" in text
+    assert "shapes[3] stem at (160, 130) not used" in text
     assert "'leaf' of type 'polygon' ignored" in text and "'dragon_fruit' of type 'circle' ignored" in text
 
 
@@ -274,3 +272,27 @@ def test_close_calls_are_reported(tmp_path: Path, img: Path) -> None:
     res = read_labelme(_write(tmp_path / "a.json", _doc(shapes)))
     assert any("close call" in w and "shapes[0], shapes[1]" in w for w in res.warnings)
     assert all(f.stem is not None and f.navel is not None for f in res.annotation.fruits)
+
+
+def test_keypoint_rule_stray_point_refused_or_given_to_the_nearest_box(tmp_path: Path, img: Path) -> None:
+    shapes = [_rect(100, 100, 200, 200), _pt("stem", 150, 120), _pt("navel", 600, 20)]
+    f = _write(tmp_path / "a.json", _doc(shapes))
+    with pytest.raises(FormatError, match=r"a\.json: shapes\[2\] navel at \(600, 20\) lies outside every "
+                                          r"dragon_fruit box: 400 px outside the nearest, shapes\[0\], where at "
+                                          r"most 2\.83 px is allowed"):
+        read_labelme(f)
+    (fruit,) = read_labelme(f, outside_box="nearest").annotation.fruits
+    assert (fruit.navel.x, fruit.navel.y) == (600, 20)
+
+
+def test_keypoint_rule_tolerance_scales_with_the_box(tmp_path: Path, img: Path) -> None:
+    # A 300x400 box: diagonal 500, tolerance 10 px; 9.5 px above the top is kept, 10.5 px refused.
+    for dy, ok in ((9.5, True), (10.5, False)):
+        shapes = [_rect(100, 50, 400, 450), _pt("stem", 250, 50 - dy), _pt("navel", 250, 400)]
+        f = _write(tmp_path / f"b{dy}.json", _doc(shapes))
+        if ok:
+            (fruit,) = read_labelme(f).annotation.fruits
+            assert fruit.stem.y == 50 - dy  # kept as labelled; only exports clamp it
+        else:
+            with pytest.raises(FormatError, match="10.5 px outside the nearest"):
+                read_labelme(f)

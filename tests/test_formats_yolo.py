@@ -124,7 +124,7 @@ def test_validator_duplicates_and_nc() -> None:
     ("0 0.5 0.5 0.2 0.2 0 0 0 0 0 0 0.5 0.5 2 0 0 0", "class 0 \\(fruit_front\\) but keypoints in the back slots"),
     ("1 0.5 0.5 0.2 0.2 0.5 0.5 2 0 0 0 0 0 0 0 0 0", "class 1 \\(fruit_back\\) but keypoints in the front slots"),
     ("0 0.5 0.5 0.2 0.2 0.5 0.5 2 0 0 0 0.5 0.5 2 0 0 0", "both slot pairs"),
-    ("0 0.5 0.5 0.2 0.2 0.9 0.5 2 0 0 0 0 0 0 0 0 0", "stem \\(576, 240\\) lies outside its box"),
+    ("0 0.5 0.5 0.2 0.2 0.9 0.5 2 0 0 0 0 0 0 0 0 0", "stem \\(576, 240\\) lies 192 px outside its box"),
 ])
 def test_parse_rejects_inconsistent_lines(line: str, message: str) -> None:
     with pytest.raises(FormatError, match=r"lab\.txt: line 1: " + message):

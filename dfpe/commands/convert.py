@@ -27,7 +27,8 @@ def convert(
     single_class: Annotated[bool, typer.Option(help="YOLO: one class (dragon_fruit), orientation by slot pair; "
                                                     "COCO: one category with an orientation attribute.")] = False,
     copy_images: Annotated[bool, typer.Option(help="Copy images instead of linking (YOLO) or referencing them.")] = False,
-    skip_invalid: Annotated[bool, typer.Option(help="Exit 0 even when some files were skipped.")] = False,
+    skip_invalid: Annotated[bool, typer.Option(help="Skip bad files and write the rest (exit 0); by default a "
+                                                    "bad file fails the conversion and nothing is written.")] = False,
     root: Annotated[list[Path] | None, typer.Option(help="Extra folders imagePath / file_name may resolve into.")] = None,
     images: Annotated[Path | None, typer.Option(help="COCO source: the folder file_name is relative to "
                                                      "(default: the COCO file's folder).")] = None,
@@ -37,14 +38,14 @@ def convert(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: the first 20).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Convert annotations between formats; prints a summary and exits 1 if any file was skipped."""
+    """Convert annotations between formats; a bad file fails it all (exit 1, nothing written) unless --skip-invalid."""
     from dfpe.errors import DfpeError
     from dfpe.formats.convert import convert as run
 
     try:
         s = run(src, dst, to.value, from_.value if from_ else None, val_fraction=val_fraction,
                 single_class=single_class, copy_images=copy_images, roots=list(root or []), images_root=images,
-                annotator=annotator, progress=not quiet, trust_sizes=trust_sizes)
+                annotator=annotator, progress=not quiet, trust_sizes=trust_sizes, skip_invalid=skip_invalid)
     except (DfpeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(code=2) from None
@@ -53,19 +54,20 @@ def convert(
         print(f"warning: {w}", file=sys.stderr)
     if len(s.warnings) > len(shown):
         print(f"warning: … {len(s.warnings) - len(shown)} more (use --verbose)", file=sys.stderr)
-    print(f"converted {s.converted} image(s), {s.fruits} fruit(s) → {', '.join(s.outputs)}")
-    for n in s.notes:
-        print(f"  {n}")
     if s.skipped:
-        print(f"skipped {len(s.skipped)} file(s):")
+        print(f"{'skipped' if s.written else 'refused'} {len(s.skipped)} file(s):")
         for origin, reason in s.skipped:
             print(f"  {origin}: {reason}")
     else:
         print("skipped 0 files")
     if s.warnings:
         print(f"{len(s.warnings)} warning(s)")
-    if s.skipped and not skip_invalid:
+    if not s.written:
+        print(f"error: {s.failure}; nothing written to {', '.join(s.outputs)}", file=sys.stderr)
         raise typer.Exit(code=1)
+    print(f"converted {s.converted} image(s), {s.fruits} fruit(s) → {', '.join(s.outputs)}")
+    for n in s.notes:
+        print(f"  {n}")
 
 
 def register(app: typer.Typer) -> None:

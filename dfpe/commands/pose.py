@@ -32,7 +32,10 @@ def pose(
     failed = 0
     for path in files:
         try:
-            res = read_labelme(path, roots=[*roots, path.absolute().parent], check_image=False)
+            # A keypoint beyond every box's tolerance goes to the nearest box, so
+            # that the table says keypoint_outside_box rather than missing_keypoint.
+            res = read_labelme(path, roots=[*roots, path.absolute().parent], check_image=False,
+                               outside_box="nearest")
         except (DfpeError, OSError) as exc:
             failed += 1
             print(f"error: {exc}", file=sys.stderr)

@@ -96,17 +96,20 @@ class Assignment:
     approximate: list[tuple[int, ...]] = field(default_factory=list)
 
 
-def containment(points: NDArray[np.float64], boxes: NDArray[np.float64], tol: float) -> NDArray[np.bool_]:
-    """P×B: does box b (x1, y1, x2, y2) contain point p, within ``tol`` pixels."""
+def containment(points: NDArray[np.float64], boxes: NDArray[np.float64],
+                tol: float | NDArray[np.float64]) -> NDArray[np.bool_]:
+    """P×B: does box b (x1, y1, x2, y2) contain point p, within ``tol`` pixels (one number,
+    or one per box)."""
     if len(points) == 0 or len(boxes) == 0:
         return np.zeros((len(points), len(boxes)), dtype=bool)
     x = points[:, 0:1]
     y = points[:, 1:2]
+    t = np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(boxes),))[None, :]
     return (
-        (x >= boxes[None, :, 0] - tol)
-        & (x <= boxes[None, :, 2] + tol)
-        & (y >= boxes[None, :, 1] - tol)
-        & (y <= boxes[None, :, 3] + tol)
+        (x >= boxes[None, :, 0] - t)
+        & (x <= boxes[None, :, 2] + t)
+        & (y >= boxes[None, :, 1] - t)
+        & (y <= boxes[None, :, 3] + t)
     )
 
 
@@ -271,12 +274,12 @@ SMALL_PROBLEM = 400
 
 
 def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: list[list[float]],
-                  tol: float) -> Assignment | None:
+                  tol: list[float]) -> Assignment | None:
     """The same algorithm in plain Python for small inputs; None if a cluster is too big for
     brute force (then the numpy path runs)."""
     nb = len(boxes)
-    inside = [[b for b, (x1, y1, x2, y2) in enumerate(boxes)
-               if x1 - tol <= x <= x2 + tol and y1 - tol <= y <= y2 + tol] for x, y in stems + navels]
+    inside = [[b for b, ((x1, y1, x2, y2), t) in enumerate(zip(boxes, tol))
+               if x1 - t <= x <= x2 + t and y1 - t <= y <= y2 + t] for x, y in stems + navels]
     ns = len(stems)
     s_in, n_in = inside[:ns], inside[ns:]
     result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
@@ -355,13 +358,21 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
 
 
 def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], navels: NDArray[np.float64],
-                     tol: float, small_path: bool = True) -> Assignment:
-    """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2)."""
+                     tol: float | NDArray[np.float64] | None = None, small_path: bool = True) -> Assignment:
+    """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2).
+
+    ``tol``: how far outside a box a point still counts as in it, in pixels (one number or
+    one per box); default the keypoint rule's per-box tolerance (``dfpe.keypoints``).
+    """
+    from dfpe.keypoints import tolerance_px
+
+    nboxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    tol = tolerance_px(nboxes) if tol is None else np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(nboxes),))
     if small_path:
         bl_, sl_, nl_ = (np.asarray(a, dtype=np.float64).reshape(-1, d).tolist()
                          for a, d in ((boxes, 4), (stems, 2), (navels, 2)))
         if len(bl_) * (len(sl_) + len(nl_)) <= SMALL_PROBLEM:
-            small = _assign_small(bl_, sl_, nl_, tol)
+            small = _assign_small(bl_, sl_, nl_, tol.tolist())
             if small is not None:
                 return small
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)

@@ -21,7 +21,8 @@ from pydantic import ValidationError
 from dfpe.errors import FormatError
 from dfpe.formats.labelme import _load_json_limited
 from dfpe.fsutil import atomic_write_text
-from dfpe.schema import EDGE_TOLERANCE_PX, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.keypoints import describe, keeps
+from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 KEYPOINTS = ["stem", "navel"]
 SKELETON = [[1, 2]]
@@ -166,8 +167,8 @@ def _fruit(a: Any, cats: dict[int, tuple[Orientation | None, int, int]], path: P
                 points.append(None)
                 continue
             kp = Keypoint(x=kx, y=ky, visible=v == 2)
-            if not box.contains(kp, EDGE_TOLERANCE_PX):
-                raise FormatError(path, f"{where}: {name} ({kx:.6g}, {ky:.6g}) lies outside its bbox")
+            if not keeps(box, kp):
+                raise FormatError(path, f"{where}: {describe(name, kp, box)}")
             points.append(kp)
         return Fruit(box=box, orientation=fixed, stem=points[0], navel=points[1], annotator=annotator)
     except ValidationError as exc:

@@ -1,13 +1,17 @@
 """Folder-to-folder conversion between LabelMe, YOLO pseudo four-keypoint and COCO.
 
 Sources are read one file at a time (a huge folder never sits in memory as JSON) and every
-file that cannot be read is skipped with its reason; what is written is all-or-nothing
-per output file (LabelMe: one atomic JSON per image; COCO: one atomic file; YOLO: the whole
-dataset folder built aside and renamed into place).
+file that cannot be read is listed with its reason. Everything is written aside (a hidden
+``.dfpe-partial-*`` folder in the destination's folder) and moved into place only when the
+conversion succeeds: a bad file (unless ``skip_invalid``) or nothing to convert leaves
+nothing at the destination, not even the folders made for it.
 
 Where images live:
 
-* LabelMe → anything: ``imagePath`` must resolve inside SRC (or an extra ``roots`` folder).
+* LabelMe → anything: ``imagePath`` (relative to the JSON, LabelMe's convention) must
+  resolve inside SRC, the project SRC lies in (the nearest folder at or up to three levels
+  above SRC that holds ``.dfpe/``, or both ``images/`` and ``labels/`` as ``sample_data/``
+  does), or an extra ``roots`` folder.
 * COCO: ``file_name`` is relative to the image folder (``images_root``, default the COCO
   file's folder), and written relative to SRC's root — the usual COCO split of an
   annotation file and an image folder.
@@ -51,6 +55,71 @@ class ConvertSummary:
     warnings: list[str] = field(default_factory=list)
     outputs: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    #: False when nothing was written (a bad file without ``skip_invalid``, or nothing to convert).
+    written: bool = True
+    #: Why nothing was written (when ``written`` is False).
+    failure: str = ""
+
+
+_ROOT_HINT = "; pass the folder that holds the images with --root to allow it"
+
+
+def _reason(exc: DfpeError) -> str:
+    """The error's reason, with the fix named when an image path left the allowed folders."""
+    reason = getattr(exc, "reason", str(exc))
+    return reason + _ROOT_HINT if "outside the allowed folder" in reason else reason
+
+
+def project_root(src: Path, levels: int = 3) -> Path | None:
+    """The project SRC lies in: the nearest folder at or above SRC (at most ``levels`` up)
+    holding ``.dfpe/`` or both ``images/`` and ``labels/``; None if there is none."""
+    folder = src if src.is_dir() else src.parent
+    for cand in [folder, *folder.parents][: levels + 1]:
+        if (cand / ".dfpe").is_dir() or ((cand / "images").is_dir() and (cand / "labels").is_dir()):
+            return cand
+    return None
+
+
+def _make_dirs(folder: Path) -> list[Path]:
+    """mkdir -p, returning the folders it made (outermost first) so a failure can remove them."""
+    missing = [p for p in [folder, *folder.parents] if not p.exists()][::-1]
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing
+
+
+def _remove_made(made: list[Path]) -> None:
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
+class _Staged:
+    """Files written under a hidden folder in ``target`` and moved into ``target`` only on
+    :meth:`commit`; :meth:`abort` leaves nothing, not even the folders made for them."""
+
+    def __init__(self, target: Path) -> None:
+        self.target = target
+        self.made = _make_dirs(target)
+        self.tmp = Path(tempfile.mkdtemp(prefix=".dfpe-partial-", dir=target))
+
+    def path(self, final: Path) -> Path:
+        """Where to write the file that will end up at ``final`` (inside ``target``)."""
+        return self.tmp / final.relative_to(self.target)
+
+    def commit(self) -> None:
+        for folder, _, files in os.walk(self.tmp):
+            rel = Path(folder).relative_to(self.tmp)
+            for f in files:
+                dst = self.target / rel / f
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(os.path.join(folder, f), dst)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        _remove_made(self.made)
 
 
 def detect_format(src: Path) -> Format:
@@ -103,7 +172,8 @@ def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (),
 
     files = _labelme_files(src)
     base = src if src.is_dir() else src.parent
-    allowed = [base, *roots]
+    project = project_root(src)
+    allowed = [base, *([project] if project is not None else []), *roots]
     cache: dict[str, str] = {}
 
     def gen() -> Iterator[Source]:
@@ -117,7 +187,7 @@ def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (),
                     except (binascii.Error, ValueError):
                         blob = None
             except DfpeError as exc:
-                summary.skipped.append((str(f), getattr(exc, "reason", str(exc))))
+                summary.skipped.append((str(f), _reason(exc)))
                 continue
             summary.warnings.extend(r.warnings)
             yield Source(str(f), r.annotation, r.image_path, blob)
@@ -151,13 +221,17 @@ def iter_coco(src: Path, summary: ConvertSummary, images_root: Path | None = Non
         origin = f"{src}#{name}"
         try:
             img, _ = resolve_image_path(base / "_", name, allowed)
-            if img.is_file():
-                real = image_size(img)
-                if real != (ann.image.width, ann.image.height):
-                    raise FormatError(origin, f"width x height = {ann.image.width}x{ann.image.height} but the image "
-                                              f"{img} is {real[0]}x{real[1]} (after EXIF orientation)")
+            if not img.is_file():
+                # Converting on would write labels for an image that is not there (a dangling
+                # imagePath, a YOLO dataset that cannot load).
+                raise FormatError(origin, f"image {img} not found: file_name is relative to the image folder "
+                                          f"{base}; pass the right one with --images")
+            real = image_size(img)
+            if real != (ann.image.width, ann.image.height):
+                raise FormatError(origin, f"width x height = {ann.image.width}x{ann.image.height} but the image "
+                                          f"{img} is {real[0]}x{real[1]} (after EXIF orientation)")
         except DfpeError as exc:
-            summary.skipped.append((origin, getattr(exc, "reason", str(exc))))
+            summary.skipped.append((origin, _reason(exc)))
             continue
         yield Source(origin, ann, img)
 
@@ -177,83 +251,119 @@ def _copy_atomic(src: Path | bytes, dst: Path) -> None:
         raise
 
 
+def _fails(summary: ConvertSummary, skip_invalid: bool) -> str:
+    """Why the conversion must write nothing ('' when it may be written)."""
+    if summary.skipped and not skip_invalid:
+        return (f"{len(summary.skipped)} file(s) refused, so nothing was written (fix them, or pass "
+                f"--skip-invalid to convert the rest)")
+    if summary.converted == 0:
+        return "nothing to convert" + (f": all {len(summary.skipped)} file(s) refused" if summary.skipped else
+                                       " (no annotation files found)")
+    return ""
+
+
+def _finish(stage: _Staged, summary: ConvertSummary, skip_invalid: bool) -> None:
+    summary.failure = _fails(summary, skip_invalid)
+    if summary.failure:
+        summary.written = False
+        stage.abort()
+    else:
+        stage.commit()
+
+
 def write_labelme_folder(sources: _Sized | Iterator[Source], dst: Path, summary: ConvertSummary,
-                         copy_images: bool, progress: bool) -> None:
+                         copy_images: bool, progress: bool, skip_invalid: bool = False) -> None:
     from tqdm import tqdm
 
     from dfpe.formats.labelme import write_labelme
 
-    dst.mkdir(parents=True, exist_ok=True)
     total = len(sources) if isinstance(sources, _Sized) else None
-    done: set[Path] = set()
-    for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="labelme"):
-        out = (dst / s.annotation.image.path).with_suffix(".json")
-        if out in done:
-            summary.skipped.append((s.origin, f"{out} already written from another source (same image path)"))
-            continue
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            if copy_images or (s.image_bytes is not None):
-                img = out.with_name(Path(s.annotation.image.path).name)
-                if s.image_bytes is None and not s.image_path.is_file():
-                    raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
-                if s.image_bytes is not None or img.resolve() != s.image_path.resolve():
-                    _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, img)
-                rel = img.name
-            else:
-                rel = Path(os.path.relpath(s.image_path, out.parent)).as_posix()
-            write_labelme(out, s.annotation, rel)
-        except (DfpeError, OSError) as exc:
-            summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
-            continue
-        done.add(out)
-        summary.converted += 1
-        summary.fruits += len(s.annotation.fruits)
+    done: dict[Path, str] = {}
+    stage = _Staged(dst)
+    try:
+        for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="labelme"):
+            out = (dst / s.annotation.image.path).with_suffix(".json")
+            if out in done:
+                summary.skipped.append((s.origin, f"{out} already written from {done[out]} (the same image "
+                                                  f"path): convert one annotator's folder at a time"))
+                continue
+            try:
+                if copy_images or (s.image_bytes is not None):
+                    img = out.with_name(Path(s.annotation.image.path).name)
+                    if s.image_bytes is None and not s.image_path.is_file():
+                        raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
+                    if s.image_bytes is not None or img.resolve() != s.image_path.resolve():
+                        _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, stage.path(img))
+                    rel = img.name
+                else:
+                    rel = Path(os.path.relpath(s.image_path, out.parent)).as_posix()
+                write_labelme(stage.path(out), s.annotation, rel)
+            except (DfpeError, OSError) as exc:
+                summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
+                continue
+            done[out] = s.origin
+            summary.converted += 1
+            summary.fruits += len(s.annotation.fruits)
+    except BaseException:
+        stage.abort()
+        raise
+    _finish(stage, summary, skip_invalid)
     summary.outputs.append(str(dst))
 
 
 def write_coco_file(sources: _Sized | Iterator[Source], dst: Path, summary: ConvertSummary, copy_images: bool,
-                    single_category: bool, progress: bool) -> None:
+                    single_category: bool, progress: bool, skip_invalid: bool = False) -> None:
     from tqdm import tqdm
 
     from dfpe.formats.coco import write_coco
 
     out = dst if dst.suffix.lower() == ".json" else dst / "annotations.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
     total = len(sources) if isinstance(sources, _Sized) else None
     items: list[tuple[Annotation, str]] = []
-    names: set[str] = set()
-    for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="coco"):
-        name = s.annotation.image.path
-        if name in names:
-            summary.skipped.append((s.origin, f"image {name} already exported from another source"))
-            continue
-        try:
-            if copy_images or s.image_bytes is not None:
-                if s.image_bytes is None and not s.image_path.is_file():
-                    raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
-                target = out.parent / name
-                if s.image_bytes is not None or target.resolve() != s.image_path.resolve():
-                    _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, target)
-        except (DfpeError, OSError) as exc:
-            summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
-            continue
-        names.add(name)
-        items.append((s.annotation, name))
-        summary.fruits += len(s.annotation.fruits)
-    write_coco(out, items, single_category=single_category)
-    summary.converted = len(items)
+    names: dict[str, str] = {}
+    stage = _Staged(out.parent)
+    try:
+        for s in tqdm(sources, total=total, disable=not progress, unit="file", desc="coco"):
+            name = s.annotation.image.path
+            if name in names:
+                summary.skipped.append((s.origin, f"image {name} already exported from {names[name]}: convert one "
+                                                  f"annotator's folder at a time"))
+                continue
+            try:
+                if copy_images or s.image_bytes is not None:
+                    if s.image_bytes is None and not s.image_path.is_file():
+                        raise FormatError(s.origin, f"image {s.image_path} not found, nothing to copy")
+                    target = out.parent / name
+                    if s.image_bytes is not None or target.resolve() != s.image_path.resolve():
+                        _copy_atomic(s.image_bytes if s.image_bytes is not None else s.image_path, stage.path(target))
+            except (DfpeError, OSError) as exc:
+                summary.skipped.append((s.origin, getattr(exc, "reason", None) or str(exc)))
+                continue
+            names[name] = s.origin
+            items.append((s.annotation, name))
+            summary.fruits += len(s.annotation.fruits)
+        summary.converted = len(items)
+        if not _fails(summary, skip_invalid):
+            write_coco(stage.path(out), items, single_category=single_category)
+    except BaseException:
+        stage.abort()
+        raise
+    _finish(stage, summary, skip_invalid)
     summary.outputs.append(str(out))
-    if not copy_images:
+    if summary.written and not copy_images:
         summary.notes.append(f"file_name values are relative to the source image root; pass it as the image "
-                             f"folder when reading {out.name}")
+                             f"folder when reading {out.name} (--images)")
 
 
 def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format | None = None, *,
             val_fraction: float = 0.2, single_class: bool = False, copy_images: bool = False,
             roots: Sequence[Path] = (), images_root: Path | None = None, annotator: str = "imported",
-            progress: bool = True, trust_sizes: bool = False) -> ConvertSummary:
+            progress: bool = True, trust_sizes: bool = False, skip_invalid: bool = False) -> ConvertSummary:
     """Convert SRC (folder or file) into DST in format ``to``; never raises for a bad file.
+
+    A bad file fails the whole conversion (nothing written, ``summary.written`` False)
+    unless ``skip_invalid``: then it is left out and the rest written. Nothing to convert
+    writes nothing either.
 
     ``trust_sizes``: take LabelMe's imageWidth/imageHeight as they are instead of opening
     every image header to check them (about a quarter faster on big folders).
@@ -281,24 +391,47 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
         items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
         total = len(sources) if isinstance(sources, _Sized) else None
         sized = _Sized(items, total) if total is not None else items  # type: ignore[arg-type]
-        res = export_yolo_dataset(sized, dst, val_fraction=val_fraction, single_class=single_class,
-                                  images="copy" if copy_images else "link", progress=progress)
+
+        def commit_if(res: object) -> bool:
+            summary.converted = res.exported  # type: ignore[attr-defined]
+            summary.failure = _fails(_merged(summary, res), skip_invalid)
+            return not summary.failure
+
+        made = _make_dirs(dst.parent)
+        try:
+            res = export_yolo_dataset(sized, dst, val_fraction=val_fraction, single_class=single_class,
+                                      images="copy" if copy_images else "link", progress=progress,
+                                      commit_if=commit_if)
+        except BaseException:
+            _remove_made(made)
+            raise
         summary.converted = res.exported
         summary.fruits = res.fruits
         summary.skipped.extend(res.skipped)
         summary.warnings.extend(res.warnings)
         summary.outputs.append(str(dst))
-        summary.notes.append(f"train {res.train} / val {res.val} images; train with "
-                             f"`yolo pose train data={dst / 'data.yaml'} model=yolo11n-pose.yaml`")
+        if res.written:
+            summary.notes.append(f"train {res.train} / val {res.val} images; train with "
+                                 f"`yolo pose train data={dst / 'data.yaml'} model=yolo11n-pose.yaml`")
+        else:
+            summary.written = False
+            _remove_made(made)
     elif to == "coco":
-        write_coco_file(sources, dst, summary, copy_images, single_class, progress)
+        write_coco_file(sources, dst, summary, copy_images, single_class, progress, skip_invalid)
     elif to == "labelme":
-        write_labelme_folder(sources, dst, summary, copy_images, progress)
+        write_labelme_folder(sources, dst, summary, copy_images, progress, skip_invalid)
     else:
         raise ValueError(f"unknown target format {to!r}")
     return summary
 
 
+def _merged(summary: ConvertSummary, res: object) -> ConvertSummary:
+    """The summary as it will read once the YOLO writer's own skips are added."""
+    return ConvertSummary(converted=summary.converted,
+                          skipped=[*summary.skipped, *res.skipped])  # type: ignore[attr-defined]
+
+
 def summary_json(s: ConvertSummary) -> str:
     return json.dumps({"converted": s.converted, "fruits": s.fruits, "skipped": [list(x) for x in s.skipped],
-                       "warnings": s.warnings, "outputs": s.outputs}, indent=1)
+                       "warnings": s.warnings, "outputs": s.outputs, "written": s.written,
+                       "failure": s.failure}, indent=1)

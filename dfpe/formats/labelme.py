@@ -26,7 +26,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
@@ -35,7 +35,7 @@ from dfpe.errors import FormatError, ImageError
 from dfpe.formats.assign import assign_keypoints
 from dfpe.fsutil import atomic_write_text
 from dfpe.imageio import image_size, image_size_from_bytes
-from dfpe.schema import EDGE_TOLERANCE_PX, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 LABELME_VERSION = "5.2.1"
 FRUIT_LABEL = "dragon_fruit"
@@ -69,8 +69,40 @@ def _load_json(path: Path) -> Any:
     return _load_json_limited(path, MAX_JSON_BYTES)
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """json's object_pairs_hook: a key given twice is refused (json would keep the last one
+    silently, so a second ``"shapes": []`` would wipe the labels)."""
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+        raise _DuplicateKey(f"key {dup!r:.60} appears twice in one object")
+    return d
+
+
+def load_json_bytes(raw: bytes, path: Path) -> Any:
+    """Parse JSON that may be hostile: NaN/Infinity and duplicate keys refused, errors named."""
+    try:
+        return json.loads(raw, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
+    except json.JSONDecodeError as exc:
+        raise FormatError(path, f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except RecursionError:
+        raise FormatError(path, "JSON nested too deeply") from None
+    except _DuplicateKey as exc:
+        raise FormatError(path, f"invalid JSON: {exc}") from None
+    except ValueError as exc:  # NaN/Infinity, or an integer literal too long to convert
+        raise FormatError(path, f"invalid JSON value: {exc}") from None
+
+
 def _load_json_limited(path: Path, limit: int) -> Any:
-    """Parse a JSON file that may be hostile: size-capped, NaN/Infinity refused, errors named."""
+    """Parse a JSON file that may be hostile: size-capped, NaN/Infinity and duplicate keys
+    refused, errors named."""
     try:
         st = path.stat()
     except FileNotFoundError:
@@ -85,16 +117,7 @@ def _load_json_limited(path: Path, limit: int) -> Any:
         raw = path.read_bytes()
     except OSError as exc:
         raise FormatError(path, f"cannot read file: {exc.strerror or exc}") from None
-    try:
-        return json.loads(raw, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise FormatError(path, f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-    except RecursionError:
-        raise FormatError(path, "JSON nested too deeply") from None
-    except ValueError as exc:  # NaN/Infinity, or an integer literal too long to convert
-        raise FormatError(path, f"invalid JSON value: {exc}") from None
+    return load_json_bytes(raw, path)
 
 
 def _number(v: Any, path: Path, where: str) -> float:
@@ -201,12 +224,51 @@ def _fmt(x: float, y: float) -> str:
     return f"({x:.6g}, {y:.6g})"
 
 
+def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray],
+                    kps: dict[str, list[tuple[float, float, bool, int]]], box_shape: list[int], path: Path,
+                    outside_box: str, warnings: list[str]) -> None:
+    """Keypoints in no box, by the keypoint rule (:mod:`dfpe.keypoints`): refused, or with
+    ``outside_box="nearest"`` (``dfpe pose``, which then reports ``keypoint_outside_box``)
+    given to the nearest box that lacks one."""
+    from dfpe.keypoints import MIN_PX, FRACTION, overshoot_px, tolerance_px
+
+    tol = tolerance_px(boxes)
+    for kind, p, reason, _, _ in result.notes:
+        if reason != "outside":
+            continue
+        x, y, _, k = kps[kind][p]
+        pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
+        if len(boxes) == 0:
+            if outside_box == "nearest":
+                warnings.append(f"{path}: {pt} ignored: there is no dragon_fruit box")
+                continue
+            raise FormatError(path, f"{pt} belongs to no fruit: there is no dragon_fruit box")
+        over = overshoot_px(points[kind][p], boxes)[0]
+        b = int(np.argmin(over))
+        if outside_box != "nearest":
+            raise FormatError(path, f"{pt} lies outside every dragon_fruit box: {over[b]:.3g} px outside the nearest, "
+                                    f"shapes[{box_shape[b]}], where at most {tol[b]:.3g} px is allowed ({FRACTION:.0%} "
+                                    f"of the box diagonal, at least {MIN_PX:g} px); move it onto its fruit or "
+                                    f"delete it")
+        of_box = result.stem_of_box if kind == "stem" else result.navel_of_box
+        if of_box[b] >= 0:
+            warnings.append(f"{path}: {pt} lies in no dragon_fruit box and the nearest, shapes[{box_shape[b]}], "
+                            f"has a {kind} already; ignored")
+        else:
+            of_box[b] = p
+
+
 def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",
-                 check_image: bool = True, *, path_cache: dict[str, str] | None = None) -> LabelmeResult:
+                 check_image: bool = True, *, path_cache: dict[str, str] | None = None,
+                 outside_box: Literal["refuse", "nearest"] = "refuse") -> LabelmeResult:
     """Read one LabelMe JSON into an :class:`Annotation` (see the module docstring).
 
     ``check_image=False`` trusts imageWidth/imageHeight and never opens the image (faster on
     huge folders whose images were checked already); the default verifies them.
+
+    ``outside_box``: a keypoint beyond the keypoint rule's tolerance of every box
+    (:mod:`dfpe.keypoints`) refuses the file ("refuse"), or goes to the nearest box
+    ("nearest": for inspecting the pose, which then says ``keypoint_outside_box``).
 
     ``path_cache``: pass one dict to a batch of calls to memoise folder resolution.
     """
@@ -329,13 +391,15 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
 
     stems = np.array([(x, y) for x, y, _, _ in kps["stem"]], dtype=np.float64).reshape(-1, 2)
     navels = np.array([(x, y) for x, y, _, _ in kps["navel"]], dtype=np.float64).reshape(-1, 2)
-    result = assign_keypoints(np.array(boxes, dtype=np.float64).reshape(-1, 4), stems, navels, EDGE_TOLERANCE_PX)
+    box_arr = np.array(boxes, dtype=np.float64).reshape(-1, 4)
+    result = assign_keypoints(box_arr, stems, navels)
+    _outside_points(result, box_arr, {"stem": stems, "navel": navels}, kps, box_shape, path, outside_box, warnings)
     for kind, p, reason, cand, got in result.notes:
         x, y, _, k = kps[kind][p]
         pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
         cands = ", ".join(f"shapes[{box_shape[b]}]" for b in cand)
         if reason == "outside":
-            warnings.append(f"{path}: {pt} lies in no dragon_fruit box; ignored")
+            continue
         elif reason == "unassigned":
             warnings.append(f"{path}: {pt} not used: every box containing it ({cands}) already has a {kind}")
         else:

@@ -25,7 +25,7 @@ import re
 import shutil
 import struct
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -36,7 +36,8 @@ from pydantic import ValidationError
 
 from dfpe.errors import DfpeError, FormatError, ImageError
 from dfpe.imageio import image_size
-from dfpe.schema import EDGE_TOLERANCE_PX, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.keypoints import clamp, describe, fruits_problem, keeps
+from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 NUM_KEYPOINTS = 4
 COLUMNS = 5 + NUM_KEYPOINTS * 3  # 17
@@ -71,6 +72,10 @@ def fruits_to_array(fruits: Iterable[Fruit], width: int, height: int, single_cla
         for j, k in enumerate((f.stem, f.navel)):
             if k is not None:
                 kp[i, j] = (k.x, k.y, 2.0 if k.visible else 1.0)
+    # The keypoint rule (dfpe.keypoints): a point kept within the tolerance outside its box
+    # goes onto the box edge, so the label says what the paper's convention means.
+    for j in (0, 1):
+        kp[:, j, :2] = clamp(kp[:, j, :2], box)
     scale = np.array([width, height, width, height], dtype=np.float64)
     b = np.clip(box, 0.0, scale) / scale
     out[:, 0] = np.where(front | single_class, 0.0, 1.0)
@@ -265,9 +270,8 @@ def parse_yolo_labels(text: str, width: int, height: int, path: str | Path = "<l
                     continue
                 x, y = (v[c:c + 2] * size).tolist()
                 kp = Keypoint(x=x, y=y, visible=_V[int(v[c + 2])])
-                if not box.contains(kp, EDGE_TOLERANCE_PX):
-                    raise FormatError(path, f"{where}: {name} ({x:.6g}, {y:.6g}) lies outside its box "
-                                            f"({x1:.6g}, {y1:.6g}, {x2:.6g}, {y2:.6g})")
+                if not keeps(box, kp):
+                    raise FormatError(path, f"{where}: {describe(name, kp, box)}")
                 kps.append(kp)
             fruits.append(Fruit(box=box, orientation=Orientation.front if front else Orientation.back,
                                 stem=kps[0], navel=kps[1]))
@@ -299,6 +303,8 @@ class YoloExportSummary:
     #: (source image, reason) for every item not exported.
     skipped: list[tuple[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: False when ``commit_if`` said no: nothing was written.
+    written: bool = True
 
     @property
     def exported(self) -> int:
@@ -353,11 +359,14 @@ def _swap_into_place(tmp: Path, out_dir: Path) -> None:
 
 def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotation, Path, bytes | None]],
                         out_dir: str | Path, val_fraction: float = 0.2, single_class: bool = False,
-                        images: Literal["link", "copy"] = "link", progress: bool = True) -> YoloExportSummary:
+                        images: Literal["link", "copy"] = "link", progress: bool = True,
+                        commit_if: Callable[[YoloExportSummary], bool] | None = None) -> YoloExportSummary:
     """Write a ready-to-train Ultralytics pose dataset (see the module docstring).
 
     ``items`` yields (annotation, absolute image path[, image bytes when there is no file]).
     Items that cannot be exported are skipped and listed in the summary with the reason.
+    ``commit_if(summary)``, asked once everything is built: False discards it all (nothing
+    at ``out_dir``, ``summary.written`` False).
     """
     from tqdm import tqdm
 
@@ -399,6 +408,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             if stem in names:
                 summary.skipped.append((src_id, "image already exported from another annotation"))
                 continue
+            refused = fruits_problem(ann.fruits)
+            if refused is not None:
+                summary.skipped.append((src_id, refused))
+                continue
             arr = fruits_to_array(ann.fruits, w, h, single_class)
             rows = [_row_text(r) for r in arr]
             unique = list(dict.fromkeys(rows))
@@ -426,6 +439,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             train = val
             summary.warnings.append("no image fell in the train split; data.yaml trains on images/val")
         (tmp / "data.yaml").write_text(yaml.safe_dump(data_yaml(out_dir, single_class, train, val), sort_keys=False))
+        if commit_if is not None and not commit_if(summary):
+            summary.written = False
+            shutil.rmtree(tmp, ignore_errors=True)
+            return summary
         _swap_into_place(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -339,14 +339,30 @@ def _export_labelme(items, out: Path, report: ExportReport, embed: bool) -> None
 
     for it in items:
         json_path = out / (os.path.splitext(safe_relpath(it.path))[0] + ".json")
+        annotation = _within_rule(it, report)
+        if annotation is None:
+            continue
         json_path.parent.mkdir(parents=True, exist_ok=True)
         rel_image = os.path.relpath(it.abs_path, json_path.parent).replace(os.sep, "/")
         try:
-            write_labelme(json_path, it.annotation(), rel_image, embed_image=embed)
+            write_labelme(json_path, annotation, rel_image, embed_image=embed)
         except ImageError as exc:
             report.skipped.append((it.path, exc.reason))
             continue
         report.exported += 1
+
+
+def _within_rule(it: ExportItem, report: ExportReport):
+    """The item's Annotation, or None (and the reason in ``report``) when the keypoint rule
+    refuses one of its fruits (:mod:`dfpe.keypoints`; the YOLO writer applies it itself)."""
+    from dfpe.keypoints import fruits_problem
+
+    annotation = it.annotation()
+    why = fruits_problem(annotation.fruits)
+    if why is not None:
+        report.skipped.append((it.path, why))
+        return None
+    return annotation
 
 
 def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any], progress: bool) -> None:
@@ -372,7 +388,7 @@ def _export_coco(items, out: Path, report: ExportReport, options: dict[str, Any]
 
     out.mkdir(parents=True, exist_ok=True)
     name = options.pop("file_name", "annotations.json")
-    pairs = [(it.annotation(), safe_relpath(it.path)) for it in items]
+    pairs = [(a, safe_relpath(it.path)) for it in items if (a := _within_rule(it, report)) is not None]
     write_coco(out / name, pairs, single_category=bool(options.pop("single_category", False)))
     report.exported = len(pairs)
 
