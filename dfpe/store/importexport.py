@@ -186,7 +186,12 @@ class ImportExportMixin(StoreBase):
             raise DfpeError(f"{dir}: not a folder")
         report = ImportReport(str(folder), annotator, strict=strict)
         files = sorted(p for p in folder.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(folder).parts))
-        roots = [self.root, folder.resolve(), *self._image_dirs()]
+        from dfpe.formats.convert import project_root
+
+        # As dfpe convert: the labels' own folder, the project it lies in (labels/alice/ →
+        # the folder holding images/ and labels/), this project and its image folders.
+        around = project_root(folder.resolve())
+        roots = [self.root, folder.resolve(), *([around] if around is not None else []), *self._image_dirs()]
         accepted: list[_Accepted] = []
         for f in _progress(files, progress, f"reading {folder.name}"):
             try:
