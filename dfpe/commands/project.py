@@ -111,6 +111,8 @@ def import_(
     labelme: Annotated[Path | None, typer.Option("--labelme", help="Folder of LabelMe JSON files.")] = None,
     yolo: Annotated[Path | None, typer.Option("--yolo", help="YOLO dataset folder (data.yaml).")] = None,
     coco: Annotated[Path | None, typer.Option("--coco", help="COCO keypoints JSON file.")] = None,
+    images: Annotated[Path | None, typer.Option("--images", help="COCO: the folder file_name is relative to "
+                                                     "(default: the COCO file's folder, then the project).")] = None,
     strict: Annotated[bool, typer.Option("--strict", help="Import nothing if any file is bad.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -120,6 +122,8 @@ def import_(
     chosen = [x for x in (labelme, yolo, coco) if x is not None]
     if len(chosen) != 1:
         raise typer.BadParameter("give exactly one of --labelme, --yolo, --coco")
+    if images is not None and coco is None:
+        raise typer.BadParameter("--images goes with --coco")
     p = open_project(project)
     try:
         if labelme is not None:
@@ -127,7 +131,7 @@ def import_(
         elif yolo is not None:
             r = p.import_yolo(yolo, annotator, strict=strict, progress=not quiet)
         else:
-            r = p.import_coco(coco, annotator, strict=strict, progress=not quiet)
+            r = p.import_coco(coco, annotator, strict=strict, progress=not quiet, images_dir=images)
     except DfpeError as exc:
         fail(exc)
     finally:
