@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
+import stat
 import warnings
 from pathlib import Path
 from typing import IO
@@ -78,6 +80,7 @@ def _displayed_size(im: Image.Image) -> tuple[int, int]:
 
 def image_size(path: str | Path) -> tuple[int, int]:
     """(width, height) of the displayed image (EXIF orientation applied), from the header only."""
+    _check_regular(path)
     im = _open(path, path)
     try:
         return _displayed_size(im)
@@ -142,8 +145,57 @@ def read_image_bytes(data: bytes, name: str | Path) -> np.ndarray:
     return _decode(io.BytesIO(data), name)
 
 
+def _check_regular(path: str | Path) -> None:
+    """Refuse what is not a regular file before opening it: a FIFO would block forever."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise ImageError(path, "file not found") from None
+    except PermissionError:
+        raise ImageError(path, "permission denied") from None
+    except OSError as exc:
+        raise ImageError(path, f"cannot stat: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(mode):
+        raise ImageError(path, "not a regular file (a folder, FIFO, socket or device)")
+
+
+def inspect_image(path: str | Path) -> tuple[int, int, str]:
+    """(width, height after EXIF orientation, SHA-256) of an image file, decoding it all once.
+
+    Registration calls this: the header alone passes a truncated JPEG, which would then fail
+    only when somebody opens it in the app. The bytes are read once, for hash and decode; a
+    JPEG is decoded at 1/8 scale (libjpeg still reads every scan to the end, so truncation
+    and corrupt data still fail, at a fraction of the cost).
+    """
+    _check_regular(path)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except PermissionError:
+        raise ImageError(path, "permission denied") from None
+    except OSError as exc:
+        raise ImageError(path, f"cannot read: {exc.strerror or exc}") from None
+    im = _open(io.BytesIO(data), path)
+    try:
+        size = _displayed_size(im)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                if im.format == "JPEG":
+                    im.draft(im.mode, (max(1, im.size[0] // 8), max(1, im.size[1] // 8)))
+                im.load()
+        except Image.DecompressionBombError as exc:
+            raise ImageError(path, f"refused as a decompression bomb: {exc}") from None
+        except Exception as exc:
+            raise ImageError(path, f"corrupt or truncated image data ({type(exc).__name__}: {exc})") from None
+    finally:
+        im.close()
+    return size[0], size[1], hashlib.sha256(data).hexdigest()
+
+
 def sha256_of(path: str | Path, chunk: int = 1 << 20) -> str:
     """Hex SHA-256 of a file, streamed in 1 MiB chunks (photos can be large)."""
+    _check_regular(path)
     h = hashlib.sha256()
     try:
         with open(path, "rb") as fh:

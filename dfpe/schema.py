@@ -17,6 +17,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 #: How far (pixels) a box or keypoint may stray outside the image or its box before it is
 #: rejected: rounding in other tools routinely puts a corner half a pixel outside.
 EDGE_TOLERANCE_PX = 2.0
+#: At most this many fruits in one image's annotation: far beyond any orchard photo, and a
+#: hostile file's million "fruits" stop at the reader instead of becoming one revision.
+MAX_FRUITS_PER_IMAGE = 1000
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -148,6 +151,8 @@ class Annotation(_Frozen):
 
     @model_validator(mode="after")
     def _inside_image(self) -> "Annotation":
+        if len(self.fruits) > MAX_FRUITS_PER_IMAGE:
+            raise ValueError(f"{len(self.fruits):,} fruits in one image, more than the {MAX_FRUITS_PER_IMAGE:,} allowed")
         for i, fruit in enumerate(self.fruits):
             _check_inside(fruit, i, self.image.width, self.image.height, EDGE_TOLERANCE_PX)
         return self

@@ -7,6 +7,7 @@ so that ``dfpe status`` starts fast.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -33,6 +34,8 @@ def init(
     if summary is not None:
         _print_add(summary)
     p.close()
+    if summary is not None and summary.rejected:
+        raise typer.Exit(code=1)
 
 
 def add_images(
@@ -64,6 +67,8 @@ def _print_add(summary) -> None:
         print(f"  CHANGED on disk (hash mismatch): {path}")
     for path, reason in summary.rejected:
         print(f"  rejected: {path}: {reason}")
+    for path, reason in summary.skipped:
+        print(f"  warning: {path}: {reason}", file=sys.stderr)
 
 
 def status(

@@ -12,17 +12,18 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from array import array
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from dfpe.errors import FormatError
-from dfpe.formats.labelme import _load_json_limited
+from dfpe.formats.labelme import _load_json_limited, _unique_keys
 from dfpe.fsutil import atomic_write_text
 from dfpe.keypoints import describe, keeps
-from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.schema import MAX_FRUITS_PER_IMAGE, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 KEYPOINTS = ["stem", "navel"]
 SKELETON = [[1, 2]]
@@ -127,16 +128,49 @@ def _categories(doc: dict[str, Any], path: Path) -> dict[int, tuple[Orientation 
     return out
 
 
-def _fruit(a: Any, cats: dict[int, tuple[Orientation | None, int, int]], path: Path, where: str,
+class _Ann:
+    """One annotation, compacted as it is parsed: a 200 MB file of a million annotations
+    would be ~4 GB as dicts of lists of floats. Numbers that are all plain go into
+    ``array('d')``; anything else stays as parsed, for the checks to word the error."""
+
+    __slots__ = ("id", "image_id", "category_id", "iscrowd", "orientation", "bbox", "keypoints")
+
+    def __init__(self, d: dict[str, Any]) -> None:
+        self.id = d.get("id")
+        self.image_id = d.get("image_id")
+        self.category_id = d.get("category_id")
+        self.iscrowd = d.get("iscrowd", 0)
+        attrs = d.get("attributes")
+        self.orientation = attrs.get("orientation") if isinstance(attrs, dict) else None
+        bbox = d.get("bbox")
+        self.bbox = _pack(bbox) if type(bbox) is list and len(bbox) == 4 else bbox
+        self.keypoints = _pack(d.get("keypoints", []))
+
+
+def _pack(v: Any) -> Any:
+    if type(v) is list and all(type(x) is float or type(x) is int for x in v):
+        try:
+            return array("d", v)
+        except OverflowError:  # an integer too big for a double: the range check words it
+            return v
+    return v
+
+
+def _coco_object(pairs: list[tuple[str, Any]]) -> Any:
+    """json's object_pairs_hook for COCO: duplicate keys refused, annotations compacted."""
+    d = _unique_keys(pairs)
+    if "bbox" in d and "image_id" in d:
+        return _Ann(d)
+    return d
+
+
+def _fruit(a: _Ann, cats: dict[int, tuple[Orientation | None, int, int]], path: Path, where: str,
            annotator: str) -> Fruit:
-    if not isinstance(a, dict):
-        raise FormatError(path, f"{where} is not an object")
-    cid = _int(a.get("category_id"), path, f"{where}.category_id")
+    cid = _int(a.category_id, path, f"{where}.category_id")
     if cid not in cats:
         raise FormatError(path, f"{where}.category_id {cid} is not a declared category")
     fixed, si, ni = cats[cid]
-    attrs = a.get("attributes")
-    orient = attrs.get("orientation") if isinstance(attrs, dict) else None
+    orient = a.orientation
     if fixed is None:
         if orient not in ("front", "back"):
             raise FormatError(path, f"{where}: category {cid} needs attributes.orientation 'front' or 'back', "
@@ -144,15 +178,15 @@ def _fruit(a: Any, cats: dict[int, tuple[Orientation | None, int, int]], path: P
         fixed = Orientation(orient)
     elif orient is not None and orient != fixed.value:
         raise FormatError(path, f"{where}: attributes.orientation {orient!r:.40} contradicts its category ({fixed.value})")
-    bbox = a.get("bbox")
-    if not isinstance(bbox, list) or len(bbox) != 4:
-        raise FormatError(path, f"{where}.bbox = {bbox!r:.80} is not [x, y, w, h]")
+    bbox = a.bbox
+    if not isinstance(bbox, (list, array)) or len(bbox) != 4:
+        raise FormatError(path, f"{where}.bbox = {_shown(bbox)} is not [x, y, w, h]")
     x, y, w, h = (_num(v, path, f"{where}.bbox[{i}]") for i, v in enumerate(bbox))
     if not (w > 0 and h > 0):
         raise FormatError(path, f"{where}.bbox has width/height {w:g} x {h:g}; both must be > 0")
-    kps = a.get("keypoints", [])
-    if not isinstance(kps, list) or len(kps) % 3 or len(kps) // 3 <= max(si, ni):
-        raise FormatError(path, f"{where}.keypoints has {len(kps) if isinstance(kps, list) else '?'} values; "
+    kps = a.keypoints
+    if not isinstance(kps, (list, array)) or len(kps) % 3 or len(kps) // 3 <= max(si, ni):
+        raise FormatError(path, f"{where}.keypoints has {len(kps) if isinstance(kps, (list, array)) else '?'} values; "
                                 "expected 3 per declared keypoint")
     try:
         box = Box(x1=x, y1=y, x2=x + w, y2=y + h)
@@ -175,19 +209,27 @@ def _fruit(a: Any, cats: dict[int, tuple[Orientation | None, int, int]], path: P
         raise FormatError(path, f"{where}: {exc.errors()[0].get('msg')}") from None
 
 
-def read_coco(path: str | Path, errors: list[tuple[str, str]] | None = None, warnings: list[str] | None = None,
-              annotator: str = "imported") -> list[tuple[Annotation, str]]:
-    """(annotation, image file_name) per image of a COCO keypoints file.
+def _shown(v: Any) -> str:
+    return f"{(list(v) if isinstance(v, array) else v)!r:.80}"
 
-    A structural problem (not JSON, no categories, duplicate image ids…) raises FormatError.
-    A problem confined to one image (a bad annotation, a bad file_name) raises too, unless
-    ``errors`` is given: then that image is left out whole and (``path#file_name``, reason)
-    appended. Crowd annotations are not fruits: skipped, with a warning.
+
+def iter_coco(path: str | Path, errors: list[tuple[str, str]] | None = None, warnings: list[str] | None = None,
+              annotator: str = "imported") -> Iterator[tuple[Annotation, str]]:
+    """(annotation, image file_name) per image of a COCO keypoints file, one image at a time.
+
+    The file is checked whole before the first image is yielded: a structural problem (not
+    JSON, a key given twice, no categories, an image or annotation id used twice…) raises
+    FormatError. A problem confined to one image (a bad annotation, more than
+    ``MAX_FRUITS_PER_IMAGE`` fruits) raises too, unless ``errors`` is given: then that
+    image is left out whole and (``path#file_name``, reason) appended. Crowd annotations
+    are not fruits: skipped, with a warning. Memory: the file's text plus a compact record
+    per annotation (about 3× the file at a million annotations; BENCHMARKS.md, "coco_memory").
     """
     path = Path(path)
-    doc = _load_json_limited(path, MAX_COCO_BYTES)
+    doc = _load_json_limited(path, MAX_COCO_BYTES, _coco_object)
     if not isinstance(doc, dict):
-        raise FormatError(path, f"top level is a JSON {type(doc).__name__}, not an object")
+        raise FormatError(path, f"top level is a JSON {'object with bbox' if isinstance(doc, _Ann) else type(doc).__name__}, "
+                                "not the COCO object")
     cats = _categories(doc, path)
     images: dict[int, dict[str, Any]] = {}
     for i, im in enumerate(_list(doc, "images", path)):
@@ -201,22 +243,42 @@ def read_coco(path: str | Path, errors: list[tuple[str, str]] | None = None, war
         _int(im.get("width"), path, f"images[{i}].width", 1)
         _int(im.get("height"), path, f"images[{i}].height", 1)
         images[iid] = im
-    per_image: dict[int, list[tuple[int, Any]]] = {iid: [] for iid in images}
-    for j, a in enumerate(_list(doc, "annotations", path)):
-        if not isinstance(a, dict):
+    anns = _list(doc, "annotations", path)
+    del doc
+    per_image: dict[int, list[int]] = {iid: [] for iid in images}
+    ids: dict[Any, int] = {}
+    for j, a in enumerate(anns):
+        if isinstance(a, dict):  # an annotation without bbox or image_id: the checks word it
+            a = anns[j] = _Ann(a)
+        elif not isinstance(a, _Ann):
             raise FormatError(path, f"annotations[{j}] is not an object")
-        iid = a.get("image_id")
-        if iid not in per_image:
+        if a.id is not None:
+            aid = _int(a.id, path, f"annotations[{j}].id")
+            first = ids.setdefault(aid, j)
+            if first != j:
+                raise FormatError(path, f"annotations[{j}].id {aid} is used twice (first by annotations[{first}])")
+        iid = a.image_id
+        if isinstance(iid, bool) or iid not in per_image:
             raise FormatError(path, f"annotations[{j}].image_id {iid!r:.40} is not an image id")
-        if a.get("iscrowd", 0):
+        if a.iscrowd:
             if warnings is not None:
                 warnings.append(f"{path}: annotations[{j}] is a crowd region, not a fruit; skipped")
             continue
-        per_image[iid].append((j, a))
-    out: list[tuple[Annotation, str]] = []
+        per_image[iid].append(j)
+    del ids
+    return _images(path, images, per_image, anns, cats, errors, annotator)
+
+
+def _images(path: Path, images: dict[int, dict[str, Any]], per_image: dict[int, list[int]], anns: list[Any],
+            cats: dict[int, tuple[Orientation | None, int, int]], errors: list[tuple[str, str]] | None,
+            annotator: str) -> Iterator[tuple[Annotation, str]]:
     for iid, im in images.items():
         try:
-            fruits = [_fruit(a, cats, path, f"annotations[{j}]", annotator) for j, a in per_image[iid]]
+            js = per_image.pop(iid)
+            if len(js) > MAX_FRUITS_PER_IMAGE:
+                raise FormatError(path, f"image {im['file_name']!r:.80} has {len(js):,} fruits, more than the "
+                                        f"{MAX_FRUITS_PER_IMAGE:,} allowed per image")
+            fruits = [_fruit(anns[j], cats, path, f"annotations[{j}]", annotator) for j in js]
             try:
                 ann = Annotation(image=ImageRecord(path=im["file_name"], width=im["width"], height=im["height"]),
                                  annotator=annotator, fruits=fruits)
@@ -229,5 +291,14 @@ def read_coco(path: str | Path, errors: list[tuple[str, str]] | None = None, war
                 raise
             errors.append((f"{path}#{im['file_name']}", exc.reason))
             continue
-        out.append((ann, im["file_name"]))
-    return out
+        finally:
+            for j in js:
+                anns[j] = None  # each record freed once its image is built
+        yield ann, im["file_name"]
+
+
+def read_coco(path: str | Path, errors: list[tuple[str, str]] | None = None, warnings: list[str] | None = None,
+              annotator: str = "imported") -> list[tuple[Annotation, str]]:
+    """:func:`iter_coco` as a list (every image's fruits in memory at once: fine for
+    thousands of images; stream the big ones)."""
+    return list(iter_coco(path, errors, warnings, annotator))

@@ -208,14 +208,13 @@ def iter_yolo(src: Path, summary: ConvertSummary, annotator: str = "imported") -
 
 def iter_coco(src: Path, summary: ConvertSummary, images_root: Path | None = None, roots: Sequence[Path] = (),
               annotator: str = "imported") -> Iterator[Source]:
-    from dfpe.formats.coco import read_coco
+    from dfpe.formats.coco import iter_coco as coco_images
     from dfpe.formats.labelme import resolve_image_path
     from dfpe.imageio import image_size
 
     base = (images_root or src.parent).absolute()
-    errors: list[tuple[str, str]] = []
-    items = read_coco(src, errors=errors, warnings=summary.warnings, annotator=annotator)
-    summary.skipped.extend(errors)
+    # One image at a time (a bad image lands in skipped as it is met).
+    items = coco_images(src, errors=summary.skipped, warnings=summary.warnings, annotator=annotator)
     allowed = [base.resolve(), *(Path(r).resolve() for r in roots)]
     for ann, name in items:
         origin = f"{src}#{name}"

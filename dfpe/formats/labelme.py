@@ -23,7 +23,7 @@ import json
 import math
 import os
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -35,7 +35,7 @@ from dfpe.errors import FormatError, ImageError
 from dfpe.formats.assign import assign_keypoints
 from dfpe.fsutil import atomic_write_text
 from dfpe.imageio import image_size, image_size_from_bytes
-from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.schema import MAX_FRUITS_PER_IMAGE, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 LABELME_VERSION = "5.2.1"
 FRUIT_LABEL = "dragon_fruit"
@@ -84,10 +84,15 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return d
 
 
-def load_json_bytes(raw: bytes, path: Path) -> Any:
-    """Parse JSON that may be hostile: NaN/Infinity and duplicate keys refused, errors named."""
+def load_json_bytes(raw: bytes | str, path: Path,
+                    object_hook: Callable[[list[tuple[str, Any]]], Any] = _unique_keys) -> Any:
+    """Parse JSON that may be hostile: NaN/Infinity and duplicate keys refused, errors named.
+
+    ``object_hook`` (json's ``object_pairs_hook``) must refuse duplicate keys as
+    :func:`_unique_keys` does; COCO's compacts annotations as they are parsed.
+    """
     try:
-        return json.loads(raw, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
+        return json.loads(raw, parse_constant=_reject_constant, object_pairs_hook=object_hook)
     except json.JSONDecodeError as exc:
         raise FormatError(path, f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
     except UnicodeDecodeError as exc:
@@ -100,9 +105,11 @@ def load_json_bytes(raw: bytes, path: Path) -> Any:
         raise FormatError(path, f"invalid JSON value: {exc}") from None
 
 
-def _load_json_limited(path: Path, limit: int) -> Any:
+def _load_json_limited(path: Path, limit: int,
+                       object_hook: Callable[[list[tuple[str, Any]]], Any] = _unique_keys) -> Any:
     """Parse a JSON file that may be hostile: size-capped, NaN/Infinity and duplicate keys
-    refused, errors named."""
+    refused, errors named. The bytes are decoded to text first and dropped, so that a big
+    file is not held twice (bytes and text) while its objects are built."""
     try:
         st = path.stat()
     except FileNotFoundError:
@@ -117,7 +124,12 @@ def _load_json_limited(path: Path, limit: int) -> Any:
         raw = path.read_bytes()
     except OSError as exc:
         raise FormatError(path, f"cannot read file: {exc.strerror or exc}") from None
-    return load_json_bytes(raw, path)
+    try:
+        text = raw.decode(json.detect_encoding(raw), "surrogatepass")  # what json.loads(bytes) does
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    del raw
+    return load_json_bytes(text, path, object_hook)
 
 
 def _number(v: Any, path: Path, where: str) -> float:
@@ -389,6 +401,9 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
     for (label, stype), n in sorted(ignored.items()):
         warnings.append(f"{path}: {n} shape(s) labelled {label!r} of type {stype!r} ignored (not part of the convention)")
 
+    if len(boxes) > MAX_FRUITS_PER_IMAGE:
+        raise FormatError(path, f"{len(boxes):,} dragon_fruit boxes, more than the {MAX_FRUITS_PER_IMAGE:,} allowed "
+                                "per image")
     stems = np.array([(x, y) for x, y, _, _ in kps["stem"]], dtype=np.float64).reshape(-1, 2)
     navels = np.array([(x, y) for x, y, _, _ in kps["navel"]], dtype=np.float64).reshape(-1, 2)
     box_arr = np.array(boxes, dtype=np.float64).reshape(-1, 4)

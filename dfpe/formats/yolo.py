@@ -450,10 +450,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
     return summary
 
 
-def _inside(root: Path, rel: Any, what: str, yaml_path: Path) -> Path:
+def _inside(root: Path, rel: Any, what: str, yaml_path: Path, base: Path | None = None) -> Path:
     if not isinstance(rel, str) or not rel:
         raise FormatError(yaml_path, f"{what} = {rel!r:.60} is not a relative folder path")
-    p = (root / rel).resolve()
+    p = ((base or root) / rel).resolve()
     if not (p == root or p.is_relative_to(root)):
         raise FormatError(yaml_path, f"{what} = {rel!r} resolves to {p}, outside the dataset folder {root}")
     return p
@@ -493,25 +493,37 @@ def read_yolo_dataset(dataset: str | Path, errors: list[tuple[str, str]] | None 
                       annotator: str = "imported") -> Iterator[tuple[Annotation, Path]]:
     """Yield (annotation, image path) for every image of an Ultralytics pose dataset.
 
-    Image folders come from data.yaml's ``train``/``val`` and must lie inside the folder that
-    holds data.yaml (its ``path`` key is ignored: datasets move). Labels are found the
+    Image folders come from data.yaml's ``train``/``val``, relative to its ``path`` (default,
+    and relative to, the folder that holds data.yaml), and must lie inside that folder: a
+    ``path`` elsewhere is an error (Ultralytics would train on those other images; a moved
+    export says so here instead). Labels are found the
     Ultralytics way (``…/images/…`` → ``…/labels/…``, suffix ``.txt``); a missing label
     file is an image with no fruit. With ``errors`` given, a bad image or label is appended
     there as (file, reason) and skipped; without, the FormatError is raised.
     """
     yml, data, nc = read_data_yaml(dataset)
     root = yml.parent.resolve()
+    base = root
+    if data.get("path") is not None:
+        given = data["path"]
+        if not isinstance(given, str) or not given:
+            raise FormatError(yml, f"path = {given!r:.60} is not a folder path")
+        base = (root / given).resolve()
+        if not (base == root or base.is_relative_to(root)):
+            raise FormatError(yml, f"path = {given!r} lies outside the dataset folder {root} (was the dataset moved?); "
+                                   f"set it to that folder or remove it")
     seen: set[Path] = set()
     for key in ("train", "val"):
         if key not in data:
             continue
-        folder = _inside(root, data[key], key, yml)
+        folder = _inside(root, data[key], key, yml, base)
         if folder in seen:
             continue
         seen.add(folder)
         if not folder.is_dir():
             raise FormatError(yml, f"{key} folder {folder} does not exist")
-        for img in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMG_FORMATS):
+        # Regular files only (is_file follows links): a FIFO named x.jpg would block the reader.
+        for img in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMG_FORMATS and p.is_file()):
             rel_img = img.relative_to(root).as_posix()
             parts = rel_img.rsplit("images/", 1)
             label = root / ("labels/".join(parts) if len(parts) == 2 else rel_img)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import stat
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,14 +40,16 @@ class AddSummary:
     duplicates: list[tuple[str, str]] = field(default_factory=list)
     #: Registered paths whose bytes no longer match the stored hash (flagged 'changed').
     changed: list[str] = field(default_factory=list)
-    #: (path, reason): not an image, corrupt, unreadable.
+    #: (path, reason): not an image, corrupt, truncated, unreadable.
     rejected: list[tuple[str, str]] = field(default_factory=list)
+    #: (path, reason): not a regular file (FIFO, socket, device), so never opened.
+    skipped: list[tuple[str, str]] = field(default_factory=list)
 
     def __str__(self) -> str:
         return (
             f"{self.added} added, {self.unchanged} already registered, {len(self.moved)} moved, "
             f"{len(self.duplicates)} duplicates skipped, {len(self.changed)} changed on disk, "
-            f"{len(self.rejected)} rejected"
+            f"{len(self.rejected)} rejected" + (f", {len(self.skipped)} not regular files skipped" if self.skipped else "")
         )
 
 
@@ -82,13 +85,25 @@ class NewImage:
     file_mtime: int | None = None
 
 
-def iter_image_files(folder: Path) -> Iterator[Path]:
-    """Image files under ``folder`` (any depth, hidden folders skipped), sorted."""
+def iter_image_files(folder: Path, not_regular: list[tuple[str, str]] | None = None) -> Iterator[Path]:
+    """Image files under ``folder`` (any depth, hidden folders skipped), sorted.
+
+    Only regular files (or links to them): opening a FIFO named ``x.jpg`` would block
+    forever. Others are left out, and listed in ``not_regular`` when it is given.
+    """
     for dirpath, dirnames, filenames in os.walk(folder):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for name in sorted(filenames):
             if not name.startswith(".") and os.path.splitext(name)[1].lower() in IMAGE_EXTENSIONS:
-                yield Path(dirpath) / name
+                path = os.path.join(dirpath, name)
+                try:
+                    regular = stat.S_ISREG(os.stat(path).st_mode)
+                except OSError:
+                    regular = True  # a dangling link: the reader names the problem
+                if regular:
+                    yield Path(path)
+                elif not_regular is not None:
+                    not_regular.append((path, "not a regular file (a FIFO, socket or device); skipped"))
 
 
 def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any], str]:
@@ -124,23 +139,23 @@ class ImagesMixin(StoreBase):
         as a duplicate and not registered twice; unreadable files are rejected with reasons.
         """
         from dfpe.errors import ImageError
-        from dfpe.imageio import image_size, sha256_of
+        from dfpe.imageio import inspect_image
 
+        summary = AddSummary()
         files: list[tuple[Path, str | None]] = []
         for d in dirs:
             folder = Path(d).resolve()
             if not folder.is_dir():
                 raise DfpeError(f"{d}: not a folder")
-            for f in iter_image_files(folder):
+            for f in iter_image_files(folder, summary.skipped):
                 rel_parent = f.parent.relative_to(folder).as_posix()
                 files.append((f, None if rel_parent == "." else rel_parent))
-        summary = AddSummary()
         records: list[NewImage] = []
-        for f, group in _progress(files, progress, "hashing images"):
+        for f, group in _progress(files, progress, "checking images"):
             try:
                 st = f.stat()
-                w, h = image_size(f)
-                sha = sha256_of(f)
+                # Decoded in full once: a truncated file is refused here, not in the app.
+                w, h, sha = inspect_image(f)
             except ImageError as exc:
                 summary.rejected.append((str(f), exc.reason))
                 continue

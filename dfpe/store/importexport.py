@@ -410,12 +410,9 @@ def _yolo_items(yolo, folder: Path, annotator: str, report: ImportReport):
 
 
 def _coco_items(coco, src: Path, annotator: str, report: ImportReport):
-    errors: list[tuple[str, str]] = []
-    warnings: list[str] = []
-    pairs = coco.read_coco(src, errors=errors, warnings=warnings, annotator=annotator)
-    report.rejected.extend((str(p), r) for p, r in errors)
-    report.warnings.extend(warnings)
-    for annotation, file_name in pairs:
+    # Streamed: one image's fruits at a time (a million-fruit file never sits in memory as models).
+    for annotation, file_name in coco.iter_coco(src, errors=report.rejected, warnings=report.warnings,
+                                                annotator=annotator):
         yield file_name, annotation
 
 
