@@ -168,3 +168,29 @@ def test_installed_command_runs(tmp_path: Path) -> None:
                        text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "converted 2 image(s)" in p.stdout and "yolo export" in p.stderr  # the tqdm bar
+
+
+def test_one_warning_line_per_kind(tmp_path: Path) -> None:
+    src, _ = _project(tmp_path, 6)
+    for f in sorted((src / "labels").glob("*.json")):
+        doc = json.loads(f.read_text())
+        for sh in doc["shapes"]:
+            if sh["shape_type"] == "point":
+                sh["group_id"] = None  # "has no group_id; taken as visible": one warning per point
+        doc["shapes"].append({"label": "leaf", "points": [[1, 1], [5, 5], [1, 5]], "group_id": None,
+                              "shape_type": "polygon"})
+        f.write_text(json.dumps(doc))
+    r = _invoke(str(src), str(tmp_path / "y"), "--to", "yolo")
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("warning:")]
+    n_points = sum(1 for f in (src / "labels").glob("*.json")
+                   for sh in json.loads(f.read_text())["shapes"] if sh["shape_type"] == "point")
+    no_gid = [ln for ln in lines if "has no group_id; taken as visible" in ln]
+    assert len(no_gid) == 2  # one for stems, one for navels
+    assert sum(int(ln.rsplit("— ", 1)[1].split()[0].replace(",", "")) for ln in no_gid) == n_points
+    (leaf,) = [ln for ln in lines if "'leaf' of type 'polygon' ignored" in ln]
+    assert "— 6 of this kind" in leaf
+    total = int(r.output.rsplit(" warning(s)", 1)[0].rsplit("\n", 1)[1])
+    assert total >= n_points + 6 and len(lines) <= total - n_points  # one line per kind, not per warning
+    r = runner.invoke(app, ["convert", str(src), str(tmp_path / "y"), "--to", "yolo", "-q", "--verbose"])
+    assert len([ln for ln in r.output.splitlines() if ln.startswith("warning:")]) == total

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from enum import Enum
 from pathlib import Path
@@ -35,7 +36,8 @@ def convert(
     annotator: Annotated[str, typer.Option(help="Annotator name recorded for imported labels.")] = "imported",
     trust_sizes: Annotated[bool, typer.Option(help="LabelMe: trust imageWidth/imageHeight instead of opening "
                                                    "each image header to check them (faster).")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: the first 20).")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: one line per kind, "
+                                                                  "with its count).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Convert annotations between formats; a bad file fails it all (exit 1, nothing written) unless --skip-invalid."""
@@ -49,11 +51,13 @@ def convert(
     except (DfpeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(code=2) from None
-    shown = s.warnings if verbose else s.warnings[:20]
-    for w in shown:
-        print(f"warning: {w}", file=sys.stderr)
-    if len(s.warnings) > len(shown):
-        print(f"warning: … {len(s.warnings) - len(shown)} more (use --verbose)", file=sys.stderr)
+    if verbose:
+        for w in s.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+    else:
+        for count, example in warning_kinds(s.warnings):
+            more = f" — {count:,} of this kind (--verbose lists them)" if count > 1 else ""
+            print(f"warning: {example}{more}", file=sys.stderr)
     if s.skipped:
         print(f"{'skipped' if s.written else 'refused'} {len(s.skipped)} file(s):")
         for origin, reason in s.skipped:
@@ -68,6 +72,27 @@ def convert(
     print(f"converted {s.converted} image(s), {s.fruits} fruit(s) → {', '.join(s.outputs)}")
     for n in s.notes:
         print(f"  {n}")
+
+
+_NUMBER = re.compile(r"-?\d+(?:[.,]\d+)*(?:e[-+]?\d+)?")
+_QUOTED = re.compile(r"'[^']*'")
+
+
+def warning_kinds(warnings: list[str]) -> list[tuple[int, str]]:
+    """(count, first example) per kind of warning, in order of first appearance: a warning's
+    kind is its text without the file it names, numbers and quoted names (25,693 lines of
+    "navel … lies in 2 boxes" on one folder become one line)."""
+    kinds: dict[str, list] = {}
+    for w in warnings:
+        head, sep, rest = w.partition(": ")
+        text = rest if sep and ("/" in head or "\\" in head or head.endswith(".json")) else w
+        key = _QUOTED.sub("'…'", _NUMBER.sub("#", text))
+        entry = kinds.get(key)
+        if entry is None:
+            kinds[key] = [1, w]
+        else:
+            entry[0] += 1
+    return [(n, example) for n, example in kinds.values()]
 
 
 def register(app: typer.Typer) -> None:
