@@ -179,9 +179,12 @@ def _fruit(a: _Ann, cats: dict[int, tuple[Orientation | None, int, int]], path: 
     elif orient is not None and orient != fixed.value:
         raise FormatError(path, f"{where}: attributes.orientation {orient!r:.40} contradicts its category ({fixed.value})")
     bbox = a.bbox
-    if not isinstance(bbox, (list, array)) or len(bbox) != 4:
-        raise FormatError(path, f"{where}.bbox = {_shown(bbox)} is not [x, y, w, h]")
-    x, y, w, h = (_num(v, path, f"{where}.bbox[{i}]") for i, v in enumerate(bbox))
+    if type(bbox) is array and all(-MAX_COORD <= v <= MAX_COORD for v in bbox):  # packed, in range, not NaN
+        x, y, w, h = bbox
+    else:
+        if not isinstance(bbox, (list, array)) or len(bbox) != 4:
+            raise FormatError(path, f"{where}.bbox = {_shown(bbox)} is not [x, y, w, h]")
+        x, y, w, h = (_num(v, path, f"{where}.bbox[{i}]") for i, v in enumerate(bbox))
     if not (w > 0 and h > 0):
         raise FormatError(path, f"{where}.bbox has width/height {w:g} x {h:g}; both must be > 0")
     kps = a.keypoints
@@ -192,8 +195,10 @@ def _fruit(a: _Ann, cats: dict[int, tuple[Orientation | None, int, int]], path: 
         box = Box(x1=x, y1=y, x2=x + w, y2=y + h)
         points: list[Keypoint | None] = []
         for name, k in (("stem", si), ("navel", ni)):
-            kx = _num(kps[3 * k], path, f"{where}.keypoints[{3 * k}]")
-            ky = _num(kps[3 * k + 1], path, f"{where}.keypoints[{3 * k + 1}]")
+            kx, ky = kps[3 * k], kps[3 * k + 1]
+            if not (type(kps) is array and -MAX_COORD <= kx <= MAX_COORD and -MAX_COORD <= ky <= MAX_COORD):
+                kx = _num(kx, path, f"{where}.keypoints[{3 * k}]")
+                ky = _num(ky, path, f"{where}.keypoints[{3 * k + 1}]")
             v = kps[3 * k + 2]
             if v not in (0, 1, 2) or isinstance(v, bool):
                 raise FormatError(path, f"{where}: {name} visibility {v!r:.20} must be 0, 1 or 2")

@@ -123,8 +123,9 @@ class _Staged:
 
 
 def detect_format(src: Path) -> Format:
-    """yolo: a folder with data.yaml (or the yaml itself); coco: a JSON file with images and
-    categories; labelme: any other JSON file or folder."""
+    """yolo: a folder with data.yaml (or the yaml itself); coco: a JSON file whose first
+    64 KiB name images, annotations or categories but no shapes; labelme: any other JSON
+    file or folder."""
     if src.is_dir():
         return "yolo" if (src / "data.yaml").is_file() else "labelme"
     if src.suffix.lower() in (".yaml", ".yml"):
@@ -135,7 +136,9 @@ def detect_format(src: Path) -> Format:
                 head = fh.read(1 << 16)
         except OSError as exc:
             raise FormatError(src, f"cannot read: {exc.strerror or exc}") from None
-        if b'"categories"' in head or (b'"images"' in head and b'"annotations"' in head):
+        # LabelMe names its shapes early; a big COCO file may have only "images" in its head
+        # (our own writer puts categories last, after a million annotations).
+        if b'"shapes"' not in head and any(k in head for k in (b'"categories"', b'"images"', b'"annotations"')):
             return "coco"
         return "labelme"
     raise FormatError(src, "cannot tell the format (expected a folder, a .json or a data.yaml)")
