@@ -110,9 +110,12 @@ class ImageTruth(_Model):
 
 def read_truth(path: str | Path) -> ImageTruth:
     """One truth file, or a FormatError naming it."""
+    from dfpe.formats.labelme import load_json_bytes
+
     p = Path(path)
     try:
-        return ImageTruth.model_validate_json(p.read_bytes())
+        # Our JSON loader: a key given twice is refused, not silently the last one.
+        return ImageTruth.model_validate(load_json_bytes(p.read_bytes(), p))
     except OSError as exc:
         raise FormatError(p, f"cannot read: {exc.strerror or exc}") from exc
     except ValueError as exc:
