@@ -117,3 +117,22 @@ def test_a_navel_well_above_the_box_is_refused_on_every_route(tmp_path: Path) ->
     pose = pose_of_fruits([_fruit(BOX.y1 - over)])
     assert pose.status_names == ["keypoint_outside_box"]
     assert pose_line(pose, 0).startswith("⚠ keypoint_outside_box")
+
+
+def test_the_rule_scales_with_the_box_and_has_a_floor() -> None:
+    import numpy as np
+
+    from dfpe.geometry import estimate_pose
+    from dfpe.keypoints import clamp, keeps, tolerance_px
+
+    np.testing.assert_allclose(tolerance_px([[0, 0, 300, 400], [0, 0, 30, 40]]), [10.0, 2.0])
+    big = Box(x1=0, y1=0, x2=300, y2=400)
+    assert keeps(big, Keypoint(x=309.9, y=200)) and not keeps(big, Keypoint(x=310.1, y=200))
+    assert keeps(big, Keypoint(x=-9.9, y=-9.9)) and not keeps(big, Keypoint(x=150, y=410.5))
+    np.testing.assert_allclose(clamp([[309.0, -3.0], [10.0, 20.0]], [[0, 0, 300, 400]] * 2), [[300, 0], [10, 20]])
+    boxes = np.array([[0, 0, 300, 400]] * 3, float)
+    stems = np.array([[150, 409.9], [150, 410.1], [150, 400]], float)
+    navels = np.array([[150, 20]] * 3, float)
+    r = estimate_pose(boxes, stems, navels, np.ones(3, bool))
+    assert r.status_names == ["ok", "keypoint_outside_box", "ok"]
+    assert r.yaw_deg[0] == pytest.approx(r.yaw_deg[2]) and r.n[0] == pytest.approx(r.n[2])
