@@ -61,10 +61,19 @@ def keeps(box: Box, kp: Keypoint) -> bool:
 
 
 def clamp(points: ArrayLike, boxes: ArrayLike) -> NDArray[np.float64]:
-    """N points (N×2) clamped onto their own box (N×4): what YOLO gets for a point on the edge."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    return np.stack([np.clip(p[:, 0], b[:, 0], b[:, 2]), np.clip(p[:, 1], b[:, 1], b[:, 3])], axis=1)
+    """Points (N×2, or N×K×2: K per box) clamped onto their own box (N×4): what YOLO gets
+    for a point kept just outside the edge."""
+    p = np.asarray(points, dtype=np.float64)
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, *([1] * (p.ndim - 2)), 4)
+    out = np.empty_like(p)
+    out[..., 0] = np.clip(p[..., 0], b[..., 0], b[..., 2])
+    out[..., 1] = np.clip(p[..., 1], b[..., 1], b[..., 3])
+    return out
+
+
+def clamp_xy(x: float, y: float, box: Box) -> tuple[float, float]:
+    """One point onto ``box``: :func:`clamp` in plain Python, for per-fruit loops."""
+    return min(max(x, box.x1), box.x2), min(max(y, box.y1), box.y2)
 
 
 def describe(name: str, kp: Keypoint, box: Box) -> str:
@@ -93,5 +102,5 @@ def fruits_problem(fruits: Sequence[Fruit]) -> str | None:
     return None
 
 
-__all__ = ["FRACTION", "MIN_PX", "tolerance_px", "overshoot_px", "box_tolerance", "keeps", "clamp", "describe",
+__all__ = ["FRACTION", "MIN_PX", "tolerance_px", "overshoot_px", "box_tolerance", "keeps", "clamp", "clamp_xy", "describe",
            "fruit_problem", "fruits_problem"]

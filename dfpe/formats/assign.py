@@ -364,17 +364,21 @@ def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], nav
     ``tol``: how far outside a box a point still counts as in it, in pixels (one number or
     one per box); default the keypoint rule's per-box tolerance (``dfpe.keypoints``).
     """
-    from dfpe.keypoints import tolerance_px
+    from dfpe.keypoints import MIN_PX, FRACTION, tolerance_px
 
-    nboxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    tol = tolerance_px(nboxes) if tol is None else np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(nboxes),))
     if small_path:
         bl_, sl_, nl_ = (np.asarray(a, dtype=np.float64).reshape(-1, d).tolist()
                          for a, d in ((boxes, 4), (stems, 2), (navels, 2)))
         if len(bl_) * (len(sl_) + len(nl_)) <= SMALL_PROBLEM:
-            small = _assign_small(bl_, sl_, nl_, tol.tolist())
+            if tol is None:  # the rule per box, in plain Python (numpy's call cost dominates here)
+                tl = [max(MIN_PX, FRACTION * math.hypot(x2 - x1, y2 - y1)) for x1, y1, x2, y2 in bl_]
+            else:
+                tl = np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(bl_),)).tolist()
+            small = _assign_small(bl_, sl_, nl_, tl)
             if small is not None:
                 return small
+    nboxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    tol = tolerance_px(nboxes) if tol is None else np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(nboxes),))
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     stems = np.asarray(stems, dtype=np.float64).reshape(-1, 2)
     navels = np.asarray(navels, dtype=np.float64).reshape(-1, 2)

@@ -244,6 +244,8 @@ def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray
     given to the nearest box that lacks one."""
     from dfpe.keypoints import MIN_PX, FRACTION, overshoot_px, tolerance_px
 
+    if not any(note[2] == "outside" for note in result.notes):
+        return
     tol = tolerance_px(boxes)
     for kind, p, reason, _, _ in result.notes:
         if reason != "outside":

@@ -36,7 +36,7 @@ from pydantic import ValidationError
 
 from dfpe.errors import DfpeError, FormatError, ImageError
 from dfpe.imageio import image_size
-from dfpe.keypoints import clamp, describe, fruits_problem, keeps
+from dfpe.keypoints import clamp_xy, describe, fruits_problem, keeps
 from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 NUM_KEYPOINTS = 4
@@ -71,11 +71,9 @@ def fruits_to_array(fruits: Iterable[Fruit], width: int, height: int, single_cla
     for i, f in enumerate(fruits):  # unpacking the models; the arithmetic below is vectorised
         for j, k in enumerate((f.stem, f.navel)):
             if k is not None:
-                kp[i, j] = (k.x, k.y, 2.0 if k.visible else 1.0)
-    # The keypoint rule (dfpe.keypoints): a point kept within the tolerance outside its box
-    # goes onto the box edge, so the label says what the paper's convention means.
-    for j in (0, 1):
-        kp[:, j, :2] = clamp(kp[:, j, :2], box)
+                # The keypoint rule (dfpe.keypoints): a point kept within the tolerance outside
+                # its box goes onto the box edge, so the label says what the convention means.
+                kp[i, j] = (*clamp_xy(k.x, k.y, f.box), 2.0 if k.visible else 1.0)
     scale = np.array([width, height, width, height], dtype=np.float64)
     b = np.clip(box, 0.0, scale) / scale
     out[:, 0] = np.where(front | single_class, 0.0, 1.0)
