@@ -17,11 +17,13 @@ def pose(
     as_json: Annotated[bool, typer.Option("--json", help="One JSON document on stdout, for machines.")] = False,
     root: Annotated[
         list[Path] | None,
-        typer.Option(help="Folders imagePath may resolve into (default: the current folder and each file's own)."),
+        typer.Option(help="Folders imagePath may resolve into (default: the current folder, each file's own "
+                          "and the project it lies in)."),
     ] = None,
 ) -> None:
     """Print the pose of every fruit: orientation, roll, yaw (with its interval), n, a/b, m, status."""
     from dfpe.errors import DfpeError
+    from dfpe.formats.convert import project_root
     from dfpe.formats.labelme import read_labelme
     from dfpe.geometry import pose_of_fruits
 
@@ -34,8 +36,9 @@ def pose(
         try:
             # A keypoint beyond every box's tolerance goes to the nearest box, so
             # that the table says keypoint_outside_box rather than missing_keypoint.
-            res = read_labelme(path, roots=[*roots, path.absolute().parent], check_image=False,
-                               outside_box="nearest")
+            around = project_root(path.absolute())  # as dfpe convert: labels/alice/ → the project
+            res = read_labelme(path, roots=[*roots, path.absolute().parent, *([around] if around else [])],
+                               check_image=False, outside_box="nearest")
         except (DfpeError, OSError) as exc:
             failed += 1
             print(f"error: {exc}", file=sys.stderr)
