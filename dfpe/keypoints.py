@@ -9,7 +9,9 @@ convert``, ``dfpe import``, the store's exports, the pose geometry and through i
 * a keypoint within ``tolerance_px`` of its box (outside the box by at most
   max(``MIN_PX``, ``FRACTION`` × the box diagonal), per axis) is the fruit's own: it is
   kept as labelled, assigned to that box, and clamped onto the box edge where it is
-  exported to YOLO (and before the pose maths, so every route gives the same pose);
+  exported to YOLO (and before the pose maths, so every route gives the same pose). In
+  LabelMe's flat shapes a point that some box contains goes to such a box; only a point
+  that no box contains looks at the tolerance bands;
 * beyond it the fruit is ``keypoint_outside_box``: readers refuse the file (naming file,
   fruit and keypoint; ``--skip-invalid`` skips it instead), exports skip the image, the
   pose says ``keypoint_outside_box`` and the app shows it while the point is dragged.

@@ -1,6 +1,7 @@
 """Assigning flat keypoints to boxes (LabelMe stores shapes flat, DESIGN §5).
 
-A stem or navel belongs to a box that contains it. Where boxes overlap, a point may lie in
+A stem or navel belongs to a box that contains it; a point that no box contains may go to a
+box it lies within the keypoint rule's tolerance of (:mod:`dfpe.keypoints`). Where boxes overlap, a point may lie in
 several; then the whole cluster of overlapping boxes is solved at once, one stem and one
 navel per box at most, minimising
 
@@ -111,6 +112,14 @@ def containment(points: NDArray[np.float64], boxes: NDArray[np.float64],
         & (y >= boxes[None, :, 1] - t)
         & (y <= boxes[None, :, 3] + t)
     )
+
+
+def _candidates(points: NDArray[np.float64], boxes: NDArray[np.float64], tol: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """P×B candidate boxes of each point: those that contain it, or where none does, those
+    within ``tol`` of it (the tolerance mends a slip; it does not make a point that lies
+    inside one fruit ambiguous with the fruit beside it)."""
+    strict = containment(points, boxes, 0.0)
+    return np.where(strict.any(axis=1, keepdims=True), strict, containment(points, boxes, tol))
 
 
 def _pair_cost(stems: NDArray[np.float64], navels: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -278,8 +287,9 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
     """The same algorithm in plain Python for small inputs; None if a cluster is too big for
     brute force (then the numpy path runs)."""
     nb = len(boxes)
-    inside = [[b for b, ((x1, y1, x2, y2), t) in enumerate(zip(boxes, tol))
-               if x1 - t <= x <= x2 + t and y1 - t <= y <= y2 + t] for x, y in stems + navels]
+    inside = [[b for b, (x1, y1, x2, y2) in enumerate(boxes) if x1 <= x <= x2 and y1 <= y <= y2]
+              or [b for b, ((x1, y1, x2, y2), t) in enumerate(zip(boxes, tol))
+                  if x1 - t <= x <= x2 + t and y1 - t <= y <= y2 + t] for x, y in stems + navels]
     ns = len(stems)
     s_in, n_in = inside[:ns], inside[ns:]
     result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
@@ -383,8 +393,8 @@ def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], nav
     stems = np.asarray(stems, dtype=np.float64).reshape(-1, 2)
     navels = np.asarray(navels, dtype=np.float64).reshape(-1, 2)
     nb = len(boxes)
-    cs = containment(stems, boxes, tol)
-    cn = containment(navels, boxes, tol)
+    cs = _candidates(stems, boxes, tol)
+    cn = _candidates(navels, boxes, tol)
     result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
     for kind, c in (("stem", cs), ("navel", cn)):
         for p in np.nonzero(~c.any(axis=1))[0]:
