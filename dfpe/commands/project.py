@@ -7,6 +7,7 @@ so that ``dfpe status`` starts fast.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -33,6 +34,8 @@ def init(
     if summary is not None:
         _print_add(summary)
     p.close()
+    if summary is not None and summary.rejected:
+        raise typer.Exit(code=1)
 
 
 def add_images(
@@ -64,6 +67,8 @@ def _print_add(summary) -> None:
         print(f"  CHANGED on disk (hash mismatch): {path}")
     for path, reason in summary.rejected:
         print(f"  rejected: {path}: {reason}")
+    for path, reason in summary.skipped:
+        print(f"  warning: {path}: {reason}", file=sys.stderr)
 
 
 def status(
@@ -111,6 +116,8 @@ def import_(
     labelme: Annotated[Path | None, typer.Option("--labelme", help="Folder of LabelMe JSON files.")] = None,
     yolo: Annotated[Path | None, typer.Option("--yolo", help="YOLO dataset folder (data.yaml).")] = None,
     coco: Annotated[Path | None, typer.Option("--coco", help="COCO keypoints JSON file.")] = None,
+    images: Annotated[Path | None, typer.Option("--images", help="COCO: the folder file_name is relative to "
+                                                     "(default: the COCO file's folder, then the project).")] = None,
     strict: Annotated[bool, typer.Option("--strict", help="Import nothing if any file is bad.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -120,6 +127,8 @@ def import_(
     chosen = [x for x in (labelme, yolo, coco) if x is not None]
     if len(chosen) != 1:
         raise typer.BadParameter("give exactly one of --labelme, --yolo, --coco")
+    if images is not None and coco is None:
+        raise typer.BadParameter("--images goes with --coco")
     p = open_project(project)
     try:
         if labelme is not None:
@@ -127,7 +136,7 @@ def import_(
         elif yolo is not None:
             r = p.import_yolo(yolo, annotator, strict=strict, progress=not quiet)
         else:
-            r = p.import_coco(coco, annotator, strict=strict, progress=not quiet)
+            r = p.import_coco(coco, annotator, strict=strict, progress=not quiet, images_dir=images)
     except DfpeError as exc:
         fail(exc)
     finally:

@@ -1,6 +1,7 @@
 """Assigning flat keypoints to boxes (LabelMe stores shapes flat, DESIGN §5).
 
-A stem or navel belongs to a box that contains it. Where boxes overlap, a point may lie in
+A stem or navel belongs to a box that contains it; a point that no box contains may go to a
+box it lies within the keypoint rule's tolerance of (:mod:`dfpe.keypoints`). Where boxes overlap, a point may lie in
 several; then the whole cluster of overlapping boxes is solved at once, one stem and one
 navel per box at most, minimising
 
@@ -96,18 +97,29 @@ class Assignment:
     approximate: list[tuple[int, ...]] = field(default_factory=list)
 
 
-def containment(points: NDArray[np.float64], boxes: NDArray[np.float64], tol: float) -> NDArray[np.bool_]:
-    """P×B: does box b (x1, y1, x2, y2) contain point p, within ``tol`` pixels."""
+def containment(points: NDArray[np.float64], boxes: NDArray[np.float64],
+                tol: float | NDArray[np.float64]) -> NDArray[np.bool_]:
+    """P×B: does box b (x1, y1, x2, y2) contain point p, within ``tol`` pixels (one number,
+    or one per box)."""
     if len(points) == 0 or len(boxes) == 0:
         return np.zeros((len(points), len(boxes)), dtype=bool)
     x = points[:, 0:1]
     y = points[:, 1:2]
+    t = np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(boxes),))[None, :]
     return (
-        (x >= boxes[None, :, 0] - tol)
-        & (x <= boxes[None, :, 2] + tol)
-        & (y >= boxes[None, :, 1] - tol)
-        & (y <= boxes[None, :, 3] + tol)
+        (x >= boxes[None, :, 0] - t)
+        & (x <= boxes[None, :, 2] + t)
+        & (y >= boxes[None, :, 1] - t)
+        & (y <= boxes[None, :, 3] + t)
     )
+
+
+def _candidates(points: NDArray[np.float64], boxes: NDArray[np.float64], tol: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """P×B candidate boxes of each point: those that contain it, or where none does, those
+    within ``tol`` of it (the tolerance mends a slip; it does not make a point that lies
+    inside one fruit ambiguous with the fruit beside it)."""
+    strict = containment(points, boxes, 0.0)
+    return np.where(strict.any(axis=1, keepdims=True), strict, containment(points, boxes, tol))
 
 
 def _pair_cost(stems: NDArray[np.float64], navels: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -271,12 +283,13 @@ SMALL_PROBLEM = 400
 
 
 def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: list[list[float]],
-                  tol: float) -> Assignment | None:
+                  tol: list[float]) -> Assignment | None:
     """The same algorithm in plain Python for small inputs; None if a cluster is too big for
     brute force (then the numpy path runs)."""
     nb = len(boxes)
-    inside = [[b for b, (x1, y1, x2, y2) in enumerate(boxes)
-               if x1 - tol <= x <= x2 + tol and y1 - tol <= y <= y2 + tol] for x, y in stems + navels]
+    inside = [[b for b, (x1, y1, x2, y2) in enumerate(boxes) if x1 <= x <= x2 and y1 <= y <= y2]
+              or [b for b, ((x1, y1, x2, y2), t) in enumerate(zip(boxes, tol))
+                  if x1 - t <= x <= x2 + t and y1 - t <= y <= y2 + t] for x, y in stems + navels]
     ns = len(stems)
     s_in, n_in = inside[:ns], inside[ns:]
     result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
@@ -355,21 +368,33 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
 
 
 def assign_keypoints(boxes: NDArray[np.float64], stems: NDArray[np.float64], navels: NDArray[np.float64],
-                     tol: float, small_path: bool = True) -> Assignment:
-    """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2)."""
+                     tol: float | NDArray[np.float64] | None = None, small_path: bool = True) -> Assignment:
+    """Assign stems (S×2) and navels (N×2) to boxes (B×4, x1 y1 x2 y2).
+
+    ``tol``: how far outside a box a point still counts as in it, in pixels (one number or
+    one per box); default the keypoint rule's per-box tolerance (``dfpe.keypoints``).
+    """
+    from dfpe.keypoints import MIN_PX, FRACTION, tolerance_px
+
     if small_path:
         bl_, sl_, nl_ = (np.asarray(a, dtype=np.float64).reshape(-1, d).tolist()
                          for a, d in ((boxes, 4), (stems, 2), (navels, 2)))
         if len(bl_) * (len(sl_) + len(nl_)) <= SMALL_PROBLEM:
-            small = _assign_small(bl_, sl_, nl_, tol)
+            if tol is None:  # the rule per box, in plain Python (numpy's call cost dominates here)
+                tl = [max(MIN_PX, FRACTION * math.hypot(x2 - x1, y2 - y1)) for x1, y1, x2, y2 in bl_]
+            else:
+                tl = np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(bl_),)).tolist()
+            small = _assign_small(bl_, sl_, nl_, tl)
             if small is not None:
                 return small
+    nboxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    tol = tolerance_px(nboxes) if tol is None else np.broadcast_to(np.asarray(tol, dtype=np.float64), (len(nboxes),))
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     stems = np.asarray(stems, dtype=np.float64).reshape(-1, 2)
     navels = np.asarray(navels, dtype=np.float64).reshape(-1, 2)
     nb = len(boxes)
-    cs = containment(stems, boxes, tol)
-    cn = containment(navels, boxes, tol)
+    cs = _candidates(stems, boxes, tol)
+    cn = _candidates(navels, boxes, tol)
     result = Assignment(np.full(nb, -1, dtype=np.int64), np.full(nb, -1, dtype=np.int64))
     for kind, c in (("stem", cs), ("navel", cn)):
         for p in np.nonzero(~c.any(axis=1))[0]:

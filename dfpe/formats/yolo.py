@@ -25,7 +25,7 @@ import re
 import shutil
 import struct
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -36,7 +36,8 @@ from pydantic import ValidationError
 
 from dfpe.errors import DfpeError, FormatError, ImageError
 from dfpe.imageio import image_size
-from dfpe.schema import EDGE_TOLERANCE_PX, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
+from dfpe.keypoints import clamp_xy, describe, fruits_problem, keeps
+from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 NUM_KEYPOINTS = 4
 COLUMNS = 5 + NUM_KEYPOINTS * 3  # 17
@@ -70,7 +71,9 @@ def fruits_to_array(fruits: Iterable[Fruit], width: int, height: int, single_cla
     for i, f in enumerate(fruits):  # unpacking the models; the arithmetic below is vectorised
         for j, k in enumerate((f.stem, f.navel)):
             if k is not None:
-                kp[i, j] = (k.x, k.y, 2.0 if k.visible else 1.0)
+                # The keypoint rule (dfpe.keypoints): a point kept within the tolerance outside
+                # its box goes onto the box edge, so the label says what the convention means.
+                kp[i, j] = (*clamp_xy(k.x, k.y, f.box), 2.0 if k.visible else 1.0)
     scale = np.array([width, height, width, height], dtype=np.float64)
     b = np.clip(box, 0.0, scale) / scale
     out[:, 0] = np.where(front | single_class, 0.0, 1.0)
@@ -265,9 +268,8 @@ def parse_yolo_labels(text: str, width: int, height: int, path: str | Path = "<l
                     continue
                 x, y = (v[c:c + 2] * size).tolist()
                 kp = Keypoint(x=x, y=y, visible=_V[int(v[c + 2])])
-                if not box.contains(kp, EDGE_TOLERANCE_PX):
-                    raise FormatError(path, f"{where}: {name} ({x:.6g}, {y:.6g}) lies outside its box "
-                                            f"({x1:.6g}, {y1:.6g}, {x2:.6g}, {y2:.6g})")
+                if not keeps(box, kp):
+                    raise FormatError(path, f"{where}: {describe(name, kp, box)}")
                 kps.append(kp)
             fruits.append(Fruit(box=box, orientation=Orientation.front if front else Orientation.back,
                                 stem=kps[0], navel=kps[1]))
@@ -299,6 +301,8 @@ class YoloExportSummary:
     #: (source image, reason) for every item not exported.
     skipped: list[tuple[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: False when ``commit_if`` said no: nothing was written.
+    written: bool = True
 
     @property
     def exported(self) -> int:
@@ -353,11 +357,14 @@ def _swap_into_place(tmp: Path, out_dir: Path) -> None:
 
 def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotation, Path, bytes | None]],
                         out_dir: str | Path, val_fraction: float = 0.2, single_class: bool = False,
-                        images: Literal["link", "copy"] = "link", progress: bool = True) -> YoloExportSummary:
+                        images: Literal["link", "copy"] = "link", progress: bool = True,
+                        commit_if: Callable[[YoloExportSummary], bool] | None = None) -> YoloExportSummary:
     """Write a ready-to-train Ultralytics pose dataset (see the module docstring).
 
     ``items`` yields (annotation, absolute image path[, image bytes when there is no file]).
     Items that cannot be exported are skipped and listed in the summary with the reason.
+    ``commit_if(summary)``, asked once everything is built: False discards it all (nothing
+    at ``out_dir``, ``summary.written`` False).
     """
     from tqdm import tqdm
 
@@ -399,6 +406,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             if stem in names:
                 summary.skipped.append((src_id, "image already exported from another annotation"))
                 continue
+            refused = fruits_problem(ann.fruits)
+            if refused is not None:
+                summary.skipped.append((src_id, refused))
+                continue
             arr = fruits_to_array(ann.fruits, w, h, single_class)
             rows = [_row_text(r) for r in arr]
             unique = list(dict.fromkeys(rows))
@@ -426,6 +437,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             train = val
             summary.warnings.append("no image fell in the train split; data.yaml trains on images/val")
         (tmp / "data.yaml").write_text(yaml.safe_dump(data_yaml(out_dir, single_class, train, val), sort_keys=False))
+        if commit_if is not None and not commit_if(summary):
+            summary.written = False
+            shutil.rmtree(tmp, ignore_errors=True)
+            return summary
         _swap_into_place(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -433,10 +448,10 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
     return summary
 
 
-def _inside(root: Path, rel: Any, what: str, yaml_path: Path) -> Path:
+def _inside(root: Path, rel: Any, what: str, yaml_path: Path, base: Path | None = None) -> Path:
     if not isinstance(rel, str) or not rel:
         raise FormatError(yaml_path, f"{what} = {rel!r:.60} is not a relative folder path")
-    p = (root / rel).resolve()
+    p = ((base or root) / rel).resolve()
     if not (p == root or p.is_relative_to(root)):
         raise FormatError(yaml_path, f"{what} = {rel!r} resolves to {p}, outside the dataset folder {root}")
     return p
@@ -476,25 +491,37 @@ def read_yolo_dataset(dataset: str | Path, errors: list[tuple[str, str]] | None 
                       annotator: str = "imported") -> Iterator[tuple[Annotation, Path]]:
     """Yield (annotation, image path) for every image of an Ultralytics pose dataset.
 
-    Image folders come from data.yaml's ``train``/``val`` and must lie inside the folder that
-    holds data.yaml (its ``path`` key is ignored: datasets move). Labels are found the
+    Image folders come from data.yaml's ``train``/``val``, relative to its ``path`` (default,
+    and relative to, the folder that holds data.yaml), and must lie inside that folder: a
+    ``path`` elsewhere is an error (Ultralytics would train on those other images; a moved
+    export says so here instead). Labels are found the
     Ultralytics way (``…/images/…`` → ``…/labels/…``, suffix ``.txt``); a missing label
     file is an image with no fruit. With ``errors`` given, a bad image or label is appended
     there as (file, reason) and skipped; without, the FormatError is raised.
     """
     yml, data, nc = read_data_yaml(dataset)
     root = yml.parent.resolve()
+    base = root
+    if data.get("path") is not None:
+        given = data["path"]
+        if not isinstance(given, str) or not given:
+            raise FormatError(yml, f"path = {given!r:.60} is not a folder path")
+        base = (root / given).resolve()
+        if not (base == root or base.is_relative_to(root)):
+            raise FormatError(yml, f"path = {given!r} lies outside the dataset folder {root} (was the dataset moved?); "
+                                   f"set it to that folder or remove it")
     seen: set[Path] = set()
     for key in ("train", "val"):
         if key not in data:
             continue
-        folder = _inside(root, data[key], key, yml)
+        folder = _inside(root, data[key], key, yml, base)
         if folder in seen:
             continue
         seen.add(folder)
         if not folder.is_dir():
             raise FormatError(yml, f"{key} folder {folder} does not exist")
-        for img in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMG_FORMATS):
+        # Regular files only (is_file follows links): a FIFO named x.jpg would block the reader.
+        for img in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMG_FORMATS and p.is_file()):
             rel_img = img.relative_to(root).as_posix()
             parts = rel_img.rsplit("images/", 1)
             label = root / ("labels/".join(parts) if len(parts) == 2 else rel_img)

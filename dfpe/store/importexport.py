@@ -186,7 +186,12 @@ class ImportExportMixin(StoreBase):
             raise DfpeError(f"{dir}: not a folder")
         report = ImportReport(str(folder), annotator, strict=strict)
         files = sorted(p for p in folder.rglob("*.json") if not any(part.startswith(".") for part in p.relative_to(folder).parts))
-        roots = [self.root, folder.resolve(), *self._image_dirs()]
+        from dfpe.formats.convert import project_root
+
+        # As dfpe convert: the labels' own folder, the project it lies in (labels/alice/ →
+        # the folder holding images/ and labels/), this project and its image folders.
+        around = project_root(folder.resolve())
+        roots = [self.root, folder.resolve(), *([around] if around is not None else []), *self._image_dirs()]
         accepted: list[_Accepted] = []
         for f in _progress(files, progress, f"reading {folder.name}"):
             try:
@@ -339,14 +344,30 @@ def _export_labelme(items, out: Path, report: ExportReport, embed: bool) -> None
 
     for it in items:
         json_path = out / (os.path.splitext(safe_relpath(it.path))[0] + ".json")
+        annotation = _within_rule(it, report)
+        if annotation is None:
+            continue
         json_path.parent.mkdir(parents=True, exist_ok=True)
         rel_image = os.path.relpath(it.abs_path, json_path.parent).replace(os.sep, "/")
         try:
-            write_labelme(json_path, it.annotation(), rel_image, embed_image=embed)
+            write_labelme(json_path, annotation, rel_image, embed_image=embed)
         except ImageError as exc:
             report.skipped.append((it.path, exc.reason))
             continue
         report.exported += 1
+
+
+def _within_rule(it: ExportItem, report: ExportReport):
+    """The item's Annotation, or None (and the reason in ``report``) when the keypoint rule
+    refuses one of its fruits (:mod:`dfpe.keypoints`; the YOLO writer applies it itself)."""
+    from dfpe.keypoints import fruits_problem
+
+    annotation = it.annotation()
+    why = fruits_problem(annotation.fruits)
+    if why is not None:
+        report.skipped.append((it.path, why))
+        return None
+    return annotation
 
 
 def _export_yolo(items, out: Path, report: ExportReport, options: dict[str, Any], progress: bool) -> None:
@@ -372,7 +393,7 @@ def _export_coco(items, out: Path, report: ExportReport, options: dict[str, Any]
 
     out.mkdir(parents=True, exist_ok=True)
     name = options.pop("file_name", "annotations.json")
-    pairs = [(it.annotation(), safe_relpath(it.path)) for it in items]
+    pairs = [(a, safe_relpath(it.path)) for it in items if (a := _within_rule(it, report)) is not None]
     write_coco(out / name, pairs, single_category=bool(options.pop("single_category", False)))
     report.exported = len(pairs)
 
@@ -389,12 +410,9 @@ def _yolo_items(yolo, folder: Path, annotator: str, report: ImportReport):
 
 
 def _coco_items(coco, src: Path, annotator: str, report: ImportReport):
-    errors: list[tuple[str, str]] = []
-    warnings: list[str] = []
-    pairs = coco.read_coco(src, errors=errors, warnings=warnings, annotator=annotator)
-    report.rejected.extend((str(p), r) for p, r in errors)
-    report.warnings.extend(warnings)
-    for annotation, file_name in pairs:
+    # Streamed: one image's fruits at a time (a million-fruit file never sits in memory as models).
+    for annotation, file_name in coco.iter_coco(src, errors=report.rejected, warnings=report.warnings,
+                                                annotator=annotator):
         yield file_name, annotation
 
 
