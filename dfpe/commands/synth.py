@@ -18,6 +18,7 @@ def synth(
     fov: Annotated[float, typer.Option("--fov", help="Pinhole horizontal field of view, degrees.")] = 60.0,
     workers: Annotated[int, typer.Option(min=1, help="Render processes (images are independent).")] = 1,
     quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality.")] = 90,
+    layout: Annotated[str, typer.Option(help="'orchard' (scenes of several fruits) or 'closeup' (one fruit filling 40-90 % of the frame, possibly cut by its border).")] = "orchard",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Render dragon fruit in orchard scenes with LabelMe labels and ground-truth 3D pose."""
@@ -31,7 +32,9 @@ def synth(
         raise typer.BadParameter(f"{camera!r} is not 'ortho' or 'pinhole'", param_hint="--camera")
     if not 1.0 <= fov <= 170.0:
         raise typer.BadParameter(f"{fov} must lie in [1, 170]", param_hint="--fov")
-    manifest = write_dataset(out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality)
+    if layout not in ("orchard", "closeup"):
+        raise typer.BadParameter(f"{layout!r} is not 'orchard' or 'closeup'", param_hint="--layout")
+    manifest = write_dataset(out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality, layout=layout)
     print(
         f"{manifest['count']} images, {manifest['labelled_fruits']} labelled fruits, "
         f"{manifest['ignored_fruits']} ignored (> 50 % occluded) in {out}",

@@ -92,10 +92,11 @@ class _Job:
     camera: str
     fov_deg: float
     quality: int
+    layout: str = "orchard"
 
 
 def _one(job: _Job, index: int) -> tuple[str, int, int]:
-    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg)
+    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout)
     write_sample(Path(job.out), sample, job.quality)
     ignored = sum(1 for f in sample.truth.fruits if f.ignored)
     return sample.name, len(sample.annotation.fruits), ignored
@@ -120,8 +121,10 @@ def write_dataset(
     progress: bool = True,
     workers: int = 1,
     quality: int = 90,
+    layout: str = "orchard",
 ) -> dict:
-    """Render ``count`` images into ``out``; returns the manifest (also written last)."""
+    """Render ``count`` images into ``out``; returns the manifest (also written last).
+    ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame)."""
     from tqdm import tqdm
 
     if count < 0:
@@ -131,6 +134,10 @@ def write_dataset(
     from .camera import Camera
 
     Camera.make(camera, 640, 640, fov_deg)  # a bad camera or fov fails before anything is written
+    from .scene import LAYOUTS
+
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout = {layout!r} is not one of {LAYOUTS}")
     out = Path(out)
     for sub in ("images", "labels", "truth"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -138,7 +145,7 @@ def write_dataset(
     if stale.exists():
         stale.unlink()  # the folder is incomplete until this run's manifest lands
     tune_malloc()
-    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality))
+    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout)
     names: list[str] = []
     labelled = ignored = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
@@ -158,6 +165,8 @@ def write_dataset(
         "ignored_fruits": ignored,
         "images": names,
     }
+    if layout != "orchard":  # the default's manifest stays byte-identical to earlier versions'
+        manifest = {**manifest, "layout": layout}
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     return manifest
 

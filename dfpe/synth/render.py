@@ -257,17 +257,21 @@ def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, i
     return SynthSample(name=name, image=img, annotation=annotation, truth=truth, mask=mask)
 
 
-def render_sample(seed: int, index: int, size: tuple[int, int] = (640, 640), camera: str = "ortho", fov_deg: float = 60.0) -> SynthSample:
+def render_sample(
+    seed: int, index: int, size: tuple[int, int] = (640, 640), camera: str = "ortho", fov_deg: float = 60.0, layout: str = "orchard"
+) -> SynthSample:
     """Image ``index`` of the set made with ``seed``: a pure function of its arguments.
 
     ``size`` is (width, height). Each image has its own generator, seeded from
     (seed, index), so images are independent and may be rendered in any order.
+    ``layout`` (:data:`~dfpe.synth.scene.LAYOUTS`): "closeup" renders one fruit filling
+    most of the frame; the default renders what every seed always rendered.
     """
     width, height = int(size[0]), int(size[1])
     if width < 64 or height < 64:
         raise ValueError(f"size = {width}x{height} is too small (at least 64x64)")
     cam = Camera.make(camera, width, height, fov_deg)
     rng = np.random.default_rng([int(seed), int(index)])
-    scene = sample_scene(cam, rng)
+    scene = sample_scene(cam, rng, layout)
     name = sample_name(seed, index)
     return render_scene(scene, rng, name, seed, index, f"../images/{name}.jpg")

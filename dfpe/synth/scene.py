@@ -24,6 +24,17 @@ M_RANGE = (1.25, 1.6)
 #: The pinhole camera never comes nearer a fruit's centre than this (metres).
 PINHOLE_MIN_DISTANCE = 0.25
 BACKGROUNDS = ("sky", "soil", "canopy")
+#: "orchard": the scenes every seed has always rendered (several fruits per frame);
+#: "closeup": one fruit filling ``CLOSEUP_FILL`` of the frame, possibly cut by its border.
+LAYOUTS = ("orchard", "closeup")
+#: A close-up's fruit box (clipped to the frame) spans this share of the frame's width or
+#: height, whichever it fills more.
+CLOSEUP_FILL = (0.4, 0.9)
+#: A close-up's fruit may be cut by the border, but keeps this share of its box in the frame
+#: and both poles inside it (a labeller marks the stem and navel it sees).
+CLOSEUP_MIN_INSIDE = 0.6
+#: Close-ups are taken nearer than orchard views: the pinhole camera comes this near (metres).
+CLOSEUP_MIN_DISTANCE = 0.08
 
 
 @dataclass(frozen=True)
@@ -162,17 +173,22 @@ def _overlap(a: tuple, b: tuple) -> float:
     return ix * iy / small if small > 0 else 0.0
 
 
-def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) -> PlacedFruit | None:
-    """One fruit with a random pose, wholly inside the frame, or None if it did not fit."""
+def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float, closeup: bool = False) -> PlacedFruit | None:
+    """One fruit with a random pose, wholly inside the frame, or None if it did not fit.
+    ``closeup``: the fruit may be cut by the border (its box is then clipped to the frame),
+    its centre lies in the middle half of the frame and its box fills ``CLOSEUP_FILL``."""
     w, h = camera.width, camera.height
     L = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     m = float(rng.uniform(*M_RANGE))
     phi = float(rng.uniform(-180.0, 180.0))
     psi = float(rng.uniform(-YAW_MAX_DEG, YAW_MAX_DEG))
-    margin = L / 2 + 2
-    if w <= 2 * margin or h <= 2 * margin:
-        return None
-    u0, v0 = float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin))
+    if closeup:
+        u0, v0 = float(rng.uniform(0.25 * w, 0.75 * w)), float(rng.uniform(0.25 * h, 0.75 * h))
+    else:
+        margin = L / 2 + 2
+        if w <= 2 * margin or h <= 2 * margin:
+            return None
+        u0, v0 = float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin))
     d_ray = unit_axis(phi, psi)
     if camera.ortho:
         A = L / 2
@@ -181,17 +197,23 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) 
     else:
         A = float(rng.uniform(0.045, 0.06))
         # no nearer than PINHOLE_MIN_DISTANCE, unless a very wide lens needs it to show a fruit lo px long
-        L = min(L, camera.f * 2 * A / min(PINHOLE_MIN_DISTANCE, camera.f * 2 * A / lo))
+        nearest = CLOSEUP_MIN_DISTANCE if closeup else PINHOLE_MIN_DISTANCE
+        L = min(L, camera.f * 2 * A / min(nearest, camera.f * 2 * A / lo))
         depth = camera.f * 2 * A / L
         centre = camera.unproject_centre(u0, v0, depth)
         axis = rotate_z_to(d_ray, centre / np.linalg.norm(centre))
     spec = FruitSpec(tuple(float(x) for x in centre), tuple(float(x) for x in axis / np.linalg.norm(axis)), float(A), m, **_fruit_appearance(rng))
     box = camera.ellipsoid_bbox(np.asarray(spec.centre), spec.shape_matrix())
-    if box[0] < 1 or box[1] < 1 or box[2] > w - 1 or box[3] > h - 1:
+    if closeup:
+        if (box := _closeup_box(box, w, h)) is None:
+            return None
+    elif box[0] < 1 or box[1] < 1 or box[2] > w - 1 or box[3] > h - 1:
         return None
     if box[2] - box[0] < 4 or box[3] - box[1] < 4 or (not camera.ortho and np.linalg.norm(spec.centre) < 1.5 * A):
         return None  # degenerate silhouettes of extreme wide-angle views
     stem, navel = camera.project(np.stack(spec.poles()))
+    if closeup and not all(2 <= p[0] <= w - 2 and 2 <= p[1] <= h - 2 for p in (stem, navel)):
+        return None
     centre_px = camera.project(np.asarray(spec.centre)[None])[0]
     seen = navel - stem
     if np.linalg.norm(seen) < 1e-6:
@@ -205,7 +227,22 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float) 
     return PlacedFruit(spec, box, stem, navel, centre_px, L, attach, away)
 
 
-def sample_scene(camera: Camera, rng: np.random.Generator) -> Scene:
+def _closeup_box(box: tuple[float, float, float, float], w: int, h: int) -> tuple[float, float, float, float] | None:
+    """The silhouette box clipped to the frame, or None if the close-up's rules reject it."""
+    x0, y0, x1, y1 = max(0.0, box[0]), max(0.0, box[1]), min(float(w), box[2]), min(float(h), box[3])
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    inside = (x1 - x0) * (y1 - y0) / ((box[2] - box[0]) * (box[3] - box[1]))
+    fill = max((x1 - x0) / w, (y1 - y0) / h)
+    if inside < CLOSEUP_MIN_INSIDE or not CLOSEUP_FILL[0] <= fill <= CLOSEUP_FILL[1]:
+        return None
+    return (x0, y0, x1, y1)
+
+
+def sample_scene(camera: Camera, rng: np.random.Generator, layout: str = "orchard") -> Scene:
+    """``layout``: one of ``LAYOUTS``; "orchard" draws exactly what it always drew."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout = {layout!r} is not one of {LAYOUTS}")
     light = sample_light(rng)
     kind = BACKGROUNDS[rng.integers(len(BACKGROUNDS))]
     bright = {"weak": 0.7, "moderate": 0.95, "strong": 1.12}[light.strength] * (1.1 if light.direction == "back" else 1.0)
@@ -216,11 +253,15 @@ def sample_scene(camera: Camera, rng: np.random.Generator) -> Scene:
         ang = rng.uniform(0, 2 * math.pi)
         scene.far_branches.append(sample_branch(rng, start, np.array([math.cos(ang), math.sin(ang)]), rng.uniform(0.3, 1.0) * max(w, h), rng.uniform(0.03, 0.08) * min(w, h)))
 
-    count, lo, hi = _sizes(camera, rng)
+    closeup = layout == "closeup"
+    if closeup:  # one fruit; lengths that give boxes of CLOSEUP_FILL once yaw has shortened them
+        count, lo, hi = 1, CLOSEUP_FILL[0] * min(w, h), 1.4 * CLOSEUP_FILL[1] * max(w, h)
+    else:
+        count, lo, hi = _sizes(camera, rng)
     tries = 0
-    while len(scene.fruits) < count and tries < count * 12:
+    while len(scene.fruits) < count and tries < count * (200 if closeup else 12):
         tries += 1
-        pf = place_fruit(camera, rng, lo, hi)
+        pf = place_fruit(camera, rng, lo, hi, closeup)
         if pf is None:
             continue
         ok = True
