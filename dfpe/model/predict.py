@@ -7,7 +7,9 @@ whose size there lies in the band, so every fruit is judged at the size the netw
 merged by NMS. Other weights predict at one letterbox size.
 
 Weights with a pole refiner (a second stage, :mod:`refiner`) then re-read every confident
-fruit from its own crop: its poles and its box.
+fruit from its own crop: its poles and its box. Last, a box mostly inside a more confident
+one (a bract or a part of a fruit that a finer level took for a fruit) is dropped
+(:mod:`suppress`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from .network import FruitNet
 from .precision import InferencePrecision, Precision, autocast, resolve_precision
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
+from . import suppress
+from .suppress import SuppressSettings
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
@@ -54,10 +58,13 @@ class Predictor:
         refine: bool = True,
         refine_settings: RefineSettings | None = None,
         precision: InferencePrecision = "auto",
+        suppress: SuppressSettings | None = SuppressSettings(),
     ) -> None:
         """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
         ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32);
-        "auto" (default): bf16 where the device computes it natively, else fp32."""
+        "auto" (default): bf16 where the device computes it natively, else fp32.
+        ``suppress``: how boxes inside boxes are rescored and dropped (:mod:`suppress`;
+        None: every box NMS kept is returned with its own score)."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -86,6 +93,8 @@ class Predictor:
         self.max_side = max_side
         #: The precision in use ("auto" resolved for this device).
         self.precision: Precision = resolve_precision(precision, self.device)  # refuses an unknown one here, not mid-batch
+        #: Boxes-inside-boxes handling, or None (off).
+        self.suppress = suppress
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
@@ -140,6 +149,8 @@ class Predictor:
             if self.refiner is not None:
                 with autocast(self.precision, self.device):
                     dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
+            if self.suppress is not None:  # after the refiner: it moves the boxes
+                dets = [suppress.apply(d, self.suppress) for d in dets]
             return dets
         finally:
             self.model.train(was_training)
