@@ -1,0 +1,223 @@
+"""Robustness of the shipped detector: one box per fruit on close-ups, and a corruption suite.
+
+    python -m bench.robustness [--weights default] [--count 60] [--closeup-seeds 20261301 20261302 20261303]
+                               [--seed 20261311] [--severities 1 2 3 4 5]
+
+Renders into a temporary folder (seeds no choice was tuned on: the suppression's constants
+came from seed 7): single-fruit close-ups (``dfpe synth --layout closeup``) of three seeds,
+and orchard renders of one held-out seed, which are then corrupted (:mod:`dfpe.corruptions`)
+at every severity. The detector runs once per image with the suppression off; the default
+prediction path's suppression (:func:`dfpe.model.suppress.apply`, the last step of
+``Predictor.predict``) is then applied to the same detections, so "with" and "without" are
+side by side in one run. Writes the section "robustness" of BENCHMARKS.md and
+bench/plots/robustness.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.report import update_section
+
+CONF = 0.3
+RECALL_GOAL = 0.9
+
+
+def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF) -> tuple[int, int, int]:
+    """(boxes at ``conf``, of which matched one-to-one to a labelled fruit at IoU ≥ 0.5, false
+    boxes): a box on an ignored (> 50 % hidden) fruit is neither matched nor false."""
+    from dfpe.metrics import iou_matrix
+    from dfpe.model.evaluate import match
+
+    n = matched = false = 0
+    for s, d in zip(samples, dets):
+        d = d.select(d.scores >= conf)
+        gi, di = match(s.boxes.reshape(-1, 4), d.boxes)
+        rest = np.setdiff1d(np.arange(len(d)), di)
+        ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+        on_ignored = iou_matrix(d.boxes[rest], ign).max(1) >= 0.5 if len(ign) and len(rest) else np.zeros(len(rest), bool)
+        n += len(d)
+        matched += len(gi)
+        false += int((~on_ignored).sum())
+    return n, matched, false
+
+
+def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) -> list[Any]:
+    out: list[Any] = []
+    for i in range(0, len(images), batch):
+        out.extend(predictor.predict(list(images[i : i + batch])))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--count", type=int, default=60, help="renders per seed (close-ups) and per corruption level")
+    ap.add_argument("--closeup-seeds", type=int, nargs="+", default=[20261301, 20261302, 20261303])
+    ap.add_argument("--seed", type=int, default=20261311, help="held-out orchard renders for the corruption suite")
+    ap.add_argument("--severities", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
+    ap.add_argument("--no-report", action="store_true")
+    args = ap.parse_args()
+
+    import torch
+
+    from dfpe.corruptions import CORRUPTIONS, corrupt
+    from dfpe.imageio import read_image
+    from dfpe.model import suppress
+    from dfpe.model.evaluate import evaluate_detections
+    from dfpe.model.predict import Predictor
+    from dfpe.model.sources import load_samples
+    from dfpe.synth import write_dataset
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    predictor = Predictor(args.weights, score_threshold=0.001, precision=args.precision, suppress=None)
+    settings = suppress.SuppressSettings()
+    tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_robust_")
+    root = Path(tmp.name)
+
+    # 1. Close-ups: one fruit filling 40-90 % of the frame.
+    per_seed: list[dict[str, float]] = []
+    for seed in args.closeup_seeds:
+        folder = root / f"closeup_{seed}"
+        write_dataset(folder, args.count, seed=seed, size=(640, 640), progress=False, layout="closeup")
+        samples = [s for s, _ in load_samples(folder)]
+        raw = predict_all(predictor, [read_image(s.image) for s in samples])
+        fruits = sum(len(s) for s in samples)
+        row: dict[str, float] = {"seed": seed, "images": len(samples), "fruits": fruits}
+        for tag, dets in (("off", raw), ("on", [suppress.apply(d, settings) for d in raw])):
+            n, matched, false = false_boxes(samples, dets)
+            one = sum(int((d.scores >= CONF).sum()) == len(s) for s, d in zip(samples, dets))
+            row |= {f"false_{tag}": false / len(samples), f"per_fruit_{tag}": n / fruits, f"recall_{tag}": matched / fruits,
+                    f"exact_{tag}": one / len(samples)}
+        per_seed.append(row)
+        print(row, flush=True)
+
+    # 2. Corruptions of held-out orchard renders.
+    folder = root / f"heldout_{args.seed}"
+    write_dataset(folder, args.count, seed=args.seed, size=(640, 640), progress=False)
+    samples = [s for s, _ in load_samples(folder)]
+    clean = [read_image(s.image) for s in samples]
+
+    def measure(images: Sequence[np.ndarray]) -> dict[str, float]:
+        raw = predict_all(predictor, images)
+        on = [suppress.apply(d, settings) for d in raw]
+        rep = evaluate_detections(samples, on, conf=CONF)
+        _, _, f_off = false_boxes(samples, raw)
+        _, _, f_on = false_boxes(samples, on)
+        return {"recall": rep["matched"]["recall"], "box_map50": rep["box"]["mAP50"], "kp_map50": rep["pose_tight"]["mAP50"],
+                "false_on": f_on / len(samples), "false_off": f_off / len(samples)}
+
+    results: dict[str, dict[int, dict[str, float]]] = {"clean": {0: measure(clean)}}
+    print("clean", results["clean"][0], flush=True)
+    for name in CORRUPTIONS:
+        results[name] = {}
+        for sev in args.severities:
+            imgs = [corrupt(im, name, sev, seed=args.seed * 100 + i) for i, im in enumerate(clean)]
+            results[name][sev] = measure(imgs)
+            print(name, sev, results[name][sev], flush=True)
+    wall = time.perf_counter() - t0
+
+    plot = Path(__file__).resolve().parent / "plots" / "robustness.png"
+    _plot(results, args.severities, plot)
+    if args.no_report:
+        return
+    update_section("robustness", _markdown(args, per_seed, results, samples, wall, predictor.precision))
+
+
+def _plot(results: dict[str, dict[int, dict[str, float]]], severities: Sequence[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    for key, ax, title in (("recall", axes[0], "box recall at conf 0.3"), ("kp_map50", axes[1], "tight keypoint mAP50"),
+                           ("false_on", axes[2], "false boxes per image at conf 0.3")):
+        for name, by_sev in results.items():
+            if name == "clean":
+                continue
+            xs = [0, *severities]
+            ys = [results["clean"][0][key], *(by_sev[s][key] for s in severities)]
+            ax.plot(xs, ys, marker="o", label=name)
+        if key == "recall":
+            ax.axhline(RECALL_GOAL, color="k", ls="--", lw=0.8, label=f"goal {RECALL_GOAL}")
+        ax.set_xlabel("severity (0 = clean)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _ms(values: Sequence[float], fmt: str = "{:.2f}") -> str:
+    v = np.asarray(values, float)
+    return f"{fmt.format(v.mean())} ± {fmt.format(v.std(ddof=1) if len(v) > 1 else 0.0)}"
+
+
+def _markdown(args: argparse.Namespace, per_seed: list[dict[str, float]], results: dict[str, dict[int, dict[str, float]]],
+              samples: Sequence[Any], wall: float, precision: str) -> str:
+    seeds = ", ".join(str(s) for s in args.closeup_seeds)
+    col = lambda k: [r[k] for r in per_seed]  # noqa: E731
+    lines = [
+        "## Robustness (`python -m bench.robustness`)",
+        "",
+        f"Weights `{args.weights}`, precision {precision}, 1 thread; measured in {wall / 60:.1f} min. "
+        "Suppression: the default prediction path's last step (`dfpe.model.suppress`: small boxes on parts of a bigger "
+        "confident box rescored, then boxes ≥ 70 % inside a more confident box dropped), applied to the same detections "
+        "as \"without\". Its constants were chosen on seed 7; every seed here is fresh.",
+        "",
+        f"### Single-fruit close-ups ({args.count} renders of `dfpe synth --layout closeup` per seed, seeds {seeds}; "
+        f"{sum(col('fruits')):.0f} labelled fruits; mean ± sd over seeds), conf {CONF}",
+        "",
+        "| | without suppression | with suppression (default) |",
+        "| --- | --- | --- |",
+        f"| false boxes per image | {_ms(col('false_off'))} | {_ms(col('false_on'))} |",
+        f"| boxes per fruit (goal ≤ 1.1) | {_ms(col('per_fruit_off'))} | {_ms(col('per_fruit_on'))} |",
+        f"| images with exactly one box per fruit | {_ms(col('exact_off'), '{:.1%}')} | {_ms(col('exact_on'), '{:.1%}')} |",
+        f"| box recall (IoU ≥ 0.5) | {_ms(col('recall_off'), '{:.3f}')} | {_ms(col('recall_on'), '{:.3f}')} |",
+        "",
+        "Per seed (false boxes per image without → with): "
+        + "; ".join(f"{r['seed']:.0f}: {r['false_off']:.2f} → {r['false_on']:.2f}" for r in per_seed) + ".",
+        "",
+        f"### Corruptions ({len(samples)} held-out orchard renders of seed {args.seed} at 640×640, "
+        f"{sum(len(s) for s in samples)} labelled fruits; `dfpe.corruptions`, ImageNet-C style)",
+        "",
+        f"Box recall at conf {CONF} / tight keypoint mAP50 / false boxes per image with suppression (without). "
+        f"Clean: {results['clean'][0]['recall']:.3f} / {results['clean'][0]['kp_map50']:.3f} / "
+        f"{results['clean'][0]['false_on']:.2f} ({results['clean'][0]['false_off']:.2f}).",
+        "",
+        "| corruption | " + " | ".join(f"severity {s}" for s in args.severities) + " |",
+        "| --- |" + " --- |" * len(args.severities),
+    ]
+    for name, by_sev in results.items():
+        if name == "clean":
+            continue
+        cells = [f"{by_sev[s]['recall']:.3f} / {by_sev[s]['kp_map50']:.3f} / {by_sev[s]['false_on']:.2f} ({by_sev[s]['false_off']:.2f})" for s in args.severities]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "![recall, keypoint mAP50 and false boxes vs severity](bench/plots/robustness.png)", ""]
+    goals = []
+    on_pf = float(np.mean(col("per_fruit_on")))
+    goals.append(f"- boxes per fruit on close-ups ≤ 1.1: {'**met**' if on_pf <= 1.1 else '**not met**'} ({on_pf:.2f} with suppression, "
+                 f"{float(np.mean(col('per_fruit_off'))):.2f} without).")
+    if 3 in args.severities:
+        met = [n for n, b in results.items() if n != "clean" and b[3]["recall"] >= RECALL_GOAL]
+        missed = [f"{n} ({b[3]['recall']:.3f})" for n, b in results.items() if n != "clean" and b[3]["recall"] < RECALL_GOAL]
+        goals.append(f"- box recall ≥ {RECALL_GOAL} at severity 3: **met** for {', '.join(met) or 'none'}; "
+                     f"**not met** for {', '.join(missed) or 'none'}.")
+    lines += ["Goals of issue 14 measured here:", "", *goals]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
