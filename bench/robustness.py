@@ -1,7 +1,7 @@
 """Robustness of the shipped detector: one box per fruit on close-ups, and a corruption suite.
 
     python -m bench.robustness [--weights default] [--count 60] [--closeup-seeds 20261301 20261302 20261303]
-                               [--seed 20261311] [--severities 1 2 3 4 5]
+                               [--corrupt-count 40] [--seed 20261311] [--severities 1 2 3 4 5]
 
 Renders into a temporary folder (seeds no choice was tuned on: the suppression's constants
 came from seed 7): single-fruit close-ups (``dfpe synth --layout closeup``) of three seeds,
@@ -59,7 +59,8 @@ def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) ->
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", default="default")
-    ap.add_argument("--count", type=int, default=60, help="renders per seed (close-ups) and per corruption level")
+    ap.add_argument("--count", type=int, default=60, help="close-up renders per seed")
+    ap.add_argument("--corrupt-count", type=int, default=40, help="held-out renders, each corrupted at every level")
     ap.add_argument("--closeup-seeds", type=int, nargs="+", default=[20261301, 20261302, 20261303])
     ap.add_argument("--seed", type=int, default=20261311, help="held-out orchard renders for the corruption suite")
     ap.add_argument("--severities", type=int, nargs="+", default=[1, 2, 3, 4, 5])
@@ -103,7 +104,7 @@ def main() -> None:
 
     # 2. Corruptions of held-out orchard renders.
     folder = root / f"heldout_{args.seed}"
-    write_dataset(folder, args.count, seed=args.seed, size=(640, 640), progress=False)
+    write_dataset(folder, args.corrupt_count, seed=args.seed, size=(640, 640), progress=False)
     samples = [s for s, _ in load_samples(folder)]
     clean = [read_image(s.image) for s in samples]
 
@@ -126,10 +127,9 @@ def main() -> None:
             print(name, sev, results[name][sev], flush=True)
     wall = time.perf_counter() - t0
 
-    plot = Path(__file__).resolve().parent / "plots" / "robustness.png"
-    _plot(results, args.severities, plot)
-    if args.no_report:
+    if args.no_report:  # a trial run leaves the committed figures alone
         return
+    _plot(results, args.severities, Path(__file__).resolve().parent / "plots" / "robustness.png")
     update_section("robustness", _markdown(args, per_seed, results, samples, wall, predictor.precision))
 
 
@@ -140,6 +140,7 @@ def _plot(results: dict[str, dict[int, dict[str, float]]], severities: Sequence[
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig.suptitle("held-out renders under corruption (default weights, suppression on)")
     for key, ax, title in (("recall", axes[0], "box recall at conf 0.3"), ("kp_map50", axes[1], "tight keypoint mAP50"),
                            ("false_on", axes[2], "false boxes per image at conf 0.3")):
         for name, by_sev in results.items():
@@ -150,6 +151,8 @@ def _plot(results: dict[str, dict[int, dict[str, float]]], severities: Sequence[
             ax.plot(xs, ys, marker="o", label=name)
         if key == "recall":
             ax.axhline(RECALL_GOAL, color="k", ls="--", lw=0.8, label=f"goal {RECALL_GOAL}")
+        if key == "false_on":
+            ax.set_yscale("symlog", linthresh=1.0)
         ax.set_xlabel("severity (0 = clean)")
         ax.set_title(title)
         ax.grid(alpha=0.3)

@@ -46,12 +46,21 @@ def test_two_overlapping_fruits_both_survive() -> None:
     assert sorted(d.boxes.tolist()) == sorted([front, behind]) and sorted(d.scores.tolist()) == [0.6, 0.9]
 
 
-def test_a_less_confident_big_box_does_not_drop_the_confident_small_one_inside_it() -> None:
-    # Decided: only a more confident box suppresses, so both stay (the big one may be a fruit
-    # that the small one partly hides); NMS has already merged them if they were one fruit.
+def test_a_less_confident_big_box_and_a_confident_small_one_inside_it() -> None:
+    # Decided: a bigger box scoring at least PART_MIN_SCORE (0.3) sees the whole fruit and
+    # drops a confident small box mostly inside it (a finer level's bract scored above a
+    # fruit cut by the border); below 0.3 the big box judges nothing and both stay (the
+    # big one may be a fruit that the small one partly hides).
     small, big = [200, 200, 330, 330], [150, 150, 450, 450]  # small is 19 % of big: not a "part"
-    keep = contained_keep(np.array([small, big], float), np.array([0.9, 0.4]))
-    assert keep.tolist() == [0, 1]
+    boxes = np.array([small, big], float)
+    assert contained_keep(boxes, np.array([0.9, 0.4])).tolist() == [1]
+    assert contained_keep(boxes, np.array([0.9, 0.2])).tolist() == [0, 1]
+    assert contained_keep(boxes, np.array([0.9, 0.4]), bigger_min_score=None).tolist() == [0, 1]
+
+
+def test_two_boxes_that_would_drop_each_other_keep_the_more_confident() -> None:
+    a, b = [0, 0, 100, 100], [0, 0, 100, 90]  # b is 90 % of a, each ≥ 70 % inside the other
+    assert contained_keep(np.array([a, b], float), np.array([0.5, 0.8])).tolist() == [1]
 
 
 def test_equal_boxes_keep_the_better_one() -> None:
@@ -104,11 +113,13 @@ def test_a_closeup_gives_one_box_at_the_default_confidence(closeup, precision: s
 
     truth = np.array([f.box for f in closeup.truth.fruits])
     assert len(truth) == 1
-    with_, without = (Predictor("default", device="cpu", precision=precision, suppress=s) for s in (SuppressSettings(), None))
-    on, off = with_.predict([closeup.image])[0], without.predict([closeup.image])[0]
-    on, off_conf = on.select(on.scores >= 0.3), off.select(off.scores >= 0.3)
+    p = Predictor("default", device="cpu", precision=precision)
+    assert p.suppress == SuppressSettings()  # on by default
+    full = p.predict([closeup.image])[0]
+    p.suppress = None
+    off = p.predict([closeup.image])[0]
+    on, off_conf = full.select(full.scores >= 0.3), off.select(off.scores >= 0.3)
     assert len(off_conf) > 1  # the test can fail: the unsuppressed prediction has several boxes
     assert len(on) == 1 and iou_matrix(on.boxes, truth)[0, 0] > 0.9
     # the prediction path's suppression is exactly apply() on the unsuppressed detections
-    again = apply(off, SuppressSettings())
-    assert np.array_equal(again.boxes, with_.predict([closeup.image])[0].boxes)
+    assert np.array_equal(apply(off, SuppressSettings()).boxes, full.boxes)

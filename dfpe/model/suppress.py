@@ -10,8 +10,9 @@ small for two fruits of which one is partly behind the other (the renderer never
 one fruit's box cover more than 60 % of another's).
 
 A fine level's bract box can score higher than the whole fruit's box from a coarse level
-(a big fruit cut by the border scores 0.5–0.6, a bract 0.9), and a bract on the fruit's
-outline is only half inside it; containment suppression keeps both. So first a box at
+(a big fruit cut by the border scores 0.5–0.6, a bract 0.9): so a bigger box scoring at
+least ``PART_MIN_SCORE`` outranks the boxes inside it whatever their scores. A bract on
+the fruit's outline is only half inside it, and containment keeps it. So first a box at
 most ``PART_AREA`` of a confident box's area, with at least ``PART_INSIDE`` of it inside
 that box, has its score (and pose score) multiplied by 1 − that share: a bract wholly on
 the fruit goes to 0, one half on it to half its score, and a small fruit really in front
@@ -27,12 +28,14 @@ from numpy.typing import NDArray
 
 from .decode import Detections
 
-#: A box with at least this share of its area inside a more confident box is dropped.
+#: A box with at least this share of its area inside a box that outranks it (more
+#: confident, or bigger and scoring ≥ ``PART_MIN_SCORE``) is dropped.
 #: The constants here were chosen on the validation renders (seed 7: 100 orchard and 100
 #: close-up renders at 640×640, never the held-out or bench seeds): false boxes per
-#: close-up at conf 0.3 1.97 → 0.29 (0.7 alone) → 0.15 (with the rescoring); on the orchard
-#: renders 0.65 → 0.04 with box recall 1.000 and tight keypoint mAP50 0.877 unchanged.
-#: 0.5 lost recall (0.996), 0.6 sits at the renderer's own overlap limit.
+#: close-up at conf 0.3 1.97 → 0.29 (0.7, the more confident box only) → 0.15 (with the
+#: rescoring) → 0.11 (bigger confident boxes outrank too); on the orchard renders 0.65 →
+#: 0.03 with box recall 1.000 and tight keypoint mAP50 0.877 → 0.878. 0.5 lost recall
+#: (0.996), 0.6 sits at the renderer's own overlap limit (and lost close-up recall, 0.98).
 CONTAINMENT = 0.7
 #: Rescoring of parts: a box at most this share of a confident box's area …
 PART_AREA = 0.1
@@ -47,6 +50,8 @@ class SuppressSettings:
     """How boxes inside boxes are treated at prediction (``None`` for a step: skipped)."""
 
     containment: float | None = CONTAINMENT
+    #: A bigger box scoring at least this drops a box mostly inside it even if less confident.
+    bigger_min_score: float | None = PART_MIN_SCORE
     part_area: float | None = PART_AREA
     part_inside: float = PART_INSIDE
     part_min_score: float = PART_MIN_SCORE
@@ -69,23 +74,38 @@ def containment_matrix(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArra
         return np.where(area_b[None] > 0, ix * iy / area_b[None], 1.0)
 
 
-def contained_keep(boxes: NDArray[np.float64], scores: NDArray[np.float64], threshold: float = CONTAINMENT) -> NDArray[np.int64]:
-    """Indices (best first) of the boxes not mostly inside a more confident box.
+def contained_keep(
+    boxes: NDArray[np.float64], scores: NDArray[np.float64], threshold: float = CONTAINMENT,
+    bigger_min_score: float | None = PART_MIN_SCORE,
+) -> NDArray[np.int64]:
+    """Indices (best first) of the boxes not mostly inside a box that outranks them.
 
-    Only a more confident box suppresses: a confident small box inside a less confident
-    big one is kept, and so is the big one (it may be a fruit the small one partly hides;
-    NMS has already removed it if the two are one fruit). Not greedy: a box is judged
-    against every more confident box, dropped or not, so the result is one matrix."""
+    A box outranks another that is more confident, and also (``bigger_min_score``) a
+    smaller one when it is bigger and scores at least this: the box that sees the whole
+    fruit judges what lies inside it, even when a finer pyramid level scored a bract higher
+    than a coarse level scored the fruit cut by the border. A confident small box inside a
+    big box below ``bigger_min_score`` is kept, and so is the big box. Not greedy: a box is
+    judged against every box that outranks it, dropped or not, so the result is one
+    matrix; where two boxes would drop each other the more confident one stays."""
     order = np.argsort(-np.asarray(scores), kind="stable")
     if len(order) == 0:
         return order.astype(np.int64)
-    c = np.triu(containment_matrix(boxes[order], boxes[order]), 1)  # [i, j]: j inside the better i
-    return order[c.max(0) < threshold].astype(np.int64)
+    b, s = np.asarray(boxes, np.float64)[order], np.asarray(scores, np.float64)[order]
+    n = len(order)
+    better = np.triu(np.ones((n, n), bool), 1)  # [i, j]: i ranks before j
+    outranks = better.copy()
+    if bigger_min_score is not None:
+        area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+        outranks |= (area[:, None] > area[None, :]) & (s[:, None] >= bigger_min_score)
+    drops = (containment_matrix(b, b) >= threshold) & outranks
+    np.fill_diagonal(drops, False)
+    drops &= ~drops.T | better  # mutual: the better-ranked one stays
+    return order[~drops.any(0)].astype(np.int64)
 
 
-def suppress_contained(det: Detections, threshold: float = CONTAINMENT) -> Detections:
-    """``det`` without the boxes mostly inside a more confident box (ordered best first)."""
-    return det.select(contained_keep(det.boxes, det.scores, threshold))
+def suppress_contained(det: Detections, threshold: float = CONTAINMENT, bigger_min_score: float | None = PART_MIN_SCORE) -> Detections:
+    """``det`` without the boxes mostly inside a box that outranks them (ordered best first)."""
+    return det.select(contained_keep(det.boxes, det.scores, threshold, bigger_min_score))
 
 
 def rescore_parts(
@@ -113,5 +133,5 @@ def apply(det: Detections, settings: SuppressSettings) -> Detections:
     if settings.part_area is not None:
         det = rescore_parts(det, settings.part_area, settings.part_inside, settings.part_min_score)
     if settings.containment is not None:
-        det = suppress_contained(det, settings.containment)
+        det = suppress_contained(det, settings.containment, settings.bigger_min_score)
     return det
