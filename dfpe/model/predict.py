@@ -7,9 +7,9 @@ whose size there lies in the band, so every fruit is judged at the size the netw
 merged by NMS. Other weights predict at one letterbox size.
 
 Weights with a pole refiner (a second stage, :mod:`refiner`) then re-read every confident
-fruit from its own crop: its poles and its box. Last, a box mostly inside a more confident
-one (a bract or a part of a fruit that a finer level took for a fruit) is dropped
-(:mod:`suppress`).
+fruit from its own crop: its poles and its box. Last, boxes on parts of a bigger confident
+box are rescored and a box mostly inside one that outranks it (a bract or a part of a
+fruit that a finer level took for a fruit) is dropped (:mod:`suppress`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from .network import FruitNet
 from .precision import InferencePrecision, Precision, autocast, resolve_precision
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
-from . import suppress
 from .suppress import SuppressSettings
+from .suppress import apply as apply_suppression
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
@@ -150,7 +150,7 @@ class Predictor:
                 with autocast(self.precision, self.device):
                     dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
             if self.suppress is not None:  # after the refiner: it moves the boxes
-                dets = [suppress.apply(d, self.suppress) for d in dets]
+                dets = [apply_suppression(d, self.suppress) for d in dets]
             return dets
         finally:
             self.model.train(was_training)
