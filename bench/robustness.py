@@ -175,9 +175,11 @@ def _markdown(args: argparse.Namespace, per_seed: list[dict[str, float]], result
     lines = [
         "## Robustness (`python -m bench.robustness`)",
         "",
-        f"Weights `{args.weights}`, precision {precision}, 1 thread; measured in {wall / 60:.1f} min. "
+        f"Weights `{args.weights}`, precision {precision}, 1 thread (on a machine shared with other work); "
+        f"measured in {wall / 60:.1f} min, rendering included. "
         "Suppression: the default prediction path's last step (`dfpe.model.suppress`: small boxes on parts of a bigger "
-        "confident box rescored, then boxes ≥ 70 % inside a more confident box dropped), applied to the same detections "
+        "confident box rescored, then a box ≥ 70 % inside a box that outranks it — more confident, or bigger and "
+        "scoring ≥ 0.3 — dropped), applied to the same detections "
         "as \"without\". Its constants were chosen on seed 7; every seed here is fresh.",
         "",
         f"### Single-fruit close-ups ({args.count} renders of `dfpe synth --layout closeup` per seed, seeds {seeds}; "
