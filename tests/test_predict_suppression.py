@@ -33,6 +33,11 @@ def test_containment_matrix_is_the_share_of_the_second_box() -> None:
     assert c[0, 0] == pytest.approx(0.25) and c[0, 1] == pytest.approx(1.0)
 
 
+def test_a_box_of_no_area_is_inside_where_its_centre_is() -> None:
+    c = containment_matrix(np.array([[0, 0, 10, 10], [20, 20, 30, 30]], float), np.array([[5, 5, 5, 5]], float))
+    assert c[:, 0].tolist() == [1.0, 0.0]
+
+
 def test_a_box_inside_a_more_confident_box_is_dropped() -> None:
     fruit, bract, part = [100, 100, 400, 420], [150, 160, 210, 220], [100, 250, 330, 420]  # part: 100 % inside
     d = suppress_contained(dets([bract, fruit, part], [0.6, 0.9, 0.5]))

@@ -175,7 +175,10 @@ def test_one_file_carries_both_stages_and_reloads_to_the_same_predictions(standi
     save_with_refiner(det_path, ref, both, {"settings": {"rescore": 0.5, "min_score": 0.0}})
     loaded = load_refiner(both)
     assert loaded is not None and loaded[1]["settings"] == {"rescore": 0.5, "min_score": 0.0}
-    p1, p0 = Predictor(both, device="cpu", score_threshold=0.0), Predictor(both, device="cpu", refine=False, score_threshold=0.0)
+    # suppress=None: this is about the refiner alone (the untrained one collapses the boxes,
+    # which the boxes-in-boxes step after it would then drop)
+    p1 = Predictor(both, device="cpu", score_threshold=0.0, suppress=None)
+    p0 = Predictor(both, device="cpu", refine=False, score_threshold=0.0, suppress=None)
     assert p1.refiner is not None and p0.refiner is None and p1.refine_settings.rescore == 0.5
     img = read_image(standin[0].image)
     d1, d1b, d0 = p1.predict([img])[0], p1.predict([img])[0], p0.predict([img])[0]

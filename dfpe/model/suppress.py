@@ -64,14 +64,17 @@ class SuppressSettings:
 
 
 def containment_matrix(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """N×M: the share of each box ``b[j]``'s area that lies inside box ``a[i]``."""
+    """N×M: the share of each box ``b[j]``'s area that lies inside box ``a[i]`` (a box of no
+    area counts as inside where its centre is)."""
     a = np.asarray(a, np.float64).reshape(-1, 4)
     b = np.asarray(b, np.float64).reshape(-1, 4)
     ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
     iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+    centre_in = (a[:, None, 0] <= cx) & (cx <= a[:, None, 2]) & (a[:, None, 1] <= cy) & (cy <= a[:, None, 3])
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(area_b[None] > 0, ix * iy / area_b[None], 1.0)
+        return np.where(area_b[None] > 0, ix * iy / area_b[None], centre_in.astype(np.float64))
 
 
 def contained_keep(
