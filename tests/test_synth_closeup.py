@@ -80,3 +80,21 @@ def test_default_layout_renders_what_it_always_rendered() -> None:
 
 
 PINNED = "0cc49dff008410ddaf7f6a7f94423e1d3563d2757d9e0ed7294e67b441ad3b03"
+
+
+def test_the_cli_option(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from dfpe.cli import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["synth", str(tmp_path / "cu"), "--count", "2", "--seed", "3", "--layout", "closeup", "--quiet"])
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((tmp_path / "cu" / "manifest.json").read_text())
+    assert manifest["layout"] == "closeup" and len(manifest["images"]) == 2
+    direct = render_sample(3, 1, (640, 640), "ortho", 60.0, "closeup")
+    assert json.loads((tmp_path / "cu" / "truth" / f"{direct.name}.json").read_text()) == json.loads(direct.truth.dumps())
+    bad = runner.invoke(app, ["synth", str(tmp_path / "bad"), "--count", "1", "--layout", "portrait", "--quiet"])
+    assert bad.exit_code != 0 and "--layout" in bad.output and not (tmp_path / "bad").exists()
+    plain = runner.invoke(app, ["synth", str(tmp_path / "plain"), "--count", "1", "--seed", "3", "--quiet"])
+    assert plain.exit_code == 0 and "layout" not in json.loads((tmp_path / "plain" / "manifest.json").read_text())
