@@ -73,7 +73,7 @@ class FruitTruth(_Model):
     direction_ray_deg: float
     roll_ray_deg: float
     yaw_ray_deg: float
-    box: tuple[float, float, float, float]  #: exact silhouette extent (x1, y1, x2, y2)
+    box: tuple[float, float, float, float]  #: exact silhouette extent (x1, y1, x2, y2), clipped to the frame in close-ups
     stem: KeypointTruth
     navel: KeypointTruth
     #: The fruit's length 2A in pixels as sampled (side-on; for the pinhole camera at the
