@@ -15,7 +15,11 @@ def register(app: typer.Typer) -> None:
     def annotate(
         project: Path = typer.Argument(..., help="Project folder (a plain folder like sample_data/ works)."),
         port: int = typer.Option(8080, "--port", "-p", help="Port to serve on."),
-        host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback is reachable by others."),
+        host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback needs accounts (dfpe users)."),
+        user: str = typer.Option(None, "--user", help="Loopback token mode: your name in the app (default: the OS user)."),
+        certfile: Path = typer.Option(None, "--certfile", help="TLS certificate (PEM) to serve https/wss."),
+        keyfile: Path = typer.Option(None, "--keyfile", help="TLS private key (PEM), unless it is in --certfile."),
+        origin: list[str] = typer.Option([], "--origin", help="Another exact origin allowed (a reverse proxy's https://name)."),
     ) -> None:
         """Open the annotation app in the browser (label, edit, pre-annotate, see the pose)."""
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -23,13 +27,9 @@ def register(app: typer.Typer) -> None:
 
         from app.server import AnnotateApp
 
-        if host not in LOOPBACK:
-            typer.secho(
-                f"WARNING: serving on {host}: anyone who can reach this address can read and edit the "
-                "project. There is no login.", fg=typer.colors.YELLOW, err=True,
-            )
         try:
-            server = AnnotateApp(project, host=host, port=port).start()
+            server = AnnotateApp(project, host=host, port=port, user=user, certfile=certfile, keyfile=keyfile,
+                                 origins=origin).start()
         except DfpeError as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from None
@@ -37,5 +37,7 @@ def register(app: typer.Typer) -> None:
             typer.secho(f"error: cannot serve on {host}:{port}: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from None
         typer.echo(f"DFPE Studio: {server.project.image_count()} images in {server.project.root}")
+        if server.gate.mode == "accounts":
+            typer.echo(f"Accounts: {len(server.project.users())} users; log in at the page below.")
         typer.echo(f"Open {server.url} in a browser (Ctrl+C to stop).")
         server.serve_forever()

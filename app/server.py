@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import getpass
 import logging
+import secrets
+import socket
+import ssl
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from dfpe.errors import DfpeError
 
 from .images import ImageCache
 from .model_runner import ModelRunner
@@ -14,16 +21,32 @@ from .model_runner import ModelRunner
 log = logging.getLogger("dfpe.app")
 
 _APPS: list["AnnotateApp"] = []
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+class ServeError(DfpeError):
+    """The server cannot start as asked (no accounts for a public address, a bad certificate)."""
 
 
 class AnnotateApp:
-    """``start()`` serves in the background (tests, benchmarks); ``serve_forever()`` for the CLI."""
+    """``start()`` serves in the background (tests, benchmarks); ``serve_forever()`` for the CLI.
 
-    def __init__(self, project_path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+    Without accounts in the project the server opens only on loopback and only with its
+    random ``token`` (in :attr:`url`); with accounts (``dfpe users``) it shows a login page.
+    """
+
+    def __init__(self, project_path: str | Path, host: str = "127.0.0.1", port: int = 8080, *,
+                 token: str | None = None, user: str | None = None, certfile: str | Path | None = None,
+                 keyfile: str | Path | None = None, origins: Sequence[str] = ()) -> None:
         from dfpe.store import Project
 
         self.project = Project.open(project_path, progress=True)
         self.host, self.port = host, port
+        self.token = token or secrets.token_urlsafe(24)
+        self.loopback_user = user or _os_user()
+        self.certfile, self.keyfile = certfile, keyfile
+        self.origins = tuple(origins)
+        self.gate: Any = None
         self.images = ImageCache()
         self.model = ModelRunner()
         self.sessions: dict[int, Any] = {}
@@ -34,9 +57,16 @@ class AnnotateApp:
 
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> "AnnotateApp":
-        import viser
+        from .viser_hook import gated_server
 
-        self.server = viser.ViserServer(host=self.host, port=self.port, label="DFPE Studio", verbose=False)
+        try:
+            self.gate = self._make_gate()
+            tls = self._ssl_context()
+            self.server = gated_server(self.gate, host=self.host, port=self.port, ssl_context=tls,
+                                       label="DFPE Studio", verbose=False)
+        except BaseException:
+            self.project.close()
+            raise
         self.port = self.server.get_port()
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False,
                                         show_share_button=False)
@@ -47,10 +77,52 @@ class AnnotateApp:
         _APPS.append(self)
         return self
 
+    def _make_gate(self) -> Any:
+        from .gate import Gate
+
+        loopback = self.host in LOOPBACK
+        tls = self.certfile is not None
+        if self.project.has_users():
+            hosts = set(LOOPBACK) | {self.host}
+            if self.host in ("0.0.0.0", "::", ""):
+                hosts |= {socket.gethostname(), socket.getfqdn()}
+            hosts.discard("")
+            hosts.discard("0.0.0.0")
+            hosts.discard("::")
+            return Gate(hosts=hosts, tls=tls, accounts=self.project, extra_origins=self.origins)
+        if not loopback:
+            raise ServeError(
+                f"{self.project.root}: refusing to serve on {self.host}: the project has no accounts, so anyone "
+                f"who can reach the address would own it. Add one first: dfpe users add {self.project.root} NAME "
+                "--role admin (or serve on 127.0.0.1)")
+        return Gate(hosts=LOOPBACK, tls=tls, token=self.token, loopback_user=self.loopback_user,
+                    extra_origins=self.origins)
+
+    def _ssl_context(self) -> ssl.SSLContext | None:
+        if self.certfile is None and self.keyfile is None:
+            return None
+        if self.certfile is None:
+            raise ServeError("--keyfile needs --certfile")
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        try:
+            ctx.load_cert_chain(str(self.certfile), None if self.keyfile is None else str(self.keyfile))
+        except (OSError, ssl.SSLError) as exc:
+            raise ServeError(f"{self.certfile}: cannot load the TLS certificate/key ({exc})") from exc
+        return ctx
+
+    @property
+    def base_url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+        host = f"[{host}]" if ":" in host else host
+        return f"{'https' if self.certfile else 'http'}://{host}:{self.port}/"
+
     @property
     def url(self) -> str:
-        host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
-        return f"http://{host}:{self.port}/"
+        """What to open: with the token in token mode (it becomes a cookie), else the login page."""
+        if self.gate is not None and self.gate.mode == "token":
+            return f"{self.base_url}?token={self.token}"
+        return self.base_url
 
     def serve_forever(self) -> None:
         try:
@@ -73,12 +145,21 @@ class AnnotateApp:
             _APPS.remove(self)
 
     # -- clients ------------------------------------------------------------------------------
+    def identity_of(self, client: Any) -> Any:
+        from .viser_hook import connection_of
+
+        return self.gate.identity_of(connection_of(self.server, client.client_id))
+
     def _connect(self, client: Any) -> None:
         from .actions import register_hotkeys
         from .session import Session
 
+        identity = self.identity_of(client)
+        if identity is None:  # the gate let no such connection through; never serve one
+            log.error("client %s: no identity from the gate: not served", client.client_id)
+            return
         try:
-            session = Session(self, client)
+            session = Session(self, client, identity)
             register_hotkeys(session)
         except Exception:  # noqa: BLE001 - one bad client must not stop the server
             log.exception("client %s: could not set up", client.client_id)
@@ -112,6 +193,16 @@ class AnnotateApp:
         if self._settings is None or now - self._settings[0] > max_age:
             self._settings = (now, self.project.settings)
         return self._settings[1]
+
+
+def _os_user() -> str:
+    from dfpe.store.users import NAME_RE
+
+    try:
+        name = getpass.getuser()
+    except Exception:  # noqa: BLE001 - no user name in this environment
+        name = ""
+    return name if NAME_RE.match(name) and name.lower() != "consensus" else "admin"
 
 
 def session_of_client(client_id: int) -> Any:

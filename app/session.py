@@ -39,9 +39,11 @@ VIEW_FOV = math.radians(10.0)
 
 
 class Session:
-    def __init__(self, app: "AnnotateApp", client: Any) -> None:
+    def __init__(self, app: "AnnotateApp", client: Any, identity: Any = None) -> None:
         self.app = app
         self.client = client
+        #: Who the gate let in (app.gate.Identity): the server's word, never the client's.
+        self.identity = identity
         self.project = app.project
         self.worker = SerialWorker(f"client{client.client_id}")
         self.lock = threading.RLock()

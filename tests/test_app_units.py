@@ -124,13 +124,12 @@ def test_annotate_command_is_registered_and_cheap_to_list():
     assert probe.stdout.strip() == "False", "dfpe.cli must not import viser at start-up"
 
 
-@pytest.mark.parametrize("host, warned", [("127.0.0.1", False), ("0.0.0.0", True)])
-def test_annotate_serves_prints_address_and_warns_off_loopback(tmp_path, host, warned):
+def test_annotate_serves_with_a_token_and_prints_it(tmp_path):
     project = make_project(tmp_path / "proj")
     port = free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dfpe.cli", "annotate", str(project), "--port", str(port), "--host", host],
+        [sys.executable, "-m", "dfpe.cli", "annotate", str(project), "--port", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
     )
     try:
@@ -144,15 +143,28 @@ def test_annotate_serves_prints_address_and_warns_off_loopback(tmp_path, host, w
             if line.startswith("Open http"):
                 break
         text = "".join(lines)
-        assert re.search(rf"Open http://127\.0\.0\.1:{port}/", text), text
+        m = re.search(rf"Open (http://127\.0\.0\.1:{port}/\?token=([A-Za-z0-9_-]{{20,}})) ", text)
+        assert m, text
+        import urllib.error
         import urllib.request
 
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
-            assert r.status == 200
+        with pytest.raises(urllib.error.HTTPError) as e:  # no token: the door is shut
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10)
+        assert e.value.code == 401
+        opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor())
+        with opener.open(m.group(1), timeout=10) as r:  # the token opens it (a cookie, then the app)
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
     finally:
         proc.terminate()
-        _, err = proc.communicate(timeout=20)
-    assert ("no login" in err) is warned, err
+        proc.communicate(timeout=20)
+
+
+def test_annotate_refuses_a_public_address_without_accounts(tmp_path):
+    project = make_project(tmp_path / "proj")
+    r = subprocess.run([sys.executable, "-m", "dfpe.cli", "annotate", str(project), "--port", str(free_port()),
+                        "--host", "0.0.0.0"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "no accounts" in r.stderr and "dfpe users add" in r.stderr, r.stderr
 
 
 def test_annotate_refuses_a_folder_that_is_not_a_project(tmp_path):

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextvars
 import json
 import os
 import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -26,6 +30,32 @@ def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="microseconds")
 
 
+@dataclass(frozen=True)
+class Actor:
+    """Who is acting, bound by the server (not typed by the client): audit rows record it."""
+
+    user: str | None
+    session: str | None = None
+    peer: str | None = None
+
+
+_ACTOR: contextvars.ContextVar[Actor | None] = contextvars.ContextVar("dfpe_actor", default=None)
+
+
+@contextmanager
+def acting_as(actor: Actor | None) -> Iterator[None]:
+    """Audit rows written inside carry ``actor``'s user (when none is named), session and peer."""
+    token = _ACTOR.set(actor)
+    try:
+        yield
+    finally:
+        _ACTOR.reset(token)
+
+
+def current_actor() -> Actor | None:
+    return _ACTOR.get()
+
+
 def audit(
     conn: sqlite3.Connection,
     action: str,
@@ -36,9 +66,14 @@ def audit(
     detail: dict[str, Any] | None = None,
 ) -> None:
     """Append one entry to the audit log (inside the caller's write transaction)."""
+    who = _ACTOR.get()
+    if who is not None and actor is None:
+        actor = who.user
     conn.execute(
-        "INSERT INTO audit (at, actor, action, image_id, revision_id, detail) VALUES (?, ?, ?, ?, ?, ?)",
-        (now(), actor, action, image_id, revision_id, json.dumps(detail, default=str) if detail else None),
+        "INSERT INTO audit (at, actor, action, image_id, revision_id, detail, session, peer) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        (now(), actor, action, image_id, revision_id, json.dumps(detail, default=str) if detail else None,
+         None if who is None else who.session, None if who is None else who.peer),
     )
 
 
@@ -77,11 +112,11 @@ class StoreBase:
         """Audit entries (oldest first), for one image or the whole project."""
         where, args = ("WHERE image_id = ?", [int(image_id)]) if image_id is not None else ("", [])
         rows = self.db.conn.execute(
-            f"SELECT id, at, actor, action, image_id, revision_id, detail FROM audit {where} "
+            f"SELECT id, at, actor, action, image_id, revision_id, detail, session, peer FROM audit {where} "
             "ORDER BY id LIMIT ? OFFSET ?",
             (*args, int(limit), int(offset)),
         ).fetchall()
-        keys = ("id", "at", "actor", "action", "image_id", "revision_id", "detail")
+        keys = ("id", "at", "actor", "action", "image_id", "revision_id", "detail", "session", "peer")
         out = []
         for r in rows:
             entry = dict(zip(keys, r))

@@ -26,7 +26,7 @@ from dfpe.errors import DfpeError
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -214,8 +214,23 @@ _V4 = "\n".join([
     "WHERE annotator != 'consensus' AND revision_id IS NOT NULL GROUP BY annotator;",
 ])
 
+# Version 5: accounts for the app (``dfpe users``: argon2id hashes, a role each), and who,
+# from which session and address, wrote each audit row. ``pw_changed_at`` (epoch seconds)
+# revokes every session cookie issued before a password change.
+_V5 = """
+CREATE TABLE users (
+    name          TEXT PRIMARY KEY,
+    role          TEXT NOT NULL CHECK (role IN ('annotator', 'reviewer', 'admin')),
+    pw_hash       TEXT NOT NULL,
+    created_at    TEXT NOT NULL,
+    pw_changed_at REAL NOT NULL
+);
+ALTER TABLE audit ADD COLUMN session TEXT;
+ALTER TABLE audit ADD COLUMN peer TEXT;
+"""
+
 #: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
-MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4}
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5}
 
 
 class StoreError(DfpeError):

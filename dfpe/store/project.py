@@ -23,6 +23,7 @@ from dfpe.store.proposals import ProposalsMixin
 from dfpe.store.review import ReviewMixin
 from dfpe.store.revisions import RevisionsMixin
 from dfpe.store.state import refresh_all_states, second_pass_selected
+from dfpe.store.users import UsersMixin
 
 if TYPE_CHECKING:
     from dfpe.schema import ProjectSettings
@@ -35,7 +36,7 @@ def db_path_of(root: Path) -> Path:
     return Path(root) / DB_DIR / DB_NAME
 
 
-class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, StoreBase):
+class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, UsersMixin, StoreBase):
     """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
 
     def __init__(self, root: Path, db: Database) -> None:
