@@ -45,7 +45,7 @@ class Session:
         #: Who the gate let in (app.gate.Identity): the server's word, never the client's.
         self.identity = identity
         self.project = app.project
-        self.worker = SerialWorker(f"client{client.client_id}")
+        self.worker = SerialWorker(f"client{client.client_id}", on_exit=self.project.db.release_thread)
         self.lock = threading.RLock()
         self.closed = False
         # who and where
@@ -123,14 +123,10 @@ class Session:
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Runs on the worker right after connect: remember the name, show the first image."""
-        name = None
-        try:
-            name = self.client.local_storage.get_item(LOCAL_STORAGE_NAME, timeout=3.0)
-        except Exception:  # noqa: BLE001 - an old browser or a blocked storage: ask instead
-            name = None
-        if name:
-            self.set_annotator(name, remember=False)
+        """Runs on the worker right after connect: the gate's user is the annotator; show the first image."""
+        if self.identity is not None:
+            self.annotator = self.identity.user
+            self.emit("on_identity")
         self.wait_camera()
         row = self.project.neighbour(None, 1, self.filter, self.annotator)
         self.show(row)

@@ -24,8 +24,10 @@ MAX_PENDING = 512
 
 
 class SerialWorker:
-    def __init__(self, name: str, max_pending: int = MAX_PENDING) -> None:
+    def __init__(self, name: str, max_pending: int = MAX_PENDING,
+                 on_exit: Callable[[], Any] | None = None) -> None:
         self.name = name
+        self.on_exit = on_exit  # runs on the worker's thread as it ends (release its DB connection)
         self.max_pending = max_pending
         self._items: OrderedDict[Hashable, tuple[Callable[..., Any], tuple[Any, ...]]] = OrderedDict()
         self._cv = threading.Condition()
@@ -75,6 +77,16 @@ class SerialWorker:
             self._cv.notify_all()
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        finally:
+            if self.on_exit is not None:
+                try:
+                    self.on_exit()
+                except Exception:  # noqa: BLE001
+                    log.exception("%s: exit hook failed", self.name)
+
+    def _loop(self) -> None:
         while True:
             with self._cv:
                 while not self._items and not self._closed:

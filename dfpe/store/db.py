@@ -8,7 +8,10 @@ every commit fsyncs the WAL (about a millisecond on an SSD, negligible next to a
 Bulk work (imports, registering images) is one transaction, so it pays one fsync.
 
 Threads: one connection per thread (``threading.local``); the viser app serves many
-clients from many threads. Writes use ``BEGIN IMMEDIATE`` so that two writers queue on
+clients from many threads. A thread's connection is closed when the thread asks
+(:meth:`Database.release_thread`, which the app's per-client workers do on exit) or, at the
+latest, when the next connection is made after that thread has died: a server that sees
+thousands of short-lived clients keeps as many connections as it has live threads. Writes use ``BEGIN IMMEDIATE`` so that two writers queue on
 SQLite's lock (``busy_timeout``) instead of failing on a read-to-write upgrade.
 """
 
@@ -245,7 +248,7 @@ class Database:
         if not create and not self.path.exists():
             raise StoreError(f"{self.path}: no project database here")
         self._local = threading.local()
-        self._all: list[sqlite3.Connection] = []
+        self._all: list[tuple[threading.Thread, sqlite3.Connection]] = []
         self._lock = threading.Lock()
         self._closed = False
         self._migrate()
@@ -277,19 +280,33 @@ class Database:
             conn = self._connect()
             self._local.conn = conn
             with self._lock:
-                self._all.append(conn)
+                dead = [c for t, c in self._all if not t.is_alive()]
+                self._all = [(t, c) for t, c in self._all if t.is_alive()]
+                self._all.append((threading.current_thread(), conn))
+            _close_all(dead)
         return conn
+
+    def release_thread(self) -> None:
+        """Close this thread's connection (a thread that is about to end; a later use reopens)."""
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            return
+        self._local.conn = None
+        with self._lock:
+            self._all = [(t, c) for t, c in self._all if c is not conn]
+        _close_all([conn])
+
+    @property
+    def open_connections(self) -> int:
+        with self._lock:
+            return len(self._all)
 
     def close(self) -> None:
         """Close every thread's connection (checkpointing the WAL when we are the last)."""
         with self._lock:
-            conns, self._all = self._all, []
+            conns, self._all = [c for _, c in self._all], []
         self._closed = True
-        for conn in conns:
-            try:
-                conn.close()
-            except sqlite3.Error:
-                pass
+        _close_all(conns)
 
     # -- transactions ------------------------------------------------------------------
     @contextmanager
@@ -349,6 +366,14 @@ class Database:
 
     def integrity_check(self) -> str:
         return "; ".join(r[0] for r in self.conn.execute("PRAGMA integrity_check").fetchall())
+
+
+def _close_all(conns: list[sqlite3.Connection]) -> None:
+    for conn in conns:
+        try:
+            conn.close()
+        except sqlite3.Error:
+            pass
 
 
 def _split_sql(script: str) -> list[str]:
