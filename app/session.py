@@ -89,13 +89,24 @@ class Session:
 
         return _cb
 
+    def actor(self) -> Any:
+        """Who acts for the audit log: the gate's user, this session, the peer address."""
+        from dfpe.store.base import Actor
+
+        ident = self.identity
+        if ident is None:
+            return Actor(self.annotator)
+        return Actor(ident.user, session=f"{ident.sid}/{self.client.client_id}", peer=ident.peer)
+
     def _guarded(self, fn: Callable[..., Any], event: Any) -> None:
+        from dfpe.store.base import acting_as
+
         if self.closed:
             return
-        with self.lock:
+        with self.lock, acting_as(self.actor()):
             try:
                 fn(event) if event is not None else fn()
-            except (DfpeError, ValueError, ValidationError) as exc:
+            except (DfpeError, ValueError, ValidationError, PermissionError) as exc:
                 log.info("client %s: refused: %s", self.client.client_id, exc)
                 self.notify("Not done", _short(exc), error=True)
             except Exception:  # noqa: BLE001 - log, tell the user, keep serving
@@ -145,6 +156,8 @@ class Session:
     # -- identity ---------------------------------------------------------------------------
     def set_annotator(self, name: str, remember: bool = True) -> None:
         name = (name or "").strip()
+        if self.identity is not None and name != self.identity.user:
+            raise PermissionError(f"you are signed in as {self.identity.user}; edits are saved under that name only")
         if not name or len(name) > 64 or name.lower() == "consensus" or any(c in name for c in "/\\\n\t"):
             raise ValueError("a name is 1–64 characters, without slashes, and not 'consensus'")
         self.annotator = name
@@ -157,6 +170,21 @@ class Session:
             self._load_head()
             self.refresh_fruits()
         self.emit("on_identity")
+
+    @property
+    def role(self) -> str:
+        return "admin" if self.identity is None else self.identity.role
+
+    def may(self, needed: str) -> bool:
+        from dfpe.store.users import may
+
+        return may(self.role, needed)  # type: ignore[arg-type]
+
+    def require_role(self, needed: str, what: str) -> None:
+        """Refuse (a "Not done" message) what the signed-in user's role does not allow."""
+        if not self.may(needed):
+            raise PermissionError(f"{what} needs the {needed} role; you are signed in as "
+                                  f"{self.annotator} ({self.role}). Ask an admin (dfpe users passwd … --role).")
 
     def require_annotator(self) -> bool:
         if self.annotator:

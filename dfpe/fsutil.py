@@ -46,3 +46,26 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> 
 def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> None:
     """Write ``text`` to ``path`` atomically; see :func:`atomic_write_bytes`."""
     atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
+
+
+def inside(base: str | Path, name: str) -> Path:
+    """``base / name`` when it stays inside ``base`` (no absolute path, no ``..``, no symlink out).
+
+    For a folder a client names (the app's export folder): anything else is refused with a
+    message that says what is allowed.
+    """
+    from dfpe.errors import DfpeError
+
+    raw = (name or "").strip()
+    root = Path(base).resolve()
+    if "\x00" in raw or "\\" in raw:
+        raise DfpeError(f"{raw!r}: a folder name inside {root} uses / between parts, no backslashes")
+    p = Path(raw)
+    if p.is_absolute() or raw.startswith("~"):
+        raise DfpeError(f"{raw!r}: give a folder name relative to {root}, not an absolute path")
+    if any(part == ".." for part in p.parts):
+        raise DfpeError(f"{raw!r}: '..' is not allowed; the folder must be inside {root}")
+    target = (root / p).resolve()
+    if target != root and root not in target.parents:
+        raise DfpeError(f"{raw!r}: leads outside {root} (through a symbolic link)")
+    return target

@@ -174,3 +174,18 @@ def test_annotate_refuses_a_folder_that_is_not_a_project(tmp_path):
                            capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert r.returncode == 2, (r.stdout, r.stderr)
         assert str(target) in r.stderr and "error" in r.stderr
+
+
+def test_export_folder_names_stay_inside(tmp_path):
+    from dfpe.errors import DfpeError
+    from dfpe.fsutil import inside
+
+    base = tmp_path / "exports"
+    base.mkdir()
+    assert inside(base, "run1/yolo") == (base / "run1" / "yolo").resolve()
+    assert inside(base, "") == base.resolve()
+    (base / "link").symlink_to(tmp_path)
+    for bad, says in (("/etc", "absolute"), ("../x", "'..'"), ("a/../../x", "'..'"), ("~/x", "absolute"),
+                      ("link/x", "symbolic link"), ("a\\\\b", "backslash")):
+        with pytest.raises(DfpeError, match=says):
+            inside(base, bad)
