@@ -39,6 +39,7 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.validate_pose",
     "dfpe.commands.review",
     "dfpe.commands.model",
+    "dfpe.commands.users",
 ]
 
 

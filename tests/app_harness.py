@@ -59,11 +59,24 @@ def make_project(dst: Path, n_small: int = 4, n_large: int = 3) -> Path:
     return dst
 
 
+def password_of(name: str) -> str:
+    return f"{name}-pass-word"
+
+
 class AppUnderTest:
-    def __init__(self, project: Path) -> None:
+    """The real app. ``users`` ({name: role}) makes accounts (password :func:`password_of`):
+    then pages log in through the login page (:func:`login`); else the token URL opens it."""
+
+    def __init__(self, project: Path, users: dict[str, str] | None = None, user: str | None = None) -> None:
         from app.server import AnnotateApp
 
-        self.app = AnnotateApp(project, host="127.0.0.1", port=free_port()).start()
+        if users:
+            from dfpe.store import Project
+
+            with Project.open(project) as p:
+                for name, role in users.items():
+                    p.add_user(name, role, password_of(name))
+        self.app = AnnotateApp(project, host="127.0.0.1", port=free_port(), user=user).start()
 
     @property
     def url(self) -> str:
@@ -93,19 +106,27 @@ def wait_for(pred: Callable[[], Any], timeout: float = 20.0, what: str = "condit
         time.sleep(0.03)
 
 
+def login(page: Any, app: "AppUnderTest", name: str, password: str | None = None) -> None:
+    """Log ``page`` in as ``name`` through the login page, as a person would."""
+    page.goto(app.app.base_url)
+    page.get_by_label("Name").fill(name)
+    page.get_by_label("Password").fill(password if password is not None else password_of(name))
+    page.get_by_role("button", name="Log in").click()
+
+
 def launch_browser(pw: Any) -> Any:
     return pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 
 
 @contextmanager
-def app_and_browser(workdir: Path) -> Iterator[dict[str, Any]]:
+def app_and_browser(workdir: Path, users: dict[str, str] | None = None) -> Iterator[dict[str, Any]]:
     """A temporary project, the real app serving it, and Debian's chromium driving it."""
     from playwright.sync_api import sync_playwright
 
     if not Path(CHROMIUM).exists():
         raise RuntimeError("Debian's chromium is required for the browser tests: apt-get install -y chromium")
     project = make_project(workdir / "proj")
-    app = AppUnderTest(project)
+    app = AppUnderTest(project, users=users)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     try:
         with sync_playwright() as pw:

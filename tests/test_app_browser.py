@@ -14,7 +14,7 @@ import pytest
 from app.view import image_to_screen
 from dfpe.geometry import pose_of_fruits
 
-from .app_harness import ARTIFACTS, app_and_browser, wait_for
+from .app_harness import ARTIFACTS, app_and_browser, login, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -23,7 +23,8 @@ VIEWPORT = {"width": 1400, "height": 900}
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with app_and_browser(tmp_path_factory.mktemp("app")) as e:
+    users = {"tester": "admin", "tester2": "annotator", "tester3": "annotator", "twin": "annotator"}
+    with app_and_browser(tmp_path_factory.mktemp("app"), users=users) as e:
         yield e
 
 
@@ -37,13 +38,10 @@ def open_as(env, name: str, context=None):
     before = {id(s) for s in app.sessions()}
     ctx = context or env["browser"].new_context(viewport=VIEWPORT)
     page = ctx.new_page()
-    page.goto(app.url)
+    login(page, app, name)
     session = wait_for(lambda: next(s for s in app.sessions() if id(s) not in before), what="a new session")
     wait_for(lambda: session.image is not None, what="the first image")
-    if session.annotator != name:
-        field(page, "Your name").fill(name)
-        page.get_by_role("button", name="Use this name").click()
-        wait_for(lambda: session.annotator == name, what=f"annotator {name}")
+    assert session.annotator == name == session.identity.user
     session.worker.idle()
     return page, session
 
@@ -293,19 +291,30 @@ def test_navigation_filter_and_progress(env):
     shot(page, "10_navigation")
 
 
-def test_export_writes_files(env, tmp_path):
+def test_export_writes_files_inside_exports_only(env, tmp_path):
     s = env["s1"]
-    out = tmp_path / "yolo_out"
+    project = env["app"].app.project
     panel = next(p for p in s.panels if type(p).__name__ == "ExportPanel")
-    panel.out.value = str(out)
     page = env["page1"]
     button = page.get_by_role("button", name="Export", exact=True)
     if not button.is_visible():
         page.get_by_text("Export", exact=True).first.click()  # the folder starts collapsed
+    # outside the project's exports/: refused, with a message, nothing written
+    for bad, says in ((str(tmp_path / "abs_out"), "not an absolute path"), ("../escape", "'..' is not allowed")):
+        panel.out.value = bad
+        button.click()
+        page.get_by_text(says).first.wait_for(timeout=20000)
+        clear_notifications(page)
+    assert not (tmp_path / "abs_out").exists() and not (project.root / "escape").exists()
+    panel.out.value = "run1"
+    out = project.root / "exports" / "run1" / "yolo"
     button.click()
     wait_for(lambda: (out / "data.yaml").exists() or any(out.rglob("*.txt")), timeout=60, what="the YOLO export")
     wait_for(lambda: "exported as yolo" in panel.result.content, what="the export report")
     assert panel.bar.value == 100.0  # the bar was driven to the end
+    row = [e for e in project.audit_log(limit=100000) if e["action"] == "export"][-1]
+    assert row["actor"] == s.identity.user and row["detail"]["out"] == str(out)
+    assert row["session"].startswith(s.identity.sid) and row["peer"].startswith("127.0.0.1:")
     shot(page, "11_export")
 
 

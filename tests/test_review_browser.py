@@ -1,6 +1,7 @@
-"""Review in a real chromium: two browser contexts, annotator and reviewer, on the same
-image at the same time. The reviewer disputes an occluded navel, the dispute appears in the
-queue, the annotator resolves it, and the YOLO export holds the consensus."""
+"""Review in a real chromium: browser contexts of their own, each logged in to its account,
+on the same image at the same time. A reviewer disputes an occluded navel, the dispute
+appears in another reviewer's queue (not in the annotator's; the parties cannot settle it),
+that reviewer resolves it, and the YOLO export holds the consensus."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from app.view import image_to_screen_px
 from dfpe.formats.yolo import parse_yolo_labels
 from dfpe.store import CONSENSUS
 
-from .app_harness import ARTIFACTS, app_and_browser, wait_for
+from .app_harness import ARTIFACTS, app_and_browser, login, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -21,7 +22,8 @@ VIEWPORT = {"width": 1400, "height": 900}
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with app_and_browser(tmp_path_factory.mktemp("review")) as e:
+    users = {"alice": "annotator", "bob": "reviewer", "carol": "annotator", "dave": "annotator", "rita": "reviewer"}
+    with app_and_browser(tmp_path_factory.mktemp("review"), users=users) as e:
         yield e
 
 
@@ -38,12 +40,10 @@ def open_as(env, name: str):
     app = env["app"]
     before = {id(s) for s in app.sessions()}
     page = env["browser"].new_context(viewport=VIEWPORT).new_page()
-    page.goto(app.url)
+    login(page, app, name)
     session = wait_for(lambda: next(s for s in app.sessions() if id(s) not in before), what="a new session")
     wait_for(lambda: session.image is not None, what="the first image")
-    field(page, "Your name").fill(name)
-    page.get_by_role("button", name="Use this name").click()
-    wait_for(lambda: session.annotator == name, what=f"annotator {name}")
+    assert session.annotator == name == session.identity.user
     session.worker.idle()
     return page, session
 
@@ -131,26 +131,41 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     assert d.detail["b_annotator"] == "bob" and d.detail["a_index"] == k
     assert project.image(img.id).state == "disputed"
 
-    # the dispute appears in alice's queue (her browser, still open on the same image)
-    expand(alice_page, "Disputes", "Refresh queue")
-    alice_page.get_by_role("button", name="Refresh queue").click()
-    dp = panel(alice, "DisputesPanel")
-    wait_for(lambda: dp._rows and dp._rows[0].id == d.id, what="the dispute at the head of alice's queue")
-    alice_page.get_by_role("button", name="Next dispute").click()
+    # not in alice's queue (an annotator), and neither party may settle it
+    dpa = panel(alice, "DisputesPanel")
+    alice.run(dpa.refresh_queue)
+    alice.worker.idle()
+    assert dpa._rows == [] and "reviewers" in dpa.summary.content
+    dpb = panel(bob, "DisputesPanel")
+    bob.run(lambda: (dpb.open(d.id), setattr(dpb.comment, "value", "mine is right"), dpb.settle("b")))
+    bob.worker.idle()
+    assert project.dispute(d.id).status == "open" and project.head(img.id, CONSENSUS) is None
+    bob.run(dpb.deactivate)
+
+    # it appears in rita's queue (another reviewer)
+    rita_page, rita = open_as(env, "rita")
+    expand(rita_page, "Disputes", "Refresh queue")
+    rita_page.get_by_role("button", name="Refresh queue").click()
+    dp = panel(rita, "DisputesPanel")
+    wait_for(lambda: dp._rows and dp._rows[0].id == d.id, what="the dispute at the head of rita's queue")
+    rita_page.get_by_role("button", name="Next dispute").click()
     wait_for(lambda: dp.active and dp.current is not None and dp.current.id == d.id, what="the dispute opened")
-    wait_for(lambda: alice_page.get_by_text(f"Dispute #{d.id}").first.is_visible(), what="the dispute shown")
+    wait_for(lambda: rita_page.get_by_text(f"Dispute #{d.id}").first.is_visible(), what="the dispute shown")
     assert d.detail["keypoints"]["navel"]["distance_px"] == pytest.approx(15.0, abs=1.0)  # a click is ±1 px
     assert "px apart" in dp.detail.content and "occluded" in dp.detail.content
-    shot(alice_page, "03_dispute_queue")
-    field(alice_page, "Why (comment)").fill("agreed: the leaf hides it, bob's position fits the stem axis")
-    alice.worker.idle()
-    alice_page.get_by_role("button", name="Take B", exact=True).click()
+    shot(rita_page, "03_dispute_queue")
+    field(rita_page, "Why (comment)").fill("agreed: the leaf hides it, bob's position fits the stem axis")
+    rita.worker.idle()
+    rita_page.get_by_role("button", name="Take B", exact=True).click()
     cons = wait_for(lambda: project.head(img.id, CONSENSUS), what="the consensus revision")
-    assert cons.author == "alice" and "bob's position" in cons.comment
+    assert cons.author == "rita" and "bob's position" in cons.comment
+    row = [e for e in project.audit_log(img.id) if e["action"] == "dispute_resolve"][-1]
+    assert row["actor"] == "rita" and row["session"].startswith(rita.identity.sid) and row["peer"].startswith("127.0.0.1:")
     assert project.dispute(d.id).status == "resolved"
     got = cons.fruits[k].navel
     assert (got.x, got.y, got.visible) == (moved.x, moved.y, False)
-    shot(alice_page, "04_resolved")
+    shot(rita_page, "04_resolved")
+    rita_page.context.close()
 
     # exports default to consensus
     out = tmp_path / "yolo"
@@ -243,22 +258,23 @@ def test_blind_pass_submit_edit_resolution_and_agreement_panel(env):
     assert (d.detail["a_annotator"], d.detail["b_annotator"]) == ("carol", "dave")
     shot(dave_page, "05_blind_submitted")
 
-    # carol settles it with an edit: her fruit, navel marked occluded
-    expand(carol_page, "Disputes", "Refresh queue")
-    dp = panel(carol, "DisputesPanel")
-    carol.run(lambda: dp.open(d.id))
-    wait_for(lambda: dp.active and dp.current.id == d.id, what="carol's dispute view")
-    carol_page.get_by_role("button", name="Edit, starting from A").click()
+    # rita (a reviewer, no party to it) settles it with an edit: carol's fruit, navel marked occluded
+    rita_page, rita = open_as(env, "rita")
+    expand(rita_page, "Disputes", "Refresh queue")
+    dp = panel(rita, "DisputesPanel")
+    rita.run(lambda: dp.open(d.id))
+    wait_for(lambda: dp.active and dp.current.id == d.id, what="rita's dispute view")
+    rita_page.get_by_role("button", name="Edit, starting from A").click()
     wait_for(lambda: dp.editor.base is not None, what="the edit started")
-    carol_page.get_by_role("button", name="Navel visible ⇄ occluded").last.click()
+    rita_page.get_by_role("button", name="Navel visible ⇄ occluded").last.click()
     wait_for(lambda: dp.editor.changed, what="the edited navel")
-    field(carol_page, "Why (comment)").fill("front view; the navel is behind a leaf")
-    carol.worker.idle()
-    shot(carol_page, "06_edit")
-    carol_page.get_by_role("button", name="Resolve with the edit").click()
+    field(rita_page, "Why (comment)").fill("front view; the navel is behind a leaf")
+    rita.worker.idle()
+    shot(rita_page, "06_edit")
+    rita_page.get_by_role("button", name="Resolve with the edit").click()
     cons = wait_for(lambda: project.head(image.id, "consensus"), what="the consensus of the edit")
     (f,) = cons.fruits
-    assert f.orientation.value == "front" and not f.navel.visible and cons.author == "carol"
+    assert f.orientation.value == "front" and not f.navel.visible and cons.author == "rita"
     assert project.image(image.id).state == "done"
 
     # the agreement panel renders the project's summary with its plots
@@ -271,3 +287,4 @@ def test_blind_pass_submit_edit_resolution_and_agreement_panel(env):
     shot(carol_page, "07_agreement")
     carol_page.context.close()
     dave_page.context.close()
+    rita_page.context.close()

@@ -157,7 +157,7 @@ def test_cross_verification(project: Project, tmp_path: Path) -> None:
 
 
 def test_reviewer_list_and_edit_resolution(project: Project) -> None:
-    project.update_settings(reviewers=["bob"])
+    project.update_settings(reviewers=["bob", "rita"])
     img = _ids(project)[0]
     fruits = _scene()
     rev = project.save(img, "alice", fruits, None)
@@ -169,7 +169,10 @@ def test_reviewer_list_and_edit_resolution(project: Project) -> None:
     with pytest.raises(ReviewError, match="may not settle"):
         resolve(project, did, "mallory", "a", "mine")
     edited = moved(fruits[1], "stem", 3.0, 0.0)
-    cons = resolve(project, did, "bob", "edit", "neither: the stem is a bit to the right", edited=edited).fruits
+    for party in ("bob", "alice"):  # a reviewer who disputed, the annotator disputed: neither settles it
+        with pytest.raises(ReviewError, match="may not settle"):
+            resolve(project, did, party, "b", "I am right")
+    cons = resolve(project, did, "rita", "edit", "neither: the stem is a bit to the right", edited=edited).fruits
     assert cons[1].stem == edited.stem and cons[1].orientation.value == "back"
 
 
@@ -262,3 +265,20 @@ def test_a_fixed_disagreement_supersedes_its_old_dispute(project: Project) -> No
     project.save(img, "bob", [a[0], a[1]], rb2.id)
     (new,) = blind_compare(project, img).dispute_ids
     assert project.dispute(new).b_revision_id == project.head(img, "bob").id
+
+
+def test_a_party_cannot_settle_its_own_dispute_when_reviewers_are_accounts(project: Project) -> None:
+    img = _ids(project)[2]
+    project.save(img, "alice", _scene(), None)
+    project.save(img, "bob", _scene()[:1], None)
+    out = blind_compare(project, img)
+    project.add_user("bob", "reviewer", "bob-password-1")  # bob became a reviewer: still a party here
+    project.add_user("carol", "reviewer", "carol-password-1")
+    for who in ("bob", "alice", "mallory"):
+        with pytest.raises(ReviewError, match="may not settle"):
+            resolve_image(project, img, who, "b", "mine is right")
+        with pytest.raises(ReviewError, match="may not settle"):
+            resolve(project, out.dispute_ids[0], who, "b", "mine is right")
+    assert project.dispute_count("open") == len(out.dispute_ids)
+    resolve_image(project, img, "carol", "b", "only one fruit is ripe enough to label")
+    assert project.dispute_count("open") == 0

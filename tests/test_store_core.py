@@ -370,10 +370,12 @@ def test_open_errors(tmp_path: Path) -> None:
 def test_threads_use_their_own_connections(project: Project) -> None:
     iid = first(project)
     seen = []
+    together = threading.Barrier(4)  # all alive at once (a dead thread's connection is closed, its id reused)
 
     def reader() -> None:
         seen.append(id(project.db.conn))
         project.image(iid)
+        together.wait(timeout=10)
 
     ts = [threading.Thread(target=reader) for _ in range(4)]
     for t in ts:

@@ -50,7 +50,24 @@ class DisputesPanel(Panel):
         self.refresh_queue()
 
     # -- the queue -------------------------------------------------------------------------
+    def _locked(self) -> str | None:
+        """Why this client may not see the queue now (None: it may)."""
+        if not self.s.may("reviewer"):
+            return "_Disputes are settled by reviewers._"
+        from app.panels.review import ReviewPanel
+
+        if any(isinstance(p, ReviewPanel) and p.mode == "blind" for p in self.s.panels):
+            return "_Hidden during your blind second pass: submit it (or leave blind mode) first._"
+        return None
+
     def refresh_queue(self) -> None:
+        locked = self._locked()
+        if locked is not None:
+            self._rows = []
+            self.summary.content = locked
+            self.queue.options = ("—",)
+            self.queue.value = "—"
+            return
         p = self.s.project
         rows = p.disputes("open", limit=QUEUE_LIMIT)
         self._rows = rows
@@ -91,7 +108,14 @@ class DisputesPanel(Panel):
 
     def open(self, dispute_id: int) -> None:
         s = self.s
+        s.require_role("reviewer", "opening a dispute")
+        if self._locked() is not None:
+            raise PermissionError("the dispute queue is hidden during a blind second pass; submit it first")
         d = s.project.dispute(dispute_id)
+        from app.panels.review import blind_pending
+
+        if blind_pending(s, d.image_id):
+            raise PermissionError("submit your blind pass of this image before looking at its disputes")
         if d.status != "open":
             raise ValueError(f"dispute {dispute_id} is already {d.status}")
         from app.panels.review import ReviewPanel
@@ -147,6 +171,11 @@ class DisputesPanel(Panel):
         s = self.s
         if not s.require_annotator() or self.current is None:
             return
+        s.require_role("reviewer", "settling a dispute")
+        det = self.current.detail
+        if s.annotator in (det.get("a_annotator"), det.get("b_annotator")):
+            raise PermissionError(f"dispute {self.current.id} is between {det.get('a_annotator')} and "
+                                  f"{det.get('b_annotator')}: a party cannot settle its own dispute; another reviewer must")
         comment = (self.comment.value or "").strip()
         if not comment:
             raise ValueError("say why in the comment box: the reason goes into the audit log")

@@ -1,6 +1,8 @@
-"""Who is annotating in this browser (remembered in the browser's localStorage)."""
+"""Who is annotating in this browser: the person the gate let in, never a typed name."""
 
 from __future__ import annotations
+
+import html
 
 from app.panels.base import Panel
 
@@ -10,14 +12,17 @@ class IdentityPanel(Panel):
     order = 10
 
     def build(self) -> None:
-        self.name = self.gui.add_text("Your name", initial_value="", hint="edits are saved under this name")
-        self.button("Use this name", lambda: self.s.set_annotator(self.name.value))
-        self.status = self.gui.add_markdown("_Type your name to start editing._")
+        self.status = self.gui.add_markdown("")
+        self.on_identity()
 
     def on_identity(self) -> None:
-        if self.s.annotator and self.name.value != self.s.annotator:
-            self.name.value = self.s.annotator
-        self.status.content = f"Editing as **{self.s.annotator}**." if self.s.annotator else "_Type your name to start editing._"
+        ident = self.s.identity
+        if ident is None:
+            self.status.content = "_Not signed in._"
+            return
+        how = "with this server's access token" if ident.mode == "token" else "with your account"
+        self.status.content = (f"Signed in as **{html.escape(ident.user)}** ({ident.role}), {how}; "
+                               "your edits are saved under this name.  \n[Log out](/__dfpe/logout)")
 
 
 PANEL = IdentityPanel

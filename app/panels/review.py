@@ -16,6 +16,12 @@ MODES = {"Off": "off", "Cross-verify": "cross-verify", "Blind": "blind"}
 ROOT = "/review/cross"
 
 
+def blind_pending(s, image_id: int) -> bool:  # noqa: ANN001 - app.session.Session
+    """Whether this client started a blind pass of the image and has not submitted it: until
+    then nothing of anyone else's work on it is sent to this client."""
+    return any(isinstance(p, ReviewPanel) and (p.mode == "blind" or image_id in p.blind_images) for p in s.panels)
+
+
 class ReviewPanel(Panel):
     title = "Second pass"
     order = 62
@@ -23,6 +29,7 @@ class ReviewPanel(Panel):
 
     def build(self) -> None:
         self.mode = "off"
+        self.blind_images: set[int] = set()  # blind passes started here, not yet submitted
         self.rev = None  # the revision under review
         self.k: int | None = None  # its fruit being looked at; None: a missed fruit being drawn
         self.mode_bg = self.gui.add_button_group("Review mode", tuple(MODES))
@@ -41,6 +48,18 @@ class ReviewPanel(Panel):
 
     # -- mode ------------------------------------------------------------------------------
     def set_mode(self, mode: str) -> None:
+        s = self.s
+        if mode == "cross-verify":
+            why = None
+            if not s.may("reviewer"):
+                why = f"cross-verification needs the reviewer role; you are {s.annotator} ({s.role})"
+            elif s.image is not None and s.image.id in self.blind_images:
+                why = "submit your blind pass of this image before cross-verifying it"
+            if why is not None:
+                self._show_mode()
+                raise PermissionError(why)
+        if mode == "blind" and s.image is not None:
+            self.blind_images.add(s.image.id)
         self.mode = mode
         cross = mode == "cross-verify"
         for h in (self.whose, self.prev_b, self.next_b, self.agree_b, self.comment, self.dispute_b):
@@ -58,6 +77,13 @@ class ReviewPanel(Panel):
             clear(self.s, ROOT)
         self.on_image()
 
+    def _show_mode(self) -> None:
+        label = next(k for k, v in MODES.items() if v == self.mode)
+        try:
+            self.mode_bg.value = label
+        except Exception:  # noqa: BLE001 - cosmetic: the buttons show the mode still in force
+            pass
+
     def on_image(self) -> None:
         s = self.s
         if self.mode == "off":
@@ -69,6 +95,7 @@ class ReviewPanel(Panel):
         others = [a for a in annotators_in_order(s.project, s.image.id) if a not in (s.annotator, CONSENSUS)]
         if self.mode == "blind":
             clear(s, ROOT)
+            self.blind_images.add(s.image.id)
             mine = s.project.head(s.image.id, s.annotator) if s.annotator else None
             self.info.content = (
                 "**Blind second pass.** You see only your own labels"
@@ -87,7 +114,7 @@ class ReviewPanel(Panel):
     # -- cross-verification ----------------------------------------------------------------
     def _load_target(self) -> None:
         s = self.s
-        if self.mode != "cross-verify" or s.image is None:
+        if self.mode != "cross-verify" or s.image is None or not s.may("reviewer") or s.image.id in self.blind_images:
             return
         name = self.whose.value
         self.rev = s.project.head(s.image.id, name) if name and name != "—" else None
@@ -147,6 +174,7 @@ class ReviewPanel(Panel):
         s = self.s
         if not s.require_annotator() or self.rev is None:
             return
+        s.require_role("reviewer", "cross-verification")
         if not self.rev.fruits:  # an image they found empty: one verdict on the whole revision
             cross_verify(s.project, s.image.id, s.annotator, self.rev.id, None, "agreed")
             s.notify("Agreed", f"{self.rev.annotator} labelled no fruit here, and you agree.")
@@ -163,6 +191,7 @@ class ReviewPanel(Panel):
         s = self.s
         if not s.require_annotator() or self.rev is None:
             return
+        s.require_role("reviewer", "cross-verification")
         comment = (self.comment.value or "").strip()
         if not self.editor.changed and not comment:
             raise ValueError("change the draft (or mark it 'not a fruit') or write a comment to dispute")
@@ -196,6 +225,7 @@ class ReviewPanel(Panel):
             s.notify("Submitted", "Nobody else has labelled this image yet; it will be compared when they have.")
             return
         out = blind_compare(s.project, s.image.id, actor=s.annotator)
+        self.blind_images.discard(s.image.id)  # submitted: the comparison may be looked at now
         s.image = s.project.image(s.image.id)
         s.emit("on_progress")
         if out.already_compared:

@@ -337,9 +337,17 @@ def resolve_image(project: Project, image_id: int, decided_by: str, side: Litera
 
 
 def _check_decider(project: Project, d: Dispute, decided_by: str) -> None:
+    """Who may settle: with reviewers configured (the ``reviewers`` setting, or accounts with the
+    reviewer or admin role) only one of them, and never a party to the dispute; without any,
+    anyone (a team of one)."""
     if not decided_by:
         raise ReviewError("a resolution must say who decided")
-    reviewers = project.settings.reviewers
-    parties = {d.detail.get("a_annotator"), d.detail.get("b_annotator")}
-    if reviewers and decided_by not in reviewers and decided_by not in parties:
-        raise ReviewError(f"{decided_by!r} may not settle disputes here (reviewers: {', '.join(reviewers)})")
+    reviewers = set(project.settings.reviewers) | set(project.reviewers())
+    parties = {d.detail.get("a_annotator"), d.detail.get("b_annotator")} - {None}
+    if not reviewers:
+        return
+    if decided_by not in reviewers:
+        raise ReviewError(f"{decided_by!r} may not settle disputes here (reviewers: {', '.join(sorted(reviewers))})")
+    if decided_by in parties:
+        raise ReviewError(f"{decided_by!r} is a party to dispute {d.id} ({' vs '.join(sorted(parties))}) and may not "
+                          "settle it; another reviewer must")
