@@ -90,3 +90,50 @@ class RawClient:
 
     def close(self) -> None:
         self.ws.close()
+
+
+def decode_frame(frame: bytes) -> tuple[list[dict[str, Any]], list[bytes]]:
+    """viser 1.1.1's wire format: sizes, zstd-compressed msgpack, 8-byte-aligned binary buffers."""
+    import msgspec
+    import zstandard
+
+    size, csize = int.from_bytes(frame[:8], "little"), int.from_bytes(frame[8:16], "little")
+    inner = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(frame[16:16 + csize], max_output_size=size))
+    buffers, off = [], 16 + csize
+    for n in inner.get("binaryBufferLengths", ()):
+        off += (8 - off % 8) % 8
+        buffers.append(frame[off:off + n])
+        off += n
+    return list(inner.get("messages", ())), buffers
+
+
+def numbers_and_text(frames: list[bytes]) -> tuple[Any, str]:
+    """Every number a client was sent (msgpack values, and binary buffers read as float32) and all its text."""
+    import numpy as np
+
+    nums: list[float] = []
+    texts: list[str] = []
+
+    def walk(v: Any) -> None:
+        if isinstance(v, bool):
+            return
+        if isinstance(v, (int, float)):
+            nums.append(float(v))
+        elif isinstance(v, str):
+            texts.append(v)
+        elif isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+        elif isinstance(v, (list, tuple)):
+            for x in v:
+                walk(x)
+
+    arrays = [np.zeros(0, np.float32)]
+    for f in frames:
+        messages, buffers = decode_frame(f)
+        walk(messages)
+        for b in buffers:
+            if len(b) % 4 == 0:
+                arrays.append(np.frombuffer(b, np.float32))
+    arr = np.concatenate([np.asarray(nums, np.float64), *[a.astype(np.float64) for a in arrays]])
+    return arr[np.isfinite(arr)], "\n".join(texts)

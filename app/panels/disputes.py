@@ -56,7 +56,7 @@ class DisputesPanel(Panel):
             return "_Disputes are settled by reviewers._"
         from app.panels.review import ReviewPanel
 
-        if any(isinstance(p, ReviewPanel) and p.mode == "blind" for p in self.s.panels):
+        if any(isinstance(p, ReviewPanel) and p.mode == "blind" for p in getattr(self.s, "panels", ())):
             return "_Hidden during your blind second pass: submit it (or leave blind mode) first._"
         return None
 

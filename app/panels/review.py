@@ -19,7 +19,7 @@ ROOT = "/review/cross"
 def blind_pending(s, image_id: int) -> bool:  # noqa: ANN001 - app.session.Session
     """Whether this client started a blind pass of the image and has not submitted it: until
     then nothing of anyone else's work on it is sent to this client."""
-    return any(isinstance(p, ReviewPanel) and (p.mode == "blind" or image_id in p.blind_images) for p in s.panels)
+    return any(isinstance(p, ReviewPanel) and (p.mode == "blind" or image_id in p.blind_images) for p in getattr(s, "panels", ()))
 
 
 class ReviewPanel(Panel):
