@@ -85,7 +85,7 @@ def bench_browser(reps: int) -> dict:
     try:
         for i in range(reps + 2):
             write_jpeg(tmp / "proj" / "images" / f"frame_{i:03d}.jpg", 1920, 1080, 1000 + i)
-        app = AppUnderTest(tmp / "proj")
+        app = AppUnderTest(tmp / "proj", user="bench")  # token mode: the app's user is "bench"
         try:
             with sync_playwright() as pw:
                 browser = launch_browser(pw)
@@ -93,7 +93,6 @@ def bench_browser(reps: int) -> dict:
                 page.goto(app.url)
                 s = wait_for(lambda: app.sessions()[0], what="session")
                 wait_for(lambda: s.image is not None, what="first image")
-                s.set_annotator("bench")
                 s.worker.idle()
                 time.sleep(1.0)
                 page.mouse.move(5, 5)
@@ -194,12 +193,13 @@ def bench_memory(n: int) -> dict:
             line = proc.stdout.readline()
             if not line or line.startswith("Open http"):
                 break
+        url = line.split()[1] if line.startswith("Open http") else f"http://127.0.0.1:{port}/"  # with its token
         t_open = time.perf_counter() - t0
         idle = _vm(proc.pid)
         with sync_playwright() as pw:
             browser = launch_browser(pw)
             page = browser.new_page(viewport=VIEWPORT)
-            page.goto(f"http://127.0.0.1:{port}/")
+            page.goto(url)
             page.get_by_text("1 / ").first.wait_for(timeout=60000)
             page.mouse.move(5, 5)
             for key in ["d"] * 15 + ["u"] * 5 + ["a"] * 5:

@@ -166,3 +166,17 @@ def test_dyaw_is_broken_down_by_yaw(project: Project) -> None:
     # five same-orientation pairs with a valid pose: yaws 40, -30, 20 (image 0 minus the flipped one) and image 1
     assert sum(v["n"] for v in bins.values()) == blind.stats["dyaw"]["n"]
     assert bins["15-30"]["n"] >= 1 and bins["30-45"]["n"] >= 1
+
+
+def test_cli_resolve_refuses_a_party_when_reviewers_are_configured(project: Project) -> None:
+    r = CliRunner()
+    assert r.invoke(app, ["review-compare", str(project.root), "-q", "--by", "lead"]).exit_code == 0
+    d = json.loads(r.invoke(app, ["disputes", str(project.root), "--json"]).output)[0]
+    a, b = project.dispute(d["id"]).detail["a_annotator"], project.dispute(d["id"]).detail["b_annotator"]
+    project.update_settings(reviewers=["carol", b])  # b is a reviewer, and a party here
+    for party in (a, b):
+        res = r.invoke(app, ["resolve", str(project.root), str(d["id"]), "--take", "b", "--by", party, "-m", "mine"])
+        assert res.exit_code == 1 and "may not settle" in res.output, res.output
+    assert project.dispute(d["id"]).status == "open"
+    res = r.invoke(app, ["resolve", str(project.root), str(d["id"]), "--take", "b", "--by", "carol", "-m", "checked"])
+    assert res.exit_code == 0, res.output
