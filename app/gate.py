@@ -60,6 +60,7 @@ class Identity:
     sid: str
     peer: str
     mode: str  # "token" | "accounts"
+    issued: float = 0.0  # when the cookie was issued (epoch s)
 
 
 class Throttle:
@@ -257,11 +258,22 @@ class Gate:
             if sid in self._revoked:
                 return None
         if self.accounts is None:
-            return Identity(user, "admin", sid, peer, "token")
+            return Identity(user, "admin", sid, peer, "token", iat)
         row = self.accounts.user(user)
         if row is None or iat < row.pw_changed_at:
             return None
-        return Identity(row.name, row.role, sid, peer, "accounts")
+        return Identity(row.name, row.role, sid, peer, "accounts", iat)
+
+    def still_valid(self, ident: Identity) -> bool:
+        """Whether an open session may go on: not logged out, and (accounts) the user still
+        exists with the same role and password as when the cookie was issued."""
+        with self._lock:
+            if ident.sid in self._revoked:
+                return False
+        if self.accounts is None:
+            return True
+        row = self.accounts.user(ident.user)
+        return row is not None and row.role == ident.role and ident.issued >= row.pw_changed_at
 
     def _session(self, headers: Any, port: int, peer: str) -> Identity | None:
         return self.verify(self._cookie_value(headers, port), peer)

@@ -103,6 +103,8 @@ class Session:
 
         if self.closed:
             return
+        if not self._identity_holds():
+            return
         with self.lock, acting_as(self.actor()):
             try:
                 fn(event) if event is not None else fn()
@@ -112,6 +114,24 @@ class Session:
             except Exception:  # noqa: BLE001 - log, tell the user, keep serving
                 log.exception("client %s: %s failed", self.client.client_id, getattr(fn, "__name__", fn))
                 self.notify("Something went wrong", "The server logged the error; your saved work is safe.", error=True)
+
+    def _identity_holds(self) -> bool:
+        """A logged-out, removed or changed user's open page stops acting at its next callback."""
+        gate = getattr(self.app, "gate", None)
+        if self.identity is None or gate is None or gate.still_valid(self.identity):
+            return True
+        log.warning("client %s: %s's session is no longer valid: closed", self.client.client_id, self.identity.user)
+        self.notify("Signed out", "Your session ended (logged out, or your account changed). Reload to log in.",
+                    error=True)
+        self.closed = True
+        from .viser_hook import close_client
+
+        try:
+            self.client.flush()
+            close_client(self.app.server, self.client.client_id)
+        except Exception:  # noqa: BLE001
+            log.debug("closing a gone client failed")
+        return False
 
     def _post_drag(self, target: Any, event: Any) -> None:
         if self.closed:

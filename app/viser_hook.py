@@ -110,3 +110,13 @@ def _disable_share(server: Any) -> None:
 def connection_of(server: Any, client_id: int) -> Any:
     """The websockets connection behind a viser client id (its request headers, its peer)."""
     return server._websock_server._live_connections.get(client_id)
+
+
+def close_client(server: Any, client_id: int, reason: str = "session ended") -> None:
+    """Close one client's websocket from any thread (its page then shows viser's reconnect)."""
+    import asyncio
+
+    ws = server._websock_server
+    conn, loop = ws._live_connections.get(client_id), ws._background_event_loop
+    if conn is not None and loop is not None:
+        asyncio.run_coroutine_threadsafe(conn.close(1008, reason), loop)

@@ -108,12 +108,24 @@ def test_failed_logins_are_throttled_per_name(app):
     assert login_cookie(port, "rev2", password_of("rev2"))[0] is not None
 
 
-def test_a_password_change_ends_the_old_cookie(app):
+def test_a_password_change_ends_the_old_cookie_and_the_open_page(app):
     port = app.app.port
     cookie, _ = login_cookie(port, "rev", password_of("rev"))
     assert http_get(port, "/", {"Cookie": cookie})[2][:200].find(b"Log in") < 0
-    app.app.project.set_password("rev", password_of("rev"))  # same password, new date: old cookies die
-    assert b"Log in" in http_get(port, "/", {"Cookie": cookie})[2]
+    c = RawClient(app.app, cookie)
+    try:
+        s = c.session
+        # what `dfpe users passwd` does, from another process: the same password, a new date
+        with Project.open(app.app.project.root) as other:
+            other.set_password("rev", password_of("rev"))
+        assert b"Log in" in http_get(port, "/", {"Cookie": cookie})[2]  # the cookie is dead
+        n = len(app.app.project.audit_log(limit=100000))
+        c.run(lambda: s.next_needing_work())  # the open page's next action: refused, its socket closed
+        wait_for(lambda: c.session.closed and c.session.client.client_id not in app.app.sessions,
+                 what="the open page closed")
+        assert len(app.app.project.audit_log(limit=100000)) == n
+    finally:
+        c.close()
 
 
 def test_roles_are_checked_on_the_server(app):

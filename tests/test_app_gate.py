@@ -74,6 +74,7 @@ def test_viser_internals_still_match():
     src = inspect.getsource(worker)
     assert "websockets.asyncio.server.serve(" in src and "process_request=" in src
     assert "self._live_connections[client_id] = connection" in src
+    assert "self._background_event_loop = event_loop" in src
     assert "self.request_share_url" in inspect.getsource(viser.ViserServer.__init__)
 
 

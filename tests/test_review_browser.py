@@ -141,6 +141,8 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     bob.worker.idle()
     assert project.dispute(d.id).status == "open" and project.head(img.id, CONSENSUS) is None
     bob.run(dpb.deactivate)
+    bob.run(lambda: rp.set_mode("cross-verify"))  # opening the dispute had closed his cross-verification
+    wait_for(lambda: rp.mode == "cross-verify" and rp.rev is not None and rp.rev.id == rev.id, what="bob back at it")
 
     # it appears in rita's queue (another reviewer)
     rita_page, rita = open_as(env, "rita")
