@@ -77,9 +77,14 @@ class Throttle:
             n, until = self._fails.get(key, (0, 0.0))
         return max(0.0, until - now)
 
+    #: Keys kept at most (a flood of made-up names must not grow the server without bound).
+    MAX_KEYS = 10_000
+
     def fail(self, key: str, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         with self._lock:
+            if len(self._fails) >= self.MAX_KEYS:  # forget the keys no longer locked
+                self._fails = {k: v for k, v in self._fails.items() if v[1] > now}
             n, _ = self._fails.get(key, (0, 0.0))
             n += 1
             lock = 0.0 if n < self.free else min(2.0 ** (n - self.free), self.max_lock)

@@ -197,3 +197,22 @@ def test_a_public_address_needs_accounts_and_tls_serves_https(tmp_path):
         a.stop()
     with pytest.raises(ServeError, match="cannot load"):
         AnnotateApp(proj, port=free_port(), certfile=tmp_path / "missing.pem").start()
+
+
+def test_the_throttle_doubles_and_forgets_expired_keys():
+    from app.gate import Throttle
+
+    t = Throttle(free=3, max_lock=10.0)
+    for i in range(3):
+        assert t.wait_s("k", now=100.0) == 0.0
+        t.fail("k", now=100.0)
+    assert t.wait_s("k", now=100.0) == pytest.approx(1.0)
+    t.fail("k", now=101.0)
+    assert t.wait_s("k", now=101.0) == pytest.approx(2.0)
+    for _ in range(10):
+        t.fail("k", now=103.0)
+    assert t.wait_s("k", now=103.0) == pytest.approx(10.0)  # capped
+    t.MAX_KEYS = 5
+    for i in range(20):
+        t.fail(f"name{i}", now=200.0)
+    assert len(t._fails) <= 6
