@@ -163,9 +163,13 @@ class Gate:
     def _decide(self, connection: Any, request: Any, inner: Callable[[Any, Any], Any]) -> Response | None:
         headers = request.headers
         port = self._local_port(connection)
-        host = (headers.get("Host") or "").lower()
+        hosts = headers.get_all("Host")
+        if len(hosts) != 1 or len(headers.get_all("Origin")) > 1 or len(headers.get_all("Cookie")) > 1:
+            return self._text(http.HTTPStatus.BAD_REQUEST, "bad request: one Host, at most one Origin and Cookie")
+        host = hosts[0].lower()
         if not self._host_ok(host, port):
-            return self._text(http.HTTPStatus.FORBIDDEN, f"forbidden: host {host!r} is not this server's name")
+            return self._text(http.HTTPStatus.FORBIDDEN, f"forbidden: host {host!r} is not one of this server's names "
+                              "(a name or address it should answer to: dfpe annotate --origin http://NAME:PORT)")
         url = urlsplit(request.path)
         path, query = url.path, parse_qs(url.query)
         upgrade = (headers.get("Upgrade") or "").lower() == "websocket"

@@ -85,7 +85,7 @@ class AnnotateApp:
         if self.project.has_users():
             hosts = set(LOOPBACK) | {self.host}
             if self.host in ("0.0.0.0", "::", ""):
-                hosts |= {socket.gethostname(), socket.getfqdn()}
+                hosts |= _own_names()
             hosts.discard("")
             hosts.discard("0.0.0.0")
             hosts.discard("::")
@@ -193,6 +193,17 @@ class AnnotateApp:
         if self._settings is None or now - self._settings[0] > max_age:
             self._settings = (now, self.project.settings)
         return self._settings[1]
+
+
+def _own_names() -> set[str]:
+    """This machine's names and addresses (for the Host/Origin allowlist of a 0.0.0.0 server)."""
+    names = {socket.gethostname(), socket.getfqdn()}
+    for n in list(names):
+        try:
+            names |= set(socket.gethostbyname_ex(n)[2])
+        except OSError:
+            pass
+    return {n for n in names if n}
 
 
 def _os_user() -> str:

@@ -216,3 +216,37 @@ def test_the_throttle_doubles_and_forgets_expired_keys():
     for i in range(20):
         t.fail(f"name{i}", now=200.0)
     assert len(t._fails) <= 6
+
+
+def test_a_team_server_answers_only_to_its_names_and_given_origins(tmp_path):
+    from app.server import AnnotateApp
+
+    proj = make_project(tmp_path / "p")
+    with Project.open(proj) as p:
+        p.add_user("lead", "admin", "lead-password")
+    a = AnnotateApp(proj, host="0.0.0.0", port=free_port(), origins=["http://annotate.lab:8443"]).start()
+    try:
+        assert a.gate.mode == "accounts"
+        port = a.port
+        assert http_get(port, "/")[0] == 200  # Host 127.0.0.1:port
+        assert http_get(port, "/", {"Host": "annotate.lab:8443"})[0] == 200
+        status, _, body = http_get(port, "/", {"Host": f"evil.example:{port}"})
+        assert status == 403 and b"--origin" in body
+        cookie, _ = login_cookie(port, "lead", "lead-password")
+        from websockets.sync.client import connect
+
+        from .raw_client import SUBPROTOCOL
+
+        with connect(f"ws://127.0.0.1:{port}/", additional_headers={"Cookie": cookie},
+                     origin="http://annotate.lab:8443", subprotocols=[SUBPROTOCOL], open_timeout=5) as ws:
+            assert ws.recv(timeout=10)
+        with pytest.raises(InvalidStatus) as e:
+            connect(f"ws://127.0.0.1:{port}/", additional_headers={"Cookie": cookie},
+                    origin="http://annotate.lab:9999", subprotocols=[SUBPROTOCOL], open_timeout=5)
+        assert e.value.response.status_code == 403
+        with pytest.raises(InvalidStatus) as e:  # two Host headers: refused, not guessed
+            connect(f"ws://127.0.0.1:{port}/", additional_headers={"Cookie": cookie, "Host": "annotate.lab:8443"},
+                    origin="http://annotate.lab:8443", subprotocols=[SUBPROTOCOL], open_timeout=5)
+        assert e.value.response.status_code == 400
+    finally:
+        a.stop()
