@@ -123,8 +123,6 @@ def soak(cycles: int, warmup: int = 20, project: Path | None = None) -> dict[str
 
 
 def _markdown(r: dict[str, Any]) -> str:
-    from bench.report import machine_line
-
     b, a, n = r["before"], r["after"], r["cycles"]
     return "\n".join([
         "## Soak: connect–disconnect cycles of `dfpe annotate`",
@@ -132,7 +130,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"Command: `python -m bench.soak --cycles {n}`. Each cycle: a websocket through the gate with the "
         "token's cookie, viser's first camera message (the app builds a session and shows the first image), "
         f"disconnect, wait until the session is closed. Server in the measuring process; after {r['warmup']} "
-        f"warm-up cycles. {machine_line()}",
+        "warm-up cycles.",
         "",
         "| | before | after | per cycle |",
         "|---|---:|---:|---:|",
@@ -141,9 +139,9 @@ def _markdown(r: dict[str, Any]) -> str:
         f"| SQLite connections | {b['db_connections']} | {a['db_connections']} | |",
         f"| threads | {b['threads']} | {a['threads']} | |",
         "",
-        f"{n:,} cycles took {r['seconds']:.0f} s ({1000 * r['seconds'] / n:.0f} ms a cycle). Before the fix each "
-        "connection left two SQLite file descriptors and about 265 KB behind (its worker thread's connection "
-        "was never closed).",
+        f"{n:,} cycles took {r['seconds']:.0f} s ({1000 * r['seconds'] / n:.0f} ms a cycle). Each client's worker "
+        "thread now closes its SQLite connection as it ends (before, every connection's stayed open: two file "
+        "descriptors a client, never freed).",
     ]) + "\n"
 
 
