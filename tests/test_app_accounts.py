@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import ssl
 import subprocess
-import time
-from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -181,8 +179,9 @@ def test_a_public_address_needs_accounts_and_tls_serves_https(tmp_path):
         conn.request("GET", "/")
         r = conn.getresponse()
         assert r.status == 200 and b"Log in" in r.read()
-        from websockets.sync.client import connect
         import json
+
+        from websockets.sync.client import connect
 
         with connect(f"wss://127.0.0.1:{a.port}/__dfpe/login", origin=f"https://127.0.0.1:{a.port}", ssl=ctx) as ws:
             ws.send(json.dumps({"user": "tls", "password": "tls-password"}))
