@@ -7,7 +7,6 @@ from pathlib import Path
 
 import typer
 
-LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 
 
 def register(app: typer.Typer) -> None:
@@ -15,7 +14,11 @@ def register(app: typer.Typer) -> None:
     def annotate(
         project: Path = typer.Argument(..., help="Project folder (a plain folder like sample_data/ works)."),
         port: int = typer.Option(8080, "--port", "-p", help="Port to serve on."),
-        host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback is reachable by others."),
+        host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind; anything but loopback needs accounts (dfpe users)."),
+        user: str = typer.Option(None, "--user", help="Loopback token mode: your name in the app (default: the OS user)."),
+        certfile: Path = typer.Option(None, "--certfile", help="TLS certificate (PEM) to serve https/wss."),
+        keyfile: Path = typer.Option(None, "--keyfile", help="TLS private key (PEM), unless it is in --certfile."),
+        origin: list[str] = typer.Option([], "--origin", help="Another exact origin allowed (a reverse proxy's https://name)."),
         model: str = typer.Option("default", "--model", "-m", help="Pre-annotation model: 'default', a model registered in "
                                   "the project (dfpe models), a DFPE checkpoint, or an Ultralytics YOLO-pose .onnx/.pt."),
         device: str = typer.Option("cpu", "--device", help="Where the model runs: cpu or cuda."),
@@ -26,18 +29,14 @@ def register(app: typer.Typer) -> None:
 
         from app.server import AnnotateApp
 
-        if host not in LOOPBACK:
-            typer.secho(
-                f"WARNING: serving on {host}: anyone who can reach this address can read and edit the "
-                "project. There is no login.", fg=typer.colors.YELLOW, err=True,
-            )
         if device not in ("cpu", "cuda"):
             typer.secho(f"error: --device must be cpu or cuda, got {device!r}", fg=typer.colors.RED, err=True)
             raise typer.Exit(2)
         from app.model_runner import ModelUnavailable
 
         try:
-            server = AnnotateApp(project, host=host, port=port, model=model, device=device)
+            server = AnnotateApp(project, host=host, port=port, user=user, certfile=certfile, keyfile=keyfile,
+                                 origins=origin, model=model, device=device)
             if model != "default":  # a bad model file is named now, not at the first pre-annotation
                 try:
                     typer.echo(f"Pre-annotation model: {server.model.use(model)}")
@@ -53,5 +52,7 @@ def register(app: typer.Typer) -> None:
             typer.secho(f"error: cannot serve on {host}:{port}: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(2) from None
         typer.echo(f"DFPE Studio: {server.project.image_count()} images in {server.project.root}")
+        if server.gate.mode == "accounts":
+            typer.echo(f"Accounts: {len(server.project.users())} users; log in at the page below.")
         typer.echo(f"Open {server.url} in a browser (Ctrl+C to stop).")
         server.serve_forever()

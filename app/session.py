@@ -39,11 +39,13 @@ VIEW_FOV = math.radians(10.0)
 
 
 class Session:
-    def __init__(self, app: "AnnotateApp", client: Any) -> None:
+    def __init__(self, app: "AnnotateApp", client: Any, identity: Any = None) -> None:
         self.app = app
         self.client = client
+        #: Who the gate let in (app.gate.Identity): the server's word, never the client's.
+        self.identity = identity
         self.project = app.project
-        self.worker = SerialWorker(f"client{client.client_id}")
+        self.worker = SerialWorker(f"client{client.client_id}", on_exit=self.project.db.release_thread)
         self.lock = threading.RLock()
         self.closed = False
         # who and where
@@ -89,18 +91,49 @@ class Session:
 
         return _cb
 
+    def actor(self) -> Any:
+        """Who acts for the audit log: the gate's user, this session, the peer address."""
+        from dfpe.store.base import Actor
+
+        ident = self.identity
+        if ident is None:
+            return Actor(self.annotator)
+        return Actor(ident.user, session=f"{ident.sid}/{self.client.client_id}", peer=ident.peer)
+
     def _guarded(self, fn: Callable[..., Any], event: Any) -> None:
+        from dfpe.store.base import acting_as
+
         if self.closed:
             return
-        with self.lock:
+        if not self._identity_holds():
+            return
+        with self.lock, acting_as(self.actor()):
             try:
                 fn(event) if event is not None else fn()
-            except (DfpeError, ValueError, ValidationError) as exc:
+            except (DfpeError, ValueError, ValidationError, PermissionError) as exc:
                 log.info("client %s: refused: %s", self.client.client_id, exc)
                 self.notify("Not done", _short(exc), error=True)
             except Exception:  # noqa: BLE001 - log, tell the user, keep serving
                 log.exception("client %s: %s failed", self.client.client_id, getattr(fn, "__name__", fn))
                 self.notify("Something went wrong", "The server logged the error; your saved work is safe.", error=True)
+
+    def _identity_holds(self) -> bool:
+        """A logged-out, removed or changed user's open page stops acting at its next callback."""
+        gate = getattr(self.app, "gate", None)
+        if self.identity is None or gate is None or gate.still_valid(self.identity):
+            return True
+        log.warning("client %s: %s's session is no longer valid: closed", self.client.client_id, self.identity.user)
+        self.notify("Signed out", "Your session ended (logged out, or your account changed). Reload to log in.",
+                    error=True)
+        self.closed = True
+        from .viser_hook import close_client
+
+        try:
+            self.client.flush()
+            close_client(self.app.server, self.client.client_id)
+        except Exception:  # noqa: BLE001
+            log.debug("closing a gone client failed")
+        return False
 
     def _post_drag(self, target: Any, event: Any) -> None:
         if self.closed:
@@ -123,14 +156,10 @@ class Session:
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Runs on the worker right after connect: remember the name, show the first image."""
-        name = None
-        try:
-            name = self.client.local_storage.get_item(LOCAL_STORAGE_NAME, timeout=3.0)
-        except Exception:  # noqa: BLE001 - an old browser or a blocked storage: ask instead
-            name = None
-        if name:
-            self.set_annotator(name, remember=False)
+        """Runs on the worker right after connect: the gate's user is the annotator; show the first image."""
+        if self.identity is not None:
+            self.annotator = self.identity.user
+            self.emit("on_identity")
         self.wait_camera()
         row = self.project.neighbour(None, 1, self.filter, self.annotator)
         self.show(row)
@@ -149,6 +178,8 @@ class Session:
     # -- identity ---------------------------------------------------------------------------
     def set_annotator(self, name: str, remember: bool = True) -> None:
         name = (name or "").strip()
+        if self.identity is not None and name != self.identity.user:
+            raise PermissionError(f"you are signed in as {self.identity.user}; edits are saved under that name only")
         if not name or len(name) > 64 or name.lower() == "consensus" or any(c in name for c in "/\\\n\t"):
             raise ValueError("a name is 1–64 characters, without slashes, and not 'consensus'")
         self.annotator = name
@@ -161,6 +192,21 @@ class Session:
             self._load_head()
             self.refresh_fruits()
         self.emit("on_identity")
+
+    @property
+    def role(self) -> str:
+        return "admin" if self.identity is None else self.identity.role
+
+    def may(self, needed: str) -> bool:
+        from dfpe.store.users import may
+
+        return may(self.role, needed)  # type: ignore[arg-type]
+
+    def require_role(self, needed: str, what: str) -> None:
+        """Refuse (a "Not done" message) what the signed-in user's role does not allow."""
+        if not self.may(needed):
+            raise PermissionError(f"{what} needs the {needed} role; you are signed in as "
+                                  f"{self.annotator} ({self.role}). Ask an admin (dfpe users passwd … --role).")
 
     def require_annotator(self) -> bool:
         if self.annotator:
@@ -237,11 +283,17 @@ class Session:
         this walk has shown."""
         name = self.app.model.name
         state = "unlabelled" if kind == "uncertainty" else None
+        blind = (lambda _i: False)
+        if kind == "qc":  # checking others' labels is review work, and a blind pass sees none of them
+            self.require_role("reviewer", "checking labels")
+            from app.panels.review import blind_pending
+
+            blind = (lambda i: blind_pending(self, i))
         seen = self.ranked_seen.setdefault(kind, set())
         offset = 0
         while rows := self.project.image_scores(kind, name, limit=50, offset=offset, state=state):
             for r in rows:
-                if r.image_id not in seen and (self.image is None or r.image_id != self.image.id):
+                if r.image_id not in seen and (self.image is None or r.image_id != self.image.id) and not blind(r.image_id):
                     seen.add(r.image_id)
                     self.show(self.project.image(r.image_id))
                     what = r.detail.get("reason") or ", ".join(sorted({d["kind"] for d in r.detail.get("disagreements", [])}))

@@ -61,6 +61,8 @@ class TrainingJob:
                 raise RuntimeError(f"training {self.state.name!r} is already running")
             cmd = [sys.executable, "-m", "dfpe.cli", "train", str(self.root), "--init", init, "--register", name,
                    "--time-limit", f"{minutes:g}", "--threads", "1", "--progress-json", "--out", str(self._run_dir(name))]
+            if actor:
+                cmd += ["--by", actor]
             if shutil.which("nice"):
                 cmd = ["nice", "-n", "10", *cmd]
             self._stderr = tempfile.TemporaryFile(mode="w+")

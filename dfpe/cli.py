@@ -40,6 +40,7 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.review",
     "dfpe.commands.model",
     "dfpe.commands.models",
+    "dfpe.commands.users",
 ]
 
 

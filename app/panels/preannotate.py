@@ -56,6 +56,9 @@ class PreannotatePanel(Panel):
         ref = str(self.picker.value)
         if ref == runner.model:
             return
+        if not s.may("admin"):  # the model is everybody's: put the picker back, then say why
+            self.picker.value = runner.model
+            s.require_role("admin", "changing the pre-annotation model")
         s.notify("Loading model", f"Loading {ref} …", seconds=2.0)
         try:
             desc = runner.use(ref)
@@ -112,6 +115,7 @@ class PreannotatePanel(Panel):
         self._stop.set()
 
     def _start_rank(self) -> None:
+        self.s.require_role("reviewer", "ranking the project's images")
         if self._thread is not None and self._thread.is_alive():
             self.s.notify("Already running", "A model run is in progress; cancel it first.")
             return

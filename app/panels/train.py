@@ -57,6 +57,7 @@ class TrainPanel(Panel):
 
     def _start(self) -> None:
         s, job = self.s, self.s.app.training
+        s.require_role("admin", "training a model")
         name = (self.name.value or "").strip()
         if not name:
             s.notify("Name needed", "Give the new model a name.", error=True)
@@ -70,11 +71,13 @@ class TrainPanel(Panel):
             s.notify("Training", str(exc), error=True)
 
     def _cancel(self) -> None:
+        self.s.require_role("admin", "cancelling a training run")
         if self.s.app.training.cancel():
             self.s.notify("Training", "Cancelling …")
 
     def _use(self) -> None:
         s, summary = self.s, self.s.app.training.state.summary
+        s.require_role("admin", "changing the pre-annotation model")
         if not summary or "registered" not in summary:
             return
         try:

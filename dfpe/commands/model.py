@@ -120,6 +120,7 @@ def train(
                                                  "within --time-limit (default 10 min), measure them on a held-out split, and "
                                                  "register the result in the project under this name.")] = None,
     progress_json: Annotated[bool, typer.Option("--progress-json", help="Progress as JSON lines on stdout (for the app).")] = False,
+    by: Annotated[str | None, typer.Option("--by", help="Who registers the model (the audit log's actor).")] = None,
 ) -> None:
     """Train the detector (from scratch, or fine-tune with --init default) on labelled images;
     with --register, fine-tune detector and refiner on a project and register the model."""
@@ -127,7 +128,7 @@ def train(
 
     if register is not None:
         _train_project(data, register, init or "default", out, time_limit or 10.0, batch, 1e-3 if lr == 3e-3 else lr,  # fine-tuning: gentler
-                       seed, threads, _precision(precision), progress_json)
+                       seed, threads, _precision(precision), progress_json, by)
         return
 
     from dfpe.errors import DfpeError
@@ -182,7 +183,7 @@ def train(
 
 
 def _train_project(data: list[Path], name: str, init: str, out: Path, minutes: float, batch: int, lr: float, seed: int,
-                   threads: int | None, precision: Precision, progress_json: bool) -> None:
+                   threads: int | None, precision: Precision, progress_json: bool, by: str | None = None) -> None:
     """``dfpe train PROJECT --register NAME``: :func:`dfpe.model.finetune.finetune_project`."""
     from dfpe.errors import DfpeError
     from dfpe.model.finetune import FinetuneConfig, finetune_project
@@ -214,7 +215,8 @@ def _train_project(data: list[Path], name: str, init: str, out: Path, minutes: f
                                 + (f" loss {e['loss']:.3f}" if "loss" in e else ""), refresh=False)
             bar.update(int(1000 * e.get("fraction", 0.0)) - bar.n)
     try:
-        summary = finetune_project(project, out, cfg, register=name, on_progress=report, command=" ".join(["dfpe", *sys.argv[1:]]))
+        summary = finetune_project(project, out, cfg, register=name, actor=by, on_progress=report,
+                                   command=" ".join(["dfpe", *sys.argv[1:]]))
     except DfpeError as exc:
         _fail(str(exc))
     finally:
