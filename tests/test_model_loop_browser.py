@@ -18,7 +18,7 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with app_and_browser(tmp_path_factory.mktemp("loop")) as e:
+    with app_and_browser(tmp_path_factory.mktemp("loop"), users={"tester": "admin", "annie": "annotator"}) as e:
         project = e["app"].app.project
         project.register_model("copy", DEFAULT_WEIGHTS, "dfpe")
         broken = tmp_path_factory.mktemp("bad") / "broken.pt"
@@ -127,9 +127,12 @@ def test_rank_then_walk_the_most_doubtful_images_with_m(env):
     page.get_by_role("button", name="Rank images (uncertainty, label QC)").click()
     name = app.model.name
     total = app.project.image_count()
-    wait_for(lambda: pre._thread is not None and not pre._thread.is_alive(), timeout=300, what="the ranking pass")
+    wait_for(lambda: pre._thread is not None and not pre._thread.is_alive() and pre.last_rank is not None, timeout=300,
+             what="the ranking pass")
+    assert "error" not in pre.last_rank and pre.last_rank["model"] == name, pre.last_rank
     ranked = app.project.image_scores("uncertainty", name, state="unlabelled")
-    assert len(ranked) == app.project.image_count("unlabelled") and len(app.project.image_scores("qc", name, limit=1000)) \
+    assert len(ranked) == app.project.image_count("unlabelled") == pre.last_rank["uncertainty"], pre.last_rank
+    assert len(app.project.image_scores("qc", name, limit=1000)) \
         == total - len(ranked)
     want = [r for r in ranked if r.image_id != s.image.id][:2]  # the walk skips the image on screen
     seen = []
@@ -138,3 +141,22 @@ def test_rank_then_walk_the_most_doubtful_images_with_m(env):
         wait_for(lambda e=expect: s.image is not None and s.image.id == e.image_id, what=f"image {expect.image_id} (M)")
         seen.append(s.image.id)
     assert seen == [r.image_id for r in want], "M walks the unlabelled images from the most doubtful"
+
+
+def test_an_annotator_can_neither_switch_the_model_nor_train(env):
+    app = env["app"].app
+    page, s = open_as(env, "annie")
+    try:
+        pre, tr = panel(s, "PreannotatePanel"), panel(s, "TrainPanel")
+        before = app.model.model
+        open_folder(page, "Pre-annotate", "Run model on this image")
+        choose(page, pre.picker, "default" if before != "default" else "copy")
+        page.get_by_text("needs the admin role").first.wait_for(timeout=15_000)
+        wait_for(lambda: pre.picker.value == before, what="the picker put back")
+        assert app.model.model == before
+        open_folder(page, "Train", "Train on this project")
+        page.get_by_role("button", name="Train on this project").click()
+        wait_for(lambda: page.get_by_text("training a model needs the admin role").first.is_visible(), what="refusal")
+        assert app.training.state.status != "running"
+    finally:
+        page.context.close()

@@ -46,6 +46,8 @@ class PreannotatePanel(Panel):
         self.button("Reject proposals (X)", lambda: run_action(s, "reject_all"))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        #: The last ranking pass's counts (or its error), for whoever asks.
+        self.last_rank: dict | None = None
 
     def _notice_text(self) -> str:
         err = self.s.app.model.status()
@@ -134,15 +136,19 @@ class PreannotatePanel(Panel):
         def progress(done: int, total: int) -> None:
             self.bar.value = round(100.0 * done / max(total, 1), 1)
 
+        self.last_rank = None
         try:
             counts = s.app.model.rank(s.project, on_progress=progress, stop=lambda: self._stop.is_set() or s.closed)
+            self.last_rank = {"model": s.app.model.name, **counts}
             s.notify("Ranking " + ("cancelled" if self._stop.is_set() else "finished"),
                      f"{counts['uncertainty']} unlabelled images by doubt (M), {counts['qc']} labelled by disagreement (Q)"
                      + (f", {counts['failed']} unreadable" if counts["failed"] else "") + ".", seconds=8.0)
             s.ranked_seen.clear()
         except ModelUnavailable as exc:
+            self.last_rank = {"error": str(exc)}
             s.notify("No model", str(exc), error=True)
-        except Exception:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001
+            self.last_rank = {"error": repr(exc)}
             log.exception("ranking failed")
             s.notify("Ranking failed", "See the server log.", error=True)
         finally:
