@@ -26,8 +26,8 @@ if TYPE_CHECKING:
 Progress = Callable[[dict[str, Any]], None]
 
 
-class TrainingDataError(DfpeError):
-    """Too few labelled images to train and hold some out."""
+class FinetuneError(DfpeError):
+    """Why a fine-tune cannot start: too few labelled images, or weights it cannot train."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ def project_samples(project: Project, cfg: FinetuneConfig) -> ProjectSamples:
         s.extra["size"] = (it.height, it.width)  # lets a JPEG be decoded already shrunk
         items.append((it.sha256, s))
     if len(items) < cfg.min_heldout + 2:
-        raise TrainingDataError(
+        raise FinetuneError(
             f"{project.root}: {len(items)} labelled images; training needs at least {cfg.min_heldout + 2} "
             f"({cfg.min_heldout} are held out to measure the result)")
     ranked = sorted(items, key=lambda t: _hash_rank(t[0], cfg.seed))
@@ -116,15 +116,15 @@ def finetune_project(
     on_progress: Progress | None = None,
     command: str | None = None,
 ) -> dict[str, Any]:
-    """Fine-tune ``cfg.init`` on the project; write ``out_dir/model.pt`` (both stages), the
-    curves and the before/after plot; register it as ``register``. Returns the summary."""
+    """Fine-tune ``cfg.init`` on the project; write ``out_dir/model.pt`` (both stages) and the
+    before/after plot; register it as ``register``. Returns the summary."""
     import torch
+
+    from dfpe.store.modelstore import file_sha256
 
     from .data import AugmentConfig
     from .io import load_model, load_refiner
     from .refine_train import RefinerTrainConfig, build_bank, save_with_refiner, train_refiner
-    from dfpe.store.modelstore import file_sha256
-
     from .registry import resolve_ref
     from .train import TrainConfig, train
 
@@ -132,7 +132,7 @@ def finetune_project(
     t0 = time.perf_counter()
     init = resolve_ref(cfg.init, project)
     if init.kind != "dfpe":
-        raise TrainingDataError(f"{init.path}: only DFPE weights can be fine-tuned here (this is {init.kind}); "
+        raise FinetuneError(f"{init.path}: only DFPE weights can be fine-tuned here (this is {init.kind}); "
                                 "train a YOLO model with `dfpe export --to yolo` and `yolo pose train`")
     if register is not None and project.model(register) is not None:
         from dfpe.store import ModelNameError
