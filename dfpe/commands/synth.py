@@ -19,6 +19,8 @@ def synth(
     workers: Annotated[int, typer.Option(min=1, help="Render processes (images are independent).")] = 1,
     quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality.")] = 90,
     layout: Annotated[str, typer.Option(help="'orchard' (scenes of several fruits) or 'closeup' (one fruit filling 40-90 % of the frame, possibly cut by its border).")] = "orchard",
+    renderer: Annotated[str, typer.Option(help="'v1' (the default: what every seed always rendered) or 'v2' (3D bracts, ripeness stages, cladodes, posts, eight backdrop families, camera effects, domain randomisation).")] = "v1",
+    label_stages: Annotated[str, typer.Option("--label-stages", help="v2: ripeness stages that get labels: 'mature' (ripe and the yellow variety, the paper's convention), 'all', or a comma list of unripe,turning,ripe,yellow. The others are rendered as unlabelled background.")] = "mature",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Render dragon fruit in orchard scenes with LabelMe labels and ground-truth 3D pose."""
@@ -34,10 +36,22 @@ def synth(
         raise typer.BadParameter(f"{fov} must lie in [1, 170]", param_hint="--fov")
     if layout not in ("orchard", "closeup"):
         raise typer.BadParameter(f"{layout!r} is not 'orchard' or 'closeup'", param_hint="--layout")
-    manifest = write_dataset(out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality, layout=layout)
+    if renderer not in ("v1", "v2"):
+        raise typer.BadParameter(f"{renderer!r} is not 'v1' or 'v2'", param_hint="--renderer")
+    from dfpe.synth.fruit_v2 import parse_label_stages
+
+    try:
+        parse_label_stages(label_stages)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--label-stages") from None
+    manifest = write_dataset(
+        out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality, layout=layout,
+        renderer=renderer, label_stages=label_stages,
+    )
     print(
         f"{manifest['count']} images, {manifest['labelled_fruits']} labelled fruits, "
-        f"{manifest['ignored_fruits']} ignored (> 50 % occluded) in {out}",
+        f"{manifest['ignored_fruits']} ignored (> 50 % occluded) in {out}"
+        + (f" (renderer {renderer}; unripe stages rendered unlabelled: see truth/)" if renderer != "v1" else ""),
         file=sys.stderr,
     )
 

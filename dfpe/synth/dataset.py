@@ -93,10 +93,12 @@ class _Job:
     fov_deg: float
     quality: int
     layout: str = "orchard"
+    renderer: str = "v1"
+    label_stages: tuple[str, ...] = ("ripe", "yellow")
 
 
 def _one(job: _Job, index: int) -> tuple[str, int, int]:
-    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout)
+    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout, job.renderer, job.label_stages)
     write_sample(Path(job.out), sample, job.quality)
     ignored = sum(1 for f in sample.truth.fruits if f.ignored)
     return sample.name, len(sample.annotation.fruits), ignored
@@ -122,9 +124,13 @@ def write_dataset(
     workers: int = 1,
     quality: int = 90,
     layout: str = "orchard",
+    renderer: str = "v1",
+    label_stages: str = "mature",
 ) -> dict:
     """Render ``count`` images into ``out``; returns the manifest (also written last).
-    ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame)."""
+    ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame).
+    ``renderer``: "v1" (default) or "v2"; ``label_stages`` (v2): which ripeness stages
+    are labelled ("mature": ripe and the yellow variety; "all"; or a comma list)."""
     from tqdm import tqdm
 
     if count < 0:
@@ -138,6 +144,12 @@ def write_dataset(
 
     if layout not in LAYOUTS:
         raise ValueError(f"layout = {layout!r} is not one of {LAYOUTS}")
+    from .fruit_v2 import parse_label_stages
+    from .render import RENDERERS
+
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
+    stages = parse_label_stages(label_stages)
     out = Path(out)
     for sub in ("images", "labels", "truth"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -145,7 +157,7 @@ def write_dataset(
     if stale.exists():
         stale.unlink()  # the folder is incomplete until this run's manifest lands
     tune_malloc()
-    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout)
+    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout, renderer, stages)
     names: list[str] = []
     labelled = ignored = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
@@ -167,6 +179,8 @@ def write_dataset(
     }
     if layout != "orchard":  # the default's manifest stays byte-identical to earlier versions'
         manifest = {**manifest, "layout": layout}
+    if renderer != "v1":  # likewise: v1 manifests carry no renderer
+        manifest = {**manifest, "renderer": renderer, "label_stages": list(stages)}
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     return manifest
 

@@ -257,8 +257,18 @@ def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, i
     return SynthSample(name=name, image=img, annotation=annotation, truth=truth, mask=mask)
 
 
+RENDERERS = ("v1", "v2")
+
+
 def render_sample(
-    seed: int, index: int, size: tuple[int, int] = (640, 640), camera: str = "ortho", fov_deg: float = 60.0, layout: str = "orchard"
+    seed: int,
+    index: int,
+    size: tuple[int, int] = (640, 640),
+    camera: str = "ortho",
+    fov_deg: float = 60.0,
+    layout: str = "orchard",
+    renderer: str = "v1",
+    label_stages: str | tuple[str, ...] = "mature",
 ) -> SynthSample:
     """Image ``index`` of the set made with ``seed``: a pure function of its arguments.
 
@@ -266,12 +276,24 @@ def render_sample(
     (seed, index), so images are independent and may be rendered in any order.
     ``layout`` (:data:`~dfpe.synth.scene.LAYOUTS`): "closeup" renders one fruit filling
     most of the frame; the default renders what every seed always rendered.
+    ``renderer``: "v1" (the default: what every seed always rendered) or "v2" (3D bracts,
+    ripeness stages, cladodes, more backdrops, camera effects); ``label_stages`` (v2 only):
+    which ripeness stages get labels ("mature", "all" or a comma list or tuple of stages).
     """
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
     width, height = int(size[0]), int(size[1])
     if width < 64 or height < 64:
         raise ValueError(f"size = {width}x{height} is too small (at least 64x64)")
     cam = Camera.make(camera, width, height, fov_deg)
     rng = np.random.default_rng([int(seed), int(index)])
-    scene = sample_scene(cam, rng, layout)
     name = sample_name(seed, index)
+    if renderer == "v2":
+        from .fruit_v2 import parse_label_stages
+        from .render_v2 import render_scene_v2
+        from .scene_v2 import sample_scene_v2
+
+        stages = parse_label_stages(label_stages) if isinstance(label_stages, str) else parse_label_stages(",".join(label_stages))
+        return render_scene_v2(sample_scene_v2(cam, rng, layout), rng, name, seed, index, f"../images/{name}.jpg", stages)
+    scene = sample_scene(cam, rng, layout)
     return render_scene(scene, rng, name, seed, index, f"../images/{name}.jpg")

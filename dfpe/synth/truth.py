@@ -73,13 +73,25 @@ class FruitTruth(_Model):
     direction_ray_deg: float
     roll_ray_deg: float
     yaw_ray_deg: float
-    box: tuple[float, float, float, float]  #: exact silhouette extent (x1, y1, x2, y2), clipped to the frame in close-ups
+    box: tuple[float, float, float, float]  #: the label's box (x1, y1, x2, y2): v1 the exact silhouette extent, v2 the labeller's box; clipped to the frame
     stem: KeypointTruth
     navel: KeypointTruth
     #: The fruit's length 2A in pixels as sampled (side-on; for the pinhole camera at the
     #: fruit's distance on the optical axis): a size for binning.
     length_px: float
     occlusion: float = Field(ge=0.0, le=1.0)  #: fraction of the silhouette hidden
+    # Renderer v2 only (absent from v1 files, which stay byte-identical):
+    #: unripe | turning | ripe | yellow (the yellow variety, ripe)
+    ripeness: Literal["unripe", "turning", "ripe", "yellow"] | None = None
+    #: the spheroid's silhouette box, unclipped (what the pose geometry assumes)
+    body_box: tuple[float, float, float, float] | None = None
+    #: the labeller's box, bracts included, unclipped (``box`` is this clipped to the frame)
+    label_box: tuple[float, float, float, float] | None = None
+    #: why a fruit that is rendered and not hidden carries no label (its ripeness stage is
+    #: not one of the label stages): it is background to a detector, not an ignored region
+    unlabelled_reason: str | None = None
+    #: a dried flower remnant hangs from its navel
+    remnant: bool | None = None
 
 
 class LightTruth(_Model):
@@ -99,13 +111,30 @@ class ImageTruth(_Model):
     light: LightTruth
     background: str
     fruits: list[FruitTruth]
+    # Renderer v2 only (absent from v1 files):
+    renderer: str | None = None
+    label_stages: list[str] | None = None
+    effects: dict[str, float | int | list[float]] | None = None
 
     @property
     def labelled(self) -> list[FruitTruth]:
         return sorted((f for f in self.fruits if f.label_index is not None), key=lambda f: f.label_index)
 
     def dumps(self) -> str:
-        return json.dumps(self.model_dump(mode="json"), indent=1, sort_keys=False) + "\n"
+        doc = self.model_dump(mode="json")
+        # v2-only fields are left out where unset, so v1 truth files stay byte-identical
+        for k in V2_IMAGE_KEYS:
+            if doc[k] is None:
+                del doc[k]
+        for f in doc["fruits"]:
+            for k in V2_FRUIT_KEYS:
+                if f[k] is None:
+                    del f[k]
+        return json.dumps(doc, indent=1, sort_keys=False) + "\n"
+
+
+V2_IMAGE_KEYS = ("renderer", "label_stages", "effects")
+V2_FRUIT_KEYS = ("ripeness", "body_box", "label_box", "unlabelled_reason", "remnant")
 
 
 def read_truth(path: str | Path) -> ImageTruth:
