@@ -85,63 +85,68 @@ def sample_look(rng: np.random.Generator, stage: str) -> Look:
 
 
 @dataclass(frozen=True)
-class Flap:
-    """One bract: left and right edges (FLAP_STEPS×3 each, camera frame), per-segment
-    unit normals ((FLAP_STEPS−1)×3) and the base's outward surface normal."""
+class Flaps:
+    """All bracts of one fruit (F of them, S = FLAP_STEPS points along each): left and
+    right edges (F×S×3, camera frame), unit normals per segment (F×(S−1)×3, outward), the
+    bases' outward surface normals (F×3) and mean depths (F)."""
 
     left: F64
     right: F64
     normals: F64
     base_normal: F64
-    depth: float
+    depth: F64
+
+    def __len__(self) -> int:
+        return len(self.depth)
+
+    def take(self, idx: NDArray) -> "Flaps":
+        return Flaps(self.left[idx], self.right[idx], self.normals[idx], self.base_normal[idx], self.depth[idx])
 
 
-def sample_flaps(spec: FruitSpec, rng: np.random.Generator, stage: str) -> list[Flap]:
+def sample_flaps(spec: FruitSpec, rng: np.random.Generator, stage: str) -> Flaps:
     """The bracts of one fruit: ``spec.rows`` rows plus the navel crown, ``spec.cols`` per row."""
     d, e1, e2 = (np.asarray(v, np.float64) for v in spec.basis())
     c = np.asarray(spec.centre, np.float64)
     A, B = spec.A, spec.B
     scale = 0.55 if stage == "yellow" else 1.0  # the yellow variety's bracts are small
     rows = spec.rows + 1
-    flaps: list[Flap] = []
-    # η of each row's base: from the crown near the navel (row 0) to near the stem
-    etas = np.linspace(0.17 * math.pi, 0.80 * math.pi, rows)
-    for i, eta in enumerate(etas):
-        cols = spec.cols + (2 if i == 0 else 0)
-        free = 1.0 - i / max(1, rows - 1)  # 1 at the crown, 0 at the stem end
-        for j in range(cols):
-            al = 2 * math.pi * (j + 0.5 * i + spec.phase) / cols + rng.uniform(-0.15, 0.15)
-            r_hat = math.cos(al) * e1 + math.sin(al) * e2
-            bn = -math.sin(al) * e1 + math.cos(al) * e2
-            se, ce = math.sin(eta), math.cos(eta)
-            base = c + A * ce * d + B * se * r_hat
-            tang = A * se * d - B * ce * r_hat  # toward the navel
-            tang /= np.linalg.norm(tang)
-            nrm = ce / A * d + se / B * r_hat
-            nrm /= np.linalg.norm(nrm)
-            length = scale * B * rng.uniform(0.45, 0.7) * (1.0 + 0.25 * free)
-            lift = math.radians(rng.uniform(3, 10) + free * rng.uniform(25, 45))
-            curl = math.radians(rng.uniform(10, 25) + free * rng.uniform(15, 45))
-            half0 = min(0.55 * math.pi * B * se / cols, 0.45 * length) * rng.uniform(0.85, 1.1)
-            t = np.linspace(0.0, 1.0, FLAP_STEPS)
-            theta = lift + curl * t * t
-            dirs = np.cos(theta)[:, None] * tang + np.sin(theta)[:, None] * nrm
-            seg = length / (FLAP_STEPS - 1)
-            pts = base + np.concatenate([np.zeros((1, 3)), np.cumsum(dirs[:-1] * seg, axis=0)])
-            half = half0 * (1.0 - t) ** 0.85 * (1.0 + 0.35 * np.sin(math.pi * t))
-            left, right = pts + half[:, None] * bn, pts - half[:, None] * bn
-            seg_dir = np.diff(pts, axis=0)
-            normals = np.cross(seg_dir, bn)
-            normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
-            normals *= np.sign(np.sum(normals * nrm, axis=1, keepdims=True) + 1e-12)
-            flaps.append(Flap(left, right, normals, nrm, float(pts[:, 2].mean())))
-    return flaps
+    etas_row = np.linspace(0.17 * math.pi, 0.80 * math.pi, rows)  # row 0: the crown by the navel
+    cols = np.array([spec.cols + (2 if i == 0 else 0) for i in range(rows)])
+    row = np.repeat(np.arange(rows), cols)
+    j = np.concatenate([np.arange(n) for n in cols])
+    n = len(row)
+    eta = etas_row[row]
+    free = 1.0 - row / max(1, rows - 1)  # 1 at the crown, 0 at the stem end
+    al = 2 * math.pi * (j + 0.5 * row + spec.phase) / cols[row] + rng.uniform(-0.15, 0.15, n)
+    ca, sa = np.cos(al)[:, None], np.sin(al)[:, None]
+    r_hat, bn = ca * e1 + sa * e2, -sa * e1 + ca * e2
+    se, ce = np.sin(eta)[:, None], np.cos(eta)[:, None]
+    base = c + A * ce * d + B * se * r_hat
+    tang = A * se * d - B * ce * r_hat  # along the skin toward the navel
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    nrm = ce / A * d + se / B * r_hat
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    length = scale * B * rng.uniform(0.5, 0.75, n) * (1.0 + 0.3 * free)
+    lift = np.radians(rng.uniform(3, 10, n) + free * rng.uniform(25, 45, n))  # flat near the stem, free toward the navel
+    curl = np.radians(rng.uniform(10, 25, n) + free * rng.uniform(15, 45, n))  # tips curl outward
+    half0 = np.minimum(0.8 * math.pi * B * se[:, 0] / cols[row], 0.6 * length) * rng.uniform(0.85, 1.1, n)
+    t = np.linspace(0.0, 1.0, FLAP_STEPS)
+    theta = lift[:, None] + curl[:, None] * t * t
+    dirs = np.cos(theta)[..., None] * tang[:, None] + np.sin(theta)[..., None] * nrm[:, None]
+    seg = (length / (FLAP_STEPS - 1))[:, None, None]
+    pts = base[:, None] + np.concatenate([np.zeros((n, 1, 3)), np.cumsum(dirs[:, :-1] * seg, axis=1)], axis=1)
+    half = half0[:, None] * (1.0 - t**1.5) ** 0.8
+    left, right = pts + half[..., None] * bn[:, None], pts - half[..., None] * bn[:, None]
+    sd = np.diff(pts, axis=1)
+    b3 = np.broadcast_to(bn[:, None], sd.shape)
+    normals = np.stack([sd[..., 1] * b3[..., 2] - sd[..., 2] * b3[..., 1], sd[..., 2] * b3[..., 0] - sd[..., 0] * b3[..., 2], sd[..., 0] * b3[..., 1] - sd[..., 1] * b3[..., 0]], -1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True) + 1e-12
+    normals *= np.where(np.sum(normals * nrm[:, None], axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    return Flaps(left, right, normals, nrm, pts[..., 2].mean(axis=1))
 
 
-def flap_points(flaps: list[Flap]) -> F64:
-    if not flaps:
-        return np.zeros((0, 3))
-    return np.concatenate([np.concatenate([f.left, f.right]) for f in flaps])
+def flap_points(flaps: Flaps) -> F64:
+    return np.concatenate([flaps.left.reshape(-1, 3), flaps.right.reshape(-1, 3)])
 
 
 def remnant_curve(spec: FruitSpec, rng: np.random.Generator) -> tuple[F64, float]:
@@ -215,28 +220,31 @@ def shade_body(spec: FruitSpec, look: Look, rel: tuple, light: Light, view: F64)
     return np.clip(out, 0.0, 1.0, out=out)
 
 
-def flap_colours(flap: Flap, look: Look, light: Light, view: F64) -> NDArray[np.float64]:
-    """RGB in [0, 1] per segment ((FLAP_STEPS−1)×3): base colour to tip colour, lit by the
-    segment's normal (two-sided: the underside of a curled tip is darker)."""
+def flap_colours(flaps: Flaps, look: Look, light: Light, view: F64) -> NDArray[np.uint8]:
+    """RGB (F×(S−1)×3, uint8) per segment: base colour to tip colour, lit by the segment's
+    normal (two-sided: the underside of a curled tip is darker), a waxy glint."""
     L = np.asarray(light.vector)
     V = -np.asarray(view)
-    n = flap.normals
-    facing = np.sign(n @ V)[:, None]
-    n2 = n * np.where(facing == 0, 1.0, facing)
+    n = flaps.normals
+    facing = np.where(n @ V < 0, -1.0, 1.0)[..., None]
+    n2 = n * facing
     lam = np.clip(n2 @ L, 0.0, 1.0)
-    under = (facing[:, 0] < 0) * 0.25
+    under = (facing[..., 0] < 0) * 0.25
     h = L + V
     h /= np.linalg.norm(h) + 1e-9
     glint = np.clip(n2 @ h, 0, 1) ** 20 * max(0.08, light.specular * 1.5) * look.gloss
     t = (np.arange(FLAP_STEPS - 1) + 0.5) / (FLAP_STEPS - 1)
-    mix = np.clip((t - 0.3) / 0.6, 0.0, 1.0)[:, None] ** 1.3
+    mix = (np.clip((t - 0.3) / 0.6, 0.0, 1.0) ** 1.3)[:, None]
     col = np.asarray(look.bract_base) * (1 - mix) + np.asarray(look.bract_tip) * mix
     inten = (light.ambient + light.diffuse * lam) * (1.0 - under)
-    return np.clip(col * inten[:, None] + glint[:, None], 0.0, 1.0)
+    rgb = np.clip(col[None] * inten[..., None] + glint[..., None], 0.0, 1.0)
+    return (rgb * 255.0).astype(np.uint8)
 
 
-def projected_flap_polys(flap: Flap, camera: Camera) -> list[F64]:
-    """The flap's quads (one per segment) in pixel coordinates."""
-    lp = camera.project(flap.left)
-    rp = camera.project(flap.right)
-    return [np.stack([lp[i], lp[i + 1], rp[i + 1], rp[i]]) for i in range(FLAP_STEPS - 1)]
+def projected_flap_quads(flaps: Flaps, camera: Camera) -> NDArray[np.int32]:
+    """The flaps' quads, one per segment, in cv2 fixed point (F×(S−1)×4×2, ``SHIFT`` bits)."""
+    f, s = flaps.left.shape[:2]
+    lp = camera.project(flaps.left.reshape(-1, 3)).reshape(f, s, 2)
+    rp = camera.project(flaps.right.reshape(-1, 3)).reshape(f, s, 2)
+    q = np.stack([lp[:, :-1], lp[:, 1:], rp[:, 1:], rp[:, :-1]], axis=2)
+    return np.round(q * 16.0).astype(np.int32)

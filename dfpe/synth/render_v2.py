@@ -18,10 +18,10 @@ from numpy.typing import NDArray
 
 from ..schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation, Provenance
 from . import backdrop_v2
-from .backdrop import _fix, _rgb, SHIFT
+from .backdrop import SHIFT, _rgb
 from .effects import apply_effects
 from .fruit import intersect, pole_self_visible
-from .fruit_v2 import flap_colours, projected_flap_polys, shade_body
+from .fruit_v2 import Flaps, flap_colours, projected_flap_quads, shade_body
 from .render import ANNOTATOR, CREATED_AT, LABEL_DECIMALS, MAX_OCCLUSION, OCCLUDER, SynthSample, _angles
 from .scene import rotate_to_z
 from .scene_v2 import PlacedFruitV2, SceneV2
@@ -32,18 +32,15 @@ RENDERER = "v2"
 REMNANT_RGB = (0.42, 0.30, 0.17)
 
 
-def _fill(img: U8, mask: NDArray[np.int16], poly: NDArray, colour: tuple[int, int, int], code: int) -> None:
-    p = _fix(poly)
-    cv2.fillPoly(img, [p], colour, cv2.LINE_AA, SHIFT)
-    cv2.fillPoly(mask, [p], code, cv2.LINE_8, SHIFT)
-
-
-def _draw_flaps(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, flaps: list, scene: SceneV2, view: NDArray, code: int) -> None:
-    cam = scene.camera
-    for fl in flaps:
-        cols = flap_colours(fl, pf.look, scene.light, view)
-        for quad, col in zip(projected_flap_polys(fl, cam), cols):
-            _fill(img, mask, quad, _rgb(col), code)
+def _draw_flaps(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, flaps: Flaps, scene: SceneV2, view: NDArray, code: int) -> None:
+    if not len(flaps):
+        return
+    cols = flap_colours(flaps, pf.look, scene.light, view).tolist()
+    quads = projected_flap_quads(flaps, scene.camera)
+    for fq, fc in zip(quads, cols):
+        for q, c in zip(fq, fc):
+            cv2.fillPoly(img, [q], c, cv2.LINE_AA, SHIFT)
+            cv2.fillPoly(mask, [q], code, cv2.LINE_8, SHIFT)
 
 
 def _draw_remnant(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, scene: SceneV2, code: int) -> None:
@@ -94,8 +91,10 @@ def _compose(scene: SceneV2, rng: np.random.Generator) -> tuple[U8, NDArray[np.i
         pf = scene.fruits[k]
         code = k + 1
         view = cam.ray(float(pf.centre_px[0]), float(pf.centre_px[1]))
-        back = [f for f in pf.flaps if float(f.base_normal @ view) > 0]
-        front = sorted((f for f in pf.flaps if float(f.base_normal @ view) <= 0), key=lambda f: -f.depth)
+        facing = pf.flaps.base_normal @ view
+        back = pf.flaps.take(np.flatnonzero(facing > 0))
+        near = np.flatnonzero(facing <= 0)
+        front = pf.flaps.take(near[np.argsort(-pf.flaps.depth[near], kind="stable")])
         navel_front = float(np.asarray(pf.spec.axis) @ view) < 0
         if pf.remnant is not None and not navel_front:
             _draw_remnant(img, mask, pf, scene, code)

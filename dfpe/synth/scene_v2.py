@@ -19,7 +19,7 @@ from .backdrop_v2 import FAMILIES, INDOOR
 from .camera import Camera
 from .effects import Effects, sample_effects
 from .fruit import FruitSpec, Light
-from .fruit_v2 import STAGES, Flap, Look, flap_points, remnant_curve, sample_flaps, sample_look
+from .fruit_v2 import STAGES, Flaps, Look, flap_points, remnant_curve, sample_flaps, sample_look
 from .scene import (
     CLOSEUP_FILL,
     CLOSEUP_MIN_DISTANCE,
@@ -59,7 +59,7 @@ FAMILY_P = {"sky": 0.16, "soil": 0.14, "canopy": 0.18, "grass": 0.12, "net": 0.1
 class PlacedFruitV2:
     spec: FruitSpec
     look: Look
-    flaps: list[Flap]
+    flaps: Flaps
     remnant: tuple[F64, float] | None
     body_box: tuple[float, float, float, float]
     label_box: tuple[float, float, float, float]
