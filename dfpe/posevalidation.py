@@ -19,6 +19,12 @@ uncorrected yaw with the true yaw relative to the viewing ray through the fruit'
 the geometry's own error once the viewing direction is accounted for. For an orthographic
 camera all variants coincide. Only fruits whose status is ``ok`` enter the errors; the
 others are counted by status.
+
+``box``: which box the geometry is given. "body" is the spheroid's silhouette box (renderer
+v2 records it as ``body_box``; v1's ``box`` is that box), the case the geometry is exact
+for; "labeller" is the box the label file carries (v2: bracts included, clipped to the
+frame), which is what a detector learns and predicts: the difference is what the bracts
+do to roll and yaw.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from .schema import CameraIntrinsics
 F64 = NDArray[np.float64]
 YAW_BINS = (0, 10, 20, 30, 40, 50, 60, 70, 90)
 MAX_POINTS = 2500
+BOX_KINDS = ("body", "labeller")
 
 
 @dataclass
@@ -76,8 +83,11 @@ def camera_key(truth) -> str:
     return "ortho" if cam.model == "ortho" else f"pinhole {cam.hfov_deg:g}°"
 
 
-def load_rows(gt_dir: str | Path) -> dict[str, FruitRows]:
-    """All labelled fruits of the truth files under ``gt_dir`` (or ``gt_dir/truth``), per camera."""
+def load_rows(gt_dir: str | Path, box: str = "body") -> dict[str, FruitRows]:
+    """All labelled fruits of the truth files under ``gt_dir`` (or ``gt_dir/truth``), per
+    camera, with the ``box`` of ``BOX_KINDS`` (see the module docstring)."""
+    if box not in BOX_KINDS:
+        raise DfpeError(f"box = {box!r} is not one of {BOX_KINDS}")
     from .synth.truth import read_truth
 
     root = Path(gt_dir)
@@ -92,7 +102,7 @@ def load_rows(gt_dir: str | Path) -> dict[str, FruitRows]:
         g = groups.setdefault(key, {k: [] for k in ("boxes", "stems", "navels", "front", "m", "axis", "yaw", "roll", "yaw_ray", "intr")})
         intr = t.camera.intrinsics()
         for f in t.labelled:
-            g["boxes"].append(f.box)
+            g["boxes"].append(f.body_box if box == "body" and f.body_box is not None else f.box)
             g["stems"].append((f.stem.x, f.stem.y))
             g["navels"].append((f.navel.x, f.navel.y))
             g["front"].append(f.orientation.value == "front")
@@ -184,9 +194,14 @@ def evaluate(rows: FruitRows, m: float | None = None, grid_px: float | None = No
     return result
 
 
-def validate_pose(gt_dir: str | Path, m: float | None = None, grid_px: float | None = None) -> list[dict[str, object]]:
-    """One result per camera setting found under ``gt_dir``."""
-    return [evaluate(rows, m=m, grid_px=grid_px) for _, rows in sorted(load_rows(gt_dir).items())]
+def validate_pose(gt_dir: str | Path, m: float | None = None, grid_px: float | None = None, box: str = "body") -> list[dict[str, object]]:
+    """One result per camera setting found under ``gt_dir``; ``box``: "body" or "labeller"."""
+    out = []
+    for _, rows in sorted(load_rows(gt_dir, box).items()):
+        r = evaluate(rows, m=m, grid_px=grid_px)
+        r["box"] = box
+        out.append(r)
+    return out
 
 
 def public(result: dict[str, object]) -> dict[str, object]:
@@ -261,7 +276,10 @@ def _s(d: dict) -> str:
 
 def markdown_table(results: list[dict[str, object]]) -> str:
     """The summary and the yaw-binned tables as Markdown."""
-    lines = [
+    lines = []
+    if any(r.get("box") == "labeller" for r in results):
+        lines += ["Boxes given to the geometry: the labeller's (bracts included, clipped to the frame).", ""]
+    lines += [
         "| camera | correction | fruits ok / all | roll error ° mean / median / p95 / max | yaw error ° mean / median / p95 / max | 3D axis error ° mean / median / p95 / max |",
         "| --- | --- | --- | --- | --- | --- |",
     ]

@@ -126,9 +126,9 @@ def sample_flaps(spec: FruitSpec, rng: np.random.Generator, stage: str) -> Flaps
     tang /= np.linalg.norm(tang, axis=1, keepdims=True)
     nrm = ce / A * d + se / B * r_hat
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    length = scale * B * rng.uniform(0.5, 0.75, n) * (1.0 + 0.3 * free)
-    lift = np.radians(rng.uniform(3, 10, n) + free * rng.uniform(25, 45, n))  # flat near the stem, free toward the navel
-    curl = np.radians(rng.uniform(10, 25, n) + free * rng.uniform(15, 45, n))  # tips curl outward
+    length = scale * B * rng.uniform(0.5, 0.78, n) * (1.0 + 0.1 * free)
+    lift = np.radians(rng.uniform(0, 4, n) + free * rng.uniform(6, 20, n))  # flat near the stem, free toward the navel
+    curl = np.radians(rng.uniform(6, 14, n) + free * rng.uniform(8, 30, n))  # tips curl outward
     half0 = np.minimum(0.8 * math.pi * B * se[:, 0] / cols[row], 0.6 * length) * rng.uniform(0.85, 1.1, n)
     t = np.linspace(0.0, 1.0, FLAP_STEPS)
     theta = lift[:, None] + curl[:, None] * t * t
