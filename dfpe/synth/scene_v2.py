@@ -101,10 +101,14 @@ def place_fruit_v2(camera: Camera, rng: np.random.Generator, lo: float, hi: floa
     phi = float(rng.uniform(-180.0, 180.0))
     psi = float(rng.uniform(-YAW_MAX_DEG, YAW_MAX_DEG))
     cut = closeup or rng.random() < P_TRUNCATED
-    if cut:
-        u0, v0 = float(rng.uniform(0.1 * w, 0.9 * w)), float(rng.uniform(0.1 * h, 0.9 * h))
-        if closeup:
-            u0, v0 = float(rng.uniform(0.25 * w, 0.75 * w)), float(rng.uniform(0.25 * h, 0.75 * h))
+    if closeup:
+        u0, v0 = float(rng.uniform(0.25 * w, 0.75 * w)), float(rng.uniform(0.25 * h, 0.75 * h))
+    elif cut:  # the centre near one border, the axis along it (both poles stay in the frame)
+        side = int(rng.integers(4))
+        inset = float(rng.uniform(0.15, 0.45) * L / M_RANGE[0])
+        u0, v0 = float(rng.uniform(0.6 * L, w - 0.6 * L)), float(rng.uniform(0.6 * L, h - 0.6 * L))
+        u0, v0 = {0: (inset, v0), 1: (w - inset, v0), 2: (u0, inset), 3: (u0, h - inset)}[side]
+        phi = float(rng.uniform(-25, 25) + (90.0 if side < 2 else 0.0) + 180.0 * int(rng.integers(2)))
     else:
         margin = 0.7 * L + 2
         if w <= 2 * margin or h <= 2 * margin:
