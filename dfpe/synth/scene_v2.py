@@ -106,7 +106,7 @@ def place_fruit_v2(camera: Camera, rng: np.random.Generator, lo: float, hi: floa
     elif cut:  # the centre near one border, the axis along it (both poles stay in the frame)
         side = int(rng.integers(4))
         inset = float(rng.uniform(0.15, 0.45) * L / M_RANGE[0])
-        u0, v0 = float(rng.uniform(0.6 * L, w - 0.6 * L)), float(rng.uniform(0.6 * L, h - 0.6 * L))
+        u0, v0 = float(rng.uniform(0.0, 1.0) * w), float(rng.uniform(0.0, 1.0) * h)
         u0, v0 = {0: (inset, v0), 1: (w - inset, v0), 2: (u0, inset), 3: (u0, h - inset)}[side]
         phi = float(rng.uniform(-25, 25) + (90.0 if side < 2 else 0.0) + 180.0 * int(rng.integers(2)))
     else:
