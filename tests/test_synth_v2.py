@@ -227,3 +227,33 @@ def test_validate_pose_box_option(tmp_path: Path) -> None:
     r = runner.invoke(app, ["validate-pose", str(out), "--box", "bracts"])
     assert r.exit_code != 0
     assert not math.isnan(lab["without_correction"]["yaw"]["mean"])
+
+
+def test_camera_effects_do_what_they_say() -> None:
+    from dataclasses import replace
+
+    from dfpe.synth.effects import Effects, apply_effects
+
+    yy, xx = np.mgrid[0:128, 0:128]
+    img = np.where(((yy // 8) + (xx // 8)) % 2 == 0, 200, 60).astype(np.uint8)[..., None].repeat(3, axis=2)
+    img[..., 0] = 220  # a reddish checkerboard
+    none = Effects(0.0, 0.0, 0.0, 0.0, 1.0, (1.0, 1.0, 1.0), 0.0, 0.0, 0, 0.0, 1.0)
+    rng = np.random.default_rng(0)
+
+    def sharpness(x):
+        return float((np.diff(x[..., 1].astype(float), axis=1) ** 2).mean())  # edge energy
+
+    assert np.array_equal(apply_effects(img, none, rng), img)
+    assert sharpness(apply_effects(img, replace(none, defocus_px=3.0), rng)) < 0.6 * sharpness(img)
+    assert sharpness(apply_effects(img, replace(none, motion_px=7.0, motion_angle=0.0), rng)) < 0.6 * sharpness(img)
+    dark = apply_effects(img, replace(none, vignette=0.5), rng)
+    assert dark[0, 0].mean() < 0.7 * img[0, 0].mean() and abs(int(dark[64, 64, 1]) - int(img[64, 64, 1])) <= 1
+    assert apply_effects(img, replace(none, exposure=0.5), rng).mean() < 0.55 * img.mean()
+    warm = apply_effects(img, replace(none, white_balance=(1.1, 1.0, 0.9)), rng)
+    assert warm[..., 2].mean() < img[..., 2].mean() and warm[..., 1].mean() == pytest.approx(img[..., 1].mean(), abs=0.5)
+    noisy = apply_effects(img, replace(none, noise=10.0), rng)
+    assert 6 < float((noisy.astype(float) - img).std()) < 14
+    jpg = apply_effects(img, replace(none, jpeg_quality=30), rng)
+    assert not np.array_equal(jpg, img) and abs(float(jpg[..., 0].mean()) - 220) < 8  # colours survive the round trip
+    shifted = apply_effects(img, replace(none, hue_shift=10.0), rng)
+    assert not np.array_equal(shifted, img)

@@ -116,6 +116,7 @@ def apply_effects(img: U8, fx: Effects, rng: np.random.Generator) -> U8:
         img = cv2.LUT(img, np.clip(levels + 0.5, 0, 255).astype(np.uint8).reshape(256, 1, 3))
     img = _add_noise(img, fx.noise, rng)
     if fx.jpeg_quality:
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, fx.jpeg_quality])  # channel order is irrelevant here
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else img
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, fx.jpeg_quality])
+        if ok:
+            img = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     return img
