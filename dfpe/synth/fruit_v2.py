@@ -95,12 +95,14 @@ class Flaps:
     normals: F64
     base_normal: F64
     depth: F64
+    alpha: F64  #: azimuth of each base (for the turning fruit's blush)
+    s: F64  #: η/π of each base (0 navel, 1 stem)
 
     def __len__(self) -> int:
         return len(self.depth)
 
     def take(self, idx: NDArray) -> "Flaps":
-        return Flaps(self.left[idx], self.right[idx], self.normals[idx], self.base_normal[idx], self.depth[idx])
+        return Flaps(self.left[idx], self.right[idx], self.normals[idx], self.base_normal[idx], self.depth[idx], self.alpha[idx], self.s[idx])
 
 
 def sample_flaps(spec: FruitSpec, rng: np.random.Generator, stage: str) -> Flaps:
@@ -142,7 +144,7 @@ def sample_flaps(spec: FruitSpec, rng: np.random.Generator, stage: str) -> Flaps
     normals = np.stack([sd[..., 1] * b3[..., 2] - sd[..., 2] * b3[..., 1], sd[..., 2] * b3[..., 0] - sd[..., 0] * b3[..., 2], sd[..., 0] * b3[..., 1] - sd[..., 1] * b3[..., 0]], -1)
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True) + 1e-12
     normals *= np.where(np.sum(normals * nrm[:, None], axis=-1, keepdims=True) < 0, -1.0, 1.0)
-    return Flaps(left, right, normals, nrm, pts[..., 2].mean(axis=1))
+    return Flaps(left, right, normals, nrm, pts[..., 2].mean(axis=1), al, eta / math.pi)
 
 
 def flap_points(flaps: Flaps) -> F64:
@@ -159,6 +161,13 @@ def remnant_curve(spec: FruitSpec, rng: np.random.Generator) -> tuple[F64, float
     bend = rng.uniform(0.3, 0.9)
     pts = navel + length * (t * d * (1 - bend * t) + bend * t * t * down)
     return pts, spec.B * rng.uniform(0.10, 0.16)
+
+
+def blush_weight(look: Look, alpha: NDArray, s: NDArray) -> NDArray:
+    """0…1: how pink a turning fruit is at azimuth α and η/π = s (one side first, the navel
+    half more than the stem's)."""
+    b = np.cos(alpha - look.blush_dir) * 0.5 + 0.5
+    return _smooth(1.0 - look.blush_amount, 1.0, (b * (1.15 - 0.3 * s)).astype(np.float32))
 
 
 def shade_body(spec: FruitSpec, look: Look, rel: tuple, light: Light, view: F64) -> F32:
@@ -190,11 +199,7 @@ def shade_body(spec: FruitSpec, look: Look, rel: tuple, light: Light, view: F64)
     intensity = intensity * (0.94 + 0.12 * np.abs(wave - np.floor(wave) - 0.5))
     nv1 = 1.0 - nv
     rim = light.rim * (nv1 * nv1 * nv1)
-    if look.blush_amount > 0:
-        b = np.cos(alpha - np.float32(look.blush_dir)) * 0.5 + 0.5
-        w = _smooth(1.0 - look.blush_amount, 1.0, b * (1.15 - 0.3 * s))
-    else:
-        w = None
+    w = blush_weight(look, alpha, s) if look.blush_amount > 0 else None
     chans = []
     for c in range(3):
         col = look.skin[c] if w is None else look.skin[c] + (look.blush[c] - look.skin[c]) * w
@@ -235,9 +240,13 @@ def flap_colours(flaps: Flaps, look: Look, light: Light, view: F64) -> NDArray[n
     glint = np.clip(n2 @ h, 0, 1) ** 20 * max(0.08, light.specular * 1.5) * look.gloss
     t = (np.arange(FLAP_STEPS - 1) + 0.5) / (FLAP_STEPS - 1)
     mix = (np.clip((t - 0.3) / 0.6, 0.0, 1.0) ** 1.3)[:, None]
-    col = np.asarray(look.bract_base) * (1 - mix) + np.asarray(look.bract_tip) * mix
+    base = np.broadcast_to(np.asarray(look.bract_base, np.float64), (len(flaps), 3))
+    if look.blush_amount > 0:
+        w = blush_weight(look, flaps.alpha, flaps.s)[:, None]
+        base = base * (1 - w) + np.asarray(look.blush) * w
+    col = base[:, None] * (1 - mix[None]) + np.asarray(look.bract_tip) * mix[None]
     inten = (light.ambient + light.diffuse * lam) * (1.0 - under)
-    rgb = np.clip(col[None] * inten[..., None] + glint[..., None], 0.0, 1.0)
+    rgb = np.clip(col * inten[..., None] + glint[..., None], 0.0, 1.0)
     return (rgb * 255.0).astype(np.uint8)
 
 

@@ -35,12 +35,18 @@ REMNANT_RGB = (0.42, 0.30, 0.17)
 def _draw_flaps(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, flaps: Flaps, scene: SceneV2, view: NDArray, code: int) -> None:
     if not len(flaps):
         return
-    cols = flap_colours(flaps, pf.look, scene.light, view).tolist()
+    rgb = flap_colours(flaps, pf.look, scene.light, view)
+    cols = rgb.tolist()
     quads = projected_flap_quads(flaps, scene.camera)
-    for fq, fc in zip(quads, cols):
+    # large fruit: a thin, darker rim on each flap, so overlapping flaps read as separate
+    rims = (rgb.astype(np.int32) * 3 // 4).tolist() if pf.length_px > 150 else None
+    for i, (fq, fc) in enumerate(zip(quads, cols)):
         for q, c in zip(fq, fc):
             cv2.fillPoly(img, [q], c, cv2.LINE_AA, SHIFT)
             cv2.fillPoly(mask, [q], code, cv2.LINE_8, SHIFT)
+        if rims is not None:
+            outline = np.concatenate([fq[:, 0], fq[-1:, 1], fq[::-1, 2]])  # left edge to the tip, back down the right
+            cv2.polylines(img, [outline], False, rims[i][len(fc) // 2], 1, cv2.LINE_AA, SHIFT)
 
 
 def _draw_remnant(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, scene: SceneV2, code: int) -> None:
