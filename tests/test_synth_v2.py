@@ -175,7 +175,8 @@ def test_dataset_and_cli(tmp_path: Path) -> None:
     r = runner.invoke(app, ["synth", str(out), "-n", "4", "-s", "5", "--renderer", "v2", "--label-stages", "all", "-q"])
     assert r.exit_code == 0, r.output
     man = json.loads((out / "manifest.json").read_text())
-    assert man["renderer"] == "v2" and man["label_stages"] == list(STAGES)
+    assert man["renderer"] == "v2" and man["label_stages"] == list(STAGES) and man["unlabelled_fruits"] == 0
+    assert "rendered unlabelled" in r.output
     for name in man["images"]:
         truth = read_truth(out / "truth" / f"{name}.json")
         res = read_labelme(out / "labels" / f"{name}.json", roots=[out])
@@ -192,7 +193,7 @@ def test_unripe_fruit_are_background_for_training(tmp_path: Path) -> None:
     from dfpe.model.sources import load_samples
 
     out = tmp_path / "set"
-    write_dataset(out, 6, seed=41, renderer="v2", progress=False)
+    man = write_dataset(out, 6, seed=41, renderer="v2", progress=False)
     unlabelled = 0
     for s, _ in load_samples(out, progress=False):
         truth = read_truth(out / "truth" / f"{s.image.stem}.json")
@@ -200,7 +201,7 @@ def test_unripe_fruit_are_background_for_training(tmp_path: Path) -> None:
         assert len(s) == len(truth.labelled)
         assert len(s.extra.get("ignore_boxes", [])) == sum(f.ignored for f in truth.fruits)
         assert np.allclose(s.boxes.reshape(-1, 4), np.array([f.box for f in truth.labelled]).reshape(-1, 4), atol=0.01)
-    assert unlabelled > 0
+    assert unlabelled > 0 and man["unlabelled_fruits"] == unlabelled
 
 
 def test_closeup_layout_with_v2() -> None:

@@ -51,7 +51,7 @@ def synth(
     print(
         f"{manifest['count']} images, {manifest['labelled_fruits']} labelled fruits, "
         f"{manifest['ignored_fruits']} ignored (> 50 % occluded) in {out}"
-        + (f" (renderer {renderer}; unripe stages rendered unlabelled: see truth/)" if renderer != "v1" else ""),
+        + (f" (renderer {renderer}; {manifest['unlabelled_fruits']} rendered unlabelled: not of the label stages)" if renderer != "v1" else ""),
         file=sys.stderr,
     )
 

@@ -97,14 +97,15 @@ class _Job:
     label_stages: tuple[str, ...] = ("ripe", "yellow")
 
 
-def _one(job: _Job, index: int) -> tuple[str, int, int]:
+def _one(job: _Job, index: int) -> tuple[str, int, int, int]:
     sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout, job.renderer, job.label_stages)
     write_sample(Path(job.out), sample, job.quality)
     ignored = sum(1 for f in sample.truth.fruits if f.ignored)
-    return sample.name, len(sample.annotation.fruits), ignored
+    unlabelled = sum(1 for f in sample.truth.fruits if f.unlabelled_reason)
+    return sample.name, len(sample.annotation.fruits), ignored, unlabelled
 
 
-def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int]]:
+def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int, int]]:
     if workers <= 1:
         for i in range(count):
             yield _one(job, i)
@@ -159,12 +160,13 @@ def write_dataset(
     tune_malloc()
     job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout, renderer, stages)
     names: list[str] = []
-    labelled = ignored = 0
+    labelled = ignored = unlabelled = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
-    for name, n_lab, n_ign in bar:
+    for name, n_lab, n_ign, n_unl in bar:
         names.append(name)
         labelled += n_lab
         ignored += n_ign
+        unlabelled += n_unl
     manifest = {
         "generator": "dfpe.synth",
         "seed": int(seed),
@@ -180,7 +182,7 @@ def write_dataset(
     if layout != "orchard":  # the default's manifest stays byte-identical to earlier versions'
         manifest = {**manifest, "layout": layout}
     if renderer != "v1":  # likewise: v1 manifests carry no renderer
-        manifest = {**manifest, "renderer": renderer, "label_stages": list(stages)}
+        manifest = {**manifest, "renderer": renderer, "label_stages": list(stages), "unlabelled_fruits": unlabelled}
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     return manifest
 
