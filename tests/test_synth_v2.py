@@ -258,3 +258,13 @@ def test_camera_effects_do_what_they_say() -> None:
     assert not np.array_equal(jpg, img) and abs(float(jpg[..., 0].mean()) - 220) < 8  # colours survive the round trip
     shifted = apply_effects(img, replace(none, hue_shift=10.0), rng)
     assert not np.array_equal(shifted, img)
+
+
+def test_v2_workers_write_the_same_files(tmp_path: Path) -> None:
+    one, two = tmp_path / "one", tmp_path / "two"
+    m1 = write_dataset(one, 4, seed=9, size="mixed", renderer="v2", progress=False)
+    m2 = write_dataset(two, 4, seed=9, size="mixed", renderer="v2", progress=False, workers=2)
+    assert m1 == m2
+    for sub in ("images", "labels", "truth"):
+        for p in sorted((one / sub).iterdir()):
+            assert p.read_bytes() == (two / sub / p.name).read_bytes(), f"{sub}/{p.name}"

@@ -1,7 +1,9 @@
 """Synthetic orchard renderer with ground-truth 3D pose (issue 3).
 
 ``render_sample(seed, index, ...)`` renders one image with its labels and ground truth;
-``write_dataset(out, count, seed, ...)`` writes a folder of them.
+``write_dataset(out, count, seed, ...)`` writes a folder of them. ``renderer="v1"`` (the
+default, what every seed always rendered) or ``"v2"`` (issue 14: 3D bracts, ripeness
+stages, cladodes, posts, more backdrops, camera effects; ``render_v2.py`` and friends).
 """
 
 from __future__ import annotations

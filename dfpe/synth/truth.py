@@ -7,6 +7,10 @@ navel toward the camera). Each is given twice: relative to the optical axis (the
 frame) and relative to the viewing ray through the fruit's centre (``*_ray``), which is
 what the geometry measures from one fruit's silhouette. For the orthographic camera the
 two coincide.
+
+Renderer v2 adds, per fruit, ``ripeness``, ``body_box``, ``label_box``, ``remnant`` and
+``unlabelled_reason``, and per image ``renderer``, ``label_stages`` and ``effects``; these
+keys are left out of files where unset, so v1 files are what they always were.
 """
 
 from __future__ import annotations
