@@ -268,3 +268,14 @@ def test_v2_workers_write_the_same_files(tmp_path: Path) -> None:
     for sub in ("images", "labels", "truth"):
         for p in sorted((one / sub).iterdir()):
             assert p.read_bytes() == (two / sub / p.name).read_bytes(), f"{sub}/{p.name}"
+
+
+def test_backdrop_families_can_be_held_out(tmp_path: Path) -> None:
+    only = [render_sample(5, i, renderer="v2", backdrops="lab,table") for i in range(6)]
+    assert {s.truth.background for s in only} <= {"lab", "table"}
+    man = write_dataset(tmp_path / "sky", 2, 5, renderer="v2", backdrops="sky", progress=False)
+    assert man["backdrops"] == ["sky"] and all(read_truth(p).background == "sky" for p in (tmp_path / "sky" / "truth").iterdir())
+    with pytest.raises(ValueError, match="backdrops"):
+        render_sample(5, 0, renderer="v2", backdrops="moon")
+    r = runner.invoke(app, ["synth", str(tmp_path / "bad"), "-n", "1", "--backdrops", "sky"])  # v1 has no families
+    assert r.exit_code != 0 and not (tmp_path / "bad").exists()

@@ -21,6 +21,7 @@ def synth(
     layout: Annotated[str, typer.Option(help="'orchard' (scenes of several fruits) or 'closeup' (one fruit filling 40-90 % of the frame, possibly cut by its border).")] = "orchard",
     renderer: Annotated[str, typer.Option(help="'v1' (the default: what every seed always rendered) or 'v2' (3D bracts, ripeness stages, cladodes, posts, eight backdrop families, camera effects, domain randomisation).")] = "v1",
     label_stages: Annotated[str, typer.Option("--label-stages", help="v2: ripeness stages that get labels: 'mature' (ripe and the yellow variety, the paper's convention), 'all', or a comma list of unripe,turning,ripe,yellow. The others are rendered as unlabelled background.")] = "mature",
+    backdrops: Annotated[str | None, typer.Option("--backdrops", help="v2: backdrop families to draw from, a comma list of sky,soil,canopy,grass,net,table,lab,texture (default: all). Hold a style out by rendering training without it and a test set with it alone.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Render dragon fruit in orchard scenes with LabelMe labels and ground-truth 3D pose."""
@@ -44,9 +45,16 @@ def synth(
         parse_label_stages(label_stages)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--label-stages") from None
+    from dfpe.synth.backdrop_v2 import parse_backdrops
+
+    try:
+        if parse_backdrops(backdrops) is not None and renderer == "v1":
+            raise ValueError("only --renderer v2 draws from backdrop families")
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--backdrops") from None
     manifest = write_dataset(
         out, count, seed, size=parsed, camera=camera, fov_deg=fov, progress=not quiet, workers=workers, quality=quality, layout=layout,
-        renderer=renderer, label_stages=label_stages,
+        renderer=renderer, label_stages=label_stages, backdrops=backdrops,
     )
     print(
         f"{manifest['count']} images, {manifest['labelled_fruits']} labelled fruits, "

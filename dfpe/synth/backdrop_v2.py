@@ -23,6 +23,18 @@ FAMILIES = ("sky", "soil", "canopy", "grass", "net", "table", "lab", "texture")
 INDOOR = ("table", "lab")
 
 
+def parse_backdrops(text: str | None) -> tuple[str, ...] | None:
+    """None or 'all' → None (every family); else a comma list of ``FAMILIES`` (a held-out
+    style is rendered by giving the others to training and it alone to the test set)."""
+    if text is None or text.strip().lower() == "all":
+        return None
+    parts = tuple(p.strip().lower() for p in text.split(",") if p.strip())
+    bad = [p for p in parts if p not in FAMILIES]
+    if not parts or bad:
+        raise ValueError(f"backdrops = {text!r}: expected 'all' or a comma list of {', '.join(FAMILIES)}")
+    return tuple(f for f in FAMILIES if f in parts)
+
+
 def backdrop(rng: np.random.Generator, kind: str, h: int, w: int, brightness: float) -> U8:
     """One of ``FAMILIES``, h×w×3 RGB."""
     if kind in ("sky", "soil", "canopy"):

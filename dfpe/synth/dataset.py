@@ -95,10 +95,11 @@ class _Job:
     layout: str = "orchard"
     renderer: str = "v1"
     label_stages: tuple[str, ...] = ("ripe", "yellow")
+    backdrops: tuple[str, ...] | None = None
 
 
 def _one(job: _Job, index: int) -> tuple[str, int, int, int]:
-    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout, job.renderer, job.label_stages)
+    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout, job.renderer, job.label_stages, job.backdrops)
     write_sample(Path(job.out), sample, job.quality)
     ignored = sum(1 for f in sample.truth.fruits if f.ignored)
     unlabelled = sum(1 for f in sample.truth.fruits if f.unlabelled_reason)
@@ -127,11 +128,13 @@ def write_dataset(
     layout: str = "orchard",
     renderer: str = "v1",
     label_stages: str = "mature",
+    backdrops: str | None = None,
 ) -> dict:
     """Render ``count`` images into ``out``; returns the manifest (also written last).
     ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame).
     ``renderer``: "v1" (default) or "v2"; ``label_stages`` (v2): which ripeness stages
-    are labelled ("mature": ripe and the yellow variety; "all"; or a comma list)."""
+    are labelled ("mature": ripe and the yellow variety; "all"; or a comma list);
+    ``backdrops`` (v2): a comma list of backdrop families to draw from (None: all)."""
     from tqdm import tqdm
 
     if count < 0:
@@ -151,6 +154,11 @@ def write_dataset(
     if renderer not in RENDERERS:
         raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
     stages = parse_label_stages(label_stages)
+    from .backdrop_v2 import parse_backdrops
+
+    fams = parse_backdrops(backdrops)
+    if renderer == "v1" and fams is not None:
+        raise ValueError("backdrops: only renderer v2 draws from backdrop families")
     out = Path(out)
     for sub in ("images", "labels", "truth"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -158,7 +166,7 @@ def write_dataset(
     if stale.exists():
         stale.unlink()  # the folder is incomplete until this run's manifest lands
     tune_malloc()
-    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout, renderer, stages)
+    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout, renderer, stages, fams)
     names: list[str] = []
     labelled = ignored = unlabelled = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
@@ -183,6 +191,8 @@ def write_dataset(
         manifest = {**manifest, "layout": layout}
     if renderer != "v1":  # likewise: v1 manifests carry no renderer
         manifest = {**manifest, "renderer": renderer, "label_stages": list(stages), "unlabelled_fruits": unlabelled}
+        if fams is not None:
+            manifest["backdrops"] = list(fams)
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     return manifest
 

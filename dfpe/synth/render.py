@@ -269,6 +269,7 @@ def render_sample(
     layout: str = "orchard",
     renderer: str = "v1",
     label_stages: str | tuple[str, ...] = "mature",
+    backdrops: str | tuple[str, ...] | None = None,
 ) -> SynthSample:
     """Image ``index`` of the set made with ``seed``: a pure function of its arguments.
 
@@ -278,7 +279,8 @@ def render_sample(
     most of the frame; the default renders what every seed always rendered.
     ``renderer``: "v1" (the default: what every seed always rendered) or "v2" (3D bracts,
     ripeness stages, cladodes, more backdrops, camera effects); ``label_stages`` (v2 only):
-    which ripeness stages get labels ("mature", "all" or a comma list or tuple of stages).
+    which ripeness stages get labels ("mature", "all" or a comma list or tuple of stages);
+    ``backdrops`` (v2 only): the backdrop families to draw from (None: all).
     """
     if renderer not in RENDERERS:
         raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
@@ -294,6 +296,9 @@ def render_sample(
         from .scene_v2 import sample_scene_v2
 
         stages = parse_label_stages(label_stages) if isinstance(label_stages, str) else parse_label_stages(",".join(label_stages))
-        return render_scene_v2(sample_scene_v2(cam, rng, layout), rng, name, seed, index, f"../images/{name}.jpg", stages)
+        from .backdrop_v2 import parse_backdrops
+
+        fams = parse_backdrops(backdrops if backdrops is None or isinstance(backdrops, str) else ",".join(backdrops))
+        return render_scene_v2(sample_scene_v2(cam, rng, layout, fams), rng, name, seed, index, f"../images/{name}.jpg", stages)
     scene = sample_scene(cam, rng, layout)
     return render_scene(scene, rng, name, seed, index, f"../images/{name}.jpg")

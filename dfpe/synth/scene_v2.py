@@ -173,12 +173,15 @@ def place_fruit_v2(camera: Camera, rng: np.random.Generator, lo: float, hi: floa
     return PlacedFruitV2(spec, look, flaps, remnant, body, label, box, stem, navel, centre_px, L, attach)
 
 
-def sample_scene_v2(camera: Camera, rng: np.random.Generator, layout: str = "orchard") -> SceneV2:
+def sample_scene_v2(camera: Camera, rng: np.random.Generator, layout: str = "orchard", backdrops: tuple[str, ...] | None = None) -> SceneV2:
+    """``backdrops``: the families to draw from (None: all of ``FAMILIES``, by ``FAMILY_P``)."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout = {layout!r} is not one of {LAYOUTS}")
     w, h = camera.width, camera.height
     light = sample_light(rng)
-    kind = FAMILIES[int(rng.choice(len(FAMILIES), p=[FAMILY_P[f] for f in FAMILIES]))]
+    fams = FAMILIES if backdrops is None else tuple(backdrops)
+    weights = np.array([FAMILY_P[f] for f in fams])
+    kind = fams[int(rng.choice(len(fams), p=weights / weights.sum()))]
     indoor = kind in INDOOR
     bright = {"weak": 0.7, "moderate": 0.95, "strong": 1.12}[light.strength] * (1.1 if light.direction == "back" else 1.0)
     scene = SceneV2(camera, kind, bright, light, sample_effects(rng, w, h))
