@@ -160,3 +160,24 @@ def draw_distractors(img: U8, rng: np.random.Generator, count: int) -> None:
         else:
             p1 = (c[0] + int(size * rng.uniform(0.5, 2)), c[1] + int(size * rng.uniform(0.2, 1)))
             cv2.rectangle(img, c, p1, col, -1)
+
+
+def draw_pot(img: U8, x: float, y: float, size: float, gain: float, rng: np.random.Generator) -> None:
+    """A nursery pot: a black or terracotta trapezoid with a lit rim, standing at (x, y)."""
+    col = (0.08, 0.08, 0.08) if rng.random() < 0.6 else (0.62, 0.33, 0.2)
+    top, bottom, height = size, size * 0.75, size * 0.9
+    poly = np.array([[x - top / 2, y - height], [x + top / 2, y - height], [x + bottom / 2, y], [x - bottom / 2, y]])
+    cv2.fillPoly(img, [_fix(poly)], _rgb(col, gain), cv2.LINE_AA, SHIFT)
+    cv2.polylines(img, [_fix(poly[:2])], False, _rgb(np.asarray(col) + 0.15, gain * 1.2), max(1, int(size * 0.06)), cv2.LINE_AA, SHIFT)
+
+
+def draw_person(img: U8, x: float, y: float, height: float, gain: float, rng: np.random.Generator) -> None:
+    """A worker in the rows, out of focus: head, torso, legs in random clothing colours."""
+    skin = np.array([0.75, 0.55, 0.42]) * rng.uniform(0.5, 1.1)
+    shirt, trousers = rng.uniform(0.1, 0.9, 3), rng.uniform(0.05, 0.5, 3)
+    hd = height * 0.13
+    cv2.ellipse(img, (int(x), int(y - height + hd / 2)), (int(hd * 0.4), int(hd / 2)), 0, 0, 360, _rgb(skin, gain), -1, cv2.LINE_AA)
+    cv2.rectangle(img, (int(x - height * 0.12), int(y - height + hd)), (int(x + height * 0.12), int(y - height * 0.45)), _rgb(shirt, gain), -1)
+    cv2.rectangle(img, (int(x - height * 0.1), int(y - height * 0.45)), (int(x + height * 0.1), int(y)), _rgb(trousers, gain), -1)
+    if rng.random() < 0.5:  # a hat
+        cv2.ellipse(img, (int(x), int(y - height + hd * 0.2)), (int(hd * 0.9), int(hd * 0.18)), 0, 0, 360, _rgb((0.8, 0.75, 0.55), gain), -1, cv2.LINE_AA)

@@ -76,6 +76,11 @@ def _compose(scene: SceneV2, rng: np.random.Generator) -> tuple[U8, NDArray[np.i
     far_gain = scene.bg_brightness * (0.75 if scene.light.direction == "back" else 0.95)
     for x, pw, top, ring in scene.posts:
         backdrop_v2.draw_post(small, x * hw / w, pw * hw / w, top * hh / h, far_gain, rng, ring)
+    k = hw / w
+    for x, y, ph in scene.people:
+        backdrop_v2.draw_person(small, x * k, y * k, ph * k, far_gain, rng)
+    for x, y, size in scene.pots:
+        backdrop_v2.draw_pot(small, x * k, y * k, size * k, far_gain, rng)
     for br in scene.far_branches:
         backdrop_v2.draw_cladode(small, br.centre * (hw / w), br.width * (hw / w), br.colour, far_gain * 0.85, br.scallops, areoles=False)
     for p0, p1, sag in scene.wires:

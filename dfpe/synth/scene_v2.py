@@ -51,6 +51,8 @@ P_REMNANT = {"unripe": 0.35, "turning": 0.25, "ripe": 0.08, "yellow": 0.08}
 P_POSTS = 0.4
 P_WIRES = 0.3
 P_DISTRACTORS = 0.2
+P_POTS = 0.15
+P_PEOPLE = 0.08
 #: Backdrop family weights (``texture`` is domain randomisation).
 FAMILY_P = {"sky": 0.16, "soil": 0.14, "canopy": 0.18, "grass": 0.12, "net": 0.1, "table": 0.1, "lab": 0.08, "texture": 0.12}
 
@@ -82,6 +84,8 @@ class SceneV2:
     posts: list[tuple[float, float, float, bool]] = field(default_factory=list)  #: x, width, top, ring
     wires: list[tuple[F64, F64, float]] = field(default_factory=list)
     distractors: int = 0
+    pots: list[tuple[float, float, float]] = field(default_factory=list)  #: x, y (bottom), size
+    people: list[tuple[float, float, float]] = field(default_factory=list)  #: x, y (feet), height
     fruits: list[PlacedFruitV2] = field(default_factory=list)
     occluders: list[Occluder] = field(default_factory=list)
 
@@ -195,6 +199,11 @@ def sample_scene_v2(camera: Camera, rng: np.random.Generator, layout: str = "orc
         if rng.random() < P_POSTS:
             for _ in range(int(rng.integers(1, 4))):
                 scene.posts.append((float(rng.uniform(0, w)), float(rng.uniform(0.02, 0.08) * w), float(rng.uniform(-0.1, 0.5) * h), bool(rng.random() < 0.5)))
+        if kind in ("sky", "soil", "grass") and rng.random() < P_POTS:  # a nursery: pots standing on the ground
+            for _ in range(int(rng.integers(1, 6))):
+                scene.pots.append((float(rng.uniform(0, w)), float(rng.uniform(0.6, 1.05) * h), float(rng.uniform(0.05, 0.15) * min(w, h))))
+        if rng.random() < P_PEOPLE:
+            scene.people.append((float(rng.uniform(0, w)), float(rng.uniform(0.7, 1.1) * h), float(rng.uniform(0.3, 0.8) * h)))
         if rng.random() < P_WIRES:
             for _ in range(int(rng.integers(1, 4))):
                 y0, y1 = rng.uniform(0, h, 2)
