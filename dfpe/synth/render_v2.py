@@ -53,11 +53,9 @@ def _draw_remnant(img: U8, mask: NDArray[np.int16], pf: PlacedFruitV2, scene: Sc
     pts, width = pf.remnant  # type: ignore[misc]
     cam = scene.camera
     px = cam.project(pts)
-    c = np.asarray(pf.spec.centre)
     scale = pf.length_px / (2 * pf.spec.A)  # pixels per world unit at the fruit
     wpx = max(1.0, width * scale)
     gain = scene.light.ambient + scene.light.diffuse * 0.5
-    del c
     for i in range(len(px) - 1):
         t = i / (len(px) - 1)
         th = max(1, int(round(wpx * (1.0 - 0.5 * t))))

@@ -30,7 +30,6 @@ from .scene import (
     YAW_MAX_DEG,
     Branch,
     Occluder,
-    _green,
     _overlap,
     _sizes,
     rotate_z_to,
@@ -256,4 +255,4 @@ def sample_scene_v2(camera: Camera, rng: np.random.Generator, layout: str = "orc
     return scene
 
 
-__all__ = ["SceneV2", "PlacedFruitV2", "sample_scene_v2", "STAGE_P", "_green"]
+__all__ = ["SceneV2", "PlacedFruitV2", "sample_scene_v2", "place_fruit_v2", "STAGE_P", "FAMILY_P"]
