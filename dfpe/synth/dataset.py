@@ -93,16 +93,20 @@ class _Job:
     fov_deg: float
     quality: int
     layout: str = "orchard"
+    renderer: str = "v1"
+    label_stages: tuple[str, ...] = ("ripe", "yellow")
+    backdrops: tuple[str, ...] | None = None
 
 
-def _one(job: _Job, index: int) -> tuple[str, int, int]:
-    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout)
+def _one(job: _Job, index: int) -> tuple[str, int, int, int]:
+    sample = render_sample(job.seed, index, size_for(job.size, job.seed, index), job.camera, job.fov_deg, job.layout, job.renderer, job.label_stages, job.backdrops)
     write_sample(Path(job.out), sample, job.quality)
     ignored = sum(1 for f in sample.truth.fruits if f.ignored)
-    return sample.name, len(sample.annotation.fruits), ignored
+    unlabelled = sum(1 for f in sample.truth.fruits if f.unlabelled_reason)
+    return sample.name, len(sample.annotation.fruits), ignored, unlabelled
 
 
-def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int]]:
+def _run(job: _Job, count: int, workers: int) -> Iterator[tuple[str, int, int, int]]:
     if workers <= 1:
         for i in range(count):
             yield _one(job, i)
@@ -122,9 +126,15 @@ def write_dataset(
     workers: int = 1,
     quality: int = 90,
     layout: str = "orchard",
+    renderer: str = "v1",
+    label_stages: str = "mature",
+    backdrops: str | None = None,
 ) -> dict:
     """Render ``count`` images into ``out``; returns the manifest (also written last).
-    ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame)."""
+    ``layout``: "orchard" (default) or "closeup" (one fruit filling most of the frame).
+    ``renderer``: "v1" (default) or "v2"; ``label_stages`` (v2): which ripeness stages
+    are labelled ("mature": ripe and the yellow variety; "all"; or a comma list);
+    ``backdrops`` (v2): a comma list of backdrop families to draw from (None: all)."""
     from tqdm import tqdm
 
     if count < 0:
@@ -138,6 +148,17 @@ def write_dataset(
 
     if layout not in LAYOUTS:
         raise ValueError(f"layout = {layout!r} is not one of {LAYOUTS}")
+    from .fruit_v2 import parse_label_stages
+    from .render import RENDERERS
+
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
+    stages = parse_label_stages(label_stages)
+    from .backdrop_v2 import parse_backdrops
+
+    fams = parse_backdrops(backdrops)
+    if renderer == "v1" and fams is not None:
+        raise ValueError("backdrops: only renderer v2 draws from backdrop families")
     out = Path(out)
     for sub in ("images", "labels", "truth"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -145,14 +166,15 @@ def write_dataset(
     if stale.exists():
         stale.unlink()  # the folder is incomplete until this run's manifest lands
     tune_malloc()
-    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout)
+    job = _Job(str(out), int(seed), size, camera, float(fov_deg), int(quality), layout, renderer, stages, fams)
     names: list[str] = []
-    labelled = ignored = 0
+    labelled = ignored = unlabelled = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
-    for name, n_lab, n_ign in bar:
+    for name, n_lab, n_ign, n_unl in bar:
         names.append(name)
         labelled += n_lab
         ignored += n_ign
+        unlabelled += n_unl
     manifest = {
         "generator": "dfpe.synth",
         "seed": int(seed),
@@ -167,6 +189,10 @@ def write_dataset(
     }
     if layout != "orchard":  # the default's manifest stays byte-identical to earlier versions'
         manifest = {**manifest, "layout": layout}
+    if renderer != "v1":  # likewise: v1 manifests carry no renderer
+        manifest = {**manifest, "renderer": renderer, "label_stages": list(stages), "unlabelled_fruits": unlabelled}
+        if fams is not None:
+            manifest["backdrops"] = list(fams)
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     return manifest
 
