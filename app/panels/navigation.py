@@ -18,7 +18,7 @@ class NavigationPanel(Panel):
         self.where = self.gui.add_markdown("…")
         self.error = self.gui.add_html("", visible=False)
         self.go = self.group("Go to", {"◀ Prev (A)": "prev", "Next ▶ (D)": "next", "Unlabelled ▶ (U)": "next_todo"})
-        self.jump = self.gui.add_text("Jump to", initial_value="", hint="an index in the filter, or part of a file name")
+        self.jump = self.gui.add_text("Jump to", initial_value="", hint="a position (12, #12) or a file name or part of one (000025); Enter jumps")
         self.button("Go", lambda: s.jump(self.jump.value))
         self.filter = self.gui.add_dropdown("Filter", FILTERS, initial_value="all")
         self.filter.on_update(s.handler(lambda e: s.set_filter(self.filter.value)))

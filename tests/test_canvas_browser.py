@@ -1,0 +1,186 @@
+"""The canvas a labeller works in, in a real chromium: zoom to the cursor, framing, the view
+that comes back on ``V``, resuming after a reload, Jump, and hotkeys after a dropdown.
+
+Assertions read the server's view of the browser's camera (``session.camera()``) and the
+pixels of screenshots (artifacts/app/canvas_*.png).
+"""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+import pytest
+
+from app.view import image_to_screen, screen_scale, screen_to_image
+
+from .app_harness import ARTIFACTS, app_and_browser, wait_for
+from .test_app_browser import VIEWPORT, canvas_box, clear_notifications, field, open_as, to_page
+
+pytestmark = pytest.mark.browser
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    with app_and_browser(tmp_path_factory.mktemp("canvas")) as e:
+        yield e
+
+
+def shot(page, name: str) -> np.ndarray:
+    """Save a screenshot and return it as an RGB array (page CSS pixels at this viewport)."""
+    from PIL import Image
+
+    png = page.screenshot(path=str(ARTIFACTS / f"canvas_{name}.png"))
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def settled(session, quiet: float = 0.35, timeout: float = 10.0):
+    """The camera once the browser has stopped moving it (wheel dolly is smoothed over ~50 ms)."""
+    deadline = time.monotonic() + timeout
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        cam = session.camera()
+        key = (tuple(np.round(cam.position, 4)), cam.width, cam.height)
+        if key != last:
+            last, since = key, time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            return cam
+        time.sleep(0.02)
+    return session.camera()
+
+
+def under(page, session, xy: tuple[float, float]) -> tuple[float, float]:
+    """The image pixel under page pixel ``xy`` in the server's view of the camera."""
+    box = canvas_box(page)
+    return screen_to_image(((xy[0] - box["x"]) / box["width"], (xy[1] - box["y"]) / box["height"]), session.camera())
+
+
+def test_wheel_zooms_toward_the_cursor(env):
+    page, s = open_as(env, "zoomer")
+    wait_for(lambda: page.evaluate("() => !!(window.__dfpe && window.__dfpe.zoomToCursor)"),
+             what="the browser's zoom-to-cursor switch")
+    s.run(lambda: s.reset_view())
+    settled(s)
+    w, h = s.image.width, s.image.height
+    target = (0.18 * w, 0.22 * h)  # far from the view centre
+    xy = to_page(page, s, *target)
+    page.mouse.move(*xy)
+    scale0 = screen_scale(s.camera())
+    times = []
+    for step in (-100, -100, -100, -100, -100, 100):
+        before = s.camera().position.copy()
+        t0 = time.perf_counter()
+        page.mouse.wheel(0, step)
+        wait_for(lambda: np.abs(s.camera().position - before).max() > 1e-6, what="the camera to move")
+        times.append(time.perf_counter() - t0)
+        cam = settled(s)
+        u, v = under(page, s, xy)
+        # the image point under the pointer stays under it (1 image px here is < 1 screen px)
+        assert abs(u - target[0]) <= 2.0 and abs(v - target[1]) <= 2.0, (step, (u, v), target)
+    scale1 = screen_scale(cam)
+    assert scale1 > 1.3 * scale0, (scale0, scale1)  # it did zoom in
+    shot(page, "zoomed_at_cursor")
+    print(f"wheel step → server camera update: median {1000 * float(np.median(times)):.0f} ms, "
+          f"max {1000 * max(times):.0f} ms over {len(times)} steps")
+    env["page"], env["s"] = page, s
+
+
+def test_v_frames_like_the_initial_view(env):
+    page, s = env["page"], env["s"]
+    s.run(lambda: s.reset_view())
+    first = settled(s)
+    img0 = shot(page, "fit_first")
+    # zoom and pan about, then V
+    page.mouse.move(300, 300)
+    for _ in range(4):
+        page.mouse.wheel(0, -150)
+        time.sleep(0.1)
+    page.mouse.move(200, 200)
+    settled(s)
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    page.keyboard.press("v")
+    again = settled(s)
+    assert np.allclose(again.position, first.position, rtol=2e-3, atol=0.5), (first.position, again.position)
+    img1 = shot(page, "fit_after_v")
+    box = canvas_box(page)
+    x0, x1 = int(box["x"] + 20), int(box["x"] + box["width"] - 460)  # left of the control panel
+    diff = np.abs(img0[100:-100, x0:x1].astype(int) - img1[100:-100, x0:x1].astype(int)).mean()
+    assert diff < 4.0, diff  # the same picture, not a closer one
+
+
+def test_g_frames_the_selected_fruit(env):
+    page, s = env["page"], env["s"]
+    from dfpe.schema import Box, Fruit, Orientation
+
+    w, h = s.image.width, s.image.height
+    box = Box(x1=0.05 * w, y1=0.65 * h, x2=0.20 * w, y2=0.80 * h)
+    s.run(lambda: s.commit([*s.fruits, Fruit(box=box, orientation=Orientation.front)], select=len(s.fruits)))
+    s.worker.idle()
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    page.keyboard.press("g")
+    cam = wait_for(lambda: screen_scale(s.camera()) > 2.0 and s.camera(), what="the camera framing the fruit")
+    cam = settled(s)
+    cbox = canvas_box(page)
+    free_w = cbox["width"] - 430  # the canvas left of the control panel
+    cx, cy = image_to_screen((box.x1 + box.x2) / 2, (box.y1 + box.y2) / 2, cam)
+    assert abs(cx * cbox["width"] - free_w / 2) <= 4 and abs(cy * cbox["height"] - cbox["height"] / 2) <= 4, (cx, cy)
+    left, _ = image_to_screen(box.x1, box.y1, cam)
+    right, _ = image_to_screen(box.x2, box.y2, cam)
+    fill = (right - left) * cbox["width"] / free_w
+    _, top = image_to_screen(box.x1, box.y1, cam)
+    _, bottom = image_to_screen(box.x2, box.y2, cam)
+    fill = max(fill, (bottom - top))
+    assert 0.5 <= fill <= 0.7, fill
+    s.worker.idle()
+    img = shot(page, "framed_fruit")
+    # the selected box's yellow outline is drawn where the camera says its left edge is
+    ex = int(cbox["x"] + left * cbox["width"])
+    ey = int(cbox["y"] + cbox["height"] / 2)
+    patch = img[ey - 20: ey + 20, ex - 3: ex + 4].reshape(-1, 3).astype(int)
+    yellow = (patch[:, 0] > 200) & (patch[:, 1] > 190) & (patch[:, 2] < 140)
+    assert yellow.sum() >= 10, patch[:10]
+    s.run(lambda: s.commit(s.fruits[:-1]))
+    s.worker.idle()
+
+
+def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
+    page, s = env["page"], env["s"]
+    want = next(r for r in env["app"].app.project.page("all", None, 0, 100) if "000025" in r.name)
+    index = env["app"].app.project.index_of(want.id, "all", None)
+    assert index + 1 != 25  # "000025" as a position would be another image (or none)
+    clear_notifications(page)
+    jump = field(page, "Jump to")
+    jump.fill("000025")
+    jump.press("Enter")
+    wait_for(lambda: s.image.id == want.id, what="Enter in Jump to reaching image 000025")
+    s.worker.idle()
+    page.reload()
+    app = env["app"]
+    s2 = wait_for(lambda: next(x for x in app.sessions() if x is not s and x.annotator == "zoomer"
+                               and x.image is not None), what="the reloaded session")
+    s2.worker.idle()
+    assert s2.image.id == want.id, (s2.image.name, want.name)
+    nav = next(p for p in s2.panels if type(p).__name__ == "NavigationPanel")
+    wait_for(lambda: want.name in page.locator("body").inner_text(), what="the image name on the page")
+    assert want.name in nav.where.content
+    env["s"] = s2
+
+
+def test_hotkeys_work_after_the_filter_dropdown(env):
+    page, s = env["page"], env["s"]
+    nav = next(p for p in s.panels if type(p).__name__ == "NavigationPanel")
+    page.locator(f"[id='{nav.filter._impl.uuid}']").click()
+    page.get_by_role("option", name="done", exact=True).click()
+    wait_for(lambda: s.filter == "done", what="filter 'done' chosen")
+    page.locator(f"[id='{nav.filter._impl.uuid}']").click()
+    page.get_by_role("option", name="all", exact=True).click()
+    wait_for(lambda: s.filter == "all", what="filter 'all' chosen again")
+    s.worker.idle()
+    first = s.image.id
+    time.sleep(0.2)
+    page.keyboard.press("d")  # no click on the canvas first: the dropdown must have let go
+    wait_for(lambda: s.image.id != first, timeout=5, what="D stepping to the next image after the dropdown")
+    assert nav.filter.value == "all"
