@@ -56,10 +56,19 @@ def under(page, session, xy: tuple[float, float]) -> tuple[float, float]:
     return screen_to_image(((xy[0] - box["x"]) / box["width"], (xy[1] - box["y"]) / box["height"]), session.camera())
 
 
+def tab(env):
+    """The module's one tab (opened by the first test that needs it)."""
+    if "page" not in env:
+        env["page"], env["s"] = open_as(env, "zoomer")
+        try:  # the browser-side helpers arrive just after the first image
+            env["page"].wait_for_function("() => !!(window.__dfpe && window.__dfpe.zoomToCursor)", timeout=5000)
+        except Exception:  # noqa: BLE001 - the behaviour is what the tests check
+            pass
+    return env["page"], env["s"]
+
+
 def test_wheel_zooms_toward_the_cursor(env):
-    page, s = open_as(env, "zoomer")
-    wait_for(lambda: page.evaluate("() => !!(window.__dfpe && window.__dfpe.zoomToCursor)"),
-             what="the browser's zoom-to-cursor switch")
+    page, s = tab(env)
     s.run(lambda: s.reset_view())
     settled(s)
     w, h = s.image.width, s.image.height
@@ -83,11 +92,10 @@ def test_wheel_zooms_toward_the_cursor(env):
     shot(page, "zoomed_at_cursor")
     print(f"wheel step → server camera update: median {1000 * float(np.median(times)):.0f} ms, "
           f"max {1000 * max(times):.0f} ms over {len(times)} steps")
-    env["page"], env["s"] = page, s
 
 
 def test_v_frames_like_the_initial_view(env):
-    page, s = env["page"], env["s"]
+    page, s = tab(env)
     s.run(lambda: s.reset_view())
     first = settled(s)
     img0 = shot(page, "fit_first")
@@ -111,7 +119,7 @@ def test_v_frames_like_the_initial_view(env):
 
 
 def test_g_frames_the_selected_fruit(env):
-    page, s = env["page"], env["s"]
+    page, s = tab(env)
     from dfpe.schema import Box, Fruit, Orientation
 
     w, h = s.image.width, s.image.height
@@ -147,7 +155,7 @@ def test_g_frames_the_selected_fruit(env):
 
 
 def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
-    page, s = env["page"], env["s"]
+    page, s = tab(env)
     want = next(r for r in env["app"].app.project.page("all", None, 0, 100) if "000025" in r.name)
     index = env["app"].app.project.index_of(want.id, "all", None)
     assert index + 1 != 25  # "000025" as a position would be another image (or none)
@@ -170,7 +178,7 @@ def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
 
 
 def test_hotkeys_work_after_the_filter_dropdown(env):
-    page, s = env["page"], env["s"]
+    page, s = tab(env)
     nav = next(p for p in s.panels if type(p).__name__ == "NavigationPanel")
     page.locator(f"[id='{nav.filter._impl.uuid}']").click()
     page.get_by_role("option", name="done", exact=True).click()
