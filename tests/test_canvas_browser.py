@@ -192,3 +192,110 @@ def test_hotkeys_work_after_the_filter_dropdown(env):
     page.keyboard.press("d")  # no click on the canvas first: the dropdown must have let go
     wait_for(lambda: s.image.id != first, timeout=5, what="D stepping to the next image after the dropdown")
     assert nav.filter.value == "all"
+
+
+def scene_to_page(page, cam, p: np.ndarray) -> np.ndarray:
+    """Page pixels of scene points (n, 3) through the server's view of the camera."""
+    import math
+
+    box = canvas_box(page)
+    pc = (np.asarray(p, float) - cam.position) @ cam.rotation()
+    t = math.tan(cam.fov / 2.0)
+    aspect = cam.width / max(cam.height, 1)
+    sx = pc[:, 0] / pc[:, 2] / (2.0 * t * aspect) + 0.5
+    sy = pc[:, 1] / pc[:, 2] / (2.0 * t) + 0.5
+    return np.stack([box["x"] + sx * box["width"], box["y"] + sy * box["height"]], axis=1)
+
+
+def test_pose_overlay_keeps_markers_clear_and_the_spheroid_on_the_photo(env):
+    page, s = tab(env)
+    from dfpe.schema import Box, Fruit, Keypoint, Orientation
+
+    from app.overlay import NAVEL
+
+    w, h = s.image.width, s.image.height
+    # a tilted front fruit near the left edge, far from the view centre
+    f = Fruit(box=Box(x1=0.05 * w, y1=0.30 * h, x2=0.24 * w, y2=0.55 * h), orientation=Orientation.front,
+              stem=Keypoint(x=0.12 * w, y=0.32 * h), navel=Keypoint(x=0.165 * w, y=0.52 * h))
+    keep = list(s.fruits)
+    s.run(lambda: (s.reset_view(), s.commit([*keep, f], select=len(keep))))
+    s.worker.idle()
+    i = len(keep)
+    cam = settled(s)
+    s.run(lambda: s.refresh_fruits())  # markers sized for the settled camera
+    s.worker.idle()
+    time.sleep(0.5)
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    img = shot(page, "pose_visible")
+    # the arrow stops short of the navel: the marker's centre shows the navel's own blue
+    nx, ny = (int(round(c)) for c in to_page(page, s, f.navel.x, f.navel.y))
+    centre = img[ny - 1: ny + 2, nx - 1: nx + 2].reshape(-1, 3)
+    assert like(centre, NAVEL).all(), centre
+    # the spheroid sits on the photo: centred in the image plane, and its front half (the half
+    # the photo does not hide) projects inside the fruit's box
+    sph = s.client.scene.get_handle_by_name(f"/fruits/{i}/pose/spheroid")
+    assert sph is not None and abs(float(sph.position[2])) < 1e-6, sph.position
+    from viser import transforms as tf
+
+    rng = np.random.default_rng(0)
+    unit = rng.normal(size=(4000, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    pts = (unit * np.asarray(sph.scale)) @ tf.SO3(np.asarray(sph.wxyz)).as_matrix().T + np.asarray(sph.position)
+    front = pts[pts[:, 2] <= 0]
+    xy = scene_to_page(page, s.camera(), front)
+    (bx1, by1), (bx2, by2) = to_page(page, s, f.box.x1, f.box.y1), to_page(page, s, f.box.x2, f.box.y2)
+    assert xy[:, 0].min() >= bx1 - 2 and xy[:, 0].max() <= bx2 + 2, (xy[:, 0].min(), xy[:, 0].max(), bx1, bx2)
+    assert xy[:, 1].min() >= by1 - 2 and xy[:, 1].max() <= by2 + 2, (xy[:, 1].min(), xy[:, 1].max(), by1, by2)
+    env["pose_fruit"] = i
+
+
+def like(px: np.ndarray, colour) -> np.ndarray:
+    """Pixels (n, 3) of ``colour``'s hue: the same dominant channel, clearly saturated (the
+    markers are lit spheres, so their shade varies; the photo's sky and leaves do not pass)."""
+    px = px.astype(int)
+    return (px.argmax(axis=1) == int(np.argmax(colour))) & (px.max(axis=1) - px.min(axis=1) > 80)
+
+
+def ring_profile(img: np.ndarray, xy: tuple[float, float], radius: float, colour) -> tuple[float, bool]:
+    """Share of points on a circle round ``xy`` drawn in ``colour``, and whether the centre is."""
+    t = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    xs = np.round(xy[0] + radius * np.cos(t)).astype(int)
+    ys = np.round(xy[1] + radius * np.sin(t)).astype(int)
+    near = like(img[ys, xs], colour)
+    cx, cy = int(round(xy[0])), int(round(xy[1]))
+    c = like(img[cy - 1: cy + 2, cx - 1: cx + 2].reshape(-1, 3), colour)
+    return float(near.mean()), bool(c.all())
+
+
+def test_occluded_keypoints_are_hollow_dashed_rings(env):
+    page, s = tab(env)
+    from app.overlay import NAVEL, STEM
+
+    i = env.get("pose_fruit", len(s.fruits) - 1)
+    s.run(lambda: s.select(i))
+    s.worker.idle()
+    f = s.fruits[i]
+    scale = screen_scale(s.camera())
+    from app.markers import RING_SCALE
+
+    r_px = 7.0 * RING_SCALE  # the selected marker's radius × the ring's, in screen px
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    vis = shot(page, "keypoints_visible")
+    stem_xy = to_page(page, s, f.stem.x, f.stem.y)
+    _, stem_filled = ring_profile(vis, stem_xy, r_px, STEM)
+    assert stem_filled  # a visible stem: a filled red disc
+    page.keyboard.press("1")
+    wait_for(lambda: not s.fruits[i].stem.visible, what="stem occluded (1)")
+    s.worker.idle()
+    time.sleep(0.5)
+    occ = shot(page, "keypoint_stem_occluded")
+    share, filled = ring_profile(occ, stem_xy, r_px, STEM)
+    assert not filled, "an occluded stem must not look like a visible one (filled)"
+    assert 0.2 <= share <= 0.8, share  # a dashed ring: about half the circle drawn
+    _, navel_filled = ring_profile(occ, to_page(page, s, f.navel.x, f.navel.y), r_px, NAVEL)
+    assert navel_filled  # the visible navel next to it is still a filled disc
+    page.keyboard.press("1")
+    wait_for(lambda: s.fruits[i].stem.visible, what="stem visible again")
+    assert scale > 0
