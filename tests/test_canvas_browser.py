@@ -214,9 +214,13 @@ def test_pose_overlay_keeps_markers_clear_and_the_spheroid_on_the_photo(env):
     from app.overlay import NAVEL
 
     w, h = s.image.width, s.image.height
-    # a tilted front fruit near the left edge, far from the view centre
-    f = Fruit(box=Box(x1=0.05 * w, y1=0.30 * h, x2=0.24 * w, y2=0.55 * h), orientation=Orientation.front,
-              stem=Keypoint(x=0.12 * w, y=0.32 * h), navel=Keypoint(x=0.165 * w, y=0.52 * h))
+    # a tilted front fruit under the view's centre (where the old arrow, seen head-on, lay
+    # right over the navel marker)
+    s.run(lambda: s.reset_view())
+    cam0 = settled(s)
+    cu = float(cam0.position[0]) / w
+    f = Fruit(box=Box(x1=(cu - 0.095) * w, y1=0.37 * h, x2=(cu + 0.095) * w, y2=0.62 * h), orientation=Orientation.front,
+              stem=Keypoint(x=(cu - 0.025) * w, y=0.39 * h), navel=Keypoint(x=(cu + 0.02) * w, y=0.59 * h))
     keep = list(s.fruits)
     s.run(lambda: (s.reset_view(), s.commit([*keep, f], select=len(keep))))
     s.worker.idle()
