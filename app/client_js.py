@@ -9,6 +9,7 @@
 * **Hotkeys after a dropdown.** A Mantine dropdown keeps the focus after a choice, so the next
   ``D`` types into it instead of stepping; the script blurs it once an option is chosen.
 * **Enter in "Jump to"** presses the Go button.
+* **Sliders keep their arrow keys** (←/→ would otherwise also step to another image).
 
 Everything is best effort: when a viser upgrade moves what the script looks for, the app
 works as before (centre zoom) and ``window.__dfpe`` says what was found.
@@ -84,6 +85,12 @@ SCRIPT = r"""
     document.body.dispatchEvent(new KeyboardEvent("keydown", {
       key: e.key, code: e.code, shiftKey: e.shiftKey, bubbles: true, cancelable: true }));
   }, true);
+
+  // Arrow keys on a focused slider move the slider, not the image (the hotkeys listen on
+  // <html>; React's slider handler runs at #root, below <body>, so stopping here is between).
+  document.body.addEventListener("keydown", (e) => {
+    if (e.target && e.target.closest && e.target.closest("[role='slider']")) e.stopPropagation();
+  });
 
   // Enter in the "Jump to" box presses Go (after viser's 50 ms input throttle has sent the text).
   document.addEventListener("keydown", (e) => {

@@ -22,6 +22,7 @@ from dfpe.geometry import PoseResult, pose_of_fruits
 from dfpe.schema import Fruit
 
 from . import edits, framing, goto
+from .adjust import ViewAdjust
 from .overlay import DrawOptions, Overlay
 from .view import CameraState, screen_scale
 from .worker import SerialWorker
@@ -69,6 +70,7 @@ class Session:
         # the view
         self._view_size: tuple[int, int] | None = None
         self.canvas = framing.CanvasSize()
+        self.view_adjust = ViewAdjust()
         self.timings: dict[str, list[float]] = {}
         self.overlay = Overlay(client, self._post_drag)
         from .interaction import Interaction
@@ -195,7 +197,7 @@ class Session:
             if rgb.shape[0] <= 0:
                 raise ImageError(row.abs_path, "empty image")
             self._fit_view(row.width, row.height)
-            self.overlay.show_image(rgb, row.width, row.height)
+            self.overlay.show_image(self.view_adjust.apply(rgb), row.width, row.height)
         except ImageError as exc:
             self.image_error = f"{row.path}: {exc.reason}"
             log.warning("client %s: %s", self.client.client_id, self.image_error)
@@ -291,6 +293,14 @@ class Session:
                 return
             w, h = self.image.width, self.image.height
         framing.fit_image(self.client.camera, self.canvas, w, h, VIEW_FOV, PANEL_PX, scale)
+
+    def set_view_adjust(self, adjust: ViewAdjust) -> None:
+        """Show the current photo with new brightness/contrast/gamma (the file is untouched)."""
+        self.view_adjust = adjust
+        if self.image is None or self.image_error:
+            return
+        rgb = self.app.images.get(self.image.abs_path)
+        self.overlay.show_image(adjust.apply(rgb), self.image.width, self.image.height)
 
     def frame_selected(self) -> None:
         """Zoom onto the selected fruit (or proposal) so its keypoints can be placed."""

@@ -304,3 +304,45 @@ def test_occluded_keypoints_are_hollow_dashed_rings(env):
     page.keyboard.press("1")
     wait_for(lambda: s.fruits[i].stem.visible, what="stem visible again")
     assert scale > 0
+
+
+def test_brightness_contrast_gamma_change_the_view_only(env):
+    page, s = tab(env)
+    import hashlib
+
+    from dfpe.imageio import read_image
+
+    s.run(lambda: s.reset_view())
+    settled(s)
+    row = s.image
+    disk = hashlib.sha256(row.abs_path.read_bytes()).hexdigest()
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    before = shot(page, "display_before")
+    title = page.get_by_text("Display", exact=True).first
+    thumb = page.locator("xpath=//label[normalize-space(.)='Gamma']/ancestor::*[.//*[@role='slider']][1]"
+                         "//*[@role='slider']").first
+    if not thumb.is_visible():
+        title.click()  # the folder starts collapsed
+    thumb.focus()
+    for _ in range(8):
+        page.keyboard.press("ArrowRight")  # gamma 1.0 → 1.8
+    wait_for(lambda: s.view_adjust.gamma >= 1.7, what="gamma raised through the slider")
+    s.worker.idle()
+    assert s.image.id == row.id  # the arrow keys moved the slider, not to another image
+    time.sleep(0.8)
+    page.mouse.move(5, 5)
+    after = shot(page, "display_gamma")
+    box = canvas_box(page)
+    (x1, y1), (x2, y2) = to_page(page, s, 0, 0), to_page(page, s, row.width, row.height)
+    x1, y1 = max(int(x1) + 5, int(box["x"])), max(int(y1) + 5, 0)
+    x2, y2 = min(int(x2) - 5, int(box["x"] + box["width"] - 450)), min(int(y2) - 5, after.shape[0])
+    lum0 = before[y1:y2, x1:x2].mean()
+    lum1 = after[y1:y2, x1:x2].mean()
+    assert lum1 > lum0 + 15, (lum0, lum1)  # the shadows lifted on screen
+    # ... and nowhere else: the file, the decoded cache and the stored row are as they were
+    assert hashlib.sha256(row.abs_path.read_bytes()).hexdigest() == disk
+    assert np.array_equal(env["app"].app.images.get(row.abs_path), read_image(row.abs_path)) or row.width > 4096
+    assert env["app"].app.project.image(row.id).sha256 == row.sha256
+    page.get_by_role("button", name="Reset display").click()
+    wait_for(lambda: s.view_adjust.identity, what="the display reset")

@@ -21,6 +21,7 @@ PANEL_MODULES: list[str] = [
     "app.panels.navigation",
     "app.panels.others",
     "app.panels.tools",
+    "app.panels.display",
     "app.panels.pose",
     "app.panels.preannotate",
     "app.panels.train",

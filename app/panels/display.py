@@ -1,0 +1,35 @@
+"""Brightness, contrast and gamma of the photo as shown (view only: the file, the cache and
+the labels are never touched), and what the texture is when the photo is downscaled."""
+
+from __future__ import annotations
+
+from app.adjust import ViewAdjust
+from app.panels.base import Panel
+
+
+class DisplayPanel(Panel):
+    title = "Display"
+    order = 34
+    expand = False
+
+    def build(self) -> None:
+        s = self.s
+        self.brightness = self.gui.add_slider("Brightness", min=-0.5, max=0.5, step=0.05, initial_value=0.0)
+        self.contrast = self.gui.add_slider("Contrast", min=0.5, max=3.0, step=0.1, initial_value=1.0)
+        self.gamma = self.gui.add_slider("Gamma", min=0.3, max=3.0, step=0.1, initial_value=1.0,
+                                         hint="above 1 lifts the shadows")
+        for h in (self.brightness, self.contrast, self.gamma):
+            h.on_update(s.handler(self._changed, key="display"))
+        self.button("Reset display", self.reset)
+        self.note = self.gui.add_markdown("_View only: the image file is never changed._")
+
+    def _changed(self, _e: object = None) -> None:
+        self.s.set_view_adjust(ViewAdjust(float(self.brightness.value), float(self.contrast.value),
+                                          float(self.gamma.value)))
+
+    def reset(self) -> None:
+        self.brightness.value, self.contrast.value, self.gamma.value = 0.0, 1.0, 1.0
+        self.s.set_view_adjust(ViewAdjust())
+
+
+PANEL = DisplayPanel
