@@ -8,7 +8,7 @@
   round trip per wheel step, and the camera still syncs back to the server as before.
 * **Hotkeys after a dropdown.** A Mantine dropdown keeps the focus after a choice, so the next
   ``D`` types into it instead of stepping; the script blurs it once an option is chosen.
-* **Enter in "Jump to"** presses the Go button.
+* **Enter in "Jump to"** presses the Go button (and hands the keyboard back to the hotkeys).
 * **Sliders keep their arrow keys** (←/→ would otherwise also step to another image).
 
 Everything is best effort: when a viser upgrade moves what the script looks for, the app
@@ -102,6 +102,8 @@ SCRIPT = r"""
     }
     if (!label) return;
     e.preventDefault();
+    const input = e.target;
+    setTimeout(() => input.blur(), 130);  // and the hotkeys work at once on the new image
     const go = Array.from(document.querySelectorAll("button")).find((b) => b.textContent.trim() === "Go");
     if (go) setTimeout(() => go.click(), 120);
   }, true);

@@ -346,3 +346,43 @@ def test_brightness_contrast_gamma_change_the_view_only(env):
     assert env["app"].app.project.image(row.id).sha256 == row.sha256
     page.get_by_role("button", name="Reset display").click()
     wait_for(lambda: s.view_adjust.identity, what="the display reset")
+
+
+def test_a_photo_over_the_texture_limit_says_so_and_shows_real_pixels_zoomed_in(env):
+    page, s = tab(env)
+    import cv2
+
+    project = env["app"].app.project
+    folder = env["project"] / "images" / "big"
+    folder.mkdir(parents=True, exist_ok=True)
+    big = np.full((4000, 6000, 3), 128, np.uint8)
+    big[1900:2100, 2900:3100, :] = 0
+    big[1900:2100, 2900:3100:2, :] = 255  # 1-px stripes: the downscaled texture turns them grey
+    cv2.circle(big, (1000, 1000), 400, (200, 60, 160), -1)
+    assert cv2.imwrite(str(folder / "big_stripes.png"), big)
+    project.add_images([folder], progress=False)
+    clear_notifications(page)
+    jump = field(page, "Jump to")
+    jump.fill("big_stripes")
+    jump.press("Enter")
+    wait_for(lambda: s.image is not None and s.image.name == "big_stripes.png", what="the 6000×4000 photo")
+    s.worker.idle()
+    wait_for(lambda: "shown downscaled to 4096×2731 (×0.68)" in page.locator("body").inner_text(),
+             what="the page saying the photo is downscaled")
+    display = next(p for p in s.panels if type(p).__name__ == "DisplayPanel")
+    assert display.detail.rect is None  # fitted: the texture is enough
+    s.run(lambda: s.frame_box((2950.0, 1950.0, 3050.0, 2050.0)))
+    wait_for(lambda: display.detail.rect is not None, what="the full-resolution crop")
+    s.worker.idle()
+    x0, y0, x1, y1 = display.detail.rect
+    assert x0 <= 2950 and y0 <= 1950 and x1 >= 3050 and y1 >= 2050
+    assert np.array_equal(display.detail.handle.image, big[y0:y1, x0:x1, ::-1])  # real pixels (cv2 wrote BGR)
+    time.sleep(1.0)
+    page.mouse.move(5, 5)
+    img = shot(page, "big_zoomed")
+    cx, cy = (int(round(c)) for c in to_page(page, s, 3000.0, 2000.0))
+    row = img[cy, cx - 40: cx + 40].astype(float).mean(axis=1)
+    assert row.max() - row.min() > 120 and row.std() > 40, row  # the stripes, not a grey smear
+    page.keyboard.press("v")
+    wait_for(lambda: display.detail.rect is None, what="the crop dropped when zoomed out")
+    assert s.client.scene.get_handle_by_name("/image_detail") is None
