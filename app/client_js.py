@@ -46,11 +46,13 @@ SCRIPT = r"""
     return null;
   }
 
+  state.wanted = true;  // bench.zoom turns it off to time viser's own centre zoom
+  state.setZoomToCursor = (on) => { state.wanted = !!on; applyZoomToCursor(); };
   function applyZoomToCursor() {
     const m = viewerMutable();
     const ctl = m && m.cameraControl;
     if (!ctl) return false;
-    if (ctl.dollyToCursor !== true) ctl.dollyToCursor = true;
+    if (ctl.dollyToCursor !== state.wanted) ctl.dollyToCursor = state.wanted;
     if (ctl.dollySpeed !== DOLLY_SPEED) ctl.dollySpeed = DOLLY_SPEED;
     state.controls = ctl;
     state.zoomToCursor = ctl.dollyToCursor === true;
