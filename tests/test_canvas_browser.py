@@ -165,6 +165,9 @@ def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
     jump.press("Enter")
     wait_for(lambda: s.image.id == want.id, what="Enter in Jump to reaching image 000025")
     s.worker.idle()
+    # the browser has noted the image (a message on its way while the server moved on)
+    page.wait_for_function("""(path) => Object.keys(localStorage).some(
+        (k) => k.includes("dfpe.image.") && localStorage.getItem(k) === path)""", arg=want.path, timeout=10000)
     page.reload()
     app = env["app"]
     s2 = wait_for(lambda: next(x for x in app.sessions() if x is not s and x.annotator == "zoomer"

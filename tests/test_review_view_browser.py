@@ -102,6 +102,14 @@ def test_a_labelled_image_says_who_labelled_it_and_shows_their_labels(env):
     page.get_by_role("button", name="Hide alice's labels").click()
     wait_for(lambda: s.client.scene.get_handle_by_name("/review/peek/v0/box") is None, what="alice's labels hidden")
     wait_for(lambda: "read-only" not in page.locator("body").inner_text(), what="the view note gone")
+    # a blind pass of the image sees how many others labelled it, not who or what
+    rp = panel(s, "ReviewPanel")
+    s.run(lambda: rp.set_mode("blind"))
+    wait_for(lambda: "hidden: blind pass" in page.locator("body").inner_text(), what="others hidden in blind mode")
+    assert "alice labelled this image" not in page.locator("body").inner_text()
+    assert not page.get_by_role("button", name="View alice's labels").is_visible()
+    s.run(lambda: rp.set_mode("off"))
+    wait_for(lambda: want in page.locator("body").inner_text(), what="others shown again")
 
 
 def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):

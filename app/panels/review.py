@@ -57,6 +57,9 @@ class ReviewPanel(Panel):
         else:
             clear(self.s, ROOT)
         self.on_image()
+        for p in self.s.panels:  # "Labelled by" hides others' work during a blind pass
+            if type(p).__name__ == "OthersPanel":
+                p.on_image()
 
     def on_image(self) -> None:
         s = self.s
