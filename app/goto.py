@@ -4,7 +4,7 @@
   filter; anything else, a file name or any part of one (``000025``, ``IMG_4031``), finds the
   image by name — an exact name first, else the first path containing the text.
 * Reload: each tab remembers the image it shows in the browser's local storage (one key per
-  project folder), and the next page load of that browser opens it again.
+  project folder and user), and the next page load of that browser opens it again.
 """
 
 from __future__ import annotations
@@ -38,25 +38,26 @@ def resolve_jump(project: Any, text: str, filter: str, annotator: str | None) ->
     return (exact or rows)[0]
 
 
-def storage_key(project: Any) -> str:
-    root = str(getattr(project, "root", "project"))
+def storage_key(project: Any, annotator: str | None) -> str:
+    """One key per project folder and user: two people sharing a browser each resume their own."""
+    root = f"{getattr(project, 'root', 'project')}\n{annotator or ''}"
     return "dfpe.image." + hashlib.sha1(root.encode()).hexdigest()[:12]
 
 
-def remember(client: Any, project: Any, row: Any) -> None:
+def remember(client: Any, project: Any, annotator: str | None, row: Any) -> None:
     """Note the image this tab shows (a one-way message: no round trip)."""
     if row is None:
         return
     try:
-        client.local_storage.set_item(storage_key(project), row.path)
+        client.local_storage.set_item(storage_key(project, annotator), row.path)
     except Exception:  # noqa: BLE001 - a blocked storage only loses the resume
         log.debug("could not remember the image", exc_info=True)
 
 
-def recall(client: Any, project: Any, timeout: float = 3.0) -> Any:
+def recall(client: Any, project: Any, annotator: str | None, timeout: float = 3.0) -> Any:
     """The image this browser showed last in this project, if it still exists."""
     try:
-        path = client.local_storage.get_item(storage_key(project), timeout=timeout)
+        path = client.local_storage.get_item(storage_key(project, annotator), timeout=timeout)
     except Exception:  # noqa: BLE001
         return None
     if not path:

@@ -138,7 +138,7 @@ class Session:
         if name:
             self.set_annotator(name, remember=False)
         self.wait_camera()
-        row = goto.recall(self.client, self.project) or self.project.neighbour(None, 1, self.filter, self.annotator)
+        row = goto.recall(self.client, self.project, self.annotator) or self.project.neighbour(None, 1, self.filter, self.annotator)
         self.show(row)
 
     def wait_camera(self, timeout: float = 10.0) -> bool:
@@ -208,7 +208,7 @@ class Session:
         self.refresh_fruits(redraw_panels=False)
         self.emit("on_image")
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
-        goto.remember(self.client, self.project, row)
+        goto.remember(self.client, self.project, self.annotator, row)
         nxt = self.project.neighbour(row.id, 1, self.filter, self.annotator)
         self.app.images.prefetch(None if nxt is None else nxt.abs_path)
 

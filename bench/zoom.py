@@ -52,11 +52,11 @@ def run(reps: int) -> dict[str, dict[str, list[float]]]:
     import numpy as np
 
     from app.view import image_to_screen
-    from tests.app_harness import app_and_browser, wait_for
+    from tests.app_harness import harness, wait_for
     from tests.test_app_browser import canvas_box, open_as
 
     out: dict[str, dict[str, list[float]]] = {m: {"drift": [], "browser": [], "server": []} for m in ("cursor", "centre")}
-    with app_and_browser(Path(tempfile.mkdtemp())) as env:
+    with harness(Path(tempfile.mkdtemp()), {"bench": "admin"}) as env:
         page, s = open_as(env, "bench")
         page.wait_for_function("() => !!(window.__dfpe && window.__dfpe.zoomToCursor)", timeout=20000)
         w, h = s.image.width, s.image.height

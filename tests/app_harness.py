@@ -93,6 +93,15 @@ def wait_for(pred: Callable[[], Any], timeout: float = 20.0, what: str = "condit
         time.sleep(0.03)
 
 
+def harness(workdir: Path, users: dict[str, str]) -> Any:
+    """``app_and_browser`` with these accounts ({name: role}) where the app has accounts."""
+    import inspect
+
+    if "users" in inspect.signature(app_and_browser).parameters:
+        return app_and_browser(workdir, users=users)
+    return app_and_browser(workdir)
+
+
 def launch_browser(pw: Any) -> Any:
     return pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 

@@ -15,7 +15,7 @@ import pytest
 
 from app.view import image_to_screen, screen_scale, screen_to_image
 
-from .app_harness import ARTIFACTS, app_and_browser, wait_for
+from .app_harness import ARTIFACTS, harness, wait_for
 from .test_app_browser import VIEWPORT, canvas_box, clear_notifications, field, open_as, to_page
 
 pytestmark = pytest.mark.browser
@@ -23,7 +23,7 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with app_and_browser(tmp_path_factory.mktemp("canvas")) as e:
+    with harness(tmp_path_factory.mktemp("canvas"), {"zoomer": "admin"}) as e:
         yield e
 
 

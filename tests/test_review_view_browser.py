@@ -17,7 +17,7 @@ import pytest
 from app.overlay import NAVEL, STEM
 from app.view import image_to_screen, screen_scale
 
-from .app_harness import ARTIFACTS, app_and_browser, wait_for
+from .app_harness import ARTIFACTS, harness, wait_for
 from .test_app_browser import canvas_box, clear_notifications, field, open_as, to_page
 
 pytestmark = pytest.mark.browser
@@ -25,7 +25,7 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with app_and_browser(tmp_path_factory.mktemp("reviewview")) as e:
+    with harness(tmp_path_factory.mktemp("reviewview"), {"newbie": "reviewer"}) as e:
         if not (e["project"] / "labels" / "alice").is_dir():
             pytest.fail("these tests need sample_data/ (alice's and bob's labels)")
         yield e
