@@ -22,8 +22,9 @@ from typing import Any
 
 log = logging.getLogger("dfpe.app")
 
-#: camera-controls' dolly per wheel notch (viser sets 0.3: about 5 % a notch, twenty notches
-#: to get a 40-px fruit to a useful size); 1.0 is about 15 % a notch, trackpads stay fine.
+#: camera-controls' dolly speed. viser's 0.3 zooms about 2 % a wheel notch (some 40 notches to
+#: double the scale); 1.0 is about 10 % a notch (7 to double), measured by
+#: tests/test_canvas_browser.py; trackpads send small deltas and stay fine.
 DOLLY_SPEED = 1.0
 
 SCRIPT = r"""
