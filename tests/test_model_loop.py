@@ -252,3 +252,20 @@ def test_a_yolo_model_goes_wherever_a_model_is_asked_for(project, tmp_path):
     # Fine-tuning is for DFPE weights; a YOLO model is trained with Ultralytics.
     r = dfpe("train", root, "--init", "yolo-v1", "--register", "nope", "--time-limit", "1")
     assert r.returncode == 1 and "yolo pose train" in r.stderr
+
+
+def test_predict_reports_an_unreadable_image_and_goes_on_to_the_next(project, tmp_path):
+    """A corrupt image in the middle of the list: named, counted, and the images after it are
+    still predicted (a stream that raised would have stopped there)."""
+    rows = project.page("all", None, 0, 2)
+    bad = tmp_path / "imgs" / "b_corrupt.jpg"
+    bad.parent.mkdir()
+    bad.write_bytes(b"\xff\xd8 not a jpeg")
+    import shutil
+
+    a, c = tmp_path / "imgs" / "a.jpg", tmp_path / "imgs" / "c.jpg"
+    shutil.copy(rows[0].abs_path, a)
+    shutil.copy(rows[1].abs_path, c)
+    r = dfpe("predict", "default", str(tmp_path / "imgs"), "--out", str(tmp_path / "pred"), "--batch", "1")
+    assert r.returncode == 1 and "b_corrupt.jpg" in r.stderr
+    assert sorted(p.name for p in (tmp_path / "pred").glob("*.json")) == ["a.json", "c.json"]

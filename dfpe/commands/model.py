@@ -352,17 +352,14 @@ def predict(
     pending: list[tuple[int, list[Any]]] = []
     written = failed = fruits = 0
     bar = tqdm(total=len(paths), desc="predict", unit="img")
-    it = predictor.predict_paths(paths, batch=batch)
-    while True:
-        try:
-            path, (h, w), det = next(it)
-        except StopIteration:
-            break
-        except DfpeError as exc:  # one unreadable image: report, go on
-            print(f"error: {exc}", file=sys.stderr)
-            failed += 1
-            bar.update(1)
-            continue
+
+    def unreadable(_path: Path, exc: DfpeError) -> None:  # one unreadable image: report, go on
+        nonlocal failed
+        print(f"error: {exc}", file=sys.stderr)
+        failed += 1
+        bar.update(1)
+
+    for path, (h, w), det in predictor.predict_paths(paths, batch=batch, on_error=unreadable):
         fr = loaded.fruits(det, (h, w))
         fruits += len(fr)
         if out is not None:

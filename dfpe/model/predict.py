@@ -14,12 +14,14 @@ fruit that a finer level took for a fruit) is dropped (:mod:`suppress`).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+
+from dfpe.errors import DfpeError
 
 from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
@@ -171,21 +173,9 @@ class Predictor:
             merged.append(d.select(nms(d.boxes, d.scores, self.nms_iou)))
         return merged
 
-    def predict_paths(self, paths: Iterable[Path], batch: int = 4) -> Iterator[tuple[Path, tuple[int, int], Detections]]:
-        """Streams (path, (H, W), detections); images are read ``batch`` at a time."""
-        from dfpe.imageio import read_image
+    def predict_paths(self, paths: Iterable[Path], batch: int = 4,
+                      on_error: Callable[[Path, DfpeError], None] | None = None) -> Iterator[tuple[Path, tuple[int, int], Detections]]:
+        """Streams (path, (H, W), detections); see :func:`dfpe.model.stream.predict_paths`."""
+        from .stream import predict_paths
 
-        chunk: list[tuple[Path, NDArray[np.uint8]]] = []
-
-        def flush() -> Iterator[tuple[Path, tuple[int, int], Detections]]:
-            dets = self.predict([im for _, im in chunk])
-            for (p, im), d in zip(chunk, dets):
-                yield p, (int(im.shape[0]), int(im.shape[1])), d
-            chunk.clear()
-
-        for p in paths:
-            chunk.append((Path(p), read_image(p)))
-            if len(chunk) >= batch:
-                yield from flush()
-        if chunk:
-            yield from flush()
+        return predict_paths(self.predict, paths, batch, on_error)

@@ -10,7 +10,7 @@ that yields :class:`~dfpe.model.decode.Detections` in each image's own pixels.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from dfpe.errors import FormatError
+from dfpe.errors import DfpeError, FormatError
 
 if TYPE_CHECKING:
     from dfpe.schema import Fruit
@@ -39,7 +39,8 @@ class Detector(Protocol):
 
     def predict(self, images: Sequence[NDArray[np.uint8]]) -> list[Detections]: ...
 
-    def predict_paths(self, paths: Iterable[Path], batch: int = 4) -> Iterator[tuple[Path, tuple[int, int], Detections]]: ...
+    def predict_paths(self, paths: Iterable[Path], batch: int = 4,
+                      on_error: Callable[[Path, DfpeError], None] | None = None) -> Iterator[tuple[Path, tuple[int, int], Detections]]: ...
 
 
 @dataclass(frozen=True)

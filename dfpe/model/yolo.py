@@ -24,7 +24,7 @@ from __future__ import annotations
 import ast
 import pickletools
 import zipfile
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -405,21 +405,9 @@ class YoloPose:
             return []
         return self._pt_predict(images) if hasattr(self, "_yolo") else self._onnx_predict(images)
 
-    def predict_paths(self, paths: Iterable[Path], batch: int = 4) -> Iterator[tuple[Path, tuple[int, int], Detections]]:
-        """Streams (path, (H, W), detections); images are read ``batch`` at a time."""
-        from dfpe.imageio import read_image
+    def predict_paths(self, paths: Iterable[Path], batch: int = 4,
+                      on_error: Callable[[Path, DfpeError], None] | None = None) -> Iterator[tuple[Path, tuple[int, int], Detections]]:
+        """Streams (path, (H, W), detections); see :func:`dfpe.model.stream.predict_paths`."""
+        from .stream import predict_paths
 
-        chunk: list[tuple[Path, NDArray[np.uint8]]] = []
-
-        def flush() -> Iterator[tuple[Path, tuple[int, int], Detections]]:
-            dets = self.predict([im for _, im in chunk])
-            for (p, im), d in zip(chunk, dets):
-                yield p, (int(im.shape[0]), int(im.shape[1])), d
-            chunk.clear()
-
-        for p in paths:
-            chunk.append((Path(p), read_image(p)))
-            if len(chunk) >= batch:
-                yield from flush()
-        if chunk:
-            yield from flush()
+        return predict_paths(self.predict, paths, batch, on_error)
