@@ -47,7 +47,7 @@ def main() -> None:
                 page.goto(app.url)
                 s = wait_for(lambda: app.sessions()[0], what="session")
                 wait_for(lambda: s.image is not None, what="first image")
-                s.set_annotator("bench")
+                # the identity is the token mode's user (the OS user): no name to set
                 s.worker.idle()
                 first = s.image
                 page.mouse.move(5, 5)
@@ -92,7 +92,7 @@ def main() -> None:
         "",
         f"Training makes the browser's p95 {ratio:.2f}× the idle one.",
         "",
-        "Command: `python -m bench.train_responsiveness`",
+        f"Command: `python -m bench.train_responsiveness --reps {args.reps}`",
     ])
     print(text)
     if not args.no_report:
