@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 
 from app.actions import run_action
 from app.model_runner import ModelUnavailable
@@ -102,22 +103,8 @@ class PreannotatePanel(Panel):
         shown = len(s.visible_proposals())
         s.notify("Proposals", f"{len(fruits)} proposals, {shown} at or above {s.threshold:.2f}.")
 
-    def _start_batch(self) -> None:
-        if self._thread is not None and self._thread.is_alive():
-            self.s.notify("Already running", "A pre-annotation run is in progress; cancel it first.")
-            return
-        self._stop.clear()
-        self.cancel.visible = True
-        self.bar.visible = True
-        self.bar.value = 0.0
-        self._thread = threading.Thread(target=self._batch, name="dfpe-preannotate", daemon=True)
-        self._thread.start()
-
-    def _cancel(self) -> None:
-        self._stop.set()
-
-    def _start_rank(self) -> None:
-        self.s.require_role("reviewer", "ranking the project's images")
+    def _start_run(self, target: Callable[[], None], name: str) -> None:
+        """One background model run at a time (pre-annotation or ranking), with bar and cancel."""
         if self._thread is not None and self._thread.is_alive():
             self.s.notify("Already running", "A model run is in progress; cancel it first.")
             return
@@ -125,8 +112,18 @@ class PreannotatePanel(Panel):
         self.cancel.visible = True
         self.bar.visible = True
         self.bar.value = 0.0
-        self._thread = threading.Thread(target=self._rank, name="dfpe-rank", daemon=True)
+        self._thread = threading.Thread(target=target, name=name, daemon=True)
         self._thread.start()
+
+    def _start_batch(self) -> None:
+        self._start_run(self._batch, "dfpe-preannotate")
+
+    def _cancel(self) -> None:
+        self._stop.set()
+
+    def _start_rank(self) -> None:
+        self.s.require_role("reviewer", "ranking the project's images")
+        self._start_run(self._rank, "dfpe-rank")
 
     def _rank(self) -> None:
         """Off the worker: one model pass over every image, scores stored for the walks."""

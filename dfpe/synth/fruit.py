@@ -137,12 +137,9 @@ STEM_RGB = (0.33, 0.50, 0.16)
 SCAR_RGB = (0.22, 0.34, 0.10)
 
 
-def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
-    """RGB in [0, 1] (n×3) for hit points ``rel`` (each an n-vector) under ``light``.
-
-    Per channel on flat arrays, the navel and stem zones only on their own (few) pixels:
-    this is the renderer's inner loop.
-    """
+def surface_normals(spec: FruitSpec, rel: tuple) -> tuple:
+    """(s, alpha, (nx, ny, nz)): the surface coordinates and unit outward normals of the
+    spheroid at hit points ``rel`` (each an n-vector), for every shader."""
     s, alpha, _ = surface_coords(spec, rel)
     d = spec.basis()[0]
     x, y, z = rel
@@ -151,9 +148,16 @@ def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
     yd = k * (x * d[0] + y * d[1] + z * d[2])
     nx, ny, nz = x * ib2 + yd * d[0], y * ib2 + yd * d[1], z * ib2 + yd * d[2]
     inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
-    nx *= inv
-    ny *= inv
-    nz *= inv
+    return s, alpha, (nx * inv, ny * inv, nz * inv)
+
+
+def shade(spec: FruitSpec, rel: tuple, light: Light, view: F64) -> F32:
+    """RGB in [0, 1] (n×3) for hit points ``rel`` (each an n-vector) under ``light``.
+
+    Per channel on flat arrays, the navel and stem zones only on their own (few) pixels:
+    this is the renderer's inner loop.
+    """
+    s, alpha, (nx, ny, nz) = surface_normals(spec, rel)
     L = tuple(float(c) for c in light.vector)  # Python floats: numpy scalars would promote to float64
     V = tuple(-float(c) for c in view)
     hv = np.asarray(L) + np.asarray(V)

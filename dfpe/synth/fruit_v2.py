@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .camera import Camera
-from .fruit import CAVITY_RGB, NAVEL_CAVITY, NAVEL_ZONE, SCAR_RGB, STEM_RGB, STEM_ZONE, FruitSpec, Light, _smooth, surface_coords
+from .fruit import CAVITY_RGB, NAVEL_CAVITY, NAVEL_ZONE, SCAR_RGB, STEM_RGB, STEM_ZONE, FruitSpec, Light, _smooth, surface_normals
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -173,15 +173,7 @@ def blush_weight(look: Look, alpha: NDArray, s: NDArray) -> NDArray:
 def shade_body(spec: FruitSpec, look: Look, rel: tuple, light: Light, view: F64) -> F32:
     """RGB in [0, 1] (n×3) of the bare skin: blush, dust, a waxy double specular lobe, the
     navel cavity and the green stem cap (the bracts are drawn over it as flaps)."""
-    s, alpha, _ = surface_coords(spec, rel)
-    d = spec.basis()[0]
-    x, y, z = rel
-    ib2 = np.float32(1.0 / spec.B**2)
-    k = np.float32(1.0 / spec.A**2) - ib2
-    yd = k * (x * d[0] + y * d[1] + z * d[2])
-    nx, ny, nz = x * ib2 + yd * d[0], y * ib2 + yd * d[1], z * ib2 + yd * d[2]
-    inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
-    nx, ny, nz = nx * inv, ny * inv, nz * inv
+    s, alpha, (nx, ny, nz) = surface_normals(spec, rel)
     L = tuple(float(c) for c in light.vector)
     V = tuple(-float(c) for c in view)
     hv = np.asarray(L) + np.asarray(V)

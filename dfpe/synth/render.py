@@ -156,6 +156,19 @@ def _compose(scene: Scene, rng: np.random.Generator) -> tuple[U8, NDArray[np.int
     return img, mask, occ_kind, silhouettes
 
 
+def label_fruit(box: tuple, orientation: Orientation, kps: list) -> Fruit:
+    """The LabelMe fruit of a rendered one: coordinates rounded to ``LABEL_DECIMALS``."""
+    r = LABEL_DECIMALS
+    return Fruit(
+        box=Box(x1=round(box[0], r), y1=round(box[1], r), x2=round(box[2], r), y2=round(box[3], r)),
+        orientation=orientation,
+        stem=Keypoint(x=round(kps[0].x, r), y=round(kps[0].y, r), visible=kps[0].visible),
+        navel=Keypoint(x=round(kps[1].x, r), y=round(kps[1].y, r), visible=kps[1].visible),
+        provenance=Provenance.manual,
+        annotator=ANNOTATOR,
+    )
+
+
 def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, index: int, image_rel: str) -> SynthSample:
     cam = scene.camera
     img, mask, kind_map, silhouettes = _compose(scene, rng)
@@ -189,17 +202,7 @@ def render_scene(scene: Scene, rng: np.random.Generator, name: str, seed: int, i
         ignored = occlusion > MAX_OCCLUSION
         label_index = None if ignored else len(labelled)
         if not ignored:
-            r = LABEL_DECIMALS
-            labelled.append(
-                Fruit(
-                    box=Box(x1=round(pf.box[0], r), y1=round(pf.box[1], r), x2=round(pf.box[2], r), y2=round(pf.box[3], r)),
-                    orientation=Orientation.front if front else Orientation.back,
-                    stem=Keypoint(x=round(kps[0].x, r), y=round(kps[0].y, r), visible=kps[0].visible),
-                    navel=Keypoint(x=round(kps[1].x, r), y=round(kps[1].y, r), visible=kps[1].visible),
-                    provenance=Provenance.manual,
-                    annotator=ANNOTATOR,
-                )
-            )
+            labelled.append(label_fruit(pf.box, Orientation.front if front else Orientation.back, kps))
         fruits_truth.append(
             FruitTruth(
                 index=k,

@@ -16,13 +16,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation, Provenance
+from ..schema import Annotation, Fruit, ImageRecord, Orientation, Provenance
 from . import backdrop_v2
 from .backdrop import SHIFT, _rgb
 from .effects import apply_effects
 from .fruit import intersect, pole_self_visible
 from .fruit_v2 import Flaps, flap_colours, projected_flap_quads, shade_body
-from .render import ANNOTATOR, CREATED_AT, LABEL_DECIMALS, MAX_OCCLUSION, OCCLUDER, SynthSample, _angles
+from .render import ANNOTATOR, CREATED_AT, MAX_OCCLUSION, OCCLUDER, SynthSample, _angles, label_fruit
 from .scene import rotate_to_z
 from .scene_v2 import PlacedFruitV2, SceneV2
 from .truth import CameraTruth, FruitTruth, ImageTruth, KeypointTruth, LightTruth
@@ -142,7 +142,6 @@ def render_scene_v2(
     h, w = mask.shape
     fruits_truth: list[FruitTruth] = []
     labelled: list[Fruit] = []
-    r = LABEL_DECIMALS
     for k, pf in enumerate(scene.fruits):
         spec = pf.spec
         d = np.asarray(spec.axis)
@@ -166,16 +165,7 @@ def render_scene_v2(
         label_index = len(labelled) if not ignored and stage_ok else None
         orient = Orientation.front if front else Orientation.back
         if label_index is not None:
-            labelled.append(
-                Fruit(
-                    box=Box(x1=round(pf.box[0], r), y1=round(pf.box[1], r), x2=round(pf.box[2], r), y2=round(pf.box[3], r)),
-                    orientation=orient,
-                    stem=Keypoint(x=round(kps[0].x, r), y=round(kps[0].y, r), visible=kps[0].visible),
-                    navel=Keypoint(x=round(kps[1].x, r), y=round(kps[1].y, r), visible=kps[1].visible),
-                    provenance=Provenance.manual,
-                    annotator=ANNOTATOR,
-                )
-            )
+            labelled.append(label_fruit(pf.box, orient, kps))
         fruits_truth.append(
             FruitTruth(
                 index=k, label_index=label_index, ignored=ignored,

@@ -173,6 +173,22 @@ def _overlap(a: tuple, b: tuple) -> float:
     return ix * iy / small if small > 0 else 0.0
 
 
+def place_in_space(camera: Camera, rng: np.random.Generator, u0: float, v0: float, L: float, lo: float,
+                   phi: float, psi: float, closeup: bool) -> tuple[float, NDArray, NDArray, float]:
+    """(A, centre, axis, L) of a fruit whose centre projects to (u0, v0) with a long side of
+    about ``L`` px (shortened where a pinhole camera may not come that near), its axis at
+    roll ``phi`` and yaw ``psi`` to the viewing ray."""
+    d_ray = unit_axis(phi, psi)
+    if camera.ortho:
+        return L / 2, np.array([u0, v0, 400.0 + 1.0e5 / L]), d_ray, L
+    A = float(rng.uniform(0.045, 0.06))
+    # no nearer than PINHOLE_MIN_DISTANCE, unless a very wide lens needs it to show a fruit lo px long
+    nearest = CLOSEUP_MIN_DISTANCE if closeup else PINHOLE_MIN_DISTANCE
+    L = min(L, camera.f * 2 * A / min(nearest, camera.f * 2 * A / lo))
+    centre = camera.unproject_centre(u0, v0, camera.f * 2 * A / L)
+    return A, centre, rotate_z_to(d_ray, centre / np.linalg.norm(centre)), L
+
+
 def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float, closeup: bool = False) -> PlacedFruit | None:
     """One fruit with a random pose, wholly inside the frame, or None if it did not fit.
     ``closeup``: the fruit may be cut by the border (its box is then clipped to the frame),
@@ -189,19 +205,7 @@ def place_fruit(camera: Camera, rng: np.random.Generator, lo: float, hi: float, 
         if w <= 2 * margin or h <= 2 * margin:
             return None
         u0, v0 = float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin))
-    d_ray = unit_axis(phi, psi)
-    if camera.ortho:
-        A = L / 2
-        centre = np.array([u0, v0, 400.0 + 1.0e5 / L])
-        axis = d_ray
-    else:
-        A = float(rng.uniform(0.045, 0.06))
-        # no nearer than PINHOLE_MIN_DISTANCE, unless a very wide lens needs it to show a fruit lo px long
-        nearest = CLOSEUP_MIN_DISTANCE if closeup else PINHOLE_MIN_DISTANCE
-        L = min(L, camera.f * 2 * A / min(nearest, camera.f * 2 * A / lo))
-        depth = camera.f * 2 * A / L
-        centre = camera.unproject_centre(u0, v0, depth)
-        axis = rotate_z_to(d_ray, centre / np.linalg.norm(centre))
+    A, centre, axis, L = place_in_space(camera, rng, u0, v0, L, lo, phi, psi, closeup)
     spec = FruitSpec(tuple(float(x) for x in centre), tuple(float(x) for x in axis / np.linalg.norm(axis)), float(A), m, **_fruit_appearance(rng))
     box = camera.ellipsoid_bbox(np.asarray(spec.centre), spec.shape_matrix())
     if closeup:

@@ -22,20 +22,17 @@ from .fruit import FruitSpec, Light
 from .fruit_v2 import STAGES, Flaps, Look, flap_points, remnant_curve, sample_flaps, sample_look
 from .scene import (
     CLOSEUP_FILL,
-    CLOSEUP_MIN_DISTANCE,
     CLOSEUP_MIN_INSIDE,
     LAYOUTS,
     M_RANGE,
-    PINHOLE_MIN_DISTANCE,
     YAW_MAX_DEG,
     Branch,
     Occluder,
     _overlap,
     _sizes,
-    rotate_z_to,
+    place_in_space,
     sample_branch,
     sample_light,
-    unit_axis,
 )
 
 F64 = NDArray[np.float64]
@@ -117,18 +114,7 @@ def place_fruit_v2(camera: Camera, rng: np.random.Generator, lo: float, hi: floa
         if w <= 2 * margin or h <= 2 * margin:
             return None
         u0, v0 = float(rng.uniform(margin, w - margin)), float(rng.uniform(margin, h - margin))
-    d_ray = unit_axis(phi, psi)
-    if camera.ortho:
-        A = L / 2
-        centre = np.array([u0, v0, 400.0 + 1.0e5 / L])
-        axis = d_ray
-    else:
-        A = float(rng.uniform(0.045, 0.06))
-        nearest = CLOSEUP_MIN_DISTANCE if closeup else PINHOLE_MIN_DISTANCE
-        L = min(L, camera.f * 2 * A / min(nearest, camera.f * 2 * A / lo))
-        depth = camera.f * 2 * A / L
-        centre = camera.unproject_centre(u0, v0, depth)
-        axis = rotate_z_to(d_ray, centre / np.linalg.norm(centre))
+    A, centre, axis, L = place_in_space(camera, rng, u0, v0, L, lo, phi, psi, closeup)
     stage = STAGES[int(rng.choice(len(STAGES), p=[STAGE_P[s] for s in STAGES]))]
     look = sample_look(rng, stage)
     spec = FruitSpec(
