@@ -35,10 +35,16 @@ class Detections:
     #: detections for keypoint mAP as COCO keypoint results are ranked; the fruit's
     #: ``scores`` unless a second stage rescored it.
     pose_scores: NDArray[np.float64] | None = None
+    #: N×4 the fruit's body box (its silhouette without the bracts), which the pose
+    #: geometry assumes; the labeller's box where no stage reads it (a refiner with a body
+    #: head does: :mod:`refiner`).
+    body_boxes: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.pose_scores is None:
             self.pose_scores = self.scores.copy()
+        if self.body_boxes is None:
+            self.body_boxes = self.boxes.copy()
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -49,7 +55,7 @@ class Detections:
     @classmethod
     def empty(cls) -> "Detections":
         z = np.zeros
-        return cls(z((0, 4)), z(0), z(0, bool), z(0), z((0, 2, 2)), z((0, 2)), z((0, 2)), z((0, 2)), z(0))
+        return cls(z((0, 4)), z(0), z(0, bool), z(0), z((0, 2, 2)), z((0, 2)), z((0, 2)), z((0, 2)), z(0), z((0, 4)))
 
 
 def nms(boxes: NDArray[np.float64], scores: NDArray[np.float64], iou: float) -> NDArray[np.int64]:

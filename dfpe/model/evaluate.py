@@ -96,7 +96,7 @@ def evaluate_detections(
     box_agnostic = evaluate_map(truths, dts, "box", class_agnostic=True)
 
     # Per-fruit errors on matched pairs.
-    rows: dict[str, list[NDArray[np.float64]]] = {k: [] for k in ("orient_ok", "stem_err", "navel_err", "vis_ok", "iou")}
+    rows: dict[str, list[NDArray[np.float64]]] = {k: [] for k in ("orient_ok", "stem_err", "navel_err", "vis_ok", "iou", "body_iou")}
     pose_rows: dict[str, list[NDArray[np.float64]]] = {k: [] for k in ("roll", "yaw", "yaw_abs", "true_yaw", "status_ok", "label_roll", "label_yaw")}
     n_gt = n_det = n_matched = 0
     for s, d in zip(samples, dets):
@@ -124,7 +124,10 @@ def evaluate_detections(
             mm = s.truth["m"][gi]
         else:
             mm = np.full(len(gi), DEFAULT_M)
-        pred = _pose(db, d.kps[di], d.back[di], mm)
+        # The geometry assumes the body box (bracts excluded): a body head's reading, else the box.
+        pred = _pose(d.body_boxes[di], d.kps[di], d.back[di], mm)
+        if (body := s.extra.get("body_boxes")) is not None:
+            rows["body_iou"].append(np.diag(iou_matrix(np.asarray(body)[gi], d.body_boxes[di])))
         label = _pose(gb, s.kps[gi], s.back[gi], mm)
         if has_truth:
             true_roll, true_yaw = s.truth["roll_deg"][gi], s.truth["yaw_deg"][gi]
@@ -177,6 +180,8 @@ def evaluate_detections(
             "matched": n_matched,
             "recall": n_matched / n_gt if n_gt else float("nan"),
             "mean_iou": float(r["iou"].mean()) if r["iou"].size else float("nan"),
+            #: the pose's box against the true body box (renders of v2 only)
+            "mean_body_iou": float(r["body_iou"].mean()) if r["body_iou"].size else float("nan"),
             "orientation_accuracy": float(r["orient_ok"].mean()) if r["orient_ok"].size else float("nan"),
             "visibility_accuracy": float(np.nanmean(r["vis_ok"])) if np.isfinite(r["vis_ok"]).any() else float("nan"),
             "stem_error_frac_diag": error_summary(r["stem_err"]),

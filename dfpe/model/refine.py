@@ -66,7 +66,16 @@ def _inputs(
 
 def _unmirror(out: dict[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
     """Readings of mirror images in the un-mirrored view's pixels."""
-    return {"kps": _mirror_x(out["kps"]), "box": _mirror_box(out["box"]), "prob": out["prob"][..., ::-1]}
+    res = {"kps": _mirror_x(out["kps"]), "box": _mirror_box(out["box"]), "prob": out["prob"][..., ::-1]}
+    if "body" in out:
+        res["body"] = _mirror_box(out["body"])
+    return res
+
+
+def _ordered(b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Corners as (min x, min y, max x, max y) whatever order the sides came in."""
+    return np.stack([np.minimum(b[:, 0], b[:, 2]), np.minimum(b[:, 1], b[:, 3]),
+                     np.maximum(b[:, 0], b[:, 2]), np.maximum(b[:, 1], b[:, 3])], axis=1)
 
 
 @torch.no_grad()
@@ -103,9 +112,7 @@ def refine(model: PoleRefiner, image: NDArray[np.uint8], det: Detections, settin
     if st.flip_average:
         mirrored = _unmirror({k: v[n:].double().cpu().numpy() for k, v in raw.items()})
         out = {k: (v + mirrored[k]) / 2 for k, v in out.items()}
-    box_v = out["box"] if st.refine_box else prior_box
-    box_v = np.stack([np.minimum(box_v[:, 0], box_v[:, 2]), np.minimum(box_v[:, 1], box_v[:, 3]),
-                      np.maximum(box_v[:, 0], box_v[:, 2]), np.maximum(box_v[:, 1], box_v[:, 3])], axis=1)
+    box_v = _ordered(out["box"] if st.refine_box else prior_box)
     # Confidence: the refiner's probability mass within 5 % of the diagonal of its point.
     prob = out["prob"]  # M×2×h×w
     ww = prob.shape[3]
@@ -118,7 +125,12 @@ def refine(model: PoleRefiner, image: NDArray[np.uint8], det: Detections, settin
     res = Detections(**{k: v.copy() for k, v in det.__dict__.items()})
     res.kps[sel] = to_image(out["kps"])
     res.boxes[sel] = to_image(box_v.reshape(-1, 2, 2)).reshape(-1, 4)
+    if "body" in out:  # the body box stays unclipped: a fruit cut by the border has its body beyond
+        res.body_boxes[sel] = to_image(_ordered(out["body"]).reshape(-1, 2, 2)).reshape(-1, 4)
     res.kp_confidence[sel] = conf
     if st.rescore > 0:
         res.pose_scores[sel] = det.scores[sel] * np.clip(conf.mean(1), 1e-6, 1.0) ** st.rescore
-    return clip_to_image(res, image.shape[:2])
+    res = clip_to_image(res, image.shape[:2])
+    if "body" not in out:  # no body head: the geometry gets the (refined) box, as before
+        res.body_boxes = res.boxes.copy()
+    return res

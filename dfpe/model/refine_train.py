@@ -39,7 +39,7 @@ PRIOR_OUTLIER_NOISE = 0.07
 #: Box jitter: centre shift (fraction of the longer side, normal) and log-size (normal).
 BOX_SHIFT = 0.03
 BOX_LOG_SCALE = 0.06
-LOSS_WEIGHTS = {"kp": 20.0, "heat": 0.2, "box": 40.0}
+LOSS_WEIGHTS = {"kp": 20.0, "heat": 0.2, "box": 40.0, "body": 40.0}
 #: The heatmaps are also taught as distributions: cross-entropy against a Gaussian of this
 #: standard deviation (heatmap cells) at the label, which gives every cell a gradient and
 #: speeds up learning far beyond the coordinate loss alone (as DSNT's regulariser does).
@@ -54,6 +54,15 @@ class CropBank:
     kps: Tensor  #: N×2×2
     state: Tensor  #: N×2 (2 visible, 1 occluded, 0 absent)
     boxes: Tensor  #: N×4
+    #: N×4 the body box (bracts excluded; renders of v2 record it), the box where unknown
+    body: Tensor | None = None
+    has_body: Tensor | None = None  #: N bool: ``body`` is known
+
+    def __post_init__(self) -> None:
+        if self.body is None:
+            self.body = self.boxes.clone()
+        if self.has_body is None:
+            self.has_body = torch.zeros(len(self.boxes), dtype=torch.bool)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -68,7 +77,10 @@ def build_bank(samples: Sequence[Sample], progress: bool = True, threads: int = 
         st, origin, scale = crops.stored_crops(img, s.boxes)
         k = (np.nan_to_num(s.kps) - origin[:, None]) * scale[:, None, None]
         b = (s.boxes - np.tile(origin, 2)) * scale[:, None]
-        return st, k, s.kp_state, b
+        body = s.extra.get("body_boxes")
+        known = np.full(len(s), body is not None)
+        body = b if body is None else (np.asarray(body, np.float64) - np.tile(origin, 2)) * scale[:, None]
+        return st, k, s.kp_state, b, body, known
 
     with_fruit = [s for s in samples if len(s)]
     parts = []
@@ -77,12 +89,14 @@ def build_bank(samples: Sequence[Sample], progress: bool = True, threads: int = 
             parts.append(p)
     if not parts:
         raise ValueError("no labelled fruits to train the refiner on")
-    cat = [np.concatenate([p[j] for p in parts]) for j in range(4)]
+    cat = [np.concatenate([p[j] for p in parts]) for j in range(6)]
     return CropBank(
         torch.from_numpy(cat[0]).permute(0, 3, 1, 2).contiguous(),
         torch.from_numpy(cat[1]).float(),
         torch.from_numpy(cat[2].astype(np.int64)),
         torch.from_numpy(cat[3]).float(),
+        torch.from_numpy(cat[4]).float(),
+        torch.from_numpy(cat[5].astype(bool)),
     )
 
 
@@ -131,12 +145,15 @@ def make_batch(bank: CropBank, idx: Tensor, gen: torch.Generator, augment: bool 
     prior_kps = view(det_kps)
     prior_box = _flip_boxes(view(det_box.reshape(n, 2, 2)).reshape(n, 4), flip)
     gt_box = _flip_boxes(view(box.reshape(n, 2, 2)).reshape(n, 4), flip)
+    gt_body = _flip_boxes(view(bank.body[idx].reshape(n, 2, 2)).reshape(n, 4), flip)
     x = torch.cat([img, crops.prior_maps(prior_kps, prior_box)], dim=1)
     return {
         "x": x,
         "kps": view(bank.kps[idx]),
         "state": bank.state[idx],
         "box": gt_box,
+        "body": gt_body,
+        "has_body": bank.has_body[idx],
         "prior_box": prior_box,
         "prior_kps": prior_kps,
         "flip": flip,
@@ -157,6 +174,9 @@ def refiner_loss(out: dict[str, Tensor], b: dict[str, Tensor]) -> tuple[Tensor, 
     heat = (ce * lab).sum() / lab.sum().clamp(min=1)
     box = (out["box"] - b["box"]).abs().mean() / crops.SIZE
     parts = {"kp": kp, "heat": heat, "box": box}
+    if "body" in out:  # only where the body box is known (renders of v2)
+        known = b["has_body"].float()
+        parts["body"] = ((out["body"] - b["body"]).abs().mean(1) * known).sum() / known.sum().clamp(min=1) / crops.SIZE
     loss = sum(LOSS_WEIGHTS[k] * v for k, v in parts.items())
     return loss, {k: float(v.detach()) for k, v in parts.items()}
 
@@ -170,7 +190,7 @@ def evaluate_bank(model: PoleRefiner, bank: CropBank, seed: int = 0, batch: int 
 
     model.eval()
     gen = torch.Generator().manual_seed(seed)
-    errs, oks, prior_errs, ious, prior_ious = [], [], [], [], []
+    errs, oks, prior_errs, ious, prior_ious, body_ious = [], [], [], [], [], []
     for i in range(0, len(bank), batch):
         idx = torch.arange(i, min(i + batch, len(bank)))
         b = make_batch(bank, idx, gen, augment=False)
@@ -185,8 +205,12 @@ def evaluate_bank(model: PoleRefiner, bank: CropBank, seed: int = 0, batch: int 
         oks.append((e * lab).sum(1) / lab.sum(1).clamp(min=1))
         ious.append(_iou(out["box"], b["box"]))
         prior_ious.append(_iou(b["prior_box"], b["box"]))
+        if "body" in out and b["has_body"].any():
+            body_ious.append(_iou(out["body"], b["body"])[b["has_body"]])
     err, prior = torch.cat(errs), torch.cat(prior_errs)
+    extra = {"body_iou": float(torch.cat(body_ious).mean())} if body_ious else {}
     return {
+        **extra,
         "kp_err_median": float(err.median()),
         "kp_err_p95": float(torch.quantile(err, 0.95)),
         "prior_err_median": float(prior.median()),
@@ -236,7 +260,8 @@ def train_refiner(
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    model = init if init is not None else PoleRefiner(RefinerConfig())
+    # A body head where the data know the body box (renders of v2).
+    model = init if init is not None else PoleRefiner(RefinerConfig(body=bool(train_bank.has_body.any())))
     model.train()
     ema = ModelEMA(model, cfg.ema_decay, ramp=200.0)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -256,7 +281,7 @@ def train_refiner(
             if val_bank is not None:
                 rec.update(evaluate_bank(ema.ema, val_bank))
             history.append(rec)
-            score = rec.get("oks50", -rec.get("loss", 0.0)) + rec.get("box_iou", 0.0)
+            score = rec.get("oks50", -rec.get("loss", 0.0)) + rec.get("box_iou", 0.0) + rec.get("body_iou", 0.0)
             if score > best:
                 best, best_state = score, copy.deepcopy(ema.ema.state_dict())
             if progress:

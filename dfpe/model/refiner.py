@@ -14,6 +14,12 @@ Keypoints come from integral regression (soft-argmax over a stride-2 heatmap): s
 trained on the coordinates themselves. The box's four sides come the same way in one
 dimension (a soft-argmax over x for the left and right sides, over y for the top and
 bottom): pooled features cannot say where an edge is.
+
+With ``body`` (renderer v2's weights) a second set of four sides reads the *body box*:
+the fruit's silhouette without its bracts. The labeller's box (bracts included, the
+paper's convention) is longer than the stem–navel span by the bracts' overhang, which
+the pose geometry would read as foreshortening (about 35° of yaw on a side-on fruit,
+README "validate-pose"); the pose is computed on the body box instead.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ class RefinerConfig(DictConfig):
     widths: tuple[int, int, int, int] = (24, 32, 64, 128)  #: strides 2 (the heatmap), 2, 4, 8
     blocks: tuple[int, int] = (2, 2)  #: bottlenecks at strides 4 and 8
     head: int = 48
+    body: bool = False  #: a second box head for the body box (bracts excluded)
 
 
 class PoleRefiner(nn.Module):
@@ -53,6 +60,7 @@ class PoleRefiner(nn.Module):
         self.fuse2 = nn.Sequential(DWSep(h, h), DWSep(h, h))
         self.heat = nn.Conv2d(h, 2, 1)
         self.edges = nn.Conv2d(h, 4, 1)  #: x1, y1, x2, y2
+        self.body_edges = nn.Conv2d(h, 4, 1) if cfg.body else None
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """``x``: N×6×SIZE×SIZE (RGB in [0, 1] and the three prior planes)."""
@@ -69,10 +77,16 @@ class PoleRefiner(nn.Module):
         gx = (torch.arange(ww, dtype=heat.dtype, device=heat.device) + 0.5) * stride
         gy = (torch.arange(hh, dtype=heat.dtype, device=heat.device) + 0.5) * stride
         kps = torch.stack([(prob.sum(2) * gx).sum(-1), (prob.sum(3) * gy).sum(-1)], dim=-1)  # N×2×2
-        # Each side: its logits pooled (log-sum-exp) across the other axis, then a 1-D soft-argmax.
-        e = self.edges(p).float()
-        ex = torch.logsumexp(e[:, 0::2], dim=2).softmax(-1)  # N×2×w: x1, x2
-        ey = torch.logsumexp(e[:, 1::2], dim=3).softmax(-1)  # N×2×h: y1, y2
-        sx, sy = (ex * gx).sum(-1), (ey * gy).sum(-1)
-        box = torch.stack([sx[:, 0], sy[:, 0], sx[:, 1], sy[:, 1]], dim=1)
-        return {"kps": kps, "prob": prob, "box": box}
+        out = {"kps": kps, "prob": prob, "box": _sides(self.edges(p).float(), gx, gy)}
+        if self.body_edges is not None:
+            out["body"] = _sides(self.body_edges(p).float(), gx, gy)
+        return out
+
+
+def _sides(e: Tensor, gx: Tensor, gy: Tensor) -> Tensor:
+    """A box (N×4) from four side maps: each side's logits pooled (log-sum-exp) across the
+    other axis, then a 1-D soft-argmax."""
+    ex = torch.logsumexp(e[:, 0::2], dim=2).softmax(-1)  # N×2×w: x1, x2
+    ey = torch.logsumexp(e[:, 1::2], dim=3).softmax(-1)  # N×2×h: y1, y2
+    sx, sy = (ex * gx).sum(-1), (ey * gy).sum(-1)
+    return torch.stack([sx[:, 0], sy[:, 0], sx[:, 1], sy[:, 1]], dim=1)

@@ -59,6 +59,8 @@ def _truth_for(json_path: Path, root: Path, sample: Sample) -> None:
             "yaw_deg": np.array([f.yaw_ray_deg if ray else f.yaw_deg for f in lab]),
             "m": np.array([f.m for f in lab]),
         }
+        if all(f.body_box is not None for f in lab):  # renderer v2: the box without the bracts
+            sample.extra["body_boxes"] = np.array([f.body_box for f in lab], np.float64)
     ign = [f.box for f in t.fruits if f.ignored]
     sample.extra["ignore_boxes"] = np.array(ign, np.float64).reshape(-1, 4)
 
