@@ -1,6 +1,7 @@
 """Robustness of the shipped detector: one box per fruit on close-ups, and a corruption suite.
 
-    python -m bench.robustness [--weights default] [--count 60] [--closeup-seeds 20261301 20261302 20261303]
+    python -m bench.robustness [--weights default [NEW ...]] [--renderer v1|v2] [--count 60]
+                               [--closeup-seeds 20261301 20261302 20261303]
                                [--corrupt-count 40] [--seed 20261311] [--severities 1 2 3 4 5]
 
 Renders into a temporary folder (seeds no choice was tuned on: the suppression's constants
@@ -9,8 +10,8 @@ and orchard renders of one held-out seed, which are then corrupted (:mod:`dfpe.c
 at every severity. The detector runs once per image with the suppression off; the default
 prediction path's suppression (:func:`dfpe.model.suppress.apply`, the last step of
 ``Predictor.predict``) is then applied to the same detections, so "with" and "without" are
-side by side in one run. Writes the section "robustness" of BENCHMARKS.md and
-bench/plots/robustness.png.
+side by side in one run; so are several ``--weights`` (old next to new, the same images).
+Writes the section "robustness" of BENCHMARKS.md and bench/plots/robustness.png.
 """
 
 from __future__ import annotations
@@ -58,7 +59,9 @@ def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) ->
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--weights", default="default")
+    ap.add_argument("--weights", nargs="+", default=["default"])
+    ap.add_argument("--names", nargs="+", default=None, help="a name per weight for the tables")
+    ap.add_argument("--renderer", default="v1", choices=("v1", "v2"))
     ap.add_argument("--count", type=int, default=60, help="close-up renders per seed")
     ap.add_argument("--corrupt-count", type=int, default=40, help="held-out renders, each corrupted at every level")
     ap.add_argument("--closeup-seeds", type=int, nargs="+", default=[20261301, 20261302, 20261303])
@@ -67,6 +70,9 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
+    names = args.names or args.weights
+    if len(names) != len(args.weights):
+        ap.error("--names needs one name per weight")
 
     import torch
 
@@ -80,35 +86,37 @@ def main() -> None:
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    predictor = Predictor(args.weights, score_threshold=0.001, precision=args.precision, suppress=None)
+    predictors = {n: Predictor(w, score_threshold=0.001, precision=args.precision, suppress=None) for n, w in zip(names, args.weights)}
     settings = suppress.SuppressSettings()
     tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_robust_")
     root = Path(tmp.name)
 
     # 1. Close-ups: one fruit filling 40-90 % of the frame.
-    per_seed: list[dict[str, float]] = []
+    per_seed: dict[str, list[dict[str, float]]] = {n: [] for n in names}
     for seed in args.closeup_seeds:
         folder = root / f"closeup_{seed}"
-        write_dataset(folder, args.count, seed=seed, size=(640, 640), progress=False, layout="closeup")
+        write_dataset(folder, args.count, seed=seed, size=(640, 640), progress=False, layout="closeup", renderer=args.renderer)
         samples = [s for s, _ in load_samples(folder)]
-        raw = predict_all(predictor, [read_image(s.image) for s in samples])
+        images = [read_image(s.image) for s in samples]
         fruits = sum(len(s) for s in samples)
-        row: dict[str, float] = {"seed": seed, "images": len(samples), "fruits": fruits}
-        for tag, dets in (("off", raw), ("on", [suppress.apply(d, settings) for d in raw])):
-            n, matched, false = false_boxes(samples, dets)
-            one = sum(int((d.scores >= CONF).sum()) == len(s) for s, d in zip(samples, dets))
-            row |= {f"false_{tag}": false / len(samples), f"per_fruit_{tag}": n / fruits, f"recall_{tag}": matched / fruits,
-                    f"exact_{tag}": one / len(samples)}
-        per_seed.append(row)
-        print(row, flush=True)
+        for name, predictor in predictors.items():
+            raw = predict_all(predictor, images)
+            row: dict[str, float] = {"seed": seed, "images": len(samples), "fruits": fruits}
+            for tag, dets in (("off", raw), ("on", [suppress.apply(d, settings) for d in raw])):
+                n, matched, false = false_boxes(samples, dets)
+                one = sum(int((d.scores >= CONF).sum()) == len(s) for s, d in zip(samples, dets))
+                row |= {f"false_{tag}": false / len(samples), f"per_fruit_{tag}": n / max(fruits, 1),
+                        f"recall_{tag}": matched / max(fruits, 1), f"exact_{tag}": one / len(samples)}
+            per_seed[name].append(row)
+            print(name, row, flush=True)
 
     # 2. Corruptions of held-out orchard renders.
     folder = root / f"heldout_{args.seed}"
-    write_dataset(folder, args.corrupt_count, seed=args.seed, size=(640, 640), progress=False)
+    write_dataset(folder, args.corrupt_count, seed=args.seed, size=(640, 640), progress=False, renderer=args.renderer)
     samples = [s for s, _ in load_samples(folder)]
     clean = [read_image(s.image) for s in samples]
 
-    def measure(images: Sequence[np.ndarray]) -> dict[str, float]:
+    def measure(predictor: Any, images: Sequence[np.ndarray]) -> dict[str, float]:
         raw = predict_all(predictor, images)
         on = [suppress.apply(d, settings) for d in raw]
         rep = evaluate_detections(samples, on, conf=CONF)
@@ -117,49 +125,53 @@ def main() -> None:
         return {"recall": rep["matched"]["recall"], "box_map50": rep["box"]["mAP50"], "kp_map50": rep["pose_tight"]["mAP50"],
                 "false_on": f_on / len(samples), "false_off": f_off / len(samples)}
 
-    results: dict[str, dict[int, dict[str, float]]] = {"clean": {0: measure(clean)}}
-    print("clean", results["clean"][0], flush=True)
-    for name in CORRUPTIONS:
-        results[name] = {}
+    results: dict[str, dict[str, dict[int, dict[str, float]]]] = {n: {"clean": {0: measure(p, clean)}} for n, p in predictors.items()}
+    for cname in CORRUPTIONS:
         for sev in args.severities:
-            imgs = [corrupt(im, name, sev, seed=args.seed * 100 + i) for i, im in enumerate(clean)]
-            results[name][sev] = measure(imgs)
-            print(name, sev, results[name][sev], flush=True)
+            imgs = [corrupt(im, cname, sev, seed=args.seed * 100 + i) for i, im in enumerate(clean)]
+            for name, predictor in predictors.items():
+                results[name].setdefault(cname, {})[sev] = measure(predictor, imgs)
+                print(name, cname, sev, results[name][cname][sev], flush=True)
     wall = time.perf_counter() - t0
 
     if args.no_report:  # a trial run leaves the committed figures alone
         return
     _plot(results, args.severities, Path(__file__).resolve().parent / "plots" / "robustness.png")
-    update_section("robustness", _markdown(args, per_seed, results, samples, wall, predictor.precision))
+    update_section("robustness", _markdown(args, names, per_seed, results, samples, wall, next(iter(predictors.values())).precision))
 
 
-def _plot(results: dict[str, dict[int, dict[str, float]]], severities: Sequence[int], path: Path) -> None:
+def _plot(results: dict[str, dict[str, dict[int, dict[str, float]]]], severities: Sequence[int], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
-    fig.suptitle("held-out renders under corruption (default weights, suppression on)")
-    for key, ax, title in (("recall", axes[0], "box recall at conf 0.3"), ("kp_map50", axes[1], "tight keypoint mAP50"),
-                           ("false_on", axes[2], "false boxes per image at conf 0.3")):
-        for name, by_sev in results.items():
-            if name == "clean":
-                continue
-            xs = [0, *severities]
-            ys = [results["clean"][0][key], *(by_sev[s][key] for s in severities)]
-            ax.plot(xs, ys, marker="o", label=name)
-        if key == "recall":
-            ax.axhline(RECALL_GOAL, color="k", ls="--", lw=0.8, label=f"goal {RECALL_GOAL}")
-        if key == "false_on":
-            ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_xlabel("severity (0 = clean)")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    names = list(results)
+    fig, axes = plt.subplots(len(names), 3, figsize=(14, 4.0 * len(names)), squeeze=False)
+    fig.suptitle("held-out renders under corruption (suppression on)")
+    for row, name in zip(axes, names):
+        for key, ax, title in (("recall", row[0], "box recall at conf 0.3"), ("kp_map50", row[1], "tight keypoint mAP50"),
+                               ("false_on", row[2], "false boxes per image at conf 0.3")):
+            for cname, by_sev in results[name].items():
+                if cname == "clean":
+                    continue
+                xs = [0, *severities]
+                ys = [results[name]["clean"][0][key], *(by_sev[s][key] for s in severities)]
+                ax.plot(xs, ys, marker="o", label=cname)
+            if key == "recall":
+                ax.axhline(RECALL_GOAL, color="k", ls="--", lw=0.8, label=f"goal {RECALL_GOAL}")
+                ax.set_ylim(0, 1.02)
+            if key == "kp_map50":
+                ax.set_ylim(0, 1.02)
+            if key == "false_on":
+                ax.set_yscale("symlog", linthresh=1.0)
+            ax.set_xlabel("severity (0 = clean)")
+            ax.set_title(f"{name}: {title}", fontsize=10)
+            ax.grid(alpha=0.3)
+        row[0].legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -168,59 +180,65 @@ def _ms(values: Sequence[float], fmt: str = "{:.2f}") -> str:
     return f"{fmt.format(v.mean())} ± {fmt.format(v.std(ddof=1) if len(v) > 1 else 0.0)}"
 
 
-def _markdown(args: argparse.Namespace, per_seed: list[dict[str, float]], results: dict[str, dict[int, dict[str, float]]],
-              samples: Sequence[Any], wall: float, precision: str) -> str:
+def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, list[dict[str, float]]],
+              results: dict[str, dict[str, dict[int, dict[str, float]]]], samples: Sequence[Any], wall: float, precision: str) -> str:
     seeds = ", ".join(str(s) for s in args.closeup_seeds)
-    col = lambda k: [r[k] for r in per_seed]  # noqa: E731
+    cmd = "python -m bench.robustness --weights " + " ".join(args.weights)
+    if args.names:
+        cmd += " --names " + " ".join(args.names)
+    cmd += (f" --renderer {args.renderer} --count {args.count} --closeup-seeds {' '.join(map(str, args.closeup_seeds))}"
+            f" --corrupt-count {args.corrupt_count} --seed {args.seed}")
+    first = per_seed[names[0]]
     lines = [
         "## Robustness (`python -m bench.robustness`)",
         "",
-        f"Weights `{args.weights}`, precision {precision}, 1 thread (on a machine shared with other work); "
-        f"measured in {wall / 60:.1f} min, rendering included. "
+        f"Weights {', '.join(f'`{n}`' for n in names)} on the same images in one run; renderer {args.renderer}; precision "
+        f"{precision}, 1 thread (on a machine shared with other work); measured in {wall / 60:.1f} min, rendering included. "
         "Suppression: the default prediction path's last step (`dfpe.model.suppress`: small boxes on parts of a bigger "
         "confident box rescored, then a box ≥ 70 % inside a box that outranks it — more confident, or bigger and "
         "scoring ≥ 0.3 — dropped), applied to the same detections "
         "as \"without\". Its constants were chosen on seed 7; every seed here is fresh.",
         "",
         f"### Single-fruit close-ups ({args.count} renders of `dfpe synth --layout closeup` per seed, seeds {seeds}; "
-        f"{sum(col('fruits')):.0f} labelled fruits; mean ± sd over seeds), conf {CONF}",
+        f"{sum(r['fruits'] for r in first):.0f} labelled fruits; mean ± sd over seeds), conf {CONF}",
         "",
-        "| | without suppression | with suppression (default) |",
-        "| --- | --- | --- |",
-        f"| false boxes per image | {_ms(col('false_off'))} | {_ms(col('false_on'))} |",
-        f"| boxes per fruit (goal ≤ 1.1) | {_ms(col('per_fruit_off'))} | {_ms(col('per_fruit_on'))} |",
-        f"| images with exactly one box per fruit | {_ms(col('exact_off'), '{:.1%}')} | {_ms(col('exact_on'), '{:.1%}')} |",
-        f"| box recall (IoU ≥ 0.5) | {_ms(col('recall_off'), '{:.3f}')} | {_ms(col('recall_on'), '{:.3f}')} |",
-        "",
-        "Per seed (false boxes per image without → with): "
-        + "; ".join(f"{r['seed']:.0f}: {r['false_off']:.2f} → {r['false_on']:.2f}" for r in per_seed) + ".",
+        "| | " + " | ".join(f"{n}: without suppression | {n}: with (default)" for n in names) + " |",
+        "| --- |" + " --- | --- |" * len(names),
+    ]
+    for label, key, fmt in (("false boxes per image", "false", "{:.2f}"), ("boxes per fruit (goal ≤ 1.1)", "per_fruit", "{:.2f}"),
+                            ("images with exactly one box per fruit", "exact", "{:.1%}"), ("box recall (IoU ≥ 0.5)", "recall", "{:.3f}")):
+        cells = [f"{_ms([r[f'{key}_off'] for r in per_seed[n]], fmt)} | {_ms([r[f'{key}_on'] for r in per_seed[n]], fmt)}" for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
         "",
         f"### Corruptions ({len(samples)} held-out orchard renders of seed {args.seed} at 640×640, "
         f"{sum(len(s) for s in samples)} labelled fruits; `dfpe.corruptions`, ImageNet-C style)",
         "",
-        f"Box recall at conf {CONF} / tight keypoint mAP50 / false boxes per image with suppression (without). "
-        f"Clean: {results['clean'][0]['recall']:.3f} / {results['clean'][0]['kp_map50']:.3f} / "
-        f"{results['clean'][0]['false_on']:.2f} ({results['clean'][0]['false_off']:.2f}).",
+        f"Box recall at conf {CONF} / tight keypoint mAP50 / false boxes per image with suppression, "
+        + (" → ".join(names) + " in each cell" if len(names) > 1 else names[0]) + ". Clean: "
+        + " → ".join(f"{results[n]['clean'][0]['recall']:.3f} / {results[n]['clean'][0]['kp_map50']:.3f} / {results[n]['clean'][0]['false_on']:.2f}" for n in names)
+        + ".",
         "",
         "| corruption | " + " | ".join(f"severity {s}" for s in args.severities) + " |",
         "| --- |" + " --- |" * len(args.severities),
     ]
-    for name, by_sev in results.items():
-        if name == "clean":
+    for cname in results[names[0]]:
+        if cname == "clean":
             continue
-        cells = [f"{by_sev[s]['recall']:.3f} / {by_sev[s]['kp_map50']:.3f} / {by_sev[s]['false_on']:.2f} ({by_sev[s]['false_off']:.2f})" for s in args.severities]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "![recall, keypoint mAP50 and false boxes vs severity](bench/plots/robustness.png)", ""]
-    goals = []
-    on_pf = float(np.mean(col("per_fruit_on")))
-    goals.append(f"- boxes per fruit on close-ups ≤ 1.1: {'**met**' if on_pf <= 1.1 else '**not met**'} ({on_pf:.2f} with suppression, "
-                 f"{float(np.mean(col('per_fruit_off'))):.2f} without).")
-    if 3 in args.severities:
-        met = [n for n, b in results.items() if n != "clean" and b[3]["recall"] >= RECALL_GOAL]
-        missed = [f"{n} ({b[3]['recall']:.3f})" for n, b in results.items() if n != "clean" and b[3]["recall"] < RECALL_GOAL]
-        goals.append(f"- box recall ≥ {RECALL_GOAL} at severity 3: **met** for {', '.join(met) or 'none'}; "
-                     f"**not met** for {', '.join(missed) or 'none'}.")
-    lines += ["Goals of issue 14 measured here:", "", *goals]
+        cells = [" → ".join(f"{results[n][cname][s]['recall']:.3f} / {results[n][cname][s]['kp_map50']:.3f} / {results[n][cname][s]['false_on']:.2f}"
+                            for n in names) for s in args.severities]
+        lines.append(f"| {cname} | " + " | ".join(cells) + " |")
+    lines += ["", "![recall, keypoint mAP50 and false boxes vs severity](bench/plots/robustness.png)", "", "Goals of issue 14 measured here:", ""]
+    for n in names:
+        on_pf = float(np.mean([r["per_fruit_on"] for r in per_seed[n]]))
+        lines.append(f"- `{n}`: boxes per fruit on close-ups ≤ 1.1: {'**met**' if on_pf <= 1.1 else '**not met**'} ({on_pf:.2f} with suppression).")
+        if 3 in args.severities:
+            res = results[n]
+            met = [c for c, b in res.items() if c != "clean" and b[3]["recall"] >= RECALL_GOAL]
+            missed = [f"{c} ({b[3]['recall']:.3f})" for c, b in res.items() if c != "clean" and b[3]["recall"] < RECALL_GOAL]
+            lines.append(f"- `{n}`: box recall ≥ {RECALL_GOAL} at severity 3: **met** for {', '.join(met) or 'none'}; "
+                         f"**not met** for {', '.join(missed) or 'none'}.")
+    lines += ["", f"Command: `{cmd}`"]
     return "\n".join(lines)
 
 
