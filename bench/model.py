@@ -1,6 +1,6 @@
 """Benchmark of the shipped detector: size, cost, CPU latency, and accuracy on a held-out render set.
 
-    python -m bench.model [--weights default] [--count 400] [--seed 20261212] [--data DIR]
+    python -m bench.model [--weights default] [--count 400] [--seed 20261212] [--renderer v1|v2] [--data DIR]
 
 Renders the held-out set (a seed the default weights never saw) into a temporary folder
 unless --data is given, evaluates with ``dfpe eval``'s code, and writes the section
@@ -23,6 +23,7 @@ def main() -> None:
     ap.add_argument("--weights", default="default")
     ap.add_argument("--count", type=int, default=400)
     ap.add_argument("--seed", type=int, default=20261212)
+    ap.add_argument("--renderer", default="v1", choices=("v1", "v2"), help="the held-out set's renderer")
     ap.add_argument("--data", type=Path, default=None, help="an existing held-out dfpe synth folder")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
@@ -66,7 +67,7 @@ def main() -> None:
 
         tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_model_")
         data = Path(tmp.name) / "heldout"
-        write_dataset(data, args.count, seed=args.seed, size=(640, 640), progress=True)
+        write_dataset(data, args.count, seed=args.seed, size=(640, 640), progress=True, renderer=args.renderer)
     samples = [s for s, _ in load_samples(data)]
     t = time.perf_counter()
     report = evaluate_model(Predictor(args.weights, score_threshold=0.001, precision=args.precision), samples)
@@ -172,7 +173,7 @@ def main() -> None:
             "## model",
             "",
             f"Shipped weights `{info['model'].split('/dfpe/')[-1]}` ({Path(info['model']).stat().st_size / 1e6:.1f} MB). "
-            f"Held-out set: {len(samples)} renders `dfpe synth --seed {args.seed} --size 640x640` "
+            f"Held-out set: {len(samples)} renders `dfpe synth --seed {args.seed} --size 640x640 --renderer {args.renderer}` "
             f"({report['fruits']} labelled fruits), never seen in training. Evaluation "
             + (f"over the weights' image pyramid (fruits of {band[0]:g}–{band[1]:g} px per level)" if band else f"at the weights' inference size ({infer} px long side)")
             + ", all detections for mAP "
@@ -214,7 +215,7 @@ def main() -> None:
                 else []
             ),
             "",
-            f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed} --precision {args.precision}` "
+            f"Reproduce: `python -m bench.model --weights {args.weights} --count {args.count} --seed {args.seed} --renderer {args.renderer} --precision {args.precision}` "
             f"(evaluation took {eval_s:.0f} s). Prediction ran in {args.precision}; `dfpe predict`'s default, `auto`, is bf16 on a CPU "
             "with native bfloat16 (as here) and fp32 elsewhere (section \"yolo_baseline\" times both).",
         ]
