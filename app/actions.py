@@ -89,6 +89,8 @@ ACTIONS: dict[str, Action] = {
     "pose_all": Action("Pose for all", _toggle_pose_all, (("P", None),), "show the pose of every fruit, not just the selected"),
     "overlays": Action("Hide/show overlays", _toggle_overlays, (("H", None),), "hide or show every overlay"),
     "fit": Action("Fit view", lambda s: s.reset_view(), (("V", None),), "top-down view, whole image"),
+    "frame": Action("Frame fruit", lambda s: s.frame_selected(), (("G", None),),
+                    "zoom onto the selected fruit (or proposal)"),
     "one_to_one": Action("1:1 view", lambda s: s.reset_view(scale=1.0), (("0", None),), "top-down, one image pixel per screen pixel"),
     "accept": Action("Accept proposal", _accept_selected, (("enter", None),), "accept the selected proposal as yours"),
     "accept_all": Action("Accept all ≥ threshold", lambda s: s.accept_proposals(s.visible_proposals()), (("K", None),),

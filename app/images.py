@@ -24,6 +24,21 @@ log = logging.getLogger("dfpe.app")
 MAX_TEXTURE_SIDE = 4096
 
 
+def display_factor(width: int, height: int) -> float:
+    """Texture pixels per image pixel of the shown photo (1.0 unless it is over the limit)."""
+    side = max(width, height)
+    return 1.0 if side <= MAX_TEXTURE_SIDE else MAX_TEXTURE_SIDE / side
+
+
+def display_note(width: int, height: int) -> str:
+    """What the canvas shows of a photo over the texture limit ("" when it is shown whole)."""
+    f = display_factor(width, height)
+    if f >= 1.0:
+        return ""
+    return (f"shown downscaled to {max(1, round(width * f))}×{max(1, round(height * f))} (×{f:.2f}); "
+            f"zoomed in past {1 / f:.1f}:1 the full-resolution pixels of the view are shown")
+
+
 def _decode(path: Path) -> np.ndarray:
     from dfpe.imageio import read_image
 

@@ -18,6 +18,7 @@ from dfpe.geometry import PoseResult, ellipse_polylines
 from dfpe.schema import Fruit, Orientation
 
 from .labels import pose_line
+from .markers import RING_SCALE, ring_segments
 from .view import OVERLAY_Z, image_node_position
 
 FRONT = (60, 220, 90)
@@ -28,6 +29,10 @@ STEM = (235, 40, 40)
 NAVEL = (40, 120, 255)
 HANDLE = (250, 250, 250)
 WARN = (255, 60, 60)
+#: An occluded keypoint's fill: almost clear, its dashed ring says what it is.
+OCCLUDED_FILL_OPACITY = 0.12
+#: Screen pixels kept clear between the 3D arrow's tip and the keypoint it points at.
+ARROW_GAP_PX = 6.0
 #: Swap the texture of the mounted image node when the size is unchanged (bench.app measured
 #: no latency difference either way under SwiftShader; it is less work for the browser).
 UPDATE_IN_PLACE = True
@@ -170,12 +175,17 @@ class Overlay:
             kp = getattr(fruit, which)
             if kp is None:
                 continue
+            r = self._radius(opts, 7.0 if sel else 5.0)
+            # visible: a filled disc; occluded: a hollow dashed ring (the faint fill is only
+            # there so the point can still be grabbed and dragged)
             h = self.scene.add_icosphere(
-                f"{base}/{which}", radius=self._radius(opts, 7.0 if sel else 5.0), color=col,
-                subdivisions=2, opacity=None if kp.visible else 0.45, wireframe=not kp.visible,
+                f"{base}/{which}", radius=r, color=col, subdivisions=2,
+                opacity=None if kp.visible else OCCLUDED_FILL_OPACITY,
                 position=(kp.x, kp.y, 2 * OVERLAY_Z), cast_shadow=False, receive_shadow=False,
             )
             self._bind_drag(h, ("kp", i, which))
+            if not kp.visible:
+                self._lines(f"{base}/{which}_ring", ring_segments(kp.x, kp.y, RING_SCALE * r, 2 * OVERLAY_Z), col, 2.5)
         if sel:
             corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
             for k, (x, y) in enumerate(corners):
@@ -219,16 +229,23 @@ class Overlay:
             self._drop(f"{base}/pose/axis")
             self._drop(f"{base}/pose/spheroid")
             return
-        # The spheroid is drawn standing just in front of the photo (not half inside it), so the
-        # whole 3D axis stays visible; seen from the top it projects onto the fruit all the same.
-        centre = np.array([pose.center[i, 0], pose.center[i, 1], -1.3 * semi_major])
+        # The spheroid sits on the photo, centred on the fruit's centre in the image plane, so
+        # seen from the top it covers the fitted ellipse inside the box; the photo hides its
+        # back half. The arrow (stem → navel) is drawn on the half in front of the photo and
+        # stops short of the keypoint it points at, so it never covers that marker.
+        centre = np.array([pose.center[i, 0], pose.center[i, 1], 0.0])
         colour = FRONT if fruit.orientation is Orientation.front else BACK
-        ends = np.stack([centre - semi_major * d, centre + 1.25 * semi_major * d])[None].astype(np.float32)
+        ends = _arrow_ends(centre, d, semi_major, fruit, self._radius(opts, 7.0 if opts.selected == label_i else 5.0)
+                           + ARROW_GAP_PX / max(opts.screen_scale, 1e-3))
         radii = dict(shaft_radius=max(1.0, 0.03 * semi_minor), head_radius=max(2.5, 0.08 * semi_minor),
                      head_length=max(6.0, 0.2 * semi_minor))
         name = f"{base}/pose/axis"
         h = self._live.get(name)
-        if h is not None:
+        if ends is not None:  # a short stretch gets a short head
+            radii["head_length"] = min(radii["head_length"], 0.5 * float(np.linalg.norm(ends[0, 1] - ends[0, 0])))
+        if ends is None:
+            self._drop(name)
+        elif h is not None:
             h.points = ends
             for k, v in radii.items():
                 setattr(h, k, v)
@@ -272,6 +289,9 @@ class Overlay:
                 h = self._live.get(f"{base}/{which}")
                 if kp is not None and h is not None:
                     h.position = (kp.x, kp.y, 2 * OVERLAY_Z)
+                    if f"{base}/{which}_ring" in self._live:
+                        r = RING_SCALE * self._radius(opts, 7.0)
+                        self._lines(f"{base}/{which}_ring", ring_segments(kp.x, kp.y, r, 2 * OVERLAY_Z), STEM if which == "stem" else NAVEL, 2.5)
             corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
             for k, (x, y) in enumerate(corners):
                 h = self._live.get(f"{base}/corner{k}")
@@ -290,6 +310,29 @@ class Overlay:
             self.on_drag(target, event)
 
         handle.on_drag("left")(_drag)
+
+
+def _arrow_ends(centre: np.ndarray, d: np.ndarray, semi_major: float, fruit: Fruit, gap: float) -> np.ndarray | None:
+    """The visible stretch of the 3D axis, as (1, 2, 3) arrow end points, or None.
+
+    A front fruit's navel end points toward the viewer (``d_z < 0``): the arrow runs from the
+    centre toward the navel. A back fruit's stem end is the one in front: the arrow runs from
+    the stem side to the centre. Either way its projection ends ``gap`` image px before the
+    keypoint marker it would otherwise cover.
+    """
+    d = d / (np.linalg.norm(d) or 1.0)
+    front = d[2] <= 0
+    kp = fruit.navel if front else fruit.stem
+    dxy = float(np.hypot(d[0], d[1]))
+    reach = 1.25 * semi_major  # along d, as before
+    if dxy > 1e-6 and kp is not None:
+        along = ((kp.x - centre[0]) * d[0] + (kp.y - centre[1]) * d[1]) / dxy  # signed 2D distance to the marker
+        along = along if front else -along
+        reach = min(reach, (along - gap) / dxy) if along > gap else 0.0
+    if reach * max(dxy, abs(d[2])) < 2.0:
+        return None
+    a, b = (centre, centre + reach * d) if front else (centre - reach * d, centre)
+    return np.stack([a, b])[None].astype(np.float32)
 
 
 def _one(pose: PoseResult, i: int) -> PoseResult:

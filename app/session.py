@@ -21,9 +21,10 @@ from dfpe.errors import ConflictError, DfpeError, ImageError
 from dfpe.geometry import PoseResult, pose_of_fruits
 from dfpe.schema import Fruit
 
-from . import edits
+from . import edits, framing, goto
+from .adjust import ViewAdjust
 from .overlay import DrawOptions, Overlay
-from .view import CameraState, fit_scale, screen_scale, top_down
+from .view import CameraState, screen_scale
 from .worker import SerialWorker
 
 if TYPE_CHECKING:
@@ -70,6 +71,8 @@ class Session:
         self.ranked_seen: dict[str, set[int]] = {}
         # the view
         self._view_size: tuple[int, int] | None = None
+        self.canvas = framing.CanvasSize()
+        self.view_adjust = ViewAdjust()
         self.timings: dict[str, list[float]] = {}
         self.overlay = Overlay(client, self._post_drag)
         from .interaction import Interaction
@@ -156,12 +159,15 @@ class Session:
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Runs on the worker right after connect: the gate's user is the annotator; show the first image."""
+        """Runs on the worker right after connect: the gate's user is the annotator; show their image."""
+        from . import client_js
+
+        client_js.install(self.client)
         if self.identity is not None:
             self.annotator = self.identity.user
             self.emit("on_identity")
         self.wait_camera()
-        row = self.project.neighbour(None, 1, self.filter, self.annotator)
+        row = goto.recall(self.client, self.project, self.annotator) or self.project.neighbour(None, 1, self.filter, self.annotator)
         self.show(row)
 
     def wait_camera(self, timeout: float = 10.0) -> bool:
@@ -237,7 +243,7 @@ class Session:
             if rgb.shape[0] <= 0:
                 raise ImageError(row.abs_path, "empty image")
             self._fit_view(row.width, row.height)
-            self.overlay.show_image(rgb, row.width, row.height)
+            self.overlay.show_image(self.view_adjust.apply(rgb), row.width, row.height)
         except ImageError as exc:
             self.image_error = f"{row.path}: {exc.reason}"
             log.warning("client %s: %s", self.client.client_id, self.image_error)
@@ -248,6 +254,7 @@ class Session:
         self.refresh_fruits(redraw_panels=False)
         self.emit("on_image")
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
+        goto.remember(self.client, self.project, self.annotator, row)
         nxt = self.project.neighbour(row.id, 1, self.filter, self.annotator)
         self.app.images.prefetch(None if nxt is None else nxt.abs_path)
 
@@ -308,20 +315,8 @@ class Session:
             self.notify("End of the ranking", "Every ranked image has been shown; the walk starts again.")
 
     def jump(self, text: str) -> None:
-        text = (text or "").strip()
-        if not text:
-            return
-        if text.isdigit():
-            k = int(text)
-            rows = self.project.page(self.filter, self.annotator, offset=max(k - 1, 0), limit=1)
-            if not rows:
-                raise ValueError(f"no image #{k} in filter '{self.filter}' ({self.count} images)")
-            self.show(rows[0])
-            return
-        rows = self.project.find(text, limit=1)
-        if not rows:
-            raise ValueError(f"no image whose name contains {text!r}")
-        self.show(rows[0])
+        if (text or "").strip():
+            self.show(goto.resolve_jump(self.project, text, self.filter, self.annotator))
 
     def set_filter(self, name: str) -> None:
         self.filter = name
@@ -349,23 +344,30 @@ class Session:
             if self.image is None:
                 return
             w, h = self.image.width, self.image.height
-        cam = self.client.camera
-        try:
-            cw, ch = cam.image_width, cam.image_height
-        except AssertionError:
-            cw, ch = 1280, 800
-        if ch <= 0:
-            cw, ch = 1280, 800
-        fov = VIEW_FOV
-        cam.fov = fov
-        s = scale if scale is not None else fit_scale(w, h, cw, ch, PANEL_PX)
-        cu = w / 2 + (PANEL_PX / 2) / s if cw - PANEL_PX > w * s else w / 2
-        td = top_down(cu, h / 2, s, fov, ch)
-        cam.far = max(1e5, 20 * abs(td.position[2]))
-        cam.near = 0.5
-        cam.position = td.position
-        cam.look_at = td.look_at
-        cam.up_direction = td.up
+        framing.fit_image(self.client.camera, self.canvas, w, h, VIEW_FOV, PANEL_PX, scale)
+
+    def set_view_adjust(self, adjust: ViewAdjust) -> None:
+        """Show the current photo with new brightness/contrast/gamma (the file is untouched)."""
+        self.view_adjust = adjust
+        if self.image is None or self.image_error:
+            return
+        rgb = self.app.images.get(self.image.abs_path)
+        self.overlay.show_image(adjust.apply(rgb), self.image.width, self.image.height)
+
+    def frame_selected(self) -> None:
+        """Zoom onto the selected fruit (or proposal) so its keypoints can be placed."""
+        if self.selected is not None and self.selected < len(self.fruits):
+            b = self.fruits[self.selected].box
+        elif self.selected_proposal is not None and self.selected_proposal < len(self.proposals):
+            b = self.proposals[self.selected_proposal].box
+        else:
+            self.notify("No fruit selected", "Click a fruit (or press Tab) first, then G frames it.")
+            return
+        self.frame_box((b.x1, b.y1, b.x2, b.y2))
+
+    def frame_box(self, box: tuple[float, float, float, float]) -> None:
+        framing.frame_box(self.client.camera, self.canvas, box, VIEW_FOV, PANEL_PX)
+        self.refresh_fruits(redraw_panels=False)  # handles keep their size on screen
 
     def screen_scale(self) -> float:
         try:

@@ -114,6 +114,11 @@ def login(page: Any, app: "AppUnderTest", name: str, password: str | None = None
     page.get_by_role("button", name="Log in").click()
 
 
+def harness(workdir: Path, users: dict[str, str]) -> Any:
+    """``app_and_browser`` with these accounts ({name: role})."""
+    return app_and_browser(workdir, users=users)
+
+
 def launch_browser(pw: Any) -> Any:
     return pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 

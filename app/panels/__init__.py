@@ -19,7 +19,9 @@ log = logging.getLogger("dfpe.app")
 PANEL_MODULES: list[str] = [
     "app.panels.identity",
     "app.panels.navigation",
+    "app.panels.others",
     "app.panels.tools",
+    "app.panels.display",
     "app.panels.pose",
     "app.panels.preannotate",
     "app.panels.train",

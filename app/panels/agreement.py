@@ -29,27 +29,28 @@ class AgreementPanel(Panel):
     def compute(self) -> None:
         s = agreement_summary(self.s.project)
         self.summary = s
-        rows = "\n".join(
-            f"| {html.escape(p.label)} | {p.images} | {p.matched} | {_f(p.kappa_orientation)} | {_f(p.kappa_visibility)} "
-            f"| {p.stats['iou']['median'] if p.stats['iou']['median'] is not None else 'n/a'} | {p.disputed_pairs} "
-            f"| {p.only_a + p.only_b} |"
+        blocks = "\n".join(
+            f"**{html.escape(p.label)}**: {p.images} images, {p.matched} fruit pairs  \n"
+            f"κ orientation {_f(p.kappa_orientation)} · κ visibility {_f(p.kappa_visibility)}  \n"
+            f"IoU median {_f(p.stats['iou']['median'])} · {p.disputed_pairs} disputed · "
+            f"{p.only_a + p.only_b} unmatched\n"
             for p in s.pairs
         )
         d = s.disputes
+        # one short block per pair, not a wide table: the panel is ~400 px and a table's
+        # columns were cut off
         self.text.content = (
             f"**{s.images} images**, {s.second_pass_selected} selected for a second pass, "
             f"**{s.awaiting_second_pass} awaiting it** ({s.awaiting_comparison} only need the comparison).  \n"
             f"Disputes: {d['open']} open, {d['resolved']} resolved.\n\n"
-            + ("| pair | images | fruit pairs | κ orient. | κ visib. | IoU med. | disputed | unmatched |\n"
-               "|---|---|---|---|---|---|---|---|\n" + rows if s.pairs else "_No image has two annotators' work yet._")
+            + (blocks if s.pairs else "_No image has two annotators' work yet._")
         )
         for h in self.images:
             h.remove()
         self.images = []
         with self.folder:
-            for name, rgb in figure_arrays(s).items():
-                self.images.append(self.gui.add_image(rgb, label=name.removesuffix(".png").replace("_", " "),
-                                                      format="png"))
+            for caption, rgb in figure_arrays(s, narrow=True).items():
+                self.images.append(self.gui.add_image(rgb, label=caption, format="png"))
 
 
 PANEL = AgreementPanel

@@ -8,7 +8,8 @@ import html
 
 from app.panels.base import Panel
 from app.panels.review_edit import ProposalEditor
-from app.panels.review_overlay import COLOUR_A, COLOUR_B, COLOUR_EDIT, clear, draw_versions
+from app.panels.review_overlay import COLOUR_A, COLOUR_B, COLOUR_EDIT, LEGEND, clear, draw_versions
+from dfpe.review.causes import OCCLUDED_TIER
 from dfpe.review.explain import difference_lines
 from dfpe.review.workflow import resolve
 from dfpe.schema import Fruit
@@ -19,6 +20,25 @@ QUEUE_LIMIT = 100
 
 def _fruit(d: dict | None) -> Fruit | None:
     return None if d is None else Fruit.model_validate(d)
+
+
+def summary_text(counts: dict[str, int]) -> str:
+    """The queue's header: exact counts, the occluded-keypoint position ones named apart from
+    the others that merely involve an occluded keypoint (both come first in the queue)."""
+    by_cause = {k: v for k, v in counts.items() if not k.startswith("_")}
+    n = sum(by_cause.values())
+    if not n:
+        return "_No open disputes._"
+    occl_pos = by_cause.get("occluded_keypoint_position", 0)
+    tier_other = max(counts.get("_tier", 0) - occl_pos, 0)
+    parts = []
+    if occl_pos:
+        parts.append(f"{occl_pos} on an occluded keypoint's position")
+    if tier_other:
+        parts.append(f"{tier_other} more involving an occluded keypoint")
+    head = f"**{n} open** dispute(s)" + (f": {', '.join(parts)} (these first)" if parts else "")
+    rest = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(by_cause.items(), key=lambda kv: -kv[1]))
+    return f"{head}  \nby cause: {rest}"
 
 
 class DisputesPanel(Panel):
@@ -46,6 +66,7 @@ class DisputesPanel(Panel):
         self.resolve_edit = self.button("Resolve with the edit", lambda: self.settle("edit"), visible=False)
         self.comment = self.gui.add_text("Why (comment)", initial_value="", visible=False,
                                          hint="who decided is recorded; say why, for the audit log")
+        self.frame_b = self.button("Frame the disputed fruit", self.frame, visible=False)
         self.close_b = self.button("Close dispute view", self.deactivate, visible=False)
         self.refresh_queue()
 
@@ -71,10 +92,7 @@ class DisputesPanel(Panel):
         p = self.s.project
         rows = p.disputes("open", limit=QUEUE_LIMIT)
         self._rows = rows
-        n = p.dispute_count("open")
-        occl = sum(1 for d in rows if d.priority >= 100)
-        self.summary.content = (f"**{n} open** dispute(s)" + (f", {occl}+ on occluded keypoints (first)" if occl else "")
-                                if n else "_No open disputes._")
+        self.summary.content = summary_text(p.dispute_breakdown("open", OCCLUDED_TIER))
         labels = tuple(self._label(d) for d in rows) or ("—",)
         self.queue.options = labels
         self.queue.value = labels[0]
@@ -132,9 +150,21 @@ class DisputesPanel(Panel):
         s.overlays_visible = False  # only the two versions under dispute are drawn
         s.refresh_fruits()
         self.editor.start(None)
-        for h in (self.take_a, self.take_b, self.edit_a, self.edit_b, self.comment, self.close_b):
+        for h in (self.take_a, self.take_b, self.edit_a, self.edit_b, self.comment, self.frame_b, self.close_b):
             h.visible = True
         self._redraw()
+        self.frame()
+
+    def frame(self) -> None:
+        """Zoom onto both versions of the disputed fruit (the union of their boxes)."""
+        if self.current is None:
+            return
+        boxes = [f.box for f in (_fruit(self.current.detail.get("a_fruit")), _fruit(self.current.detail.get("b_fruit")))
+                 if f is not None]
+        if boxes:
+            self.s.frame_box((min(b.x1 for b in boxes), min(b.y1 for b in boxes),
+                              max(b.x2 for b in boxes), max(b.y2 for b in boxes)))
+            self._redraw()  # markers sized for the new zoom
 
     def start_edit(self, side: str) -> None:
         if self.current is None:
@@ -163,7 +193,7 @@ class DisputesPanel(Panel):
             f"**Dispute #{d.id}** — {html.escape(d.cause.replace('_', ' '))} ({det.get('mode', '?')}), "
             f"priority {d.priority}  \n"
             f"<span style='color:rgb{COLOUR_A}'>■ A {html.escape(a_name)}</span> · "
-            f"<span style='color:rgb{COLOUR_B}'>■ B {html.escape(b_name)}</span>\n\n{lines}"
+            f"<span style='color:rgb{COLOUR_B}'>■ B {html.escape(b_name)}</span>  \n{LEGEND}\n\n{lines}"
             + (f"\n\n{self.editor.describe()}" if self.editor.base is not None or self.editor.changed else "")
         )
 
@@ -197,7 +227,8 @@ class DisputesPanel(Panel):
         self.current = None
         clear(s, ROOT)
         self.editor.set_visible(False)
-        for h in (self.take_a, self.take_b, self.edit_a, self.edit_b, self.comment, self.close_b, self.resolve_edit):
+        for h in (self.take_a, self.take_b, self.edit_a, self.edit_b, self.comment, self.frame_b, self.close_b,
+                  self.resolve_edit):
             h.visible = False
         self.detail.content = ""
         if self._saved_overlays is not None:

@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import html
 
+from app.images import display_note
 from app.panels.base import Panel
 
 FILTERS = ("all", "unlabelled", "mine", "needs_second_pass", "disputed", "done")
+
+
+def _where(pos: str, row: object) -> str:
+    note = display_note(row.width, row.height)  # type: ignore[attr-defined]
+    return (f"**{pos}** · `{row.name}` · {row.width}×{row.height} · state **{row.state}**"  # type: ignore[attr-defined]
+            + (f"  \n_{note}_" if note else ""))
 
 
 class NavigationPanel(Panel):
@@ -18,7 +25,7 @@ class NavigationPanel(Panel):
         self.where = self.gui.add_markdown("…")
         self.error = self.gui.add_html("", visible=False)
         self.go = self.group("Go to", {"◀ Prev (A)": "prev", "Next ▶ (D)": "next", "Unlabelled ▶ (U)": "next_todo"})
-        self.jump = self.gui.add_text("Jump to", initial_value="", hint="an index in the filter, or part of a file name")
+        self.jump = self.gui.add_text("Jump to", initial_value="", hint="a position (12, #12) or a file name or part of one (000025); Enter jumps")
         self.button("Go", lambda: s.jump(self.jump.value))
         self.filter = self.gui.add_dropdown("Filter", FILTERS, initial_value="all")
         self.filter.on_update(s.handler(lambda e: s.set_filter(self.filter.value)))
@@ -32,8 +39,7 @@ class NavigationPanel(Panel):
             self.where.content = f"**No image** in filter `{s.filter}`."
         else:
             pos = f"{(s.index or 0) + 1} / {s.count}" if s.index is not None else f"– / {s.count}"
-            self.where.content = (f"**{pos}** · `{row.name}` · {row.width}×{row.height} · "
-                                  f"state **{row.state}**")
+            self.where.content = _where(pos, row)
         if s.image_error:
             self.error.content = ('<div class="dfpe-error-card"><b>Cannot show this image</b><br>'
                                   f"{html.escape(s.image_error)}<br><i>Navigation still works.</i></div>")
@@ -53,8 +59,7 @@ class NavigationPanel(Panel):
         self.counts.content = f"**{done} of {counts['images']} labelled** — {parts}"
         if s.image is not None:
             pos = f"{(s.index or 0) + 1} / {s.count}" if s.index is not None else f"– / {s.count}"
-            self.where.content = (f"**{pos}** · `{s.image.name}` · {s.image.width}×{s.image.height} · "
-                                  f"state **{s.image.state}**")
+            self.where.content = _where(pos, s.image)
 
 
 PANEL = NavigationPanel

@@ -8,7 +8,7 @@ import html
 
 from app.panels.base import Panel
 from app.panels.review_edit import ProposalEditor
-from app.panels.review_overlay import COLOUR_A, COLOUR_EDIT, clear, draw_versions
+from app.panels.review_overlay import COLOUR_A, COLOUR_EDIT, LEGEND, clear, draw_versions
 from dfpe.review.workflow import annotators_in_order, blind_compare, cross_verify
 from dfpe.store import CONSENSUS
 
@@ -76,6 +76,9 @@ class ReviewPanel(Panel):
         else:
             clear(self.s, ROOT)
         self.on_image()
+        for p in self.s.panels:  # "Labelled by" hides others' work during a blind pass
+            if type(p).__name__ == "OthersPanel":
+                p.on_image()
 
     def _show_mode(self) -> None:
         label = next(k for k, v in MODES.items() if v == self.mode)
@@ -167,7 +170,7 @@ class ReviewPanel(Panel):
             f"Reviewing **{html.escape(self.rev.annotator)}**'s revision {self.rev.id}: {where}; "
             f"your verdicts {done} / {len(fruits)}"
             + (f" (this one: **{verdicts[self.k]}**)" if self.k in verdicts else "")
-            + f"  \n{self.editor.describe()}"
+            + f"  \n{LEGEND}  \n{self.editor.describe()}"
         )
 
     def agree(self) -> None:

@@ -30,7 +30,7 @@ class ToolsPanel(Panel):
         self.pose_all.on_update(s.handler(self._pose_all))
         self.visible = self.gui.add_checkbox("Show overlays (H)", initial_value=True)
         self.visible.on_update(s.handler(self._visible))
-        self.group("View", {"Fit (V)": "fit", "1:1 (0)": "one_to_one"})
+        self.group("View", {"Fit (V)": "fit", "1:1 (0)": "one_to_one", "Frame fruit (G)": "frame"})
         self.on_tool()
 
     def _pick(self, _e: object) -> None:
@@ -47,7 +47,7 @@ class ToolsPanel(Panel):
 
     def on_tool(self) -> None:
         hints = {
-            "box": "Drag a rectangle around a fruit (right-drag pans, wheel zooms).",
+            "box": "Drag a rectangle around a fruit (right-drag pans, the wheel zooms toward the pointer).",
             "stem": "Click the **stem** of the selected fruit.",
             "navel": "Click the **navel** of the selected fruit.",
             "edit": "Click a fruit to select it; drag handles to move; drag elsewhere to orbit.",

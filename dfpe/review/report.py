@@ -57,14 +57,19 @@ def _png(fig: Any) -> bytes:
     return buf.getvalue()
 
 
-def pair_figure(p: PairSummary) -> bytes:
-    """Histograms of the six measures and the two confusion matrices of one pair, as PNG."""
+def pair_figure(p: PairSummary, narrow: bool = False) -> bytes:
+    """Histograms of the six measures and the two confusion matrices of one pair, as PNG;
+    ``narrow``: two columns (4 × 2) sized for a side panel about 400 px wide."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 4, figsize=(14, 6))
+    if narrow:
+        fig, grid = plt.subplots(4, 2, figsize=(4.6, 8.4))
+        axes = np.array([grid.ravel()[:4], grid.ravel()[4:]])  # the same (2, 4) order as the wide layout
+    else:
+        fig, axes = plt.subplots(2, 4, figsize=(14, 6))
     for ax, (key, label, unit) in zip(axes.ravel()[:6], MEASURES):
         v = p.values.get(key, np.empty(0))
         v = v[np.isfinite(v)]
@@ -73,7 +78,7 @@ def pair_figure(p: PairSummary) -> bytes:
             ax.stairs(counts, edges, fill=True, color="#3a7" if key in ("iou", "oks") else "#37a")
         else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(f"{label} (n={v.size})", fontsize=9)
+        ax.set_title(f"{label}\n(n={v.size})" if narrow else f"{label} (n={v.size})", fontsize=7.5 if narrow else 9)
         if unit:
             ax.set_xlabel(unit)
     for ax, cm, names, title, kappa in (
@@ -89,12 +94,19 @@ def pair_figure(p: PairSummary) -> bytes:
         ax.set_xlabel(p.b, fontsize=8)
         ax.set_ylabel(p.a, fontsize=8)
         ax.set_title(f"{title}: κ = {'n/a' if kappa is None else f'{kappa:.3f}'}", fontsize=9)
-    fig.suptitle(p.label)
-    fig.subplots_adjust(left=0.05, right=0.98, top=0.9, bottom=0.09, hspace=0.45, wspace=0.3)
+    fig.suptitle(p.label, fontsize=10 if narrow else None)
+    if narrow:
+        for ax in axes.ravel():
+            ax.tick_params(labelsize=7)
+        for ax in axes[1, 2:]:
+            ax.tick_params(axis="x", labelrotation=35)
+        fig.subplots_adjust(left=0.13, right=0.97, top=0.93, bottom=0.06, hspace=0.75, wspace=0.45)
+    else:
+        fig.subplots_adjust(left=0.05, right=0.98, top=0.9, bottom=0.09, hspace=0.45, wspace=0.3)
     return _png(fig)
 
 
-def causes_figure(s: AgreementSummary) -> bytes:
+def causes_figure(s: AgreementSummary, narrow: bool = False) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,7 +116,7 @@ def causes_figure(s: AgreementSummary) -> bytes:
     by = s.disputes["by_cause"]
     opened = [by.get(c, {}).get("open", 0) for c in names]
     resolved = [by.get(c, {}).get("resolved", 0) for c in names]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = plt.subplots(figsize=(4.6, 3.6) if narrow else (8, 3.5))
     y = np.arange(len(names))
     ax.barh(y, opened, color="#c44", label="open")
     ax.barh(y, resolved, left=opened, color="#999", label="resolved")
@@ -112,7 +124,12 @@ def causes_figure(s: AgreementSummary) -> bytes:
     ax.invert_yaxis()
     ax.set_xlabel("disputes (each cause a dispute carries)")
     ax.legend(fontsize=8)
-    fig.subplots_adjust(left=0.3, right=0.97, top=0.95, bottom=0.15)
+    if narrow:
+        ax.set_xlabel("disputes", fontsize=8)
+        ax.tick_params(labelsize=7)
+        fig.subplots_adjust(left=0.42, right=0.96, top=0.95, bottom=0.13)
+    else:
+        fig.subplots_adjust(left=0.3, right=0.97, top=0.95, bottom=0.15)
     return _png(fig)
 
 
@@ -241,8 +258,14 @@ def write_report(s: AgreementSummary, out: str | Path, awaiting_all: list[str] |
     return written
 
 
-def figure_arrays(s: AgreementSummary) -> dict[str, np.ndarray]:
-    """The report's figures as RGB arrays (what the app's agreement panel shows)."""
+def figure_arrays(s: AgreementSummary, narrow: bool = False) -> dict[str, np.ndarray]:
+    """The report's figures as RGB arrays, keyed by a caption (each pair's label, e.g.
+    "alice vs bob (cross)", then "disputes by cause"); ``narrow`` for a side panel (the app)."""
     from PIL import Image
 
-    return {name: np.asarray(Image.open(io.BytesIO(png)).convert("RGB")) for name, png in render_figures(s).items()}
+    def rgb(png: bytes) -> np.ndarray:
+        return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+    out = {p.label: rgb(pair_figure(p, narrow=narrow)) for p in s.pairs}
+    out["disputes by cause"] = rgb(causes_figure(s, narrow=narrow))
+    return out

@@ -148,6 +148,16 @@ class ReviewMixin(StoreBase):
             return self.db.conn.execute("SELECT count(*) FROM disputes").fetchone()[0]
         return self.db.conn.execute("SELECT count(*) FROM disputes WHERE status = ?", (status,)).fetchone()[0]
 
+    def dispute_breakdown(self, status: str = "open", tier: int = 100) -> dict[str, int]:
+        """Disputes of a status by primary cause, plus ``"_tier"``: how many have priority
+        ``tier`` or more (those involving an occluded keypoint, whatever their cause)."""
+        conn = self.db.conn
+        out = {c: n for c, n in conn.execute(
+            "SELECT cause, count(*) FROM disputes WHERE status = ? GROUP BY cause", (status,))}
+        out["_tier"] = conn.execute("SELECT count(*) FROM disputes WHERE status = ? AND priority >= ?",
+                                    (status, int(tier))).fetchone()[0]
+        return out
+
     def resolve_dispute(
         self,
         dispute_id: int,

@@ -1,0 +1,125 @@
+"""Browser-side behaviours viser 1.1.1 does not offer, installed once per tab.
+
+* **Zoom to the cursor.** viser's orbit controls (camera-controls, through drei) dolly toward
+  the orbit target, the view centre; camera-controls can dolly toward the pointer instead
+  (``dollyToCursor``), but viser exposes no option for it. The script finds the controls
+  viser keeps in its React context (walking up the canvas's React fiber to the
+  ``ViewerContext`` provider) and switches that on (and a faster wheel, :data:`DOLLY_SPEED`): the zoom then runs in the browser with no
+  round trip per wheel step, and the camera still syncs back to the server as before.
+* **Hotkeys after a dropdown.** A Mantine dropdown keeps the focus after a choice, so the next
+  ``D`` types into it instead of stepping; the script blurs it once an option is chosen.
+* **Enter in "Jump to"** presses the Go button (and hands the keyboard back to the hotkeys).
+* **Sliders keep their arrow keys** (←/→ would otherwise also step to another image).
+
+Everything is best effort: when a viser upgrade moves what the script looks for, the app
+works as before (centre zoom) and ``window.__dfpe`` says what was found.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+log = logging.getLogger("dfpe.app")
+
+#: camera-controls' dolly speed. viser's 0.3 zooms about 2 % a wheel notch (some 40 notches to
+#: double the scale); 1.0 is about 10 % a notch (7 to double), measured by
+#: tests/test_canvas_browser.py; trackpads send small deltas and stay fine.
+DOLLY_SPEED = 1.0
+
+SCRIPT = r"""
+(function () {
+  if (window.__dfpe && window.__dfpe.installed) return;
+  const state = (window.__dfpe = { installed: true, zoomToCursor: false, controls: null });
+  const DOLLY_SPEED = __DOLLY_SPEED__;
+
+  function viewerMutable() {
+    const canvases = Array.from(document.querySelectorAll("canvas"));
+    for (const c of canvases) {
+      const key = Object.keys(c).find((k) => k.startsWith("__reactFiber$"));
+      let f = key ? c[key] : null;
+      while (f) {
+        const v = f.memoizedProps && f.memoizedProps.value;
+        if (v && v.mutable && v.mutable.current && "cameraControl" in v.mutable.current) return v.mutable.current;
+        f = f.return;
+      }
+    }
+    return null;
+  }
+
+  state.wanted = true;  // bench.zoom turns it off to time viser's own centre zoom
+  state.setZoomToCursor = (on) => { state.wanted = !!on; applyZoomToCursor(); };
+  function applyZoomToCursor() {
+    const m = viewerMutable();
+    const ctl = m && m.cameraControl;
+    if (!ctl) return false;
+    if (ctl.dollyToCursor !== state.wanted) ctl.dollyToCursor = state.wanted;
+    if (ctl.dollySpeed !== DOLLY_SPEED) ctl.dollySpeed = DOLLY_SPEED;
+    state.controls = ctl;
+    state.zoomToCursor = ctl.dollyToCursor === true;
+    return state.zoomToCursor;
+  }
+  // The controls are created after the first render and again if React remounts them.
+  setInterval(applyZoomToCursor, 500);
+  applyZoomToCursor();
+
+  // A chosen dropdown option hands the keyboard back to the hotkeys: Mantine keeps (and may
+  // take back) the focus after a choice, so blur it for a moment after the click ...
+  function isClosedDropdown(el) {
+    return el && el.tagName === "INPUT" && el.getAttribute("role") === "combobox" &&
+      el.getAttribute("aria-expanded") !== "true";
+  }
+  document.addEventListener("click", (e) => {
+    const opt = e.target && e.target.closest && e.target.closest("[role='option']");
+    if (!opt) return;
+    for (const ms of [30, 120, 300, 600]) {
+      setTimeout(() => {
+        const a = document.activeElement;
+        if (isClosedDropdown(a)) a.blur();
+      }, ms);
+    }
+  }, true);
+  // ... and a hotkey letter typed into a closed dropdown anyway is handed on to the hotkeys.
+  document.addEventListener("keydown", (e) => {
+    if (!isClosedDropdown(e.target) || e.ctrlKey || e.metaKey || e.altKey || e.key.length !== 1) return;
+    e.preventDefault();
+    e.stopPropagation();
+    e.target.blur();
+    document.body.dispatchEvent(new KeyboardEvent("keydown", {
+      key: e.key, code: e.code, shiftKey: e.shiftKey, bubbles: true, cancelable: true }));
+  }, true);
+
+  // Arrow keys on a focused slider move the slider, not the image (the hotkeys listen on
+  // <html>; React's slider handler runs at #root, below <body>, so stopping here is between).
+  document.body.addEventListener("keydown", (e) => {
+    if (e.target && e.target.closest && e.target.closest("[role='slider']")) e.stopPropagation();
+  });
+
+  // Enter in the "Jump to" box presses Go (after viser's 50 ms input throttle has sent the text).
+  document.addEventListener("keydown", (e) => {
+    if (e.key !== "Enter" || !e.target || e.target.tagName !== "INPUT") return;
+    let node = e.target, label = null;
+    for (let i = 0; i < 8 && node && !label; i++) {
+      node = node.parentElement;
+      label = node && Array.from(node.querySelectorAll("label")).find((l) => l.textContent.trim() === "Jump to");
+    }
+    if (!label) return;
+    e.preventDefault();
+    const input = e.target;
+    setTimeout(() => input.blur(), 130);  // and the hotkeys work at once on the new image
+    const go = Array.from(document.querySelectorAll("button")).find((b) => b.textContent.trim() === "Go");
+    if (go) setTimeout(() => go.click(), 120);
+  }, true);
+})();
+"""
+
+
+def install(client: Any) -> None:
+    """Send the script to one browser tab (viser runs it with ``new Function``)."""
+    try:
+        from viser import _messages
+
+        source = SCRIPT.replace("__DOLLY_SPEED__", repr(float(DOLLY_SPEED)))
+        client.scene._websock_interface.queue_message(_messages.RunJavascriptMessage(source=source))
+    except Exception:  # noqa: BLE001 - a viser without this message: centre zoom, as before
+        log.warning("client %s: browser helpers not installed", getattr(client, "client_id", "?"), exc_info=True)
