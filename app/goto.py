@@ -54,15 +54,20 @@ def remember(client: Any, project: Any, annotator: str | None, row: Any) -> None
         log.debug("could not remember the image", exc_info=True)
 
 
-def recall(client: Any, project: Any, annotator: str | None, timeout: float = 3.0) -> Any:
-    """The image this browser showed last in this project, if it still exists."""
+def stored_path(client: Any, project: Any, annotator: str | None, timeout: float = 3.0) -> str | None:
+    """The path of the image this browser showed last in this project (a round trip to the tab)."""
     try:
-        path = client.local_storage.get_item(storage_key(project, annotator), timeout=timeout)
-    except Exception:  # noqa: BLE001
+        return client.local_storage.get_item(storage_key(project, annotator), timeout=timeout) or None
+    except Exception:  # noqa: BLE001 - a disconnect, a blocked storage or a silent tab
         return None
+
+
+def row_of(project: Any, path: str | None) -> Any:
+    """The image registered under ``path``, if it still exists."""
     if not path:
         return None
     try:
         return project.image_by_path(path)
     except Exception:  # noqa: BLE001 - a removed image: start from the first
         return None
+

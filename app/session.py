@@ -167,8 +167,26 @@ class Session:
             self.annotator = self.identity.user
             self.emit("on_identity")
         self.wait_camera()
-        row = goto.recall(self.client, self.project, self.annotator) or self.project.neighbour(None, 1, self.filter, self.annotator)
-        self.show(row)
+        self._resuming = True  # until the browser says where it was, showing an image must not overwrite that
+        threading.Thread(target=self._resume, name=f"resume{self.client.client_id}", daemon=True).start()
+        self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
+
+    def _resume(self) -> None:
+        """Off the worker (a tab that never answers must not hold up its first image): ask the
+        browser for the image it showed last, then go there unless the user has moved on."""
+        path = goto.stored_path(self.client, self.project, self.annotator)
+        first = self.image
+
+        def land() -> None:
+            self._resuming = False
+            row = goto.row_of(self.project, path)
+            if row is not None and (self.image is None or self.image is first) and (first is None or row.id != first.id):
+                self.show(row)
+            elif self.image is not None:
+                goto.remember(self.client, self.project, self.annotator, self.image)
+
+        if not self.closed:
+            self.run(land)
 
     def wait_camera(self, timeout: float = 10.0) -> bool:
         deadline = time.monotonic() + timeout
@@ -254,7 +272,8 @@ class Session:
         self.refresh_fruits(redraw_panels=False)
         self.emit("on_image")
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
-        goto.remember(self.client, self.project, self.annotator, row)
+        if not getattr(self, "_resuming", False):
+            goto.remember(self.client, self.project, self.annotator, row)
         nxt = self.project.neighbour(row.id, 1, self.filter, self.annotator)
         self.app.images.prefetch(None if nxt is None else nxt.abs_path)
 

@@ -172,6 +172,8 @@ def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
     app = env["app"]
     s2 = wait_for(lambda: next(x for x in app.sessions() if x is not s and x.annotator == "zoomer"
                                and x.image is not None), what="the reloaded session")
+    # the tab's answer arrives after the first image is up (a silent tab must not hold it back)
+    wait_for(lambda: s2.image.id == want.id, what=f"the reloaded tab back on {want.name}")
     s2.worker.idle()
     assert s2.image.id == want.id, (s2.image.name, want.name)
     nav = next(p for p in s2.panels if type(p).__name__ == "NavigationPanel")
