@@ -53,6 +53,7 @@ class Session:
         self.annotator: str | None = None
         self.filter = "all"
         self.image: Any = None  # dfpe.store.ImageRow
+        self._shows = 0
         self.image_error: str | None = None
         self.index: int | None = None
         self.count = 0
@@ -170,17 +171,20 @@ class Session:
         self._resuming = True  # until the browser says where it was, showing an image must not overwrite that
         threading.Thread(target=self._resume, name=f"resume{self.client.client_id}", daemon=True).start()
         self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
+        # what the answer is compared with (read on the worker, after this method: no race
+        # with a tab that answers before the first image is up)
+        self._first_shown = (self.image, self._shows)
 
     def _resume(self) -> None:
         """Off the worker (a tab that never answers must not hold up its first image): ask the
         browser for the image it showed last, then go there unless the user has moved on."""
         path = goto.stored_path(self.client, self.project, self.annotator)
-        first = self.image
 
         def land() -> None:
             self._resuming = False
+            first, shows = getattr(self, "_first_shown", (None, -1))
             row = goto.row_of(self.project, path)
-            if row is not None and (self.image is None or self.image is first) and (first is None or row.id != first.id):
+            if row is not None and self._shows == shows and (first is None or row.id != first.id):
                 self.show(row)
             elif self.image is not None:
                 goto.remember(self.client, self.project, self.annotator, self.image)
@@ -243,6 +247,7 @@ class Session:
         """Switch to an image (None: the filter matched nothing); ``index``: its known position
         in the filter (else it is counted, which costs more deep in a big filter)."""
         t0 = time.perf_counter()
+        self._shows += 1  # a navigation: a late resume answer must not take the user away from it
         self.image = row
         self.selected = None if not keep_selection else self.selected
         self.selected_proposal = None
