@@ -25,7 +25,7 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    with harness(tmp_path_factory.mktemp("reviewview"), {"newbie": "reviewer"}) as e:
+    with harness(tmp_path_factory.mktemp("reviewview"), {"newbie": "reviewer", "annie": "annotator"}) as e:
         if not (e["project"] / "labels" / "alice").is_dir():
             pytest.fail("these tests need sample_data/ (alice's and bob's labels)")
         yield e
@@ -102,14 +102,34 @@ def test_a_labelled_image_says_who_labelled_it_and_shows_their_labels(env):
     page.get_by_role("button", name="Hide alice's labels").click()
     wait_for(lambda: s.client.scene.get_handle_by_name("/review/peek/v0/box") is None, what="alice's labels hidden")
     wait_for(lambda: "read-only" not in page.locator("body").inner_text(), what="the view note gone")
-    # a blind pass of the image sees how many others labelled it, not who or what
+    assert want in page.locator("body").inner_text()
+
+
+def test_a_blind_pass_sees_only_how_many_labelled_and_an_annotator_cannot_view(env):
+    """In a tab of its own (a blind pass stays blind until it is submitted, so the reviewer's
+    main tab, which cross-verifies this image next, must not start one)."""
+    page, s = open_as(env, "newbie")
+    go_to(page, s, "000005")
     rp = panel(s, "ReviewPanel")
     s.run(lambda: rp.set_mode("blind"))
-    wait_for(lambda: "hidden: blind pass" in page.locator("body").inner_text(), what="others hidden in blind mode")
-    assert "alice labelled this image" not in page.locator("body").inner_text()
+    wait_for(lambda: "2 other annotators labelled this image (hidden: blind pass)" in page.locator("body").inner_text(),
+             what="others counted, not named, in blind mode")
+    body = page.locator("body").inner_text()
+    assert "alice labelled" not in body and "bob labelled" not in body
     assert not page.get_by_role("button", name="View alice's labels").is_visible()
-    s.run(lambda: rp.set_mode("off"))
-    wait_for(lambda: want in page.locator("body").inner_text(), what="others shown again")
+    s.run(lambda: rp.set_mode("off"))  # leaving blind mode unsubmitted does not lift the blindness
+    s.worker.idle()
+    assert "hidden: blind pass" in page.locator("body").inner_text()
+    assert "alice labelled" not in page.locator("body").inner_text()
+    page.context.close()
+    # an annotator (no reviewer role) is told who labelled it, but may not view or cross-verify
+    page, a = open_as(env, "annie")
+    go_to(page, a, "000005")
+    wait_for(lambda: "needs the reviewer role" in page.locator("body").inner_text(), what="the role note")
+    assert "alice labelled this image" in page.locator("body").inner_text()
+    assert not page.get_by_role("button", name="View alice's labels").is_visible()
+    assert not page.get_by_role("button", name="Cross-verify alice").is_visible()
+    page.context.close()
 
 
 def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
