@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from app.view import image_to_screen_px
+from app.view import image_to_screen
 from dfpe.formats.yolo import parse_yolo_labels
 from dfpe.store import CONSENSUS
 
@@ -48,16 +48,19 @@ def open_as(env, name: str):
     return page, session
 
 
-def canvas_origin(page) -> tuple[float, float]:
+def canvas_box(page) -> dict:
     boxes = [c.bounding_box() for c in page.locator("canvas").all()]
-    best = max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
-    return best["x"], best["y"]
+    return max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
 
 
 def to_page(page, session, u: float, v: float) -> tuple[float, float]:
-    ox, oy = canvas_origin(page)
-    x, y = image_to_screen_px(u, v, session.camera())
-    return ox + x, oy + y
+    """Page (CSS) pixel of image pixel (u, v). The camera reports the canvas in *rendered*
+    pixels, which viser's adaptive resolution lowers while the browser is busy (after a
+    dispute's framing: 1225 of 1400 px, so a drag landed 12 % short), so go through
+    normalised screen coordinates and the canvas's CSS box."""
+    box = canvas_box(page)
+    sx, sy = image_to_screen(u, v, session.camera())
+    return box["x"] + sx * box["width"], box["y"] + sy * box["height"]
 
 
 def drag(page, a, b, steps: int = 12) -> None:
