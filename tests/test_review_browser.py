@@ -63,6 +63,23 @@ def to_page(page, session, u: float, v: float) -> tuple[float, float]:
     return box["x"] + sx * box["width"], box["y"] + sy * box["height"]
 
 
+def settle(session, still: float = 0.5) -> None:
+    """Wait until the browser's camera, as the server hears it, has stopped moving."""
+    import time
+
+    last, since = None, time.monotonic()
+    deadline = since + 20
+    while time.monotonic() < deadline:
+        cam = session.camera()
+        now = (tuple(round(float(x), 3) for x in cam.position), cam.width, cam.height)
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= still:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the camera never settled")
+
+
 def drag(page, a, b, steps: int = 12) -> None:
     page.mouse.move(*a)
     page.mouse.down()
@@ -193,6 +210,11 @@ def test_reviewer_disputes_an_occluded_navel_and_the_consensus_is_exported(env, 
     bob_page.get_by_role("button", name="Draw a missed fruit (then drag)").first.click()
     wait_for(lambda: rp.editor.armed == "box", what="box drawing armed")
     nb = (0.05 * w, 0.80 * h, 0.15 * w, 0.95 * h)
+    # bob's view is still framed on the dispute he opened (the missed fruit is off screen):
+    # back to the whole photo, as V does, before dragging there
+    bob.run(bob.reset_view)
+    bob.worker.idle()
+    settle(bob)
     drag(bob_page, to_page(bob_page, bob, nb[0], nb[1]), to_page(bob_page, bob, nb[2], nb[3]))
     wait_for(lambda: rp.editor.fruit is not None and rp.editor.base is None and rp.editor.armed == "stem", what="new box")
     bob_page.mouse.click(*to_page(bob_page, bob, 0.10 * w, 0.82 * h))
