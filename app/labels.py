@@ -19,8 +19,11 @@ def roll_text(pose: PoseResult, i: int) -> str:
 
 
 def yaw_text(pose: PoseResult, i: int) -> str:
-    """``yaw 4.2° (0–12°)``: signed yaw (front +, back −) and the |yaw| interval from ±1 px."""
-    return f"yaw {pose.yaw_deg[i]:.1f}° ({pose.yaw_abs_lo_deg[i]:.0f}–{pose.yaw_abs_hi_deg[i]:.0f}°)"
+    """``yaw −43.4° (−46…−41°)``: signed yaw (front +, back −) and the interval a ±1 px
+    labelling error allows, on the yaw's side."""
+    from dfpe.yawtext import yaw_with_interval
+
+    return "yaw " + yaw_with_interval(float(pose.yaw_deg[i]), float(pose.yaw_abs_lo_deg[i]), float(pose.yaw_abs_hi_deg[i]))
 
 
 def status_name(pose: PoseResult, i: int) -> str:

@@ -23,6 +23,17 @@ def _default_mode() -> int:
 _MODE = _default_mode()
 
 
+def make_temp_dir(parent: str | Path, prefix: str) -> Path:
+    """A fresh folder in ``parent`` to build a result in before renaming it into place, with
+    the mode ``mkdir`` would give (``mkdtemp`` makes it 0o700, and the rename keeps that:
+    an export nobody else in the group could read)."""
+    path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o777 & ~mask)
+    return path
+
+
 def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same folder, then os.replace)."""
     path = Path(path)

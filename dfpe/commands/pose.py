@@ -54,35 +54,49 @@ def pose(
     if as_json:
         json.dump({"m": m, "pixel_sigma": sigma, "fruits": out, "files_failed": failed}, sys.stdout, indent=1)
         sys.stdout.write("\n")
-    else:
+    elif out or not failed:
         _print_table(out)
     if failed:
         raise typer.Exit(code=1)
 
 
-def _print_table(rows: list[dict[str, object]]) -> None:
-    from rich.console import Console
-    from rich.table import Table
+_COLUMNS = ("file", "#", "orient.", "roll°", "yaw° (interval)", "n", "a/b", "m est.", "status")
+_LEFT = {"file", "orient.", "status"}
 
-    table = Table(box=None, header_style="bold")
-    for col in ("file", "#", "orient.", "roll°", "yaw° (interval)", "n", "a/b", "m est.", "status"):
-        table.add_column(col, justify="left" if col in ("file", "orient.", "status") else "right")
+
+def _print_table(rows: list[dict[str, object]]) -> None:
+    """A plain aligned table, one line per fruit whatever the terminal's width (a pipe, a
+    log or a narrow window): nothing wrapped, nothing cut. Files with no fruit print nothing."""
+    from dfpe.yawtext import yaw_with_interval
+
+    if not rows:
+        print("no fruits in the given files", file=sys.stderr)
+        return
+    table: list[tuple[str, ...]] = []
     for r in rows:
         ok = r["status"] == "ok"
         lo, hi = r["yaw_abs_interval_deg"]  # type: ignore[misc]
         m_est = r["m_estimate"]
-        table.add_row(
-            Path(str(r["file"])).name,
+        table.append((
+            str(r["file"]),
             str(r["fruit"]),
             str(r["orientation"]),
             f"{r['roll_deg']:.1f}" if ok else "—",
-            f"{r['yaw_deg']:+.1f} ({lo:.0f}–{hi:.0f})" if ok else "—",
+            yaw_with_interval(float(r["yaw_deg"]), float(lo), float(hi), minus="-") if ok else "—",  # type: ignore[arg-type]
             f"{r['n']:.3f}" if ok else "—",
             f"{r['a_over_b']:.3f}" if ok else "—",
             f"{m_est:.2f}" if ok and m_est is not None else "—",
-            str(r["status"]) if ok else f"[red]{r['status']}[/red]",
-        )
-    Console().print(table)
+            str(r["status"]),
+        ))
+    widths = [max(len(c), *(len(t[k]) for t in table)) for k, c in enumerate(_COLUMNS)]
+
+    def line(cells: tuple[str, ...]) -> str:
+        return "  ".join(c.ljust(w) if name in _LEFT else c.rjust(w)
+                         for c, w, name in zip(cells, widths, _COLUMNS)).rstrip()
+
+    print(line(_COLUMNS))
+    for t in table:
+        print(line(t))
 
 
 def register(app: typer.Typer) -> None:

@@ -79,8 +79,10 @@ def status(
 ) -> None:
     """Counts: images, labelled by whom, double-annotated, disputed, consensus (fast SQL counts)."""
     p = open_project(project, progress=False)
-    report = p.check_integrity(rehash=rehash, progress=not as_json) if check else None
+    # A bar only on a terminal: piped or logged, tqdm's carriage returns are noise.
+    report = p.check_integrity(rehash=rehash, progress=not as_json and sys.stderr.isatty()) if check else None
     c = p.status_counts()
+    c.update(p.flag_counts())
     p.close()
     if as_json:
         import json
@@ -97,6 +99,8 @@ def status(
     print(f"  double-annotated {c['double_annotated']}, disputed {c['disputed']} "
           f"({c['open_disputes']} open disputes), consensus {c['consensus']}, "
           f"selected for second pass {c['second_pass_selected']}")
+    print(f"  done with no fruit {c['no_fruit']}, flagged {c['flagged']}, skipped by someone {c['skipped']}, "
+          f"comments {c['comments']}")
     if c["missing"] or c["changed"]:
         print(f"  PROBLEMS: {c['missing']} images missing, {c['changed']} changed on disk "
               "(see `dfpe status --check`)")

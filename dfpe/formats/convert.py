@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Literal
 
 from dfpe.errors import DfpeError, FormatError
+from dfpe.fsutil import _MODE
 from dfpe.schema import Annotation
 
 Format = Literal["labelme", "yolo", "coco"]
@@ -247,6 +248,7 @@ def _copy_atomic(src: Path | bytes, dst: Path) -> None:
             Path(tmp).write_bytes(src)
         else:
             shutil.copyfile(src, tmp)
+        os.chmod(tmp, _MODE)  # mkstemp's 0o600 would outlive the rename
         os.replace(tmp, dst)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -35,6 +35,7 @@ import yaml
 from pydantic import ValidationError
 
 from dfpe.errors import DfpeError, FormatError, ImageError
+from dfpe.fsutil import make_temp_dir
 from dfpe.imageio import image_size
 from dfpe.keypoints import clamp_xy, describe, fruits_problem, keeps
 from dfpe.schema import Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
@@ -376,7 +377,7 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
     _check_replaceable(out_dir)
     summary = YoloExportSummary(out_dir=out_dir)
     nc = 1 if single_class else 2
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    tmp = make_temp_dir(out_dir.parent, f".{out_dir.name}.partial-")
     try:
         for split in ("train", "val"):
             (tmp / "images" / split).mkdir(parents=True)

@@ -29,7 +29,7 @@ from dfpe.errors import DfpeError
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -259,8 +259,42 @@ ALTER TABLE audit ADD COLUMN session TEXT;
 ALTER TABLE audit ADD COLUMN peer TEXT;
 """
 
+# Version 7: what a labeller says about an image rather than its fruits (``dfpe.store.flags``).
+# ``image_notes`` is the append-only history, like revisions and the audit log: a flag or a
+# skip with its reason, clearing one, a comment, and "done, no fruit" (which names the empty
+# revision it vouches for, so undo and redo carry it). ``image_flags`` holds the flags in
+# force, as ``heads`` holds the current revisions: one shared flag per image (owner ''),
+# one skip per image and annotator (owner = the annotator).
+_V7 = """
+CREATE TABLE image_notes (
+    id          INTEGER PRIMARY KEY,
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    kind        TEXT NOT NULL CHECK (kind IN ('flag', 'unflag', 'skip', 'unskip', 'comment', 'no_fruit')),
+    author      TEXT NOT NULL,
+    owner       TEXT NOT NULL DEFAULT '',
+    created_at  TEXT NOT NULL,
+    text        TEXT,
+    revision_id INTEGER REFERENCES revisions(id)
+);
+CREATE INDEX image_notes_image ON image_notes(image_id, id);
+CREATE INDEX image_notes_revision ON image_notes(revision_id, kind);
+CREATE TRIGGER image_notes_no_update BEFORE UPDATE ON image_notes
+    BEGIN SELECT RAISE(ABORT, 'image notes are append-only'); END;
+CREATE TRIGGER image_notes_no_delete BEFORE DELETE ON image_notes
+    BEGIN SELECT RAISE(ABORT, 'image notes are append-only'); END;
+
+CREATE TABLE image_flags (
+    image_id    INTEGER NOT NULL REFERENCES images(id),
+    kind        TEXT NOT NULL CHECK (kind IN ('flag', 'skip')),
+    owner       TEXT NOT NULL,
+    note_id     INTEGER NOT NULL REFERENCES image_notes(id),
+    PRIMARY KEY (image_id, kind, owner)
+);
+CREATE INDEX image_flags_kind ON image_flags(kind, owner, image_id);
+"""
+
 #: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
-MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5, 5: _V6}
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5, 5: _V6, 6: _V7}
 
 
 class StoreError(DfpeError):

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..fsutil import atomic_write_bytes, atomic_write_text
+from ..fsutil import atomic_write_bytes, atomic_write_text, make_temp_dir
 from ..schema import Annotation, Box, Fruit, Keypoint, Orientation
 from .dataset import encode_jpeg
 from .render import SynthSample, render_sample
@@ -203,7 +202,7 @@ def make_sample_project(out: str | Path, seed: int = 7, progress: bool = True) -
     bob, notes = _bob_pass(labelled, rng)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = make_temp_dir(out.parent, f".{out.name}.")
     try:
         for sub in ("images", "labels/alice", "labels/bob", "truth"):
             (tmp / sub).mkdir(parents=True)
