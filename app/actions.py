@@ -53,6 +53,12 @@ def _toggle_overlays(s: "Session") -> None:
     s.refresh_fruits()
 
 
+def _image_actions() -> Any:
+    from . import image_actions
+
+    return image_actions
+
+
 def _deselect(s: "Session") -> None:
     s.selected_proposal = None
     s.interaction.set_tool("edit")
@@ -63,7 +69,9 @@ ACTIONS: dict[str, Action] = {
     "prev": Action("Previous", lambda s: s.step(-1), (("A", None), ("arrowleft", None)), "previous image in the filter"),
     "next": Action("Next", lambda s: s.step(1), (("D", None), ("arrowright", None)), "next image in the filter"),
     "next_todo": Action("Next unlabelled", lambda s: s.next_needing_work(), (("U", None),),
-                        "next image nobody has labelled"),
+                        "next image nobody has labelled (flagged images and your skips passed by)"),
+    "no_fruit": Action("Done, no fruit", lambda s: _image_actions().mark_no_fruit(s), (("G", None),),
+                       "you looked: this image has no fruit (labelled, exported as a background image)"),
     "next_uncertain": Action("Most doubtful next", lambda s: s.next_ranked("uncertainty"), (("M", None),),
                              "the unlabelled image the model is least sure of (Rank images first)"),
     "next_qc": Action("Next label to check", lambda s: s.next_ranked("qc"), (("Q", None),),

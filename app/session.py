@@ -255,6 +255,8 @@ class Session:
         if self.image is None:
             self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
             return
+        if self._hold_leaving():
+            return
         row = self.project.neighbour(self.image.id, step, self.filter, self.annotator)
         if row is None:
             self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
@@ -268,14 +270,21 @@ class Session:
         self.show(row, index=index)
 
     def next_needing_work(self) -> None:
+        if self._hold_leaving():
+            return
         start = self.image.id if self.image is not None else None
-        row = self.project.neighbour(start, 1, "unlabelled", self.annotator)
+        row = self.project.next_to_label(start, self.annotator)  # flagged ones and my skips passed by
         if row is None:
-            row = self.project.neighbour(None, 1, "unlabelled", self.annotator)
+            row = self.project.next_to_label(None, self.annotator)
         if row is None:
-            self.notify("Nothing left", "Every image has at least one annotation.")
+            self.notify("Nothing left", "Every image is labelled (or marked done with no fruit), flagged, or skipped by you.")
             return
         self.show(row)
+
+    def _hold_leaving(self) -> bool:
+        from .image_actions import hold_before_leaving
+
+        return hold_before_leaving(self)
 
     def next_ranked(self, kind: str) -> None:
         """The next image of a model pass's ranking ("uncertainty": the most doubtful image
@@ -309,7 +318,7 @@ class Session:
 
     def jump(self, text: str) -> None:
         text = (text or "").strip()
-        if not text:
+        if not text or self._hold_leaving():
             return
         if text.isdigit():
             k = int(text)

@@ -19,6 +19,7 @@ log = logging.getLogger("dfpe.app")
 PANEL_MODULES: list[str] = [
     "app.panels.identity",
     "app.panels.navigation",
+    "app.panels.image_state",
     "app.panels.tools",
     "app.panels.pose",
     "app.panels.preannotate",
