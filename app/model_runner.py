@@ -84,6 +84,16 @@ class ModelRunner:
             raise ModelUnavailable(self._error) from exc
         return self._loaded
 
+    @property
+    def loaded(self) -> bool:
+        """Whether the model is in memory (else the next use loads it first: seconds)."""
+        return self._loaded is not None
+
+    def ensure_loaded(self) -> str:
+        """Load the model now (a GUI says "loading model" around this); returns its description."""
+        with self._lock:
+            return self._load().describe()
+
     def use(self, ref: str) -> str:
         """Make ``ref`` the pre-annotation model for every client; returns its description.
         Raises ``ModelUnavailable`` (the previous model stays) when it cannot be loaded."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import getpass
 import logging
 import secrets
@@ -65,8 +66,14 @@ class AnnotateApp:
         try:
             self.gate = self._make_gate()
             tls = self._ssl_context()
+            if self.port:
+                _require_free(self.host, self.port)
             self.server = gated_server(self.gate, host=self.host, port=self.port, ssl_context=tls,
                                        label="DFPE Studio", verbose=False)
+            bound = self.server.get_port()
+            if self.port and bound != self.port:  # viser walks on to the next free port: we do not
+                self.server.stop()
+                raise ServeError(_busy(self.host, self.port))
         except BaseException:
             self.project.close()
             raise
@@ -204,6 +211,30 @@ class AnnotateApp:
         if self._settings is None or now - self._settings[0] > max_age:
             self._settings = (now, self.project.settings)
         return self._settings[1]
+
+
+def _busy(host: str, port: int) -> str:
+    return (f"port {port} on {host} is already in use (another dfpe annotate, or another program); "
+            f"stop it or choose another with --port. Not moving on to another port by itself: a tab left "
+            f"open on {port} would then show a different project")
+
+
+def _require_free(host: str, port: int) -> None:
+    """Refuse a port something already listens on (viser would quietly take the next one).
+
+    ``SO_REUSEADDR`` as the server itself binds, so a port left in TIME_WAIT by a server
+    that just stopped still counts as free; Linux refuses it for a port in LISTEN."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    bind_host = {"localhost": "127.0.0.1", "": "0.0.0.0"}.get(host, host)
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((bind_host, port))
+        except OSError as exc:
+            if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+                raise ServeError(_busy(host, port) if exc.errno == errno.EADDRINUSE else
+                                 f"port {port} on {host}: not allowed ({exc.strerror}); choose another with --port") from None
+            raise
 
 
 def _own_names() -> set[str]:

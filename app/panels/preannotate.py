@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 from app.actions import run_action
@@ -16,6 +17,25 @@ from app.model_runner import ModelUnavailable
 from app.panels.base import Panel
 
 log = logging.getLogger("dfpe.app")
+
+
+def progress_text(done: int, total: int, elapsed_s: float) -> str:
+    """``12 / 40 images · 1.9 s each · about 53 s left`` (no estimate before the first image)."""
+    head = f"{done} / {total} images"
+    if done <= 0 or elapsed_s <= 0:
+        return head + " · estimating time left …"
+    each = elapsed_s / done
+    left = max(total - done, 0) * each
+    return f"{head} · {each:.1f} s each · about {_duration(left)} left"
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
 
 
 class PreannotatePanel(Panel):
@@ -38,6 +58,7 @@ class PreannotatePanel(Panel):
             self.group("", {"Most doubtful (M)": "next_uncertain", "Check labels (Q)": "next_qc"})
         self.cancel = self.button("Cancel run", self._cancel, visible=False, color="red")
         self.bar = self.gui.add_progress_bar(0.0, visible=False, animated=True)
+        self.run_status = self.gui.add_markdown("")
         self.threshold = self.gui.add_slider("Confidence ≥", min=0.0, max=1.0, step=0.05, initial_value=s.threshold)
         self.threshold.on_update(s.handler(self._threshold))
         self.pick = self.gui.add_dropdown("Proposal", ("none",), initial_value="none")
@@ -87,6 +108,24 @@ class PreannotatePanel(Panel):
         self.s.selected_proposal = None if v == "none" else int(v.split()[0].lstrip("#")) - 1
         self.s.refresh_fruits()
 
+    def _loading(self) -> None:
+        """Load the model before a run, saying so (the first load takes seconds)."""
+        runner = self.s.app.model
+        if runner.loaded:
+            return
+        self.run_status.content = f"Loading model `{runner.model}` …"
+        note = self.s.client.add_notification("Loading model", f"{runner.model} …", loading=True,
+                                              with_close_button=False)
+        try:
+            desc = runner.ensure_loaded()
+            note.title, note.body = "Model loaded", desc
+        except ModelUnavailable:
+            note.title, note.body, note.color = "No model", runner.status() or "", "red"
+            raise
+        finally:
+            note.loading, note.with_close_button, note.auto_close_seconds = False, True, 4.0
+            self.run_status.content = ""
+
     def _run_here(self) -> None:
         s = self.s
         if s.image is None:
@@ -94,6 +133,7 @@ class PreannotatePanel(Panel):
         from dfpe.imageio import read_image
 
         try:
+            self._loading()
             fruits = s.app.model.predict(read_image(s.image.abs_path))
         except ModelUnavailable as exc:
             self.notice.content = self._notice_text()
@@ -130,11 +170,16 @@ class PreannotatePanel(Panel):
         s = self.s
         from app.model_runner import ModelUnavailable
 
-        def progress(done: int, total: int) -> None:
-            self.bar.value = round(100.0 * done / max(total, 1), 1)
-
         self.last_rank = None
+        t0 = time.monotonic()
+
+        def progress(done: int, total: int) -> None:  # the bar, and the count with its ETA
+            self.bar.value = round(100.0 * done / max(total, 1), 1)
+            self.run_status.content = progress_text(done, total, time.monotonic() - t0)
+
         try:
+            self._loading()
+            t0 = time.monotonic()
             counts = s.app.model.rank(s.project, on_progress=progress, stop=lambda: self._stop.is_set() or s.closed)
             self.last_rank = {"model": s.app.model.name, **counts}
             s.notify("Ranking " + ("cancelled" if self._stop.is_set() else "finished"),
@@ -152,6 +197,7 @@ class PreannotatePanel(Panel):
             if not s.closed:
                 self.cancel.visible = False
                 self.bar.visible = False
+                self.run_status.content = ""
 
     def _batch(self) -> None:
         """Off the worker (it takes minutes): reads only, writes proposals, checks cancel each image."""
@@ -161,8 +207,11 @@ class PreannotatePanel(Panel):
 
         done = failed = 0
         try:
+            self._loading()
             total = s.project.image_count("unlabelled")
             after = None
+            t0 = time.monotonic()
+            self.run_status.content = progress_text(0, total, 0.0)
             while not self._stop.is_set() and not s.closed:
                 row = s.project.neighbour(after, 1, "unlabelled")
                 if row is None:
@@ -181,7 +230,10 @@ class PreannotatePanel(Panel):
                     log.exception("pre-annotate: %s failed", row.path)
                 done += 1
                 self.bar.value = round(100.0 * done / max(total, 1), 1)
+                self.run_status.content = progress_text(done, total, time.monotonic() - t0)
             stopped = self._stop.is_set()
+            self.run_status.content = (f"{'Cancelled' if stopped else 'Done'}: {done} / {total} images in "
+                                       f"{_duration(time.monotonic() - t0)}")
             s.notify("Pre-annotation " + ("cancelled" if stopped else "finished"),
                      f"{done - failed} images got proposals" + (f", {failed} failed (see the server log)" if failed else "") + ".")
         except ModelUnavailable as exc:
