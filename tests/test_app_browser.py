@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 
 from app.view import image_to_screen
@@ -172,11 +173,14 @@ def test_pose_text_matches_library(env):
     loc = page.locator(f".dfpe-pose[data-fruit='{i + 1}']")
     loc.wait_for(timeout=10000)
     text = loc.inner_text()
-    m = re.search(r"roll (-?[\d.]+)° · yaw (-?[\d.]+)° \((\d+)–(\d+)°\)", text)
+    m = re.search(r"roll (-?[\d.]+)° · yaw (−?[\d.]+)° \((−?\d+)…(−?\d+)°\)", text)
     assert m, text
-    roll, yaw, lo, hi = (float(x) for x in m.groups())
+    roll, yaw, lo, hi = (float(x.replace("−", "-")) for x in m.groups())
     assert abs(roll - pose.roll_deg[i]) <= 0.051 and abs(yaw - pose.yaw_deg[i]) <= 0.051, (text, pose.row(i))
-    assert abs(lo - pose.yaw_abs_lo_deg[i]) <= 0.5 and abs(hi - pose.yaw_abs_hi_deg[i]) <= 0.5
+    # the interval is the signed yaw's (the |yaw| interval carried to the yaw's side)
+    want_lo, want_hi = sorted((float(np.copysign(pose.yaw_abs_lo_deg[i], pose.yaw_deg[i])),
+                               float(np.copysign(pose.yaw_abs_hi_deg[i], pose.yaw_deg[i]))))
+    assert abs(lo - want_lo) <= 0.5 and abs(hi - want_hi) <= 0.5, text
     # the 3D overlay exists in this client's scene: ellipse, stem–navel line, axis arrow, spheroid
     for part in ("ellipse", "sn", "axis", "spheroid"):
         assert s.client.scene.get_handle_by_name(f"/fruits/{i}/pose/{part}") is not None, part
