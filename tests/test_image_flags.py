@@ -149,6 +149,7 @@ def test_status_counts_flags_and_no_fruit_and_check_prints_cleanly(tmp_path: Pat
     assert proc.returncode == 0, proc.stderr
     assert "done with no fruit 1, flagged 1, skipped by someone 1, comments 1" in proc.stdout
     assert "21 labelled" in proc.stdout  # the sample's 20 and carol's empty one
+    assert f"flagged: {todo[1].path}: lens fogged (carol)" in proc.stdout
     assert "\r" not in proc.stderr and "it/s" not in proc.stderr and "image/s" not in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
     doc = json.loads(_cli("status", str(s), "--json", cwd=tmp_path).stdout)

@@ -71,6 +71,14 @@ def _print_add(summary) -> None:
         print(f"  warning: {path}: {reason}", file=sys.stderr)
 
 
+def _n(k: int, word: str) -> str:
+    return f"{k} {word}" + ("" if k == 1 else "s")
+
+
+#: Flagged images ``dfpe status`` names (the rest are counted).
+FLAGS_LISTED = 20
+
+
 def status(
     project: ProjectArg,
     check: Annotated[bool, typer.Option("--check", help="Also stat every image file (moved, vanished, changed).")] = False,
@@ -83,6 +91,7 @@ def status(
     report = p.check_integrity(rehash=rehash, progress=not as_json and sys.stderr.isatty()) if check else None
     c = p.status_counts()
     c.update(p.flag_counts())
+    flagged = p.flagged_images("flag", limit=FLAGS_LISTED + 1) if c["flagged"] and not as_json else []
     p.close()
     if as_json:
         import json
@@ -101,8 +110,12 @@ def status(
           f"selected for second pass {c['second_pass_selected']}")
     print(f"  done with no fruit {c['no_fruit']}, flagged {c['flagged']}, skipped by someone {c['skipped']}, "
           f"comments {c['comments']}")
-    if c["missing"] or c["changed"]:
-        print(f"  PROBLEMS: {c['missing']} images missing, {c['changed']} changed on disk "
+    for row, flag in flagged[:FLAGS_LISTED]:
+        print(f"    flagged: {row.path}: {flag.reason} ({flag.author})")
+    if len(flagged) > FLAGS_LISTED:
+        print(f"    … {c['flagged'] - FLAGS_LISTED} more flagged")
+    if (c["missing"] or c["changed"]) and report is None:  # --check lists them itself below
+        print(f"  PROBLEMS: {_n(c['missing'], 'image')} missing, {c['changed']} changed on disk "
               "(see `dfpe status --check`)")
     if report is not None:
         print(f"  check: {report}")
