@@ -12,6 +12,7 @@ import re
 import numpy as np
 import pytest
 
+from app.image_actions import box_only
 from app.view import image_to_screen
 from dfpe.geometry import pose_of_fruits
 
@@ -258,7 +259,11 @@ def test_corrupt_image_shows_error_card_and_navigation_continues(env):
     victim.abs_path.write_bytes(b"\xff\xd8\xff not really a jpeg")
     try:
         field(page, "Jump to").fill(victim.name)
+        held = bool(box_only(s.fruits))  # the test before left a fruit with only a box here
         page.get_by_role("button", name="Go", exact=True).click()
+        if held:  # the first Go points it out and stays (issue 16 item 15); the second goes
+            page.get_by_text("Fruit without keypoints").first.wait_for(timeout=10000)
+            page.get_by_role("button", name="Go", exact=True).click()
         card = page.locator(".dfpe-error-card")
         card.wait_for(timeout=10000)
         assert victim.path in card.inner_text()

@@ -215,3 +215,33 @@ def test_preannotate_says_loading_then_counts_with_time_left(env, tmp_path):
 
     assert progress_text(0, 40, 0.0) == "0 / 40 images · estimating time left …"
     assert progress_text(10, 40, 20.0) == "10 / 40 images · 2.0 s each · about 1 min 00 s left"
+
+
+def test_image_list_pages_sorts_and_opens_on_click(env):
+    page, s = open_as(env, "ann")
+    project = env["app"].app.project
+    gal = panel(s, "GalleryPanel")
+    show = page.get_by_role("button", name="Show list")
+    if not show.is_visible():
+        page.get_by_text("Image list", exact=True).first.click()  # the folder starts collapsed
+    show.click()
+    wait_for(lambda: gal.grid.content.count("data:image/jpeg;base64,") == 8, what="the first page's thumbnails")
+    assert [r.image.id for r in gal.rows] == [r.id for r in project.page(limit=8)]
+    # sort by fruits, most first, in the dropdown
+    page.locator(f"[id='{gal.sort._impl.uuid}']").click()
+    page.get_by_role("option", name="fruits", exact=True).click()
+    page.get_by_label("Descending").check()
+    want = project.list_images(sort="fruits", descending=True, limit=8)
+    wait_for(lambda: [r.image.id for r in gal.rows] == [r.image.id for r in want], what="the list sorted by fruits")
+    assert want[0].n_fruits == max(r.n_fruits or 0 for r in project.list_images(limit=1000))
+    page.get_by_text("by fruits ↓").first.wait_for(timeout=10000)
+    # the next page, then open its third image by clicking its row
+    page.get_by_role("button", name="Page ▶").click()
+    second = project.list_images(sort="fruits", descending=True, offset=8, limit=8)
+    wait_for(lambda: [r.image.id for r in gal.rows] == [r.image.id for r in second], what="page 2")
+    target = second[2].image
+    page.get_by_role("button", name=f"3 · {target.name}").click()
+    wait_for(lambda: s.image.id == target.id, what="the clicked image opening")
+    wait_for(lambda: f"data-image='{target.id}' style='display:inline-block;margin:2px;width:112px;vertical-align:top;"
+             "outline" in gal.grid.content, what="the open image ringed in the list")
+    page.screenshot(path=str(ARTIFACTS / "notes_gallery.png"))

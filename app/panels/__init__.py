@@ -20,6 +20,7 @@ PANEL_MODULES: list[str] = [
     "app.panels.identity",
     "app.panels.navigation",
     "app.panels.image_state",
+    "app.panels.gallery",
     "app.panels.tools",
     "app.panels.pose",
     "app.panels.preannotate",

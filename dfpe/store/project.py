@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from dfpe.store.base import StoreBase, audit, now
 from dfpe.store.db import Database, StoreError
 from dfpe.store.flags import FlagsMixin
+from dfpe.store.listing import ListingMixin
 from dfpe.store.images import AddSummary, ImagesMixin
 from dfpe.store.importexport import ImportExportMixin
 from dfpe.store.modelstore import ModelsMixin
@@ -39,7 +40,7 @@ def db_path_of(root: Path) -> Path:
 
 
 class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, ModelsMixin, UsersMixin,
-              FlagsMixin, StoreBase):
+              FlagsMixin, ListingMixin, StoreBase):
     """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
 
     def __init__(self, root: Path, db: Database) -> None:
