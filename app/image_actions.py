@@ -29,6 +29,14 @@ def box_only_text(fruits: Sequence[Fruit]) -> str:
         f"fruits {names} have only a box (no stem, no navel)"
 
 
+def blind(s: "Session", image_id: int) -> bool:
+    """Whether this tab is in a blind pass of the image: then nothing of others' work on it
+    (their "no fruit", their comments, who labelled it, how many fruits) is sent to it."""
+    from .panels.review import blind_pending
+
+    return blind_pending(s, image_id)
+
+
 def author(s: "Session") -> str:
     """Who writes a note: the signed-in user, else the annotator name the tab chose."""
     user = getattr(s.identity, "user", None)

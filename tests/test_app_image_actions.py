@@ -245,3 +245,24 @@ def test_image_list_pages_sorts_and_opens_on_click(env):
     wait_for(lambda: f"data-image='{target.id}' style='display:inline-block;margin:2px;width:112px;vertical-align:top;"
              "outline" in gal.grid.content, what="the open image ringed in the list")
     page.screenshot(path=str(ARTIFACTS / "notes_gallery.png"))
+
+
+def test_a_blind_pass_is_sent_none_of_the_others_notes(env):
+    page, s = open_as(env, "ann")
+    project = env["app"].app.project
+    row = project.page("all")[7]
+    project.add_comment(row.id, "boss", "alice saw three fruits here")
+    project.mark_no_fruit(project.page("all")[8].id, "boss", base_revision_id=None)  # boss never labelled it
+    notes, gal = panel(s, "ImageStatePanel"), panel(s, "GalleryPanel")
+    go(s, row)
+    assert "alice saw three fruits here" in notes.comments.content  # outside a blind pass: shown
+    rp = panel(s, "ReviewPanel")
+    s.run(lambda: rp.set_mode("blind"))
+    go(s, row)
+    assert "alice saw three fruits here" not in notes.comments.content
+    assert "hidden until your blind pass is submitted" in notes.state.content
+    go(s, project.page("all")[8])
+    assert "boss" not in notes.state.content  # boss's "no fruit" is his work: not shown
+    s.run(lambda: gal._page("Show list"))
+    s.worker.idle()
+    assert "blind pass" in gal.grid.content and " by " not in gal.grid.content

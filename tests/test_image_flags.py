@@ -79,6 +79,8 @@ def test_done_no_fruit_is_labelled_undoable_audited_and_refused_over_fruits(proj
     assert proj.image(a).state != "unlabelled"
     assert proj.status_counts()["labelled"] == 1 and proj.flag_counts()["no_fruit"] == 1
     assert [e["action"] for e in proj.audit_log(a)][-1] == "no_fruit"
+    assert proj.mark_no_fruit(a, "alice", base_revision_id=rev.id).id == rev.id  # twice: one revision
+    assert len(proj.history(a)) == 1
     # undo takes the statement back with its revision; redo brings both back
     proj.undo(a, "alice")
     assert not proj.is_no_fruit(a, "alice") and proj.image(a).state == "unlabelled"

@@ -12,6 +12,7 @@ import html
 
 from dfpe.store.listing import LIST_FILTERS, SORTS
 
+from app import image_actions as ia
 from app.panels.base import Panel
 from app.thumbs import THUMBNAILS
 
@@ -100,9 +101,10 @@ class GalleryPanel(Panel):
             else:
                 b.visible = False
 
-    @staticmethod
-    def _caption(r) -> str:
+    def _caption(self, r) -> str:
         parts = [r.image.state.replace("_", " ")]
+        if ia.blind(self.s, r.image.id):  # nothing of others' work on an image under a blind pass
+            return " · ".join(parts + ["blind pass"])
         if r.no_fruit:
             parts.append("no fruit")
         elif r.n_fruits is not None:

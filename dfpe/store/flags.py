@@ -86,6 +86,10 @@ class FlagsMixin(StoreBase):
             _check_base(image_id, annotator, base_revision_id, head_id)
             if head_id is not None:
                 n = conn.execute("SELECT n_fruits FROM revisions WHERE id = ?", (head_id,)).fetchone()[0]
+                vouched = conn.execute("SELECT 1 FROM image_notes WHERE revision_id = ? AND kind = 'no_fruit'",
+                                       (head_id,)).fetchone()
+                if vouched:  # said already: nothing new to write
+                    return Revision(*_fetch(conn, head_id))
                 if n:
                     raise DfpeError(f"image {image_id}: {annotator} has {n} fruit(s) on it; delete them before "
                                     "marking it done with no fruit")
