@@ -63,8 +63,18 @@ def test_done_no_fruit_flag_skip_comment_and_U(env):
     assert len(todo) >= 4, "the sample project has four unlabelled images"
     u1, u2, u3, u4 = todo[:4]
     go(s, u1)
-    keyboard(page, "g")
-    wait_for(lambda: project.is_no_fruit(u1.id, "ann"), what="done, no fruit (G) in the store")
+    page.get_by_text("Image notes", exact=True).first.wait_for(timeout=20000)
+    # The page binds its hotkeys once it has drawn the GUI; on a loaded machine that can be
+    # after the first image: press again until G lands (a second G writes nothing more).
+    for _ in range(6):
+        keyboard(page, "g")
+        try:
+            wait_for(lambda: project.is_no_fruit(u1.id, "ann"), timeout=5, what="done, no fruit (G) in the store")
+            break
+        except AssertionError:
+            continue
+    assert project.is_no_fruit(u1.id, "ann"), "G never reached the server"
+    assert len(project.history(u1.id, "ann")) == 1
     assert project.image(u1.id).state != "unlabelled" and project.head(u1.id, "ann").n_fruits == 0
     notes = panel(s, "ImageStatePanel")
     wait_for(lambda: "done, no fruit" in notes.state.content, what="the panel saying so")
