@@ -55,7 +55,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         p = build(Path(tmp) / "p", args.images)
         rows = []
-        for flt in ("all", "unlabelled", "labelled", "flagged"):
+        for flt in ("all", "unlabelled", "needs_second_pass", "flagged"):
             for sort in ("order", "name", "state", "fruits", "labellers"):
                 total = p.list_count(flt)
                 mid = (total // 2) // 8 * 8

@@ -46,7 +46,7 @@ class ListedImage:
 
 def _list_sql(filter: str, annotator: str | None) -> tuple[str, str, list]:
     if filter == "flagged":
-        return ("images i", "EXISTS (SELECT 1 FROM image_flags f WHERE f.image_id = i.id AND f.kind = 'flag')", [])
+        return "image_flags f JOIN images i ON i.id = f.image_id", "f.kind = 'flag'", []  # the flags' index
     if filter not in FILTERS:
         raise DfpeError(f"unknown filter {filter!r}; expected one of {', '.join(LIST_FILTERS)}")
     src, where, args, idc = _filter_sql(filter, annotator)
