@@ -53,6 +53,12 @@ def _toggle_overlays(s: "Session") -> None:
     s.refresh_fruits()
 
 
+def _image_actions() -> Any:
+    from . import image_actions
+
+    return image_actions
+
+
 def _deselect(s: "Session") -> None:
     s.selected_proposal = None
     s.interaction.set_tool("edit")
@@ -63,7 +69,9 @@ ACTIONS: dict[str, Action] = {
     "prev": Action("Previous", lambda s: s.step(-1), (("A", None), ("arrowleft", None)), "previous image in the filter"),
     "next": Action("Next", lambda s: s.step(1), (("D", None), ("arrowright", None)), "next image in the filter"),
     "next_todo": Action("Next unlabelled", lambda s: s.next_needing_work(), (("U", None),),
-                        "next image nobody has labelled"),
+                        "next image nobody has labelled (flagged images and your skips passed by)"),
+    "no_fruit": Action("Done, no fruit", lambda s: _image_actions().mark_no_fruit(s), (("G", None),),
+                       "you looked: this image has no fruit (labelled, exported as a background image)"),
     "next_uncertain": Action("Most doubtful next", lambda s: s.next_ranked("uncertainty"), (("M", None),),
                              "the unlabelled image the model is least sure of (Rank images first)"),
     "next_qc": Action("Next label to check", lambda s: s.next_ranked("qc"), (("Q", None),),
@@ -89,7 +97,7 @@ ACTIONS: dict[str, Action] = {
     "pose_all": Action("Pose for all", _toggle_pose_all, (("P", None),), "show the pose of every fruit, not just the selected"),
     "overlays": Action("Hide/show overlays", _toggle_overlays, (("H", None),), "hide or show every overlay"),
     "fit": Action("Fit view", lambda s: s.reset_view(), (("V", None),), "top-down view, whole image"),
-    "frame": Action("Frame fruit", lambda s: s.frame_selected(), (("G", None),),
+    "frame": Action("Frame fruit", lambda s: s.frame_selected(), (("C", None),),
                     "zoom onto the selected fruit (or proposal)"),
     "one_to_one": Action("1:1 view", lambda s: s.reset_view(scale=1.0), (("0", None),), "top-down, one image pixel per screen pixel"),
     "accept": Action("Accept proposal", _accept_selected, (("enter", None),), "accept the selected proposal as yours"),

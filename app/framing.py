@@ -1,4 +1,4 @@
-"""Where the camera goes: the whole image (initial view, ``V``, ``0``) or one fruit (``G``).
+"""Where the camera goes: the whole image (initial view, ``V``, ``0``) or one fruit (``C``).
 
 viser reports the canvas's *rendered* size, which its adaptive resolution lowers while the
 browser is busy (a 1400×900 canvas reads 1225×787 after a few wheel steps); a fit computed

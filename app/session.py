@@ -286,6 +286,8 @@ class Session:
         if self.image is None:
             self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
             return
+        if self._hold_leaving():
+            return
         row = self.project.neighbour(self.image.id, step, self.filter, self.annotator)
         if row is None:
             self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
@@ -299,14 +301,21 @@ class Session:
         self.show(row, index=index)
 
     def next_needing_work(self) -> None:
+        if self._hold_leaving():
+            return
         start = self.image.id if self.image is not None else None
-        row = self.project.neighbour(start, 1, "unlabelled", self.annotator)
+        row = self.project.next_to_label(start, self.annotator)  # flagged ones and my skips passed by
         if row is None:
-            row = self.project.neighbour(None, 1, "unlabelled", self.annotator)
+            row = self.project.next_to_label(None, self.annotator)
         if row is None:
-            self.notify("Nothing left", "Every image has at least one annotation.")
+            self.notify("Nothing left", "Every image is labelled (or marked done with no fruit), flagged, or skipped by you.")
             return
         self.show(row)
+
+    def _hold_leaving(self) -> bool:
+        from .image_actions import hold_before_leaving
+
+        return hold_before_leaving(self)
 
     def next_ranked(self, kind: str) -> None:
         """The next image of a model pass's ranking ("uncertainty": the most doubtful image
@@ -339,8 +348,10 @@ class Session:
             self.notify("End of the ranking", "Every ranked image has been shown; the walk starts again.")
 
     def jump(self, text: str) -> None:
-        if (text or "").strip():
-            self.show(goto.resolve_jump(self.project, text, self.filter, self.annotator))
+        text = (text or "").strip()
+        if not text or self._hold_leaving():
+            return
+        self.show(goto.resolve_jump(self.project, text, self.filter, self.annotator))
 
     def set_filter(self, name: str) -> None:
         self.filter = name
@@ -385,7 +396,7 @@ class Session:
         elif self.selected_proposal is not None and self.selected_proposal < len(self.proposals):
             b = self.proposals[self.selected_proposal].box
         else:
-            self.notify("No fruit selected", "Click a fruit (or press Tab) first, then G frames it.")
+            self.notify("No fruit selected", "Click a fruit (or press Tab) first, then C frames it.")
             return
         self.frame_box((b.x1, b.y1, b.x2, b.y2))
 

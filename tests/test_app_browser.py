@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 
+from app.image_actions import box_only
 from app.view import image_to_screen
 from dfpe.geometry import pose_of_fruits
 
@@ -172,11 +174,14 @@ def test_pose_text_matches_library(env):
     loc = page.locator(f".dfpe-pose[data-fruit='{i + 1}']")
     loc.wait_for(timeout=10000)
     text = loc.inner_text()
-    m = re.search(r"roll (-?[\d.]+)° · yaw (-?[\d.]+)° \((\d+)–(\d+)°\)", text)
+    m = re.search(r"roll (-?[\d.]+)° · yaw (−?[\d.]+)° \((−?\d+)…(−?\d+)°\)", text)
     assert m, text
-    roll, yaw, lo, hi = (float(x) for x in m.groups())
+    roll, yaw, lo, hi = (float(x.replace("−", "-")) for x in m.groups())
     assert abs(roll - pose.roll_deg[i]) <= 0.051 and abs(yaw - pose.yaw_deg[i]) <= 0.051, (text, pose.row(i))
-    assert abs(lo - pose.yaw_abs_lo_deg[i]) <= 0.5 and abs(hi - pose.yaw_abs_hi_deg[i]) <= 0.5
+    # the interval is the signed yaw's (the |yaw| interval carried to the yaw's side)
+    want_lo, want_hi = sorted((float(np.copysign(pose.yaw_abs_lo_deg[i], pose.yaw_deg[i])),
+                               float(np.copysign(pose.yaw_abs_hi_deg[i], pose.yaw_deg[i]))))
+    assert abs(lo - want_lo) <= 0.5 and abs(hi - want_hi) <= 0.5, text
     # the 3D overlay exists in this client's scene: ellipse, stem–navel line, axis arrow, spheroid
     for part in ("ellipse", "sn", "axis", "spheroid"):
         assert s.client.scene.get_handle_by_name(f"/fruits/{i}/pose/{part}") is not None, part
@@ -254,7 +259,11 @@ def test_corrupt_image_shows_error_card_and_navigation_continues(env):
     victim.abs_path.write_bytes(b"\xff\xd8\xff not really a jpeg")
     try:
         field(page, "Jump to").fill(victim.name)
+        held = bool(box_only(s.fruits))  # the test before left a fruit with only a box here
         page.get_by_role("button", name="Go", exact=True).click()
+        if held:  # the first Go points it out and stays (issue 16 item 15); the second goes
+            page.get_by_text("Fruit without keypoints").first.wait_for(timeout=10000)
+            page.get_by_role("button", name="Go", exact=True).click()
         card = page.locator(".dfpe-error-card")
         card.wait_for(timeout=10000)
         assert victim.path in card.inner_text()

@@ -189,3 +189,19 @@ def test_export_folder_names_stay_inside(tmp_path):
                       ("link/x", "symbolic link"), ("a\\\\b", "backslash")):
         with pytest.raises(DfpeError, match=says):
             inside(base, bad)
+
+
+def test_every_hotkey_does_one_thing_and_help_lists_it():
+    """Two branches once both took G (frame fruit, done no fruit): the later binding won silently."""
+    import re
+    from collections import Counter
+
+    from app.actions import ACTIONS
+
+    keys = Counter((k.lower(), m) for act in ACTIONS.values() for k, m in act.keys)
+    assert not [k for k, n in keys.items() if n > 1], keys
+    help_rows = re.findall(r"^\| `([^`]+)`", (ROOT / "static" / "help.md").read_text(), re.M)
+    assert len(help_rows) == len(set(help_rows)), sorted(k for k, n in Counter(help_rows).items() if n > 1)
+    for key, mod in keys:
+        if mod is None and len(key) == 1:
+            assert any(key.upper() == r.split(" ")[0].upper() for r in help_rows), f"{key} is not in static/help.md"

@@ -128,7 +128,7 @@ def test_g_frames_the_selected_fruit(env):
     s.worker.idle()
     clear_notifications(page)
     page.mouse.move(5, 5)
-    page.keyboard.press("g")
+    page.keyboard.press("c")
     cam = wait_for(lambda: screen_scale(s.camera()) > 2.0 and s.camera(), what="the camera framing the fruit")
     cam = settled(s)
     cbox = canvas_box(page)

@@ -20,6 +20,8 @@ PANEL_MODULES: list[str] = [
     "app.panels.identity",
     "app.panels.navigation",
     "app.panels.others",
+    "app.panels.image_state",
+    "app.panels.gallery",
     "app.panels.tools",
     "app.panels.display",
     "app.panels.pose",

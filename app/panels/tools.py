@@ -30,7 +30,7 @@ class ToolsPanel(Panel):
         self.pose_all.on_update(s.handler(self._pose_all))
         self.visible = self.gui.add_checkbox("Show overlays (H)", initial_value=True)
         self.visible.on_update(s.handler(self._visible))
-        self.group("View", {"Fit (V)": "fit", "1:1 (0)": "one_to_one", "Frame fruit (G)": "frame"})
+        self.group("View", {"Fit (V)": "fit", "1:1 (0)": "one_to_one", "Frame fruit (C)": "frame"})
         self.on_tool()
 
     def _pick(self, _e: object) -> None:
