@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -124,12 +125,41 @@ def train(
 ) -> None:
     """Train the detector (from scratch, or fine-tune with --init default) on labelled images;
     with --register, fine-tune detector and refiner on a project and register the model."""
-    import numpy as np
-
     if register is not None:
+        if any(k in os.environ for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK")):
+            _fail("--register fine-tunes in one process: run it without torchrun")
         _train_project(data, register, init or "default", out, time_limit or 10.0, batch, 1e-3 if lr == 3e-3 else lr,  # fine-tuning: gentler
                        seed, threads, _precision(precision), progress_json, by)
         return
+
+    from contextlib import nullcontext
+
+    from dfpe.errors import DfpeError
+    from dfpe.model import distributed
+
+    prec = _precision(precision)
+    try:
+        place = distributed.from_env()  # started by torchrun: one process of several
+        if place is not None:
+            device = distributed.device_for(place, device)
+    except DfpeError as exc:
+        _fail(str(exc))
+    if place is not None and batch % place.world:
+        _fail(f"--batch {batch} is the global batch and must divide among the {place.world} processes")
+    main = place is None or place.main
+    with distributed.process_group(place, device) if place is not None else nullcontext():
+        _train_detector(data, out, epochs, batch, size, final_size, final_epochs, lr, seed, workers, device, init, resume,
+                        val_data, val_images, val_every, time_limit, threads, zoom, infer_size, fruit_px, fruit_centred,
+                        prec, main)
+
+
+def _train_detector(data: list[Path], out: Path, epochs: int, batch: int, size: int, final_size: int, final_epochs: int,
+                    lr: float, seed: int, workers: int, device: str | None, init: str | None, resume: bool,
+                    val_data: list[Path] | None, val_images: int, val_every: int, time_limit: float | None,
+                    threads: int | None, zoom: tuple[float, float], infer_size: int,
+                    fruit_px: tuple[float, float] | None, fruit_centred: float, prec: Precision, main: bool) -> None:
+    """The detector's training run; ``main``: this process reports and writes (rank 0, or alone)."""
+    import numpy as np
 
     from dfpe.errors import DfpeError
     from dfpe.model.data import AugmentConfig
@@ -138,18 +168,17 @@ def train(
     from dfpe.model.train import train as run_train
     from dfpe.model.validate import make_validator
 
-    prec = _precision(precision)
     try:
         if init is not None and fruit_px is None:  # fine-tuning keeps the views (and pyramid) of its weights
             from dfpe.model.io import load_model
 
             band = load_model(init)[1].get("fruit_px")
             fruit_px = (float(band[0]), float(band[1])) if band else None
-        items = [it for d in data for it in load_samples(d)]
+        items = [it for d in data for it in load_samples(d, progress=main)]
         tr, va = split(items)
         if val_data:  # a separate validation set: all of DATA trains
             tr = [s for s, _ in items]
-            va = [s for d in val_data for s, _ in load_samples(d)]
+            va = [s for d in val_data for s, _ in load_samples(d, progress=main)]
     except DfpeError as exc:
         _fail(str(exc))
     if not tr:
@@ -157,7 +186,8 @@ def train(
     if va and len(va) > val_images:
         pick = np.random.default_rng(seed).choice(len(va), val_images, replace=False)
         va = [va[i] for i in sorted(pick)]
-    print(f"training on {len(tr)} images ({sum(len(s) for s in tr)} fruits), validating on {len(va)}", file=sys.stderr)
+    if main:
+        print(f"training on {len(tr)} images ({sum(len(s) for s in tr)} fruits), validating on {len(va)}", file=sys.stderr)
     cfg = TrainConfig(
         epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
         final_size=final_size, final_epochs=final_epochs, threads=threads, val_every=val_every,
@@ -174,6 +204,8 @@ def train(
         result = run_train(tr, va, out, cfg, init=init, resume=resume, meta=meta, validate=make_validator(size=infer_size, fruit_px=fruit_px))
     except DfpeError as exc:
         _fail(str(exc))
+    if not main:
+        return
     (out / "history.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
     if result["history"]:
         from dfpe.model.plots import plot_history
@@ -301,13 +333,19 @@ def predict(
     out: Annotated[Path | None, typer.Option(help="Write one LabelMe JSON per image into this folder.")] = None,
     conf: Annotated[float, typer.Option(help="Keep fruits at least this confident.")] = 0.3,
     size: Annotated[int | None, typer.Option(help="One inference size (long side); default: the weights' image pyramid, or the size stored with them.")] = None,
-    batch: Annotated[int, typer.Option()] = 4,
+    batch: Annotated[int, typer.Option(help="Images per forward pass.")] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
+    commit_every: Annotated[int, typer.Option(help="With --into: images per write transaction (each a few ms; annotators' saves go in between).")] = 64,
+    redo: Annotated[bool, typer.Option(help="With --into: predict again the images that already have proposals from this model.")] = False,
 ) -> None:
-    """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals."""
+    """Pre-annotate: detect fruits (box, orientation, stem, navel) and write LabelMe JSON or store proposals.
+
+    With --into, a backlog is streamed: images that already have proposals from the model are
+    skipped (a rerun continues), proposals are committed in short transactions, and Ctrl-C or
+    SIGTERM stops after committing the images already predicted."""
     from tqdm import tqdm
 
     from dfpe.errors import DfpeError
@@ -315,6 +353,8 @@ def predict(
 
     if into is None and out is None:
         _fail("say where the predictions go: --out DIR (LabelMe JSON) and/or --into PROJECT (proposals)")
+    if batch < 1 or commit_every < 1:
+        _fail("--batch and --commit-every must be at least 1")
     project = None
     if into is not None:
         from dfpe.store import Project
@@ -331,27 +371,47 @@ def predict(
     predictor = loaded.detector
     model_name = name or loaded.name
     ids: dict[Path, int] = {}
+    todo: Any
     if project is not None:
-        rows, offset = [], 0
-        while page := project.page("all", offset=offset, limit=1000):
-            rows += page
-            offset += len(page)
-        by_path = {r.abs_path.resolve(): r.id for r in rows}
+        done = set() if redo else project.images_with_proposals_from(model_name)
         if images:
+            by_path = {r.abs_path.resolve(): r.id for r in project.iter_images()}
             paths = _expand(images)
             missing = [p for p in paths if p.resolve() not in by_path]
             if missing:
                 _fail(f"{missing[0]} is not an image of project {into} (add it first: dfpe add-images)")
-        else:
-            paths = [r.abs_path for r in rows]
-        ids = {p: by_path[p.resolve()] for p in paths}
+            ids = {p: by_path[p.resolve()] for p in paths}
+            todo = [p for p in paths if ids[p] not in done]
+            skipped = len(paths) - len(todo)
+            total = len(todo)
+        else:  # the whole project, streamed in id order: constant memory for a million images
+            count = project.image_count()
+            skipped = len(done)  # proposals exist only for registered images
+            total = max(count - skipped, 0)
+
+            def stream():  # noqa: ANN202
+                for r in project.iter_images():
+                    if r.id not in done:
+                        ids[r.abs_path] = r.id
+                        yield r.abs_path
+
+            todo = stream()
+            if count == 0:
+                _fail("no images to predict")
+        if skipped:
+            print(f"skipping {skipped} images that already have proposals from {model_name!r} (--redo predicts them again)",
+                  file=sys.stderr)
+        if total == 0:
+            print(f"nothing to do: every image has proposals from {model_name!r}", file=sys.stderr)
+            return
     else:
-        paths = _expand(images or [])
-    if not paths:
-        _fail("no images to predict")
+        todo = _expand(images or [])
+        total = len(todo)
+        if not todo:
+            _fail("no images to predict")
     pending: list[tuple[int, list[Any]]] = []
-    written = failed = fruits = 0
-    bar = tqdm(total=len(paths), desc="predict", unit="img")
+    predicted = failed = fruits = committed = 0
+    bar = tqdm(total=total, desc="predict", unit="img")
 
     def unreadable(_path: Path, exc: DfpeError) -> None:  # one unreadable image: report, go on
         nonlocal failed
@@ -359,24 +419,67 @@ def predict(
         failed += 1
         bar.update(1)
 
-    for path, (h, w), det in predictor.predict_paths(paths, batch=batch, on_error=unreadable):
-        fr = loaded.fruits(det, (h, w))
-        fruits += len(fr)
-        if out is not None:
-            _write_labelme(out, path, w, h, fr, model_name)
-            written += 1
-        if project is not None:
-            pending.append((ids[path], fr))
-            if len(pending) >= 64:
-                project.put_proposals_many(pending, model_name)
-                pending.clear()
-        bar.update(1)
+    def commit() -> None:
+        nonlocal committed
+        if project is not None and pending:
+            project.put_proposals_many(pending, model_name)
+            committed += len(pending)
+            pending.clear()
+
+    with _stop_on_signals() as stop:
+        stream_ = predictor.predict_paths(todo, batch=batch, on_error=unreadable)
+        for path, (h, w), det in stream_:
+            fr = loaded.fruits(det, (h, w))
+            fruits += len(fr)
+            predicted += 1
+            if out is not None:
+                _write_labelme(out, path, w, h, fr, model_name)
+            if project is not None:
+                pending.append((ids.pop(path), fr))
+                if len(pending) >= commit_every:
+                    commit()
+            bar.update(1)
+            if stop:
+                break
+        stream_.close()
+        commit()  # the images already predicted: each one whole, in one transaction
     bar.close()
-    if project is not None and pending:
-        project.put_proposals_many(pending, model_name)
-    print(f"{len(paths) - failed} images, {fruits} fruits" + (f", LabelMe JSON in {out}" if out else "") + (f", proposals in {into}" if into else ""), file=sys.stderr)
+    print(f"{predicted} images, {fruits} fruits" + (f", LabelMe JSON in {out}" if out else "")
+          + (f", proposals in {into}" if into else ""), file=sys.stderr)
+    if stop:
+        print(f"interrupted ({stop[0].name}): {committed} images committed; run the same command again to continue", file=sys.stderr)
+        raise typer.Exit(code=128 + int(stop[0]))
     if failed:
         raise typer.Exit(code=1)
+
+
+def _stop_on_signals() -> Any:
+    """A list that gets the signal when Ctrl-C or SIGTERM arrives, so the loop stops between
+    images; a second one interrupts at once (an open write transaction rolls back)."""
+    import signal
+    import threading
+    from contextlib import contextmanager
+
+    @contextmanager
+    def handlers():  # noqa: ANN202
+        stop: list[signal.Signals] = []
+        if threading.current_thread() is not threading.main_thread():
+            yield stop
+            return
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            if stop:
+                raise KeyboardInterrupt
+            stop.append(signal.Signals(signum))
+
+        before = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield stop
+        finally:
+            for s, h in before.items():
+                signal.signal(s, h)
+
+    return handlers()
 
 
 def _write_labelme(out: Path, image: Path, w: int, h: int, fruits: list[Any], annotator: str) -> None:

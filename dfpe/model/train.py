@@ -3,6 +3,11 @@
 CPU by default, CUDA when present. Deterministic under ``seed`` on one device: the
 augmentation draws come from ``(seed, epoch, index)`` and torch is seeded before the
 network is built and before every epoch's shuffle.
+
+Under ``torchrun`` (an initialised process group, :mod:`dfpe.model.distributed`) the same
+loop runs as DistributedDataParallel: ``batch`` stays the global batch, each process takes
+its share of every step's images, so the schedule, the iteration count and the checkpoint
+do not depend on the number of processes (``resume`` works across a changed count).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from . import distributed
 from .data import AugmentConfig, Sample, TrainDataset, collate
 from .io import load_checkpoint, save_checkpoint
 from .loss import compute_loss
@@ -56,18 +62,41 @@ class TrainConfig:
 
 class EpochSampler(torch.utils.data.Sampler[int]):
     """A seeded shuffle per epoch whose indices carry the epoch (``epoch · n + i``), so that
-    persistent workers draw that epoch's augmentation without being told."""
+    persistent workers draw that epoch's augmentation without being told.
 
-    def __init__(self, n: int, seed: int) -> None:
+    With ``world`` > 1 this process (``rank``) takes its slice of every global batch of
+    ``batch`` images of the same shuffle: the processes' batches of one step together are the
+    one process's batch. A short last batch is shared out in equal slices, the shortest
+    padded from that batch (as DistributedSampler pads), so every process takes the same
+    number of steps."""
+
+    def __init__(self, n: int, seed: int, batch: int = 1, rank: int = 0, world: int = 1) -> None:
+        if world > 1 and batch % world:
+            raise ValueError(f"the batch ({batch}) must divide among the {world} processes")
         self.n, self.seed, self.epoch = n, seed, 0
+        self.batch, self.rank, self.world = batch, rank, world
 
     def __len__(self) -> int:
-        return self.n
+        if self.world == 1:
+            return self.n
+        full, last = divmod(self.n, self.batch)
+        return full * (self.batch // self.world) + -(-last // self.world)
 
     def __iter__(self):  # noqa: ANN204
         gen = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
-        for i in torch.randperm(self.n, generator=gen).tolist():
+        perm = torch.randperm(self.n, generator=gen)
+        if self.world > 1:
+            perm = self._share(perm)
+        for i in perm.tolist():
             yield self.epoch * self.n + i
+
+    def _share(self, perm: torch.Tensor) -> torch.Tensor:
+        parts = []
+        for start in range(0, self.n, self.batch):
+            step = perm[start:start + self.batch]
+            each = -(-len(step) // self.world)
+            parts.append(step[torch.arange(self.rank * each, (self.rank + 1) * each) % len(step)])
+        return torch.cat(parts) if parts else perm
 
 
 def optimise(
@@ -104,6 +133,8 @@ class ModelEMA:
     def update(self, model: torch.nn.Module) -> None:
         self.updates += 1
         d = self.decay * (1 - math.exp(-self.updates / self.ramp))
+        if isinstance(model, torch.nn.parallel.DistributedDataParallel):
+            model = model.module  # the same weights on every process after the step
         msd = model.state_dict()
         for k, v in self.ema.state_dict().items():
             if v.dtype.is_floating_point:
@@ -141,7 +172,13 @@ def train(
 
     ``init``: weights to start from (fine-tuning); ``resume``: continue ``out_dir/last.pt``;
     ``on_step`` hears every step (epoch, step, running loss) and every validation. Returns the history (per-epoch losses and validation metrics) and the wall time.
+    Under a process group, rank 0 alone validates, reports and writes; the epoch's losses are
+    the mean over the processes.
     """
+    place = distributed.current()
+    progress = progress and place.main
+    if not place.main:
+        on_step = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -170,6 +207,9 @@ def train(
         start_epoch, it, history, best = blob["epoch"] + 1, blob["iteration"], blob["history"], blob["best"]
         if "refiner" in blob:
             carried["refiner"] = blob["refiner"]
+    net_step: torch.nn.Module = model
+    if place.world > 1:  # after the weights are in place: DDP broadcasts rank 0's at the start
+        net_step = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     total_epochs = cfg.epochs + cfg.final_epochs
     sizes = [cfg.size] * cfg.epochs + [cfg.final_size or cfg.size] * cfg.final_epochs
     steps_per_epoch = {s: math.ceil(len(train_samples) / cfg.batch) for s in set(sizes)}
@@ -183,10 +223,10 @@ def train(
             # One loader per crop size, its workers kept for the whole run: re-forking workers
             # after the validation has started threads can deadlock, so workers are spawned.
             ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride)
-            sampler = EpochSampler(len(ds), cfg.seed)
+            sampler = EpochSampler(len(ds), cfg.seed, cfg.batch, place.rank, place.world)
             loaders[sizes[epoch]] = (
                 torch.utils.data.DataLoader(
-                    ds, batch_size=cfg.batch, sampler=sampler, collate_fn=collate, num_workers=cfg.workers,
+                    ds, batch_size=cfg.batch // place.world, sampler=sampler, collate_fn=collate, num_workers=cfg.workers,
                     persistent_workers=cfg.workers > 0, multiprocessing_context="spawn" if cfg.workers > 0 else None,
                 ),
                 sampler,
@@ -201,7 +241,7 @@ def train(
             batch = {k: v.to(device) for k, v in batch.items()}
             for g in opt.param_groups:
                 g["lr"] = _lr_at(it, total_iters, cfg, elapsed_before + time.perf_counter() - t_start)
-            parts = optimise(model, opt, ema, batch["image"], lambda out, b=batch: compute_loss(out, b), cfg.precision, device)
+            parts = optimise(net_step, opt, ema, batch["image"], lambda out, b=batch: compute_loss(out, b), cfg.precision, device)
             it += 1
             n += 1
             for k, v in parts.items():
@@ -209,11 +249,12 @@ def train(
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}", heat=f"{sums['heat'] / n:.3f}", kp=f"{sums['kp'] / n:.4f}")
             if on_step is not None:
                 on_step({"epoch": epoch + 1, "step": it, "loss": sums["loss"] / n})
-            if cfg.time_limit_s and elapsed_before + time.perf_counter() - t_start > cfg.time_limit_s:
+            if cfg.time_limit_s and distributed.any_true(elapsed_before + time.perf_counter() - t_start > cfg.time_limit_s, device):
                 stopped_early = True
                 break
-        record: dict[str, Any] = {"epoch": epoch + 1, "size": sizes[epoch], **{k: v / max(n, 1) for k, v in sums.items()}}
-        if validate is not None and val_samples and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == total_epochs or stopped_early):
+        means = {k: v / max(n, 1) for k, v in sums.items()}
+        record: dict[str, Any] = {"epoch": epoch + 1, "size": sizes[epoch], **distributed.all_mean(means, device)}
+        if validate is not None and val_samples and place.main and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == total_epochs or stopped_early):
             threads = torch.get_num_threads()
             torch.set_num_threads(min(threads + cfg.workers, os.cpu_count() or 1))
             try:
@@ -228,7 +269,7 @@ def train(
             shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in record.items()}
             tqdm.write(f"epoch {epoch + 1}: {shown}")
         score = float(record.get("score", -record["loss"]))
-        info = {**(meta or {}), "train_config": cfg.to_dict(), "history": history}
+        info = {**(meta or {}), "train_config": cfg.to_dict(), "history": history, **({"processes": place.world} if place.world > 1 else {})}
         train_state = {
             "train_model": model.state_dict(),
             "optimizer": opt.state_dict(),
@@ -238,10 +279,13 @@ def train(
             "history": history,
             "best": max(best, score),
         }
-        save_checkpoint(last, ema.ema, info, {**train_state, **carried})
+        if place.main:
+            save_checkpoint(last, ema.ema, info, {**train_state, **carried})
         if score > best:
             best = score
-            save_checkpoint(out_dir / "best.pt", ema.ema, info, carried or None)
+            if place.main:
+                save_checkpoint(out_dir / "best.pt", ema.ema, info, carried or None)
+        distributed.barrier()  # the others wait out rank 0's validation and writes
         if stopped_early:
             break
     return {"history": history, "wall_s": elapsed_before + time.perf_counter() - t_start, "stopped_early": stopped_early}

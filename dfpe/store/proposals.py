@@ -25,20 +25,26 @@ class ProposalsMixin(StoreBase):
         return self.put_proposals_many([(image_id, fruits)], model_name)[0]
 
     def put_proposals_many(self, items: Iterable[tuple[int, Sequence[Fruit | dict]]], model_name: str) -> list[Proposal]:
-        """Many images' predictions in one transaction (pre-annotating a whole folder)."""
+        """Many images' predictions in one transaction (pre-annotating a whole folder).
+
+        The fruits are checked before the write lock is taken, so that the lock is held only
+        for the inserts: a batch of a long pre-annotation run never holds up an annotator's save."""
+        items = [(int(i), f) for i, f in items]
+        with self.db.read() as conn:
+            payloads = []
+            for image_id, fruits in items:
+                w, h = self._require_image(conn, image_id)
+                payloads.append(fruits_to_json(validate_fruits(fruits, w, h, model_name)))
         out = []
         stamp = now()
         with self.db.write() as conn:
-            ids = []
-            for image_id, fruits in items:
-                w, h = self._require_image(conn, image_id)
-                payload = fruits_to_json(validate_fruits(fruits, w, h, model_name))
+            for (image_id, _), payload in zip(items, payloads):
+                self._require_image(conn, image_id)  # still there (a deletion in between)
                 cur = conn.execute(
                     "INSERT INTO proposals (image_id, model_name, created_at, payload) VALUES (?, ?, ?, ?)",
-                    (int(image_id), model_name, stamp, payload),
+                    (image_id, model_name, stamp, payload),
                 )
-                ids.append(cur.lastrowid)
-                out.append(Proposal(cur.lastrowid, int(image_id), model_name, stamp, payload))
+                out.append(Proposal(cur.lastrowid, image_id, model_name, stamp, payload))
             audit(conn, "proposals", actor=model_name, image_id=out[0].image_id if len(out) == 1 else None,
                   detail={"model": model_name, "images": len(out)})
         return out
@@ -64,3 +70,9 @@ class ProposalsMixin(StoreBase):
         return self.db.conn.execute(
             "SELECT count(DISTINCT image_id) FROM proposals WHERE model_name = ?", (model_name,)
         ).fetchone()[0]
+
+    def images_with_proposals_from(self, model_name: str) -> set[int]:
+        """The ids of the images that have a proposal set from this model (a resumed
+        pre-annotation run skips them)."""
+        rows = self.db.conn.execute("SELECT DISTINCT image_id FROM proposals WHERE model_name = ?", (model_name,))
+        return {r[0] for r in rows}
