@@ -95,6 +95,13 @@ def all_mean(values: dict[str, float], device: torch.device | str) -> dict[str, 
     return dict(zip(keys, t.tolist()))
 
 
+def mean_count(x: torch.Tensor) -> torch.Tensor:
+    """A count's mean over the processes of this step (the loss's normalisers, see compute_loss)."""
+    t = x.detach().to(torch.float32).clone()
+    dist.all_reduce(t)
+    return t / dist.get_world_size()
+
+
 def any_true(flag: bool, device: torch.device | str) -> bool:
     """Whether any process says so (a time limit every process must stop at together)."""
     if not dist.is_initialized() or dist.get_world_size() == 1:

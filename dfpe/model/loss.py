@@ -11,6 +11,8 @@ errors relative to the fruit's size, not on pixels.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 from torch.nn import functional as F
@@ -88,9 +90,15 @@ def pool_cores(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, Te
     return po[:, 0], to[:, 0], pp, tp, (pm > 0.5).float()
 
 
-def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-    """Total loss and its parts; ``t`` holds the batched ``Targets`` arrays plus ``count``."""
-    nobj = t["count"].sum().clamp(min=1.0)
+def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor],
+                 across: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, dict[str, float]]:
+    """Total loss and its parts; ``t`` holds the batched ``Targets`` arrays plus ``count``.
+
+    ``across`` turns this process's counts (fruits, visible poles, pole cells) into their mean
+    over the processes of a distributed step, so that the processes' averaged gradients are
+    those of the whole global batch (each normalised by its own counts, they are not)."""
+    n = across or (lambda x: x)
+    nobj = n(t["count"].sum()).clamp(min=1.0)
     w = t["weight"]  # B×h×w
     pos = w > 0
     parts: dict[str, Tensor] = {"heat": focal_heat(out["heat"], t["heat"], t["ignore"][:, None]) / nobj}
@@ -118,9 +126,10 @@ def compute_loss(out: dict[str, Tensor], t: dict[str, Tensor]) -> tuple[Tensor, 
     parts["orient"] = F.binary_cross_entropy_with_logits(po, to, reduction="sum") / nobj
     parts["pol"] = ((pp - tp).square().sum(-1) * pm).sum() / nobj
     vm = t["vis_mask"] > 0
-    parts["vis"] = F.binary_cross_entropy_with_logits(out["vis"][vm], t["vis"][vm], reduction="sum") / vm.sum().clamp(min=1)
-    parts["near"] = F.binary_cross_entropy_with_logits(out["near"][vm], t["near"][vm], reduction="sum") / vm.sum().clamp(min=1)
-    npk = t["kp_off_mask"].sum().clamp(min=1.0)
+    nvm = n(vm.sum()).clamp(min=1)
+    parts["vis"] = F.binary_cross_entropy_with_logits(out["vis"][vm], t["vis"][vm], reduction="sum") / nvm
+    parts["near"] = F.binary_cross_entropy_with_logits(out["near"][vm], t["near"][vm], reduction="sum") / nvm
+    npk = n(t["kp_off_mask"].sum()).clamp(min=1.0)
     parts["kp_heat"] = focal_heat(out["kp_heat"], t["kp_heat"]) / npk
     off_err = (out["kp_off"] - t["kp_off"]).abs().reshape(out["kp_off"].shape[0], 2, 2, *out["kp_off"].shape[2:]).sum(2)
     parts["kp_off"] = (off_err * t["kp_off_mask"]).sum() / npk

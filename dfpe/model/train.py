@@ -210,6 +210,7 @@ def train(
     net_step: torch.nn.Module = model
     if place.world > 1:  # after the weights are in place: DDP broadcasts rank 0's at the start
         net_step = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    across = distributed.mean_count if place.world > 1 else None  # the global batch's counts normalise the loss
     total_epochs = cfg.epochs + cfg.final_epochs
     sizes = [cfg.size] * cfg.epochs + [cfg.final_size or cfg.size] * cfg.final_epochs
     steps_per_epoch = {s: math.ceil(len(train_samples) / cfg.batch) for s in set(sizes)}
@@ -241,7 +242,7 @@ def train(
             batch = {k: v.to(device) for k, v in batch.items()}
             for g in opt.param_groups:
                 g["lr"] = _lr_at(it, total_iters, cfg, elapsed_before + time.perf_counter() - t_start)
-            parts = optimise(net_step, opt, ema, batch["image"], lambda out, b=batch: compute_loss(out, b), cfg.precision, device)
+            parts = optimise(net_step, opt, ema, batch["image"], lambda out, b=batch: compute_loss(out, b, across), cfg.precision, device)
             it += 1
             n += 1
             for k, v in parts.items():
