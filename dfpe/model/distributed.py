@@ -88,7 +88,7 @@ def all_mean(values: dict[str, float], device: torch.device | str) -> dict[str, 
     """The mean of each value over the processes (the epoch's losses as all of them saw them)."""
     if not dist.is_initialized() or dist.get_world_size() == 1 or not values:
         return values
-    keys = sorted(values)
+    keys = list(values)  # the same order on every process (the same code made them)
     t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=device)
     dist.all_reduce(t)
     t /= dist.get_world_size()
