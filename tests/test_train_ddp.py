@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from dfpe.errors import DfpeError
 from dfpe.model import distributed
@@ -22,7 +21,7 @@ from dfpe.model.train import EpochSampler
 ROOT = Path(__file__).resolve().parents[1]
 #: Tiny: 8 renders of 128 px whole in a 128 px crop (zoom 0.2 of a 640 letterbox), 2 steps an epoch.
 TRAIN = ["--batch", "4", "--size", "128", "--zoom", "0.18", "0.22", "--workers", "0", "--threads", "1",
-         "--infer-size", "128", "--val-images", "4", "--lr", "1e-3"]
+         "--infer-size", "128", "--val-images", "4", "--lr", "0.1"]  # warm-up: 1e-3 … 4e-3 in these steps
 
 
 @pytest.mark.parametrize(("n", "batch", "world"), [(10, 4, 2), (8, 4, 2), (7, 6, 3), (3, 4, 2)])
@@ -104,16 +103,18 @@ def test_two_processes_agree_with_one_and_resume_with_another_count(data: Path, 
     assert len(h1) == len(h2) == 2
     for a, b in zip(h1, h2):
         # the same global batches, the loss normalised over all of them: equal but for BatchNorm's
-        # per-process statistics (2 images against 4) and the order of float sums
-        assert math.isfinite(b["loss"]) and abs(a["loss"] - b["loss"]) <= 0.1 * a["loss"], (a["loss"], b["loss"])
-        assert abs(a["heat"] - b["heat"]) <= 0.1 * a["heat"], (a["heat"], b["heat"])
+        # per-process statistics (2 images against 4) and the order of float sums. Measured:
+        # 0.1-0.3 % apart; another seed on one process is 1 % apart; each process normalised
+        # by its own counts was 50 % apart.
+        assert math.isfinite(b["loss"]) and abs(a["loss"] - b["loss"]) <= 0.02 * a["loss"], (a["loss"], b["loss"])
+        assert abs(a["heat"] - b["heat"]) <= 0.02 * a["heat"], (a["heat"], b["heat"])
+    assert h1[1]["loss"] < h1[0]["loss"] and h2[1]["loss"] < h2[0]["loss"]  # both learn
     last1, last2 = load_checkpoint(one / "last.pt"), load_checkpoint(two / "last.pt")
     assert last2["meta"]["processes"] == 2 and "processes" not in last1["meta"]
     assert last1["iteration"] == last2["iteration"] == 4  # steps of the global batch
+    # the same checkpoint, whoever wrote it (Adam's steps make the weights themselves differ)
     assert last1.keys() == last2.keys() and last1["train_model"].keys() == last2["train_model"].keys()
-    for k, v in last1["model"].items():  # the same checkpoint, not bitwise the same weights
-        if v.dtype.is_floating_point:
-            assert torch.allclose(v, last2["model"][k], atol=0.05, rtol=0.05), k
+    assert last1["optimizer"]["state"].keys() == last2["optimizer"]["state"].keys()
     # resume the one-process run on two processes for a third epoch
     _finish(_run([str(data), "--val-data", str(data), "--epochs", "3", *TRAIN, "--out", str(one), "--resume"], 2))
     h = json.loads((one / "history.json").read_text())["history"]

@@ -376,7 +376,7 @@ def predict(
         done = set() if redo else project.images_with_proposals_from(model_name)
         if images:
             by_path = {r.abs_path.resolve(): r.id for r in project.iter_images()}
-            paths = _expand(images)
+            paths = list(dict.fromkeys(_expand(images)))  # an image named twice is predicted once
             missing = [p for p in paths if p.resolve() not in by_path]
             if missing:
                 _fail(f"{missing[0]} is not an image of project {into} (add it first: dfpe add-images)")
@@ -428,21 +428,26 @@ def predict(
 
     with _stop_on_signals() as stop:
         stream_ = predictor.predict_paths(todo, batch=batch, on_error=unreadable)
-        for path, (h, w), det in stream_:
-            fr = loaded.fruits(det, (h, w))
-            fruits += len(fr)
-            predicted += 1
-            if out is not None:
-                _write_labelme(out, path, w, h, fr, model_name)
-            if project is not None:
-                pending.append((ids.pop(path), fr))
-                if len(pending) >= commit_every:
-                    commit()
-            bar.update(1)
-            if stop:
-                break
-        stream_.close()
-        commit()  # the images already predicted: each one whole, in one transaction
+        try:
+            for path, (h, w), det in stream_:
+                fr = loaded.fruits(det, (h, w))
+                fruits += len(fr)
+                predicted += 1
+                if out is not None:
+                    _write_labelme(out, path, w, h, fr, model_name)
+                if project is not None:
+                    pending.append((ids.pop(path), fr))
+                    if len(pending) >= commit_every:
+                        commit()
+                bar.update(1)
+                if stop:
+                    break
+            getattr(stream_, "close", lambda: None)()
+            commit()  # the images already predicted: each one whole, in one transaction
+        except KeyboardInterrupt:  # the second signal: at once (an open transaction rolled back)
+            bar.close()
+            print(f"interrupted at once: {committed} images committed; run the same command again to continue", file=sys.stderr)
+            raise typer.Exit(code=130) from None
     bar.close()
     print(f"{predicted} images, {fruits} fruits" + (f", LabelMe JSON in {out}" if out else "")
           + (f", proposals in {into}" if into else ""), file=sys.stderr)
