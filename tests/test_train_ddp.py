@@ -104,8 +104,7 @@ def test_two_processes_agree_with_one_and_resume_with_another_count(data: Path, 
     for a, b in zip(h1, h2):
         # the same global batches, the loss normalised over all of them: equal but for BatchNorm's
         # per-process statistics (2 images against 4) and the order of float sums. Measured:
-        # 0.1-0.3 % apart; another seed on one process is 1 % apart; each process normalised
-        # by its own counts was 50 % apart.
+        # 0.1-0.3 % apart; another seed on one process is about 1 % apart.
         assert math.isfinite(b["loss"]) and abs(a["loss"] - b["loss"]) <= 0.02 * a["loss"], (a["loss"], b["loss"])
         assert abs(a["heat"] - b["heat"]) <= 0.02 * a["heat"], (a["heat"], b["heat"])
     assert h1[1]["loss"] < h1[0]["loss"] and h2[1]["loss"] < h2[0]["loss"]  # both learn
