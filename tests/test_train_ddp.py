@@ -121,3 +121,20 @@ def test_two_processes_agree_with_one_and_resume_with_another_count(data: Path, 
     resumed = load_checkpoint(one / "last.pt")
     assert resumed["iteration"] == 6 and resumed["meta"]["processes"] == 2
     assert math.isfinite(h[2]["loss"])
+
+
+def test_what_torchrun_cannot_run_is_refused_before_any_work(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from dfpe.cli import app
+
+    for k, v in {"RANK": "0", "WORLD_SIZE": "3", "LOCAL_RANK": "0"}.items():
+        monkeypatch.setenv(k, v)
+    runner = CliRunner()
+    res = runner.invoke(app, ["train", str(tmp_path), "--batch", "4", "--device", "cpu"])
+    assert res.exit_code == 1 and "--batch 4 is the global batch and must divide among the 3 processes" in res.output
+    res = runner.invoke(app, ["train", str(tmp_path), "--register", "mine"])
+    assert res.exit_code == 1 and "run it without torchrun" in res.output
+    monkeypatch.delenv("LOCAL_RANK")
+    res = runner.invoke(app, ["train", str(tmp_path)])
+    assert res.exit_code == 1 and "torchrun environment incomplete" in res.output
