@@ -17,7 +17,16 @@ from dfpe.store import NewImage, Project, StoreError
 
 
 @pytest.fixture()
-def project(tmp_path: Path) -> Project:
+def project(tmp_path: Path, new_project) -> Project:
+    """Four images, on each backend in turn (SQLite, PostgreSQL: tests/conftest.py)."""
+    imgs = tmp_path / "imgs"
+    for i in range(4):
+        write_image(imgs / f"a{i}.jpg", 320, 240, seed=i)
+    return new_project(tmp_path / "proj", [imgs], progress=False)
+
+
+@pytest.fixture()
+def sqlite_project(tmp_path: Path) -> Project:
     imgs = tmp_path / "imgs"
     for i in range(4):
         write_image(imgs / f"a{i}.jpg", 320, 240, seed=i)
@@ -137,9 +146,18 @@ def test_history_all_annotators_with_authors(project: Project) -> None:
 def test_revisions_and_audit_are_append_only(project: Project) -> None:
     iid = first(project)
     project.save(iid, "alice", [fruit(10)], None)
+    statements = ("UPDATE revisions SET payload = '[]'", "DELETE FROM revisions", "DELETE FROM audit",
+                  "UPDATE audit SET action = 'x'")
+    if project.backend == "postgres":  # a plain client of the database, not the store
+        import psycopg
+
+        with psycopg.connect(project.db.dsn, autocommit=True) as conn:
+            for sql in statements:
+                with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
+                    conn.execute(sql)
+        return
     conn = sqlite3.connect(project.db_path)
-    for sql in ("UPDATE revisions SET payload = '[]'", "DELETE FROM revisions", "DELETE FROM audit",
-                "UPDATE audit SET action = 'x'"):
+    for sql in statements:
         with pytest.raises(sqlite3.DatabaseError, match="append-only"):
             conn.execute(sql)
     conn.close()
@@ -326,8 +344,8 @@ def test_settings_in_db_and_second_pass_sample(project: Project) -> None:
     assert project.status_counts() == project.status_counts(exact=True)
 
 
-def test_navigation_queries(tmp_path: Path) -> None:
-    p = Project.init(tmp_path / "p", [], progress=False)
+def test_navigation_queries(tmp_path: Path, new_project) -> None:
+    p = new_project(tmp_path / "p", progress=False)
     p.register_images([NewImage(f"img/{i:04d}.jpg", 640, 480, f"{i:064x}") for i in range(50)])
     ids = [r.id for r in p.page(limit=100)]
     assert len(ids) == 50 and p.image_count() == 50
@@ -367,7 +385,8 @@ def test_open_errors(tmp_path: Path) -> None:
         Project.open(tmp_path / "bad")
 
 
-def test_threads_use_their_own_connections(project: Project) -> None:
+def test_threads_use_their_own_connections(sqlite_project: Project) -> None:
+    project = sqlite_project  # SQLite: a connection per thread (PostgreSQL borrows from its pool)
     iid = first(project)
     seen = []
     together = threading.Barrier(4)  # all alive at once (a dead thread's connection is closed, its id reused)
@@ -440,11 +459,11 @@ def test_writers_wait_for_the_lock_then_fail_clearly(tmp_path: Path, monkeypatch
     q.close()
 
 
-def test_kept_counts_agree_with_a_scan_after_random_work(tmp_path: Path) -> None:
+def test_kept_counts_agree_with_a_scan_after_random_work(tmp_path: Path, new_project) -> None:
     import random
 
     rng = random.Random(7)
-    p = Project.init(tmp_path / "p", [], progress=False)
+    p = new_project(tmp_path / "p", progress=False)
     p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(30)])
     ids = [r.id for r in p.page()]
     for step in range(300):

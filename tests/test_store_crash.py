@@ -31,8 +31,8 @@ _CHILD = textwrap.dedent("""
 """)
 
 
-def test_acknowledged_edits_survive_sigkill(tmp_path: Path) -> None:
-    p = Project.init(tmp_path / "proj", [], progress=False)
+def test_acknowledged_edits_survive_sigkill(tmp_path: Path, new_project) -> None:
+    p = new_project(tmp_path / "proj", progress=False)
     p.register_images([NewImage(f"img/{i:03d}.jpg", 640, 480, f"{i:064x}") for i in range(37)])
     p.close()
     child = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path / "proj")],

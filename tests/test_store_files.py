@@ -59,11 +59,11 @@ def test_folder_built_once_by_concurrent_openers(tmp_path: Path) -> None:
         assert len(p.history(1)) == 2
 
 
-def _labelled_batch(tmp_path: Path) -> tuple[Project, Path]:
+def _labelled_batch(tmp_path: Path, new_project) -> tuple[Project, Path]:
     imgs = tmp_path / "images"
     for i in range(6):
         write_image(imgs / f"im{i}.jpg", 320, 240, seed=i)
-    p = Project.init(tmp_path, [imgs], progress=False)
+    p = new_project(tmp_path, [imgs], progress=False)
     labels = tmp_path / "labels" / "carol"
     for i in range(6):
         write_labelme_for(labels / f"im{i}.json", imgs / f"im{i}.jpg", 320, 240, [fruit(10 + i)])
@@ -75,8 +75,8 @@ def _labelled_batch(tmp_path: Path) -> tuple[Project, Path]:
     return p, labels
 
 
-def test_import_accepts_good_files_in_one_batch_and_lists_bad(tmp_path: Path) -> None:
-    p, labels = _labelled_batch(tmp_path)
+def test_import_accepts_good_files_in_one_batch_and_lists_bad(tmp_path: Path, new_project) -> None:
+    p, labels = _labelled_batch(tmp_path, new_project)
     r = p.import_labelme(labels, "carol", progress=False)
     assert r.applied and r.imported == 4
     bad = {Path(path).name: reason for path, reason in r.rejected}
@@ -92,18 +92,18 @@ def test_import_accepts_good_files_in_one_batch_and_lists_bad(tmp_path: Path) ->
     p.close()
 
 
-def test_import_strict_imports_nothing(tmp_path: Path) -> None:
-    p, labels = _labelled_batch(tmp_path)
+def test_import_strict_imports_nothing(tmp_path: Path, new_project) -> None:
+    p, labels = _labelled_batch(tmp_path, new_project)
     r = p.import_labelme(labels, "carol", strict=True, progress=False)
     assert not r.applied and r.imported == 0 and len(r.rejected) == 3
     assert p.annotators() == [] and p.status_counts()["revisions"] == 0
     p.close()
 
 
-def test_import_failure_mid_write_rolls_back_everything(tmp_path: Path, monkeypatch) -> None:
+def test_import_failure_mid_write_rolls_back_everything(tmp_path: Path, monkeypatch, new_project) -> None:
     import dfpe.store.importexport as ie
 
-    p, labels = _labelled_batch(tmp_path)
+    p, labels = _labelled_batch(tmp_path, new_project)
     real = ie.insert_revision
     calls = []
 
@@ -120,8 +120,8 @@ def test_import_failure_mid_write_rolls_back_everything(tmp_path: Path, monkeypa
     p.close()
 
 
-def test_import_on_top_keeps_history(tmp_path: Path) -> None:
-    p, labels = _labelled_batch(tmp_path)
+def test_import_on_top_keeps_history(tmp_path: Path, new_project) -> None:
+    p, labels = _labelled_batch(tmp_path, new_project)
     iid = p.page()[0].id
     mine = p.save(iid, "carol", [fruit(50)], None)
     p.import_labelme(labels, "carol", progress=False)
@@ -214,11 +214,11 @@ def test_integrity_moved_changed_duplicate(tmp_path: Path) -> None:
         assert p.verify_image(ids[3]).integrity == "ok"
 
 
-def test_add_rejects_corrupt_images(tmp_path: Path) -> None:
+def test_add_rejects_corrupt_images(tmp_path: Path, new_project) -> None:
     imgs = tmp_path / "imgs"
     write_image(imgs / "good.jpg")
     (imgs / "bad.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
-    p = Project.init(tmp_path / "p", [imgs], progress=False)
+    p = new_project(tmp_path / "p", [imgs], progress=False)
     assert p.image_count() == 1
     assert [Path(x).name for x, _ in p.last_add.rejected] == ["bad.jpg"]
     p.close()
@@ -229,13 +229,14 @@ def _dfpe(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([str(exe), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
 
 
-def test_cli_init_status_import_export(tmp_path: Path) -> None:
+def test_cli_init_status_import_export(tmp_path: Path, pg_dsn: str | None) -> None:
     imgs = tmp_path / "photos"
     for i in range(3):
         write_image(imgs / f"p{i}.jpg", 320, 240, seed=i)
     proj = tmp_path / "proj"
-    r = _dfpe("init", str(proj), "--images", str(imgs), "-q")
+    r = _dfpe("init", str(proj), "--images", str(imgs), "-q", *(["--db", pg_dsn] if pg_dsn else []))
     assert r.returncode == 0, r.stderr
+    assert (proj / ".dfpe" / ("store.json" if pg_dsn else "project.sqlite")).is_file()
     assert "3 images registered" in r.stdout
     labels = tmp_path / "lab"
     for i in range(3):

@@ -20,13 +20,15 @@ def init(
     project: ProjectArg,
     images: Annotated[list[Path], typer.Option("--images", help="Image folder(s) to register.")],
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    db: Annotated[str | None, typer.Option("--db", help="Keep the project in PostgreSQL: a postgresql:// DSN "
+                                                        "(an empty database or schema). Default: SQLite in the folder.")] = None,
 ) -> None:
     """Create a project and register the images (relative path, SHA-256, size after EXIF, group)."""
     from dfpe.errors import DfpeError
     from dfpe.store import Project
 
     try:
-        p = Project.init(project, images, progress=not quiet)
+        p = Project.init(project, images, progress=not quiet, db=db)
     except DfpeError as exc:
         fail(exc)
     summary = p.last_add

@@ -165,14 +165,15 @@ def _v3() -> str:
         _STATE.replace("WHERE id = ?", "").strip() + ";\n"
 
 
-def _bump(key: str, delta: str, cond: str = "1") -> str:
+def _bump(key: str, delta: str, cond: str = "1 = 1") -> str:
     return (f"INSERT INTO stats (key, n) SELECT {key}, {delta} WHERE {cond} "
             "ON CONFLICT (key) DO UPDATE SET n = n + excluded.n;")
 
 
 def _flag_change(name: str, expr: str) -> str:
     new, old = expr.format(r="NEW"), expr.format(r="OLD")
-    return _bump(f"'{name}'", f"({new}) - ({old})", f"({new}) IS NOT ({old})")
+    return _bump(f"'{name}'", f"(CASE WHEN {new} THEN 1 ELSE 0 END) - (CASE WHEN {old} THEN 1 ELSE 0 END)",
+                 f"({new}) IS NOT ({old})")
 
 
 # Version 4: project counts kept by triggers (``dfpe status`` reads a handful of rows
@@ -186,8 +187,8 @@ _V4 = "\n".join([
     _bump("'state:' || NEW.state", "1"),
     _bump("'integrity:' || NEW.integrity", "1"),
     _bump("'double'", "1", "NEW.n_labelled >= 2"),
-    _bump("'consensus'", "1", "NEW.consensus"),
-    _bump("'second_pass'", "1", "NEW.second_pass"),
+    _bump("'consensus'", "1", "NEW.consensus != 0"),
+    _bump("'second_pass'", "1", "NEW.second_pass != 0"),
     "END;",
     "CREATE TRIGGER images_stats_update AFTER UPDATE OF state, n_labelled, consensus, second_pass, integrity "
     "ON images BEGIN",
@@ -211,8 +212,8 @@ _V4 = "\n".join([
     "INSERT INTO stats (key, n) SELECT 'state:' || state, count(*) FROM images GROUP BY state;",
     "INSERT INTO stats (key, n) SELECT 'integrity:' || integrity, count(*) FROM images GROUP BY integrity;",
     "INSERT INTO stats (key, n) SELECT 'double', count(*) FROM images WHERE n_labelled >= 2;",
-    "INSERT INTO stats (key, n) SELECT 'consensus', count(*) FROM images WHERE consensus;",
-    "INSERT INTO stats (key, n) SELECT 'second_pass', count(*) FROM images WHERE second_pass;",
+    "INSERT INTO stats (key, n) SELECT 'consensus', count(*) FROM images WHERE consensus != 0;",
+    "INSERT INTO stats (key, n) SELECT 'second_pass', count(*) FROM images WHERE second_pass != 0;",
     "INSERT INTO stats (key, n) SELECT 'labelled_by:' || annotator, count(*) FROM heads "
     "WHERE annotator != 'consensus' AND revision_id IS NOT NULL GROUP BY annotator;",
 ])
@@ -269,6 +270,8 @@ class StoreError(DfpeError):
 
 class Database:
     """A SQLite file shared by many threads (one connection each) and processes."""
+
+    dialect = "sqlite"
 
     def __init__(self, path: Path, *, create: bool = False) -> None:
         self.path = Path(path)

@@ -113,7 +113,7 @@ def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any]
     heads_annotator), so paging and next/previous never touch the table rows they skip.
     """
     if filter == "all":
-        return "images i", "1", [], "i.id"
+        return "images i", "1 = 1", [], "i.id"
     if filter in ("unlabelled", "labelled", "disputed", "done"):
         return "images i", "i.state = ?", [filter], "i.id"
     if filter == "needs_second_pass":
@@ -280,7 +280,7 @@ class ImagesMixin(StoreBase):
         src, where, args, idc = _filter_sql(filter, annotator)
         n = max(1, abs(int(step)))
         if image_id is None:
-            cmp, cargs = "1", []
+            cmp, cargs = "1 = 1", []
         else:
             cmp, cargs = (f"{idc} > ?" if step > 0 else f"{idc} < ?"), [int(image_id)]
         order = "ASC" if step > 0 else "DESC"
@@ -441,7 +441,8 @@ def _scan_stats(conn: sqlite3.Connection) -> dict[str, int]:
     out: dict[str, int] = {"images": conn.execute("SELECT count(*) FROM images").fetchone()[0]}
     out.update((f"state:{s}", n) for s, n in conn.execute("SELECT state, count(*) FROM images GROUP BY state"))
     out.update((f"integrity:{s}", n) for s, n in conn.execute("SELECT integrity, count(*) FROM images GROUP BY integrity"))
-    d, c, sp = conn.execute("SELECT sum(n_labelled >= 2), sum(consensus != 0), sum(second_pass != 0) FROM images").fetchone()
+    d, c, sp = conn.execute("SELECT count(*) FILTER (WHERE n_labelled >= 2), count(*) FILTER (WHERE consensus != 0), "
+        "count(*) FILTER (WHERE second_pass != 0) FROM images").fetchone()
     out.update({"double": d or 0, "consensus": c or 0, "second_pass": sp or 0})
     out.update((f"labelled_by:{a}", n) for a, n in conn.execute(
         f"SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL AND annotator != '{CONSENSUS}' "

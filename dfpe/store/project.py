@@ -7,11 +7,16 @@ relative to ``PROJECT``. A plain folder laid out like ``sample_data/`` (``images
 
 Thread-safe: each thread gets its own connection; several processes may open the same
 project (writes queue on SQLite's lock for up to ``db.BUSY_TIMEOUT_MS``).
+
+A project on PostgreSQL (``Project.init(path, db="postgresql://…")``) keeps no database in
+the folder: ``PROJECT/.dfpe/store.json`` names the DSN instead, and the folder stays the
+root that image paths are relative to (:mod:`dfpe.store.pg`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +36,46 @@ if TYPE_CHECKING:
 
 DB_DIR = ".dfpe"
 DB_NAME = "project.sqlite"
+#: Where a PostgreSQL project's folder records its DSN (instead of holding ``DB_NAME``).
+STORE_FILE = "store.json"
+
+
+def store_file_of(root: Path) -> Path:
+    return Path(root) / DB_DIR / STORE_FILE
+
+
+def is_dsn(text: str | Path) -> bool:
+    return str(text).startswith(("postgresql://", "postgres://"))
+
+
+def read_store_file(root: Path) -> str:
+    """The DSN a PostgreSQL project's folder names (a clear error for a broken file)."""
+    path = store_file_of(root)
+    try:
+        data = json.loads(path.read_text())
+        dsn = data["dsn"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise StoreError(f"{path}: not a readable store settings file ({exc}); expected {{\"dsn\": \"postgresql://…\"}}") from exc
+    if data.get("backend", "postgres") != "postgres" or not is_dsn(dsn):
+        raise StoreError(f"{path}: 'dsn' must be a postgresql:// address (got {dsn!r})")
+    return dsn
+
+
+def write_store_file(root: Path, dsn: str) -> None:
+    path = store_file_of(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"backend": "postgres", "dsn": dsn}, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def open_database(dsn_or_path: str | Path, create: bool = False):
+    """A :class:`Database` (SQLite file) or :class:`dfpe.store.pg.PgDatabase` (a DSN)."""
+    if is_dsn(dsn_or_path):
+        from dfpe.store.pg import PgDatabase
+
+        return PgDatabase(str(dsn_or_path), create=create)
+    return Database(Path(dsn_or_path), create=create)
 
 
 def db_path_of(root: Path) -> Path:
@@ -63,6 +108,8 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
         dbp = db_path_of(p)
         if dbp.exists():
             return cls(p, Database(dbp))
+        if store_file_of(p).exists():
+            return cls(p, open_database(read_store_file(p)))
         from dfpe.store.folder import build_from_folder, is_plain_folder
 
         if create_if_folder and is_plain_folder(p):
@@ -81,8 +128,14 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
         settings: ProjectSettings | None = None,
         progress: bool = True,
         db_file: Path | None = None,
+        db: str | None = None,
     ) -> "Project":
-        """Create a new project at ``path`` and register the images under ``image_dirs``."""
+        """Create a new project at ``path`` and register the images under ``image_dirs``.
+
+        ``db``: a ``postgresql://`` DSN to keep the project in PostgreSQL (an empty database,
+        or an empty schema named by the DSN's ``options=-csearch_path=…``); the folder then
+        records the DSN in ``.dfpe/store.json``. Default: SQLite in ``.dfpe/project.sqlite``.
+        """
         from dfpe.schema import ProjectSettings
 
         root = Path(path)
@@ -90,11 +143,24 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
         dbp = db_file or db_path_of(root)
         if db_path_of(root).exists():
             raise StoreError(f"{root}: already a DFPE project ({DB_DIR}/{DB_NAME} exists)")
+        if store_file_of(root).exists():
+            raise StoreError(f"{root}: already a DFPE project ({DB_DIR}/{STORE_FILE} exists)")
+        if db is not None and not is_dsn(db):
+            raise StoreError(f"--db {db!r}: expected a postgresql:// address")
         dbp.parent.mkdir(parents=True, exist_ok=True)
         gi = root / DB_DIR / ".gitignore"
         if not gi.exists():
             gi.write_text("# the project database: rebuilt from files or shared by copying, never committed\n*\n")
-        project = cls(root, Database(dbp, create=True))
+        if db is not None:
+            from dfpe.store.pg import PgDatabase, redact
+
+            database = PgDatabase(db, create=True)
+            if database.conn.execute("SELECT 1 FROM meta WHERE key = 'created_at'").fetchone() is not None:
+                database.close()
+                raise StoreError(f"{redact(db)}: already holds a DFPE project (use an empty database or schema)")
+            project = cls(root, database)
+        else:
+            project = cls(root, Database(dbp, create=True))
         with project.db.write() as conn:
             conn.execute(
                 "INSERT OR REPLACE INTO meta (key, value) VALUES ('settings', ?)",
@@ -102,6 +168,8 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
             )
             conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('created_at', ?)", (now(),))
             audit(conn, "init", detail={"root": str(root)})
+        if db is not None:
+            write_store_file(root, db)
         #: What registering ``image_dirs`` did (None without them).
         project.last_add: AddSummary | None = None
         if image_dirs:
@@ -123,6 +191,11 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
     @property
     def db_path(self) -> Path:
         return self.db.path
+
+    @property
+    def backend(self) -> str:
+        """'sqlite' or 'postgres'."""
+        return self.db.dialect
 
     # -- settings ----------------------------------------------------------------------
     @property
@@ -165,4 +238,4 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
         return self.db.integrity_check()
 
 
-__all__ = ["Project", "StoreError", "AddSummary", "db_path_of"]
+__all__ = ["Project", "StoreError", "AddSummary", "db_path_of", "open_database", "is_dsn", "store_file_of"]

@@ -98,7 +98,7 @@ def awaiting_second_pass(project: Project, limit: int = 200) -> tuple[int, list[
     """
     conn = project.db.conn
     n, twice = conn.execute(
-        "SELECT count(*), coalesce(sum(n_labelled >= 2), 0) FROM images WHERE state = 'second_pass'").fetchone()
+        "SELECT count(*), count(*) FILTER (WHERE n_labelled >= 2) FROM images WHERE state = 'second_pass'").fetchone()
     paths = [r[0] for r in conn.execute(
         "SELECT path FROM images WHERE state = 'second_pass' ORDER BY id LIMIT ?", (int(limit),))]
     by = dict(conn.execute(
@@ -110,8 +110,8 @@ def awaiting_second_pass(project: Project, limit: int = 200) -> tuple[int, list[
 
 def comparison_recorded(conn: sqlite3.Connection, image_id: int, a_revision_id: int, b_revision_id: int) -> bool:
     row = conn.execute(
-        "SELECT 1 FROM audit WHERE image_id = ? AND action = ? AND json_extract(detail, '$.a') = ? "
-        "AND json_extract(detail, '$.b') = ? LIMIT 1",
+        "SELECT 1 FROM audit WHERE image_id = ? AND action = ? AND CAST(json_extract(detail, '$.a') AS INTEGER) = ? "
+        "AND CAST(json_extract(detail, '$.b') AS INTEGER) = ? LIMIT 1",
         (int(image_id), COMPARE_ACTION, int(a_revision_id), int(b_revision_id)),
     ).fetchone()
     return row is not None

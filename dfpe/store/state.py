@@ -36,10 +36,11 @@ _REFRESH = f"""
 UPDATE images SET
     n_labelled = (SELECT count(*) FROM heads h
                   WHERE h.image_id = images.id AND h.annotator != '{CONSENSUS}' AND h.revision_id IS NOT NULL),
-    consensus = EXISTS (SELECT 1 FROM heads h
-                        WHERE h.image_id = images.id AND h.annotator = '{CONSENSUS}' AND h.revision_id IS NOT NULL),
+    consensus = CASE WHEN EXISTS (SELECT 1 FROM heads h
+                        WHERE h.image_id = images.id AND h.annotator = '{CONSENSUS}' AND h.revision_id IS NOT NULL)
+                THEN 1 ELSE 0 END,
     n_open = (SELECT count(*) FROM disputes d WHERE d.image_id = images.id AND d.status = 'open'),
-    reviewed = EXISTS (
+    reviewed = CASE WHEN EXISTS (
         SELECT 1 FROM heads h JOIN revisions r ON r.id = h.revision_id
         WHERE h.image_id = images.id AND h.annotator != '{CONSENSUS}' AND (
             EXISTS (SELECT 1 FROM verdicts v WHERE v.revision_id = r.id
@@ -49,10 +50,11 @@ UPDATE images SET
                 WHERE v.revision_id = r.id AND v.reviewer != h.annotator AND v.fruit_index IS NOT NULL))))
         OR EXISTS (
         SELECT 1 FROM audit a WHERE a.image_id = images.id AND a.action = '{COMPARE_ACTION}'
-            AND json_extract(a.detail, '$.a') IN (SELECT revision_id FROM heads
+            AND CAST(json_extract(a.detail, '$.a') AS INTEGER) IN (SELECT revision_id FROM heads
                 WHERE image_id = images.id AND annotator != '{CONSENSUS}' AND revision_id IS NOT NULL)
-            AND json_extract(a.detail, '$.b') IN (SELECT revision_id FROM heads
+            AND CAST(json_extract(a.detail, '$.b') AS INTEGER) IN (SELECT revision_id FROM heads
                 WHERE image_id = images.id AND annotator != '{CONSENSUS}' AND revision_id IS NOT NULL))
+        THEN 1 ELSE 0 END
 WHERE id = ?
 """
 
@@ -63,10 +65,10 @@ UPDATE images SET
       AND h.revision_id IS NOT NULL LIMIT 1) END,
   state = CASE
     WHEN n_open > 0 THEN 'disputed'
-    WHEN consensus THEN 'done'
+    WHEN consensus != 0 THEN 'done'
     WHEN n_labelled = 0 THEN 'unlabelled'
-    WHEN reviewed THEN 'done'
-    WHEN n_labelled >= 2 OR second_pass THEN 'second_pass'
+    WHEN reviewed != 0 THEN 'done'
+    WHEN n_labelled >= 2 OR second_pass != 0 THEN 'second_pass'
     ELSE 'labelled' END
 WHERE id = ?
 """

@@ -1,0 +1,298 @@
+"""The PostgreSQL connection layer, behind the same surface as :class:`dfpe.store.db.Database`.
+
+Connections come from a psycopg 3 pool (autocommit, so a lone SELECT is its own snapshot
+as in SQLite). A read outside a transaction borrows a connection for that one statement;
+``write()`` and ``read()`` hold one for the whole transaction, and inside them
+``db.conn`` is that connection in this thread, so nested calls join the transaction.
+
+Writers: every write transaction first takes one transaction-scoped advisory lock of the
+project (its database and schema), so writes queue one at a time exactly as on SQLite's
+write lock, and the optimistic-concurrency check (read the head, then append) cannot
+interleave with another process's save. ``lock_timeout`` gives up after
+``db.BUSY_TIMEOUT_MS`` with the same :class:`StoreError`. Durability is PostgreSQL's own:
+a commit returns after its WAL record is flushed (``synchronous_commit`` stays on).
+
+The SQL is the store's own (SQLite's dialect) rewritten by :mod:`dfpe.store.dialect`.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+from dfpe.store import db as _db
+from dfpe.store.db import MIGRATIONS, SCHEMA_VERSION, StoreError
+from dfpe.store.dialect import script_to_pg, to_pg
+
+#: The table holding the schema version (SQLite keeps it in ``PRAGMA user_version``).
+VERSION_TABLE = "dfpe_schema"
+#: Connections the pool may open (the app holds one only while a statement or transaction runs).
+POOL_MAX = 20
+
+
+def _psycopg():
+    try:
+        import psycopg
+        import psycopg_pool
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise StoreError(
+            "a PostgreSQL project needs psycopg 3 and psycopg-pool: pip install 'dfpe-studio[postgres]'"
+        ) from exc
+    return psycopg, psycopg_pool
+
+
+def redact(dsn: str) -> str:
+    """The DSN without its password (for messages)."""
+    import re
+
+    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", dsn)
+
+
+class PgCursor:
+    """The part of sqlite3's cursor the store uses: fetches, iteration, ``lastrowid``, ``rowcount``."""
+
+    def __init__(self, cur: Any, wants_id: bool) -> None:
+        self._cur = cur
+        self.rowcount = cur.rowcount
+        self.lastrowid = None
+        self._rows: list | None = None
+        if wants_id:
+            row = cur.fetchone()
+            self.lastrowid = None if row is None else row[0]
+            self._rows = []
+
+    def fetchone(self) -> tuple | None:
+        if self._rows is not None:
+            return self._rows.pop(0) if self._rows else None
+        return self._cur.fetchone() if self._cur.description is not None else None
+
+    def fetchall(self) -> list[tuple]:
+        if self._rows is not None:
+            rows, self._rows = self._rows, []
+            return rows
+        return self._cur.fetchall() if self._cur.description is not None else []
+
+    def __iter__(self) -> Iterator[tuple]:
+        return iter(self.fetchall())
+
+
+class PgConnection:
+    """One pooled psycopg connection, spoken to in the store's SQLite dialect."""
+
+    def __init__(self, raw: Any) -> None:
+        self.raw = raw
+
+    @property
+    def in_transaction(self) -> bool:
+        from psycopg.pq import TransactionStatus
+
+        return self.raw.info.transaction_status != TransactionStatus.IDLE
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> PgCursor:
+        text, wants_id = to_pg(sql)
+        cur = self.raw.cursor()
+        cur.execute(text, list(params))
+        return PgCursor(cur, wants_id)
+
+    def executemany(self, sql: str, rows: Sequence[Sequence[Any]]) -> PgCursor:
+        text, _ = to_pg(sql, returning=False)
+        cur = self.raw.cursor()
+        rows = [list(r) for r in rows]
+        if rows:
+            cur.executemany(text, rows)
+        return PgCursor(cur, False)
+
+
+class _Borrowing:
+    """``db.conn`` outside a transaction: each statement borrows a pooled connection."""
+
+    in_transaction = False
+
+    def __init__(self, db: "PgDatabase") -> None:
+        self._db = db
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> "_Fetched":
+        with self._db._pool.connection() as raw:
+            cur = PgConnection(raw).execute(sql, params)
+            return _Fetched(cur.fetchall(), cur.lastrowid, cur.rowcount)  # read before it goes back
+
+    def executemany(self, sql: str, rows: Sequence[Sequence[Any]]) -> PgCursor:
+        with self._db.write() as conn:
+            return conn.executemany(sql, rows)
+
+
+class _Fetched:
+    """A statement's rows, read in full (its connection is back in the pool)."""
+
+    def __init__(self, rows: list[tuple], lastrowid: int | None, rowcount: int) -> None:
+        self._rows = rows
+        self.lastrowid = lastrowid
+        self.rowcount = rowcount
+
+    def fetchone(self) -> tuple | None:
+        return self._rows.pop(0) if self._rows else None
+
+    def fetchall(self) -> list[tuple]:
+        rows, self._rows = self._rows, []
+        return rows
+
+    def __iter__(self) -> Iterator[tuple]:
+        return iter(self.fetchall())
+
+
+def _configure(conn: Any) -> None:
+    """Every pooled connection: numbers come back as Python ints/floats, never Decimal."""
+    from psycopg.adapt import Loader
+
+    class _Number(Loader):
+        def load(self, data: Any) -> int | float:
+            text = bytes(data).decode()
+            try:
+                return int(text)
+            except ValueError:
+                return float(text)
+
+    conn.adapters.register_loader("numeric", _Number)
+
+
+class PgDatabase:
+    """A PostgreSQL database (or one schema of it, chosen by the DSN's ``search_path``)."""
+
+    dialect = "postgres"
+
+    def __init__(self, dsn: str, *, create: bool = False) -> None:
+        psycopg, psycopg_pool = _psycopg()
+        self.dsn = dsn
+        self.path = redact(dsn)  # what messages name, as a SQLite project names its file
+        self._local = threading.local()
+        self._closed = False
+        try:
+            with psycopg.connect(dsn, autocommit=True, connect_timeout=10) as probe:
+                probe.execute("SELECT 1")
+        except psycopg.Error as exc:
+            raise StoreError(f"{self.path}: cannot connect to PostgreSQL ({str(exc).strip()})") from exc
+        self._pool = psycopg_pool.ConnectionPool(
+            dsn, min_size=1, max_size=POOL_MAX, kwargs={"autocommit": True}, configure=_configure, open=True,
+            timeout=_db.BUSY_TIMEOUT_MS / 1000, name="dfpe",
+        )
+        with self._pool.connection() as raw:
+            self._lock_key = raw.execute(
+                "SELECT hashtext(current_database() || '/' || coalesce(current_schema(), ''))").fetchone()[0]
+            has_schema = raw.execute("SELECT current_schema() IS NOT NULL").fetchone()[0]
+        if not has_schema:
+            raise StoreError(f"{self.path}: the DSN's search_path names no existing schema")
+        if not create and not self._has_project():
+            raise StoreError(f"{self.path}: not a DFPE project (no {VERSION_TABLE} table); "
+                             "create one with: dfpe init PROJECT --db DSN")
+        self._migrate()
+
+    # -- connections -------------------------------------------------------------------
+    @property
+    def conn(self) -> PgConnection | _Borrowing:
+        if self._closed:
+            raise StoreError(f"{self.path}: the project is closed")
+        tx = getattr(self._local, "tx", None)
+        return tx if tx is not None else _Borrowing(self)
+
+    def release_thread(self) -> None:
+        """Nothing is held by a thread between statements (kept for the SQLite API)."""
+
+    @property
+    def open_connections(self) -> int:
+        return int(self._pool.get_stats().get("pool_size", 0))
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._pool.close()
+
+    # -- transactions ------------------------------------------------------------------
+    @contextmanager
+    def _transaction(self, begin: str, lock: bool) -> Iterator[PgConnection]:
+        import psycopg
+
+        if self._closed:
+            raise StoreError(f"{self.path}: the project is closed")
+        outer = getattr(self._local, "tx", None)
+        if outer is not None:  # nested: join the outer transaction
+            yield outer
+            return
+        with self._pool.connection() as raw:
+            conn = PgConnection(raw)
+            raw.execute(begin)
+            try:
+                if lock:
+                    raw.execute(f"SET LOCAL lock_timeout = {int(_db.BUSY_TIMEOUT_MS)}")
+                    try:
+                        raw.execute("SELECT pg_advisory_xact_lock(%s)", [self._lock_key])
+                    except psycopg.errors.LockNotAvailable as exc:
+                        raise StoreError(
+                            f"{self.path}: could not start a write ({exc}); another process has held the "
+                            f"project's write lock for more than {_db.BUSY_TIMEOUT_MS / 1000:g} s") from exc
+                self._local.tx = conn
+                try:
+                    yield conn
+                finally:
+                    self._local.tx = None
+            except BaseException:
+                raw.execute("ROLLBACK")
+                raise
+            raw.execute("COMMIT")
+
+    @contextmanager
+    def write(self) -> Iterator[PgConnection]:
+        """One write transaction: everything inside commits together or not at all."""
+        with self._transaction("BEGIN", lock=True) as conn:
+            yield conn
+
+    @contextmanager
+    def read(self) -> Iterator[PgConnection]:
+        """A consistent snapshot across several SELECTs."""
+        with self._transaction("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", lock=False) as conn:
+            yield conn
+
+    # -- schema ------------------------------------------------------------------------
+    def _has_project(self) -> bool:
+        with self._pool.connection() as raw:
+            return raw.execute("SELECT to_regclass(%s) IS NOT NULL", [VERSION_TABLE]).fetchone()[0]
+
+    def schema_version(self) -> int:
+        with self._pool.connection() as raw:
+            row = raw.execute(f"SELECT version FROM {VERSION_TABLE}").fetchone()
+        return 0 if row is None else int(row[0])
+
+    def _migrate(self) -> None:
+        with self._pool.connection() as raw:
+            raw.execute("BEGIN")
+            try:
+                raw.execute("SELECT pg_advisory_xact_lock(%s)", [self._lock_key])
+                if raw.execute("SELECT to_regclass(%s) IS NULL", [VERSION_TABLE]).fetchone()[0]:
+                    others = raw.execute(
+                        "SELECT count(*) FROM information_schema.tables WHERE table_schema = current_schema()"
+                    ).fetchone()[0]
+                    if others:
+                        raise StoreError(f"{self.path}: the schema holds tables but is not a DFPE project")
+                    raw.execute(f"CREATE TABLE {VERSION_TABLE} (version INTEGER NOT NULL)")
+                    raw.execute(f"INSERT INTO {VERSION_TABLE} VALUES (0)")
+                version = raw.execute(f"SELECT version FROM {VERSION_TABLE}").fetchone()[0]
+                if version > SCHEMA_VERSION:
+                    raise StoreError(
+                        f"{self.path}: database schema version {version} is newer than this dfpe ({SCHEMA_VERSION})")
+                while version < SCHEMA_VERSION:
+                    script = MIGRATIONS[version]
+                    for stmt in script_to_pg(script() if callable(script) else script):
+                        raw.execute(stmt)
+                    version += 1
+                    raw.execute(f"UPDATE {VERSION_TABLE} SET version = %s", [version])
+            except BaseException:
+                raw.execute("ROLLBACK")
+                raise
+            raw.execute("COMMIT")
+
+    def integrity_check(self) -> str:
+        """PostgreSQL checks its own pages; here: the schema is current and the counts table is sane."""
+        if self.schema_version() != SCHEMA_VERSION:
+            return f"schema version {self.schema_version()}, expected {SCHEMA_VERSION}"
+        return "ok"
