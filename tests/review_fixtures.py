@@ -14,14 +14,16 @@ from dfpe.store import Project
 W, H = 960, 640
 
 
-def noise_project(root: Path, images: int, seed: int) -> Project:
-    """A real project of ``images`` noise PNGs (W×H), every image selected for a second pass."""
+def noise_project(root: Path, images: int, seed: int, db: str | None = None) -> Project:
+    """A real project of ``images`` noise PNGs (W×H), every image selected for a second pass
+    (``db``: in that PostgreSQL schema instead of SQLite)."""
     img_dir = root / "images"
     img_dir.mkdir(parents=True)
     rng = np.random.default_rng(seed)
     for i in range(images):
         Image.fromarray(rng.integers(0, 255, (H, W, 3), dtype=np.uint8)).save(img_dir / f"img_{i}.png")
-    return Project.init(root, [img_dir], settings=ProjectSettings(second_pass_fraction=1.0), progress=False)
+    return Project.init(root, [img_dir], settings=ProjectSettings(second_pass_fraction=1.0), progress=False,
+                        db=db)
 
 
 def spheroid_fruit(

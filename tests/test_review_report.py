@@ -30,8 +30,9 @@ def _scene() -> list:
 
 
 @pytest.fixture()
-def project(tmp_path: Path) -> Project:
-    p = noise_project(tmp_path / "proj", 5, seed=1)
+def project(tmp_path: Path, pg_dsn: str | None) -> Project:
+    """On SQLite and on PostgreSQL (``pg_dsn``): the report's JSON queries differ between them."""
+    p = noise_project(tmp_path / "proj", 5, seed=1, db=pg_dsn)
     ids = [r.id for r in p.page("all")]
     s = _scene()
     # image 0: bob flips fruit 0's orientation and calls fruit 2's navel occluded

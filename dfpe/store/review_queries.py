@@ -73,13 +73,21 @@ def dispute_cause_counts(project: Project) -> list[dict[str, Any]]:
     carries, not only its most urgent one — plus ``primary`` for the queue's own cause."""
     conn = project.db.conn
     out: list[dict[str, Any]] = []
-    for mode, a, b, status, cause, n in conn.execute(
-        "SELECT json_extract(d.detail, '$.mode'), json_extract(d.detail, '$.a_annotator'), "
-        "       json_extract(d.detail, '$.b_annotator'), d.status, c.value, count(*) "
-        "FROM disputes d, json_each(CASE WHEN json_type(d.detail, '$.causes') = 'array' "
-        "                           THEN json_extract(d.detail, '$.causes') ELSE json_array(d.cause) END) c "
-        "GROUP BY 1, 2, 3, 4, 5"
-    ):
+    if project.db.dialect == "postgres":  # SQLite's json_each/json_type, in PostgreSQL's words
+        every_cause = (
+            "SELECT d.detail::jsonb ->> 'mode', d.detail::jsonb ->> 'a_annotator', d.detail::jsonb ->> 'b_annotator', "
+            "       d.status, c.value, count(*) "
+            "FROM disputes d, jsonb_array_elements_text(CASE WHEN jsonb_typeof(d.detail::jsonb -> 'causes') = 'array' "
+            "     THEN d.detail::jsonb -> 'causes' ELSE jsonb_build_array(d.cause) END) c "
+            "GROUP BY 1, 2, 3, 4, 5")
+    else:
+        every_cause = (
+            "SELECT json_extract(d.detail, '$.mode'), json_extract(d.detail, '$.a_annotator'), "
+            "       json_extract(d.detail, '$.b_annotator'), d.status, c.value, count(*) "
+            "FROM disputes d, json_each(CASE WHEN json_type(d.detail, '$.causes') = 'array' "
+            "                           THEN json_extract(d.detail, '$.causes') ELSE json_array(d.cause) END) c "
+            "GROUP BY 1, 2, 3, 4, 5")
+    for mode, a, b, status, cause, n in conn.execute(every_cause):
         out.append({"mode": mode, "a": a, "b": b, "status": status, "cause": cause, "count": n, "primary": False})
     for mode, a, b, status, cause, n in conn.execute(
         "SELECT json_extract(detail, '$.mode'), json_extract(detail, '$.a_annotator'), "
@@ -158,12 +166,26 @@ def double_annotated_fruits(project: Project) -> dict[str, Any]:
     (``FRUIT_COLUMNS``), sorted by revision and fruit index; absent keypoints are NaN."""
     import numpy as np
 
-    extract = ", ".join(f"json_extract(f.value, {p})" for p in _FRUIT_FIELDS)
+    if project.db.dialect == "postgres":  # jsonb_array_elements for json_each; booleans as 1/0 like SQLite's
+        def field(p: str) -> str:
+            path = "{" + p.strip("'").removeprefix("$.").replace(".", ",") + "}"
+            if p.endswith("visible'"):
+                return f"CASE (f.value #> '{path}') WHEN 'true' THEN 1 WHEN 'false' THEN 0 END"
+            if p.endswith("orientation'"):
+                return f"(f.value #>> '{path}')"
+            return f"(f.value #>> '{path}')::float8"
+
+        extract = ", ".join(field(p) for p in _FRUIT_FIELDS)
+        source = "jsonb_array_elements(r.payload::jsonb) WITH ORDINALITY f(value, ord)"
+        key = "f.ord - 1"
+    else:
+        extract = ", ".join(f"json_extract(f.value, {p})" for p in _FRUIT_FIELDS)
+        source, key = "json_each(r.payload) f", "f.key"
     rows = project.db.conn.execute(
-        f"SELECT r.id, f.key, {extract} "
+        f"SELECT r.id, {key}, {extract} "
         "FROM images i JOIN heads h ON h.image_id = i.id JOIN revisions r ON r.id = h.revision_id, "
-        "     json_each(r.payload) f "
-        f"WHERE i.n_labelled >= 2 AND h.annotator != '{CONSENSUS}' ORDER BY r.id, f.key"
+        f"     {source} "
+        f"WHERE i.n_labelled >= 2 AND h.annotator != '{CONSENSUS}' ORDER BY 1, 2"
     ).fetchall()
     cols = list(zip(*rows)) if rows else [()] * len(FRUIT_COLUMNS)
     out: dict[str, Any] = {}
