@@ -41,6 +41,7 @@ COMMAND_MODULES: list[str] = [
     "dfpe.commands.model",
     "dfpe.commands.models",
     "dfpe.commands.users",
+    "dfpe.commands.store",
 ]
 
 
