@@ -177,16 +177,20 @@ class PgDatabase:
             dsn, min_size=1, max_size=POOL_MAX, kwargs={"autocommit": True}, configure=_configure, open=True,
             timeout=_db.BUSY_TIMEOUT_MS / 1000, name="dfpe",
         )
-        with self._pool.connection() as raw:
-            self._lock_key = raw.execute(
-                "SELECT hashtext(current_database() || '/' || coalesce(current_schema(), ''))").fetchone()[0]
-            has_schema = raw.execute("SELECT current_schema() IS NOT NULL").fetchone()[0]
-        if not has_schema:
-            raise StoreError(f"{self.path}: the DSN's search_path names no existing schema")
-        if not create and not self._has_project():
-            raise StoreError(f"{self.path}: not a DFPE project (no {VERSION_TABLE} table); "
-                             "create one with: dfpe init PROJECT --db DSN")
-        self._migrate()
+        try:
+            with self._pool.connection() as raw:
+                self._lock_key = raw.execute(
+                    "SELECT hashtext(current_database() || '/' || coalesce(current_schema(), ''))").fetchone()[0]
+                has_schema = raw.execute("SELECT current_schema() IS NOT NULL").fetchone()[0]
+            if not has_schema:
+                raise StoreError(f"{self.path}: the DSN's search_path names no existing schema")
+            if not create and not self._has_project():
+                raise StoreError(f"{self.path}: not a DFPE project (no {VERSION_TABLE} table); "
+                                 "create one with: dfpe init PROJECT --db DSN")
+            self._migrate()
+        except BaseException:
+            self.close()
+            raise
 
     # -- connections -------------------------------------------------------------------
     @property

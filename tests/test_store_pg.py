@@ -1,0 +1,116 @@
+"""What only the PostgreSQL backend has: its migrations, its write lock, its settings file.
+
+(Everything else runs on both backends through the ``backend`` parameter of the store tests.)
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from dfpe.store import NewImage, Project, StoreError
+
+from .store_fixtures import fruit
+
+
+def test_migration_from_v1(pg_cluster) -> None:
+    """A database left at version 1 is brought to the current version by the translated scripts."""
+    import psycopg
+
+    from dfpe.store import db as dbmod
+    from dfpe.store.dialect import script_to_pg
+    from dfpe.store.pg import VERSION_TABLE, PgDatabase
+
+    dsn = pg_cluster.new_schema()
+    with psycopg.connect(dsn, autocommit=True) as c:
+        for stmt in script_to_pg(dbmod.MIGRATIONS[0]):
+            c.execute(stmt)
+        c.execute(f"CREATE TABLE {VERSION_TABLE} (version INTEGER NOT NULL)")
+        c.execute(f"INSERT INTO {VERSION_TABLE} VALUES (1)")
+        c.execute("INSERT INTO images (path, sha256, width, height, added_at, n_labelled, state) "
+                  "VALUES ('a.jpg', 'x', 10, 10, 'now', 1, 'second_pass')")
+        c.execute("INSERT INTO revisions (image_id, annotator, author, created_at, provenance, n_fruits, payload) "
+                  "VALUES (1, 'alice', 'alice', 'now', 'manual', 0, '[]')")
+        c.execute("INSERT INTO heads VALUES (1, 'alice', 1)")
+    d = PgDatabase(dsn)
+    assert d.schema_version() == dbmod.SCHEMA_VERSION
+    assert d.conn.execute("SELECT sole_annotator, state FROM images").fetchone() == ("alice", "labelled")
+    assert d.integrity_check() == "ok"
+    d.close()
+    with psycopg.connect(dsn, autocommit=True) as c:
+        c.execute(f"UPDATE {VERSION_TABLE} SET version = {dbmod.SCHEMA_VERSION + 1}")
+    with pytest.raises(StoreError, match="newer"):
+        PgDatabase(dsn)
+
+
+def test_writers_wait_for_the_lock_then_fail_clearly(tmp_path: Path, pg_cluster, monkeypatch) -> None:
+    import psycopg
+
+    from dfpe.store import db as dbmod
+
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    p.register_images([NewImage("a.jpg", 100, 100, "0" * 64)])
+    iid = p.page()[0].id
+    other = psycopg.connect(p.db.dsn)  # another process mid-write holds the project's write lock
+    other.execute("SELECT pg_advisory_xact_lock(%s)", [p.db._lock_key])
+    threading.Timer(0.5, other.commit).start()
+    t = time.monotonic()
+    p.save(iid, "alice", [fruit(10)], None)  # waits for the lock instead of failing
+    assert time.monotonic() - t >= 0.4
+    monkeypatch.setattr(dbmod, "BUSY_TIMEOUT_MS", 200)
+    other.execute("SELECT pg_advisory_xact_lock(%s)", [p.db._lock_key])
+    with pytest.raises(StoreError, match="write lock"):
+        p.save(iid, "alice", [fruit(20)], p.head(iid, "alice").id)
+    other.rollback()
+    other.close()
+    assert [f.box.x1 for f in p.head(iid, "alice").fruits] == [10]
+    p.save(iid, "alice", [fruit(30)], p.head(iid, "alice").id)  # and writable again
+    p.close()
+
+
+def test_folder_records_the_dsn_and_open_errors_are_clear(tmp_path: Path, pg_cluster) -> None:
+    dsn = pg_cluster.new_schema()
+    p = Project.init(tmp_path / "p", [], progress=False, db=dsn)
+    p.close()
+    store = tmp_path / "p" / ".dfpe" / "store.json"
+    assert json.loads(store.read_text()) == {"backend": "postgres", "dsn": dsn}
+    assert not (tmp_path / "p" / ".dfpe" / "project.sqlite").exists()
+    with pytest.raises(StoreError, match="already a DFPE project"):
+        Project.init(tmp_path / "p", [], progress=False, db=dsn)
+    with pytest.raises(StoreError, match="already holds a DFPE project"):
+        Project.init(tmp_path / "q", [], progress=False, db=dsn)  # a second folder on the same database
+    with pytest.raises(StoreError, match="postgresql://"):
+        Project.init(tmp_path / "r", [], progress=False, db="mysql://x")
+    store.write_text("{not json")
+    with pytest.raises(StoreError, match="store.json: not a readable store settings file"):
+        Project.open(tmp_path / "p")
+    dead = dsn.replace(f":{pg_cluster.port}/", ":1/")
+    store.write_text(json.dumps({"dsn": dead}))
+    with pytest.raises(StoreError, match="cannot connect to PostgreSQL"):
+        Project.open(tmp_path / "p")
+    store.write_text(json.dumps({"dsn": pg_cluster.new_schema()}))  # reachable, but no project there
+    with pytest.raises(StoreError, match="not a DFPE project"):
+        Project.open(tmp_path / "p")
+
+
+def test_password_is_not_shown_in_messages() -> None:
+    from dfpe.store.pg import redact
+
+    assert redact("postgresql://dfpe:s3cret@db.example:5432/lab") == "postgresql://dfpe:***@db.example:5432/lab"
+    assert redact("postgresql://dfpe@db/lab") == "postgresql://dfpe@db/lab"
+
+
+def test_missing_postgres_fails_where_it_is_required(monkeypatch) -> None:
+    """CI sets DFPE_REQUIRE_PG=1: there a missing server or driver is a failure, not a skip."""
+    from . import pg
+
+    monkeypatch.setattr(pg, "REQUIRE", True)
+    with pytest.raises(pytest.fail.Exception, match="DFPE_REQUIRE_PG=1"):
+        pg.unavailable("initdb/pg_ctl not found")
+    monkeypatch.setattr(pg, "REQUIRE", False)
+    with pytest.raises(pytest.skip.Exception):
+        pg.unavailable("initdb/pg_ctl not found")
