@@ -31,7 +31,7 @@ def kind_of(path: Path) -> str:
         raise FormatError(path, "no such dataset: give a project, a YOLO dataset (data.yaml) or a folder of LabelMe JSON")
     if (path / "data.yaml").is_file():
         return "yolo"
-    if any(path.glob("*.sqlite")) or (path / "project.sqlite").exists():
+    if any(path.glob("*.sqlite")) or (path / "project.sqlite").exists() or (path / ".dfpe" / "store.json").exists():
         return "project"
     if any((path / "labels").glob("*.json")) or any(path.glob("*.json")):
         return "labelme"
