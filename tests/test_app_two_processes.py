@@ -74,6 +74,7 @@ def _drag(page, fx0: float, fy0: float, fx1: float, fy1: float) -> None:
             btn.click(timeout=1000)
         except Exception:  # noqa: BLE001 - it may have closed itself meanwhile
             pass
+    page.get_by_role("button", name="Box", exact=True).click()  # a new box selects the Stem tool
     c = _canvas(page)
     a = (c["x"] + fx0 * c["width"], c["y"] + fy0 * c["height"])
     b = (c["x"] + fx1 * c["width"], c["y"] + fy1 * c["height"])
@@ -87,7 +88,7 @@ def _drag(page, fx0: float, fy0: float, fx1: float, fy1: float) -> None:
 def _counts_text(page) -> str:
     loc = page.get_by_text(re.compile(r"of \d+ labelled"))
     wait_for(lambda: loc.count() > 0, timeout=60, what="the progress counts")
-    return loc.first.inner_text()
+    return loc.first.locator("xpath=..").inner_text()  # the bold count and the states after it
 
 
 def _alice_heads(project: Path) -> dict[int, int]:
