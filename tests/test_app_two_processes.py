@@ -91,6 +91,15 @@ def _counts_text(page) -> str:
     return loc.first.locator("xpath=..").inner_text()  # the bold count and the states after it
 
 
+def _queue(page, summary: str) -> tuple[str, str]:
+    """(the Disputes panel's summary, the first entry of its queue) once the summary says ``summary``."""
+    loc = page.get_by_text(re.compile(r"\d+ open"))
+    text = wait_for(lambda: loc.count() > 0 and summary in (t := loc.first.locator("xpath=..").inner_text()) and t,
+                    timeout=60, what=f"the dispute queue saying {summary!r}")
+    queue = page.locator("xpath=//label[normalize-space(.)='Queue']/ancestor::*[.//input][1]//input").first
+    return text, queue.input_value()
+
+
 def _alice_heads(project: Path) -> dict[int, int]:
     with Project.open(project) as p:
         return {r.id: len(h.fruits) for r in p.page() if (h := p.head(r.id, "alice")) is not None}
@@ -106,6 +115,7 @@ def test_two_annotate_processes_share_one_postgres_project(tmp_path: Path, pg_cl
         write_jpeg(proj / "images" / f"im_{i}.jpg", 640, 640, i)
     with Project.init(proj, [proj / "images"], progress=False, db=pg_cluster.new_schema()) as p:
         p.add_user("alice", "annotator", password_of("alice"))
+        p.add_user("rita", "reviewer", password_of("rita"))
         first = p.page()[0].id
     servers = [AnnotateProcess(proj), AnnotateProcess(proj)]
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -155,6 +165,28 @@ def test_two_annotate_processes_share_one_postgres_project(tmp_path: Path, pg_cl
                                           timeout=60, what="the counts after the dispute"))
                 assert texts[0] == texts[1] and "1 of 3 labelled" in texts[0], texts
                 page_a.screenshot(path=str(ARTIFACTS / "two_processes_a_counts.png"))
+                # the dispute queue: a second, more urgent dispute; a reviewer on each server sees
+                # the same queue in the same order, and a resolution made elsewhere in both
+                with Project.open(proj) as p:
+                    second = p.page()[1].id
+                    urgent = p.open_dispute(second, "occluded_keypoint", {}, p.save(second, "alice", [], None).id,
+                                            None, 100)
+                reviewers = []
+                for s in servers:
+                    page = browser.new_context(viewport=VIEWPORT).new_page()
+                    _login(page, s.url, "rita")
+                    _counts_text(page)
+                    page.get_by_text("Disputes", exact=True).first.click()  # the folder starts closed
+                    reviewers.append(page)
+                queues = [_queue(page, "2 open") for page in reviewers]
+                assert queues[0] == queues[1] and queues[0][1].startswith(f"#{urgent} occluded keypoint"), queues
+                with Project.open(proj) as p:
+                    p.resolve_dispute(did, "rita", [f.model_dump() for f in p.head(first, "alice").fruits], "fine")
+                for page in reviewers:
+                    page.get_by_role("button", name="Refresh queue").click()
+                queues = [_queue(page, "1 open") for page in reviewers]
+                assert queues[0] == queues[1] and queues[0][1].startswith(f"#{urgent} "), queues
+                reviewers[1].screenshot(path=str(ARTIFACTS / "two_processes_b_queue.png"))
             finally:
                 browser.close()
     finally:
