@@ -23,9 +23,12 @@ import pytest
 from .formats_data import write_image
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("pose", "convert", "init", "add-images", "status", "import", "export")
-#: Examples that need another program (Ultralytics is not a dependency).
-NOT_DFPE = ("yolo pose train",)
+SECTIONS = ("pose", "convert", "init", "migrate-store", "add-images", "status", "import", "export")
+#: Examples that need another program (Ultralytics is not a dependency; the PostgreSQL set-up
+#: lines are what the test cluster of tests/pg.py stands for).
+NOT_DFPE = ("yolo pose train", "pip install", "createdb")
+#: A PostgreSQL address in an example: each one gets a fresh, empty schema of the test cluster.
+DSN = re.compile(r"'?postgresql://[^\s']+'?")
 #: The user's own data in the examples, and what stands for it here (relative to the scratch folder).
 DATA = {
     "/data/orchard_2026_week2": "week2",
@@ -35,6 +38,7 @@ DATA = {
     "/data/yolo_dataset": "sample_data/out/yolo",
     "/data/annotations.json": "sample_data/out/coco.json",
     "/data/photos": "sample_data",
+    "/backups/orchard.sqlite": "backups/orchard.sqlite",
 }
 
 
@@ -61,7 +65,7 @@ def test_the_readme_has_the_examples() -> None:
 
 
 @pytest.mark.slow
-def test_every_readme_example_runs_on_sample_data(tmp_path: Path) -> None:
+def test_every_readme_example_runs_on_sample_data(tmp_path: Path, request: pytest.FixtureRequest) -> None:
     shutil.copytree(ROOT / "sample_data", tmp_path / "sample_data")
     (tmp_path / "extra").mkdir()
     write_image(tmp_path / "extra" / "extra_0.jpg", 320, 240, seed=1)
@@ -75,9 +79,19 @@ def test_every_readme_example_runs_on_sample_data(tmp_path: Path) -> None:
            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cwd = tmp_path
     ran = 0
+    cluster: list = []
     for section, cmd in readme_examples():
         if cmd.startswith(NOT_DFPE):
             continue
+        if DSN.search(cmd):
+            if not cluster:
+                try:
+                    cluster.append(request.getfixturevalue("pg_cluster"))
+                except pytest.skip.Exception:  # no PostgreSQL here (and not required): those lines only
+                    cluster.append(None)
+            if cluster[0] is None:
+                continue
+            cmd = DSN.sub(lambda m: shlex.quote(cluster[0].new_schema()), cmd)
         for k, v in DATA.items():
             cmd = cmd.replace(k, str(tmp_path / v))
         if cmd == "cd -":
