@@ -30,7 +30,10 @@ def find_bin(name: str) -> str | None:
     found = shutil.which(name)
     if found:
         return found
-    cands = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), key=lambda p: int(p.split("/")[4]))
+    def version(path: str) -> tuple[int, ...]:
+        return tuple(int(x) for x in path.split("/")[4].split(".") if x.isdigit())
+
+    cands = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), key=version)
     return cands[-1] if cands else None
 
 
@@ -92,5 +95,8 @@ class Cluster:
 
 
 def _has_c_utf8() -> bool:
-    r = subprocess.run(["locale", "-a"], capture_output=True, text=True)
+    try:
+        r = subprocess.run(["locale", "-a"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return False
     return any(x.lower() in ("c.utf8", "c.utf-8") for x in r.stdout.split())

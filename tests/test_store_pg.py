@@ -114,3 +114,51 @@ def test_missing_postgres_fails_where_it_is_required(monkeypatch) -> None:
     monkeypatch.setattr(pg, "REQUIRE", False)
     with pytest.raises(pytest.skip.Exception):
         pg.unavailable("initdb/pg_ctl not found")
+
+
+_LATER = """
+CREATE TABLE image_flags (
+    id         INTEGER PRIMARY KEY,
+    image_id   INTEGER NOT NULL REFERENCES images(id),
+    flag       TEXT NOT NULL CHECK (flag IN ('blurry', 'occluded')),  -- what is wrong
+    created_at TEXT NOT NULL,
+    weight     REAL
+);
+CREATE UNIQUE INDEX image_flags_one ON image_flags(image_id, flag);
+CREATE TABLE flag_totals (flag TEXT PRIMARY KEY, n INTEGER NOT NULL) WITHOUT ROWID;
+CREATE TRIGGER image_flags_no_update BEFORE UPDATE ON image_flags
+    BEGIN SELECT RAISE(ABORT, 'flags are append-only'); END;
+CREATE TRIGGER image_flags_count AFTER INSERT ON image_flags WHEN NEW.flag IS NOT 'x' BEGIN
+    INSERT INTO flag_totals (flag, n) VALUES (NEW.flag, 1) ON CONFLICT (flag) DO UPDATE SET n = n + excluded.n;
+END;
+"""
+
+
+def test_a_later_sqlite_migration_translates_as_written(tmp_path: Path, pg_cluster) -> None:
+    """A schema version written for SQLite only (tables, an identity id, triggers, upserts)
+    runs on PostgreSQL through the dialect, and its queries as the store would write them."""
+    import psycopg
+
+    from dfpe.store.dialect import Schema, script_to_pg, split_sql, to_pg
+
+    dsn = pg_cluster.new_schema()
+    Project.init(tmp_path / "p", [], progress=False, db=dsn).close()
+    with psycopg.connect(dsn, autocommit=True) as c:
+        for stmt in script_to_pg(_LATER):
+            c.execute(stmt)
+        c.execute("INSERT INTO images (path, sha256, width, height, added_at) VALUES ('a.jpg', 'x', 1, 1, 'now')")
+        schema = Schema()
+        for stmt in split_sql(_LATER):
+            schema.learn(stmt)
+        assert "image_flags" in schema.identity and schema.primary_keys["flag_totals"] == ["flag"]
+        sql, wants_id = to_pg("INSERT INTO image_flags (image_id, flag, created_at) VALUES (?, ?, ?)")
+        assert sql.endswith("VALUES (%s, %s, %s)") and not wants_id  # not a table of the shipped schema
+        for flag in ("blurry", "blurry", "occluded"):
+            c.execute(to_pg("INSERT OR IGNORE INTO image_flags (image_id, flag, created_at) VALUES (?, ?, ?)")[0],
+                      [1, flag, "now"])
+        assert c.execute("SELECT flag, n FROM flag_totals ORDER BY flag").fetchall() == [("blurry", 1), ("occluded", 1)]
+        with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
+            c.execute("UPDATE image_flags SET flag = 'occluded'")
+        row = c.execute(to_pg("SELECT count(*) FROM image_flags WHERE flag LIKE ? AND weight IS NOT ?")[0],
+                        ["BLUR%", 1.0]).fetchone()
+        assert row == (1,)  # LIKE ignores case and IS NOT is null-safe (NULL differs from 1.0), as in SQLite
