@@ -225,12 +225,13 @@ class PgDatabase:
             return
         with self._pool.connection() as raw:
             conn = PgConnection(raw)
-            raw.execute(begin)
+            if not lock:
+                raw.execute(begin)
             try:
-                if lock:
-                    raw.execute(f"SET LOCAL lock_timeout = {int(_db.BUSY_TIMEOUT_MS)}")
+                if lock:  # one round trip: begin, the lock's time limit, the project's write lock
                     try:
-                        raw.execute("SELECT pg_advisory_xact_lock(%s)", [self._lock_key])
+                        raw.execute(f"{begin}; SET LOCAL lock_timeout = {int(_db.BUSY_TIMEOUT_MS)}; "
+                                    f"SELECT pg_advisory_xact_lock({int(self._lock_key)})")
                     except psycopg.errors.LockNotAvailable as exc:
                         raise StoreError(
                             f"{self.path}: could not start a write ({exc}); another process has held the "
