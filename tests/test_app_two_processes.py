@@ -37,7 +37,7 @@ class AnnotateProcess:
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
         wait_for(lambda: any("Open http" in x for x in self.lines) or self.proc.poll() is not None,
-                 timeout=120, what="dfpe annotate to start")
+                 timeout=300, what="dfpe annotate to start")  # torch and viser import slowly on a busy machine
         assert self.proc.poll() is None, "".join(self.lines)
         self.url = f"http://127.0.0.1:{self.port}/"
 
