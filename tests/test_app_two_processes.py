@@ -117,9 +117,11 @@ def test_two_annotate_processes_share_one_postgres_project(tmp_path: Path, pg_cl
         p.add_user("alice", "annotator", password_of("alice"))
         p.add_user("rita", "reviewer", password_of("rita"))
         first = p.page()[0].id
-    servers = [AnnotateProcess(proj), AnnotateProcess(proj)]
+    servers: list[AnnotateProcess] = []
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     try:
+        for _ in range(2):  # appended one by one: a server that fails to start never orphans the other
+            servers.append(AnnotateProcess(proj))
         with sync_playwright() as pw:
             browser = launch_browser(pw)
             try:
