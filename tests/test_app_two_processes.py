@@ -36,9 +36,13 @@ class AnnotateProcess:
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
-        wait_for(lambda: any("Open http" in x for x in self.lines) or self.proc.poll() is not None,
-                 timeout=300, what="dfpe annotate to start")  # torch and viser import slowly on a busy machine
-        assert self.proc.poll() is None, "".join(self.lines)
+        try:
+            wait_for(lambda: any("Open http" in x for x in self.lines) or self.proc.poll() is not None,
+                     timeout=300, what="dfpe annotate to start")  # torch and viser import slowly on a busy machine
+            assert self.proc.poll() is None, "".join(self.lines)
+        except BaseException:
+            self.stop()
+            raise
         self.url = f"http://127.0.0.1:{self.port}/"
 
     def _read(self) -> None:
