@@ -33,22 +33,31 @@ def _cli(*args: str, cwd: Path, umask: int | None = None) -> subprocess.Complete
 
 
 @pytest.fixture()
-def proj(tmp_path: Path) -> Project:
+def proj(tmp_path: Path, new_project) -> Project:
+    """On SQLite and on PostgreSQL (``backend``, tests/conftest.py)."""
     for i in range(4):
         write_image(tmp_path / "p" / "images" / f"img_{i}.jpg", 320, 240, seed=i)
-    p = Project.init(tmp_path / "p", [tmp_path / "p" / "images"], progress=False)
-    yield p
-    p.close()
+    return new_project(tmp_path / "p", [tmp_path / "p" / "images"], progress=False)
 
 
 def test_schema_v7_notes_are_append_only(proj: Project) -> None:
-    assert proj.db.conn.execute("PRAGMA user_version").fetchone()[0] == dbmod.SCHEMA_VERSION == 7
+    assert dbmod.SCHEMA_VERSION == 7
     img = proj.page()[0].id
     proj.add_comment(img, "alice", "two fruits hide behind the leaf")
-    with pytest.raises(sqlite3.IntegrityError, match="append-only"):
-        proj.db.conn.execute("UPDATE image_notes SET text = 'x'")
-    with pytest.raises(sqlite3.IntegrityError, match="append-only"):
-        proj.db.conn.execute("DELETE FROM image_notes")
+    statements = ("UPDATE image_notes SET text = 'x'", "DELETE FROM image_notes")
+    if getattr(proj.db, "dsn", None):  # PostgreSQL: the same triggers, raised by the server
+        import psycopg
+
+        assert proj.db.schema_version() == 7
+        with psycopg.connect(proj.db.dsn, autocommit=True) as conn:
+            for sql in statements:
+                with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
+                    conn.execute(sql)
+        return
+    assert proj.db.conn.execute("PRAGMA user_version").fetchone()[0] == 7
+    for sql in statements:
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+            proj.db.conn.execute(sql)
 
 
 def test_a_v6_project_migrates_to_v7_keeping_its_work(tmp_path: Path) -> None:

@@ -117,19 +117,19 @@ def test_missing_postgres_fails_where_it_is_required(monkeypatch) -> None:
 
 
 _LATER = """
-CREATE TABLE image_flags (
+CREATE TABLE later_flags (
     id         INTEGER PRIMARY KEY,
     image_id   INTEGER NOT NULL REFERENCES images(id),
     flag       TEXT NOT NULL CHECK (flag IN ('blurry', 'occluded')),  -- what is wrong
     created_at TEXT NOT NULL,
     weight     REAL
 );
-CREATE UNIQUE INDEX image_flags_one ON image_flags(image_id, flag);
-CREATE TABLE flag_totals (flag TEXT PRIMARY KEY, n INTEGER NOT NULL) WITHOUT ROWID;
-CREATE TRIGGER image_flags_no_update BEFORE UPDATE ON image_flags
+CREATE UNIQUE INDEX later_flags_one ON later_flags(image_id, flag);
+CREATE TABLE later_totals (flag TEXT PRIMARY KEY, n INTEGER NOT NULL) WITHOUT ROWID;
+CREATE TRIGGER later_flags_no_update BEFORE UPDATE ON later_flags
     BEGIN SELECT RAISE(ABORT, 'flags are append-only'); END;
-CREATE TRIGGER image_flags_count AFTER INSERT ON image_flags WHEN NEW.flag IS NOT 'x' BEGIN
-    INSERT INTO flag_totals (flag, n) VALUES (NEW.flag, 1) ON CONFLICT (flag) DO UPDATE SET n = n + excluded.n;
+CREATE TRIGGER later_flags_count AFTER INSERT ON later_flags WHEN NEW.flag IS NOT 'x' BEGIN
+    INSERT INTO later_totals (flag, n) VALUES (NEW.flag, 1) ON CONFLICT (flag) DO UPDATE SET n = n + excluded.n;
 END;
 """
 
@@ -150,15 +150,15 @@ def test_a_later_sqlite_migration_translates_as_written(tmp_path: Path, pg_clust
         schema = Schema()
         for stmt in split_sql(_LATER):
             schema.learn(stmt)
-        assert "image_flags" in schema.identity and schema.primary_keys["flag_totals"] == ["flag"]
-        sql, wants_id = to_pg("INSERT INTO image_flags (image_id, flag, created_at) VALUES (?, ?, ?)")
+        assert "later_flags" in schema.identity and schema.primary_keys["later_totals"] == ["flag"]
+        sql, wants_id = to_pg("INSERT INTO later_flags (image_id, flag, created_at) VALUES (?, ?, ?)")
         assert sql.endswith("VALUES (%s, %s, %s)") and not wants_id  # not a table of the shipped schema
         for flag in ("blurry", "blurry", "occluded"):
-            c.execute(to_pg("INSERT OR IGNORE INTO image_flags (image_id, flag, created_at) VALUES (?, ?, ?)")[0],
+            c.execute(to_pg("INSERT OR IGNORE INTO later_flags (image_id, flag, created_at) VALUES (?, ?, ?)")[0],
                       [1, flag, "now"])
-        assert c.execute("SELECT flag, n FROM flag_totals ORDER BY flag").fetchall() == [("blurry", 1), ("occluded", 1)]
+        assert c.execute("SELECT flag, n FROM later_totals ORDER BY flag").fetchall() == [("blurry", 1), ("occluded", 1)]
         with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
-            c.execute("UPDATE image_flags SET flag = 'occluded'")
-        row = c.execute(to_pg("SELECT count(*) FROM image_flags WHERE flag LIKE ? AND weight IS NOT ?")[0],
+            c.execute("UPDATE later_flags SET flag = 'occluded'")
+        row = c.execute(to_pg("SELECT count(*) FROM later_flags WHERE flag LIKE ? AND weight IS NOT ?")[0],
                         ["BLUR%", 1.0]).fetchone()
         assert row == (1,)  # LIKE ignores case and IS NOT is null-safe (NULL differs from 1.0), as in SQLite
