@@ -54,8 +54,9 @@ def _fruit_shapes(rng: np.random.Generator, w: int, h: int) -> list[dict]:
     return shapes
 
 
-def generate(root: Path, n: int, embed: bool) -> tuple[int, int]:
-    """Write the folder; returns (total JSON bytes, image bytes each)."""
+def generate(root: Path, n: int, embed: bool, beside: bool = False) -> tuple[int, int]:
+    """Write the folder; returns (total JSON bytes, image bytes each). ``beside``: each JSON
+    next to its JPEG in one folder (LabelMe's own layout, the one labelme2yolo reads)."""
     import cv2
 
     w, h = 320, 240
@@ -66,15 +67,17 @@ def generate(root: Path, n: int, embed: bool) -> tuple[int, int]:
     assert ok
     jpeg = enc.tobytes()
     data = base64.b64encode(jpeg).decode() if embed else None
-    (root / "labels").mkdir(parents=True)
-    (root / "images").mkdir()
+    labels, images = (root, root) if beside else (root / "labels", root / "images")
+    labels.mkdir(parents=True, exist_ok=True)
+    images.mkdir(exist_ok=True)
+    rel = "" if beside else "../images/"
     total = 0
     for i in range(n):
-        (root / "images" / f"img_{i:05d}.jpg").write_bytes(jpeg)
+        (images / f"img_{i:05d}.jpg").write_bytes(jpeg)
         doc = {"version": "5.2.1", "flags": {}, "shapes": _fruit_shapes(rng, w, h),
-               "imagePath": f"../images/img_{i:05d}.jpg", "imageData": data, "imageHeight": h, "imageWidth": w}
+               "imagePath": f"{rel}img_{i:05d}.jpg", "imageData": data, "imageHeight": h, "imageWidth": w}
         text = json.dumps(doc, indent=2)
-        (root / "labels" / f"img_{i:05d}.json").write_text(text)
+        (labels / f"img_{i:05d}.json").write_text(text)
         total += len(text)
     return total, len(jpeg)
 
