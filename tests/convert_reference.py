@@ -9,14 +9,19 @@ Regenerate only on purpose: ``python -m tests.convert_reference``.
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 
 FIXTURE = Path(__file__).parent / "fixtures" / "convert_reference.json"
 N_FILES = 48
+#: Stems that clash get "-" + the first 10 hex digits of the SHA-1 of the image's absolute
+#: path: shown as which file they hash, so the snapshot does not depend on the folder.
+_STEM_HASH = re.compile(r"-([0-9a-f]{10})(?=\.)")
 
 
 def make_folder(root: Path) -> Path:
@@ -44,14 +49,18 @@ def make_folder(root: Path) -> Path:
 def snapshot(src: Path, out: Path, warnings: list[str], skipped: list[tuple[str, str]]) -> dict[str, object]:
     """Every file under ``out`` (text, or 'link → target' relative to ``src``), with the two
     folders replaced by placeholders so that the snapshot does not depend on where it ran."""
+    hashes = {hashlib.sha1(os.path.join(folder, n).encode()).hexdigest()[:10]: f"<sha1 of <SRC>{folder[len(str(src)):]}/{n}>"
+              for folder, _, names in os.walk(src) for n in names}
+
     def clean(s: str) -> str:
-        return s.replace(str(out), "<OUT>").replace(str(src), "<SRC>")
+        s = s.replace(str(out), "<OUT>").replace(str(src), "<SRC>")
+        return _STEM_HASH.sub(lambda m: "-" + hashes.get(m.group(1), m.group(1)), s)
 
     files: dict[str, str] = {}
     for folder, _, names in os.walk(out):
         for n in names:
             p = Path(folder) / n
-            rel = p.relative_to(out).as_posix()
+            rel = clean(p.relative_to(out).as_posix())
             if p.is_symlink():
                 files[rel] = "link → " + clean(os.readlink(p))
             elif p.suffix in (".txt", ".yaml"):

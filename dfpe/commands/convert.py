@@ -36,6 +36,8 @@ def convert(
     annotator: Annotated[str, typer.Option(help="Annotator name recorded for imported labels.")] = "imported",
     trust_sizes: Annotated[bool, typer.Option(help="LabelMe: trust imageWidth/imageHeight instead of opening "
                                                    "each image header to check them (faster).")] = False,
+    workers: Annotated[int | None, typer.Option(help="LabelMe: reader processes (default: one per CPU this process "
+                                                     "may use, on folders of 256 files or more).", min=1)] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="List every warning (default: one line per kind, "
                                                                   "with its count).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
@@ -47,7 +49,8 @@ def convert(
     try:
         s = run(src, dst, to.value, from_.value if from_ else None, val_fraction=val_fraction,
                 single_class=single_class, copy_images=copy_images, roots=list(root or []), images_root=images,
-                annotator=annotator, progress=not quiet, trust_sizes=trust_sizes, skip_invalid=skip_invalid)
+                annotator=annotator, progress=not quiet, trust_sizes=trust_sizes, skip_invalid=skip_invalid,
+                workers=workers)
     except (DfpeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(code=2) from None

@@ -26,7 +26,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -42,6 +42,7 @@ class Source:
     """One readable input image: its annotation and where its pixels are."""
 
     origin: str  # the file it came from (for messages)
+    #: A PreparedLabel instead when the LabelMe reader was asked for YOLO labels.
     annotation: Annotation
     image_path: Path  # absolute
     image_bytes: bytes | None = None  # embedded pixels when there is no file
@@ -145,16 +146,24 @@ def detect_format(src: Path) -> Format:
 
 
 class _Sized:
-    """An iterator with a length, so that tqdm can show a total."""
+    """An iterator with a length, so that tqdm can show a total; :meth:`close` stops what
+    feeds it (a worker pool) when the consumer gives up early."""
 
-    def __init__(self, it: Iterator[Source], n: int) -> None:
-        self._it, self._n = it, n
+    def __init__(self, it: Iterator[Source], n: int, stop: Callable[[], None] | None = None) -> None:
+        self._it, self._n, self._stop = it, n, stop
 
     def __iter__(self) -> Iterator[Source]:
         return self._it
 
     def __len__(self) -> int:
         return self._n
+
+    def close(self) -> None:
+        close = getattr(self._it, "close", None)
+        if close is not None:
+            close()
+        if self._stop is not None:
+            self._stop()
 
 
 def _labelme_files(src: Path) -> list[Path]:
@@ -169,33 +178,135 @@ def _labelme_files(src: Path) -> list[Path]:
     return [Path(f) for f in sorted(found)]
 
 
-def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (), annotator: str = "imported",
-                 check_image: bool = True) -> _Sized:
+#: Below this many files a worker pool's start-up costs more than it saves.
+PARALLEL_MIN_FILES = 256
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
+
+
+def worker_count(n_files: int, workers: int | None = None) -> int:
+    """Reader processes for ``n_files`` LabelMe files: ``workers`` when given, else one per
+    usable CPU on folders of at least :data:`PARALLEL_MIN_FILES` files, else 1 (in-process)."""
+    if workers is not None:
+        return max(1, workers)
+    cpus = usable_cpus()
+    return cpus if cpus > 1 and n_files >= PARALLEL_MIN_FILES else 1
+
+
+@dataclass(frozen=True)
+class _ReadJob:
+    """What every reader needs, sent once to each worker process."""
+
+    allowed: list[Path]
+    annotator: str
+    check_image: bool
+    #: (single_class, val_fraction): send a YOLO :class:`PreparedLabel` instead of the
+    #: annotation (plain values cross the process boundary far cheaper than pydantic models).
+    yolo: tuple[bool, float] | None = None
+
+
+#: One file read: (file, annotation or prepared label, image path, embedded image, warnings, refusal).
+_Read = tuple[Path, object, "Path | None", "bytes | None", list[str], "str | None"]
+_JOB: _ReadJob | None = None
+_CACHE: dict[str, str] = {}
+
+
+def _read_one(f: Path, job: _ReadJob, cache: dict[str, str]) -> _Read:
+    """Read and check one LabelMe file; a bad file comes back as its refusal, not raised."""
     from dfpe.formats.labelme import read_labelme
 
+    try:
+        r = read_labelme(f, roots=job.allowed, annotator=job.annotator, check_image=job.check_image, path_cache=cache)
+        blob = None
+        if not r.image_exists and r.image_data:
+            try:
+                blob = base64.b64decode(r.image_data, validate=True)
+            except (binascii.Error, ValueError):
+                blob = None
+    except DfpeError as exc:
+        return f, None, None, None, [], _reason(exc)
+    payload: object = r.annotation
+    if job.yolo is not None:
+        from dfpe.formats.yolo import prepare_label
+
+        payload = prepare_label(r.annotation, os.path.abspath(r.image_path), *job.yolo)
+    return f, payload, r.image_path, blob, r.warnings, None
+
+
+def _init_worker(job: _ReadJob) -> None:
+    global _JOB
+    _JOB = job
+    _CACHE.clear()
+
+
+def _read_chunk(files: list[Path]) -> list[_Read]:
+    assert _JOB is not None
+    return [_read_one(f, _JOB, _CACHE) for f in files]
+
+
+class _ParallelReads:
+    """The reads of ``files`` in their order, by ``workers`` processes working on chunks.
+    The pool starts at once (before any progress-bar thread exists) and ends when the reads
+    are exhausted or :meth:`close` is called, whether or not iteration began."""
+
+    def __init__(self, files: list[Path], job: _ReadJob, workers: int) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        self._chunk = max(8, min(256, len(files) // (workers * 8) or 1))
+        self._files = files
+        self._pool = ctx.Pool(workers, initializer=_init_worker, initargs=(job,))
+
+    def __iter__(self) -> Iterator[_Read]:
+        try:
+            files, c = self._files, self._chunk
+            for part in self._pool.imap(_read_chunk, [files[i:i + c] for i in range(0, len(files), c)]):
+                yield from part
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+
+def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (), annotator: str = "imported",
+                 check_image: bool = True, *, workers: int | None = 1,
+                 yolo: tuple[bool, float] | None = None) -> _Sized:
+    """The readable files of a LabelMe folder, in sorted order, refusals into ``summary``.
+
+    ``workers``: reader processes (None: :func:`worker_count`'s choice); the results, their
+    order and every message are the same whatever the number. ``yolo`` = (single_class,
+    val_fraction): each Source carries a :class:`~dfpe.formats.yolo.PreparedLabel` instead of
+    its annotation (for :func:`~dfpe.formats.yolo.export_yolo_dataset` only).
+    """
     files = _labelme_files(src)
     base = src if src.is_dir() else src.parent
     project = project_root(src)
-    allowed = [base, *([project] if project is not None else []), *roots]
-    cache: dict[str, str] = {}
+    job = _ReadJob([base, *([project] if project is not None else []), *roots], annotator, check_image, yolo)
+    n_workers = min(worker_count(len(files), workers), max(1, len(files)))
+    if n_workers > 1:
+        pool: _ParallelReads | None = _ParallelReads(files, job, n_workers)
+        reads: Iterable[_Read] = pool  # type: ignore[assignment]
+    else:
+        cache: dict[str, str] = {}
+        pool, reads = None, (_read_one(f, job, cache) for f in files)
 
     def gen() -> Iterator[Source]:
-        for f in files:
-            try:
-                r = read_labelme(f, roots=allowed, annotator=annotator, check_image=check_image, path_cache=cache)
-                blob = None
-                if not r.image_exists and r.image_data:
-                    try:
-                        blob = base64.b64decode(r.image_data, validate=True)
-                    except (binascii.Error, ValueError):
-                        blob = None
-            except DfpeError as exc:
-                summary.skipped.append((str(f), _reason(exc)))
+        for f, payload, image_path, blob, warnings, refusal in reads:
+            if refusal is not None:
+                summary.skipped.append((str(f), refusal))
                 continue
-            summary.warnings.extend(r.warnings)
-            yield Source(str(f), r.annotation, r.image_path, blob)
+            summary.warnings.extend(warnings)
+            yield Source(str(f), payload, image_path, blob)  # type: ignore[arg-type]
 
-    return _Sized(gen(), len(files))
+    return _Sized(gen(), len(files), pool.close if pool is not None else None)
 
 
 def iter_yolo(src: Path, summary: ConvertSummary, annotator: str = "imported") -> Iterator[Source]:
@@ -360,7 +471,8 @@ def write_coco_file(sources: _Sized | Iterator[Source], dst: Path, summary: Conv
 def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format | None = None, *,
             val_fraction: float = 0.2, single_class: bool = False, copy_images: bool = False,
             roots: Sequence[Path] = (), images_root: Path | None = None, annotator: str = "imported",
-            progress: bool = True, trust_sizes: bool = False, skip_invalid: bool = False) -> ConvertSummary:
+            progress: bool = True, trust_sizes: bool = False, skip_invalid: bool = False,
+            workers: int | None = None) -> ConvertSummary:
     """Convert SRC (folder or file) into DST in format ``to``; never raises for a bad file.
 
     A bad file fails the whole conversion (nothing written, ``summary.written`` False)
@@ -369,15 +481,23 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
 
     ``trust_sizes``: take LabelMe's imageWidth/imageHeight as they are instead of opening
     every image header to check them (about a quarter faster on big folders).
+
+    ``workers``: LabelMe reader processes (default: one per usable CPU on folders of
+    :data:`PARALLEL_MIN_FILES` files or more); the output is byte-for-byte the same.
     """
     src, dst = Path(src).absolute(), Path(dst).absolute()
     if not src.exists():
         raise FormatError(src, "does not exist")
     fmt = source_format or detect_format(src)
+    if to == "yolo":
+        from dfpe.formats.yolo import split_of
+
+        split_of("", val_fraction)  # a bad fraction fails before any worker starts
     summary = ConvertSummary()
     sources: _Sized | Iterator[Source]
     if fmt == "labelme":
-        sources = iter_labelme(src, summary, roots, annotator, check_image=not trust_sizes)
+        sources = iter_labelme(src, summary, roots, annotator, check_image=not trust_sizes, workers=workers,
+                               yolo=(single_class, val_fraction) if to == "yolo" else None)
     elif fmt == "yolo":
         sources = iter_yolo(src, summary, annotator)
     elif fmt == "coco":
@@ -387,43 +507,47 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
     else:
         raise ValueError(f"unknown source format {fmt!r}")
 
-    if to == "yolo":
-        from dfpe.formats.yolo import export_yolo_dataset
+    try:
+        if to == "yolo":
+            from dfpe.formats.yolo import export_yolo_dataset
 
-        items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
-        total = len(sources) if isinstance(sources, _Sized) else None
-        sized = _Sized(items, total) if total is not None else items  # type: ignore[arg-type]
+            items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
+            total = len(sources) if isinstance(sources, _Sized) else None
+            sized = _Sized(items, total) if total is not None else items  # type: ignore[arg-type]
 
-        def commit_if(res: object) -> bool:
-            summary.converted = res.exported  # type: ignore[attr-defined]
-            summary.failure = _fails(_merged(summary, res), skip_invalid)
-            return not summary.failure
+            def commit_if(res: object) -> bool:
+                summary.converted = res.exported  # type: ignore[attr-defined]
+                summary.failure = _fails(_merged(summary, res), skip_invalid)
+                return not summary.failure
 
-        made = _make_dirs(dst.parent)
-        try:
-            res = export_yolo_dataset(sized, dst, val_fraction=val_fraction, single_class=single_class,
-                                      images="copy" if copy_images else "link", progress=progress,
-                                      commit_if=commit_if)
-        except BaseException:
-            _remove_made(made)
-            raise
-        summary.converted = res.exported
-        summary.fruits = res.fruits
-        summary.skipped.extend(res.skipped)
-        summary.warnings.extend(res.warnings)
-        summary.outputs.append(str(dst))
-        if res.written:
-            summary.notes.append(f"train {res.train} / val {res.val} images; train with "
-                                 f"`yolo pose train data={dst / 'data.yaml'} model=yolo11n-pose.yaml`")
+            made = _make_dirs(dst.parent)
+            try:
+                res = export_yolo_dataset(sized, dst, val_fraction=val_fraction, single_class=single_class,
+                                          images="copy" if copy_images else "link", progress=progress,
+                                          commit_if=commit_if)
+            except BaseException:
+                _remove_made(made)
+                raise
+            summary.converted = res.exported
+            summary.fruits = res.fruits
+            summary.skipped.extend(res.skipped)
+            summary.warnings.extend(res.warnings)
+            summary.outputs.append(str(dst))
+            if res.written:
+                summary.notes.append(f"train {res.train} / val {res.val} images; train with "
+                                     f"`yolo pose train data={dst / 'data.yaml'} model=yolo11n-pose.yaml`")
+            else:
+                summary.written = False
+                _remove_made(made)
+        elif to == "coco":
+            write_coco_file(sources, dst, summary, copy_images, single_class, progress, skip_invalid)
+        elif to == "labelme":
+            write_labelme_folder(sources, dst, summary, copy_images, progress, skip_invalid)
         else:
-            summary.written = False
-            _remove_made(made)
-    elif to == "coco":
-        write_coco_file(sources, dst, summary, copy_images, single_class, progress, skip_invalid)
-    elif to == "labelme":
-        write_labelme_folder(sources, dst, summary, copy_images, progress, skip_invalid)
-    else:
-        raise ValueError(f"unknown target format {to!r}")
+            raise ValueError(f"unknown target format {to!r}")
+    finally:
+        if isinstance(sources, _Sized):
+            sources.close()  # ends a reader pool however the writing ended
     return summary
 
 

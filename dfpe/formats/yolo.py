@@ -28,7 +28,7 @@ import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import yaml
@@ -309,6 +309,38 @@ class YoloExportSummary:
         return self.train + self.val
 
 
+class PreparedLabel(NamedTuple):
+    """One image's label file, worked out from its annotation alone (:func:`prepare_label`):
+    plain values, so a worker process can make it and send it back cheaply."""
+
+    width: int
+    height: int
+    #: Why the keypoint rule refuses the image (then nothing else is filled), or None.
+    refused: str | None
+    text: str = ""
+    #: Duplicate fruits dropped from ``text``.
+    dropped: int = 0
+    #: The validator's problems with ``text`` (the image is skipped when any).
+    problems: tuple[str, ...] = ()
+    split: Literal["train", "val"] = "train"
+    fruits: int = 0
+
+
+def prepare_label(ann: Annotation, src_id: str, single_class: bool, val_fraction: float) -> PreparedLabel:
+    """Everything :func:`export_yolo_dataset` decides about one image that does not depend on
+    the other images (the keypoint rule, Algorithm 1's lines, the validator, the split)."""
+    w, h = ann.image.width, ann.image.height
+    refused = fruits_problem(ann.fruits)
+    if refused is not None:
+        return PreparedLabel(w, h, refused)
+    rows = [_row_text(r) for r in fruits_to_array(ann.fruits, w, h, single_class)]
+    unique = list(dict.fromkeys(rows))
+    text = "\n".join(unique) + ("\n" if unique else "")
+    problems = tuple(validate_yolo_labels(text, 1 if single_class else 2, src_id))
+    return PreparedLabel(w, h, None, text, len(rows) - len(unique), problems,
+                         split_of(split_key(ann.image), val_fraction), len(unique))
+
+
 def data_yaml(out_dir: Path, single_class: bool, train: str = "images/train", val: str = "images/val") -> dict[str, Any]:
     names = NAMES_SINGLE_CLASS if single_class else NAMES_TWO_CLASS
     return {
@@ -355,13 +387,16 @@ def _swap_into_place(tmp: Path, out_dir: Path) -> None:
         os.replace(tmp, out_dir)
 
 
-def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotation, Path, bytes | None]],
+def export_yolo_dataset(items: Iterable[tuple[Annotation | PreparedLabel, Path]
+                                       | tuple[Annotation | PreparedLabel, Path, bytes | None]],
                         out_dir: str | Path, val_fraction: float = 0.2, single_class: bool = False,
                         images: Literal["link", "copy"] = "link", progress: bool = True,
                         commit_if: Callable[[YoloExportSummary], bool] | None = None) -> YoloExportSummary:
     """Write a ready-to-train Ultralytics pose dataset (see the module docstring).
 
-    ``items`` yields (annotation, absolute image path[, image bytes when there is no file]).
+    ``items`` yields (annotation, absolute image path[, image bytes when there is no file]);
+    a :class:`PreparedLabel` (made with the same ``single_class`` and ``val_fraction``) may
+    stand for the annotation, as ``dfpe convert``'s worker processes send.
     Items that cannot be exported are skipped and listed in the summary with the reason.
     ``commit_if(summary)``, asked once everything is built: False discards it all (nothing
     at ``out_dir``, ``summary.written`` False).
@@ -375,7 +410,6 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     _check_replaceable(out_dir)
     summary = YoloExportSummary(out_dir=out_dir)
-    nc = 1 if single_class else 2
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
     try:
         for split in ("train", "val"):
@@ -385,7 +419,7 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
         tmp_s = str(tmp)
         total = len(items) if hasattr(items, "__len__") else None  # type: ignore[arg-type]
         for item in tqdm(items, total=total, disable=not progress, unit="image", desc="yolo export"):
-            ann, src_id = item[0], os.path.abspath(item[1])  # plain strings: pathlib costs per file add up
+            first, src_id = item[0], os.path.abspath(item[1])  # plain strings: pathlib costs per file add up
             blob = item[2] if len(item) > 2 else None  # type: ignore[misc]
             base, ext = os.path.splitext(os.path.basename(src_id))
             suffix = ext.lower()
@@ -395,7 +429,8 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             if blob is None and not os.path.isfile(src_id):
                 summary.skipped.append((src_id, "image file not found"))
                 continue
-            w, h = ann.image.width, ann.image.height
+            prep = first if isinstance(first, PreparedLabel) else None
+            w, h = (prep.width, prep.height) if prep is not None else (first.image.width, first.image.height)
             if w < MIN_IMAGE_SIDE or h < MIN_IMAGE_SIDE:
                 summary.skipped.append((src_id, f"image is {w}x{h}; Ultralytics refuses images under {MIN_IMAGE_SIDE} px"))
                 continue
@@ -406,21 +441,17 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             if stem in names:
                 summary.skipped.append((src_id, "image already exported from another annotation"))
                 continue
-            refused = fruits_problem(ann.fruits)
-            if refused is not None:
-                summary.skipped.append((src_id, refused))
+            if prep is None:
+                prep = prepare_label(first, src_id, single_class, val_fraction)  # type: ignore[arg-type]
+            if prep.refused is not None:
+                summary.skipped.append((src_id, prep.refused))
                 continue
-            arr = fruits_to_array(ann.fruits, w, h, single_class)
-            rows = [_row_text(r) for r in arr]
-            unique = list(dict.fromkeys(rows))
-            if len(unique) < len(rows):
-                summary.warnings.append(f"{src_id}: {len(rows) - len(unique)} duplicate fruit(s) dropped")
-            text = "\n".join(unique) + ("\n" if unique else "")
-            problems = validate_yolo_labels(text, nc, src_id)
-            if problems:
-                summary.skipped.append((src_id, "; ".join(problems[:3])))
+            if prep.dropped:
+                summary.warnings.append(f"{src_id}: {prep.dropped} duplicate fruit(s) dropped")
+            if prep.problems:
+                summary.skipped.append((src_id, "; ".join(prep.problems[:3])))
                 continue
-            split = split_of(split_key(ann.image), val_fraction)
+            split, text = prep.split, prep.text
             names[stem] = src_id
             with open(os.path.join(tmp_s, "labels", split, stem + ".txt"), "w", encoding="utf-8") as fh:
                 fh.write(text)
@@ -428,7 +459,7 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation, Path] | tuple[Annotati
             target = os.path.realpath(src_id) if blob is None and os.path.islink(src_id) else src_id
             _place_image(blob if blob is not None else target, os.path.join(tmp_s, "images", split, stem + suffix), images)
             setattr(summary, split, getattr(summary, split) + 1)
-            summary.fruits += len(unique)
+            summary.fruits += prep.fruits
         train, val = "images/train", "images/val"
         if summary.val == 0 and summary.train > 0:
             val = train
