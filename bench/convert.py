@@ -15,6 +15,12 @@ makes the floor heavier and the ratio kinder; the lean variant is the demanding 
 
 Peak memory is measured in separate passes under ``tracemalloc`` (Python allocations), so
 that the tracing cost stays out of the timings.
+
+Head to head (``--labelme2yolo BIN``, the default when the executable is found): the
+installed commands as a user runs them, on one folder with each JSON beside its JPEG
+(LabelMe's layout, the one labelme2yolo 0.4.0 reads): ``dfpe convert SRC OUT --to yolo``
+against ``labelme2yolo --json_dir SRC --output_dir OUT`` (boxes only, images copied),
+alternated, best of N, wall and CPU (user + system of the child) each.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import os
 import resource
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -166,6 +173,61 @@ def bench(n: int, repeats: int, embed: bool, tmp: Path) -> dict[str, object]:
             "median_s": med, "runs": runs, "peak_mib": mem}
 
 
+def _child(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess[str]]:
+    """(wall s, CPU s of the child: user + system, the finished process)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"{cmd[:3]} failed ({done.returncode}): {done.stderr[-2000:]}")
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), done
+
+
+def head_to_head(n: int, repeats: int, l2y: str, tmp: Path, serial: bool) -> dict[str, object]:
+    """dfpe convert and labelme2yolo on the same JSON-beside-JPEG folder, alternated."""
+    src = tmp / "beside"
+    generate(src, n, embed=False, beside=True)
+    out = tmp / "h2h-out"
+    dfpe = [sys.executable, "-m", "dfpe.cli", "convert", str(src), str(out), "--to", "yolo", "-q"]
+    cmds = {"dfpe": dfpe, **({"dfpe_serial": [*dfpe, "--workers", "1"]} if serial else {}),
+            "labelme2yolo": [l2y, "--json_dir", str(src), "--output_dir", str(out)]}
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in cmds}
+    stderr_lines = warnings = 0
+    for r in range(repeats):
+        order = list(cmds) if r % 2 == 0 else list(cmds)[::-1]  # alternate who goes first
+        for name in order:
+            shutil.rmtree(out, ignore_errors=True)
+            wall, cpu, done = _child(cmds[name])
+            runs[name].append((wall, cpu))
+            if name == "dfpe":
+                labels = sum(1 for _ in (out / "labels").rglob("*.txt"))
+                assert labels == n, labels
+                stderr_lines = len(done.stderr.splitlines())
+                warnings = int(next(ln.split()[0] for ln in done.stdout.splitlines() if ln.endswith("warning(s)")))
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(src)
+    best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
+    return {"n": n, "repeats": repeats, "runs": runs, "best": best, "stderr_lines": stderr_lines,
+            "warnings": warnings, "workers": len(os.sched_getaffinity(0))}
+
+
+def h2h_table(h: dict[str, object]) -> str:
+    best: dict[str, tuple[float, float]] = h["best"]  # type: ignore[assignment]
+    ref_w, ref_c = best["labelme2yolo"]
+    desc = {"dfpe": f"`dfpe convert --to yolo` (all checks, {h['workers']} reader processes)",
+            "dfpe_serial": "`dfpe convert --to yolo --workers 1`",
+            "labelme2yolo": "`labelme2yolo` 0.4.0 (boxes only, no checks)"}
+    lines = ["| files | converter | best wall s | × labelme2yolo | best CPU s | × labelme2yolo | all wall s |",
+             "| ---: | --- | ---: | ---: | ---: | ---: | --- |"]
+    runs: dict[str, list[tuple[float, float]]] = h["runs"]  # type: ignore[assignment]
+    for k, (w, c) in best.items():
+        lines.append(f"| {int(h['n']):,} | {desc[k]} | {w:.2f} | {w / ref_w:.1f} | {c:.2f} | {c / ref_c:.1f} | "
+                     f"{', '.join(f'{x:.1f}' for x, _ in runs[k])} |")
+    return "\n".join(lines)
+
+
 def table(results: list[dict[str, object]]) -> str:
     lines = ["| files | imageData | pipeline | median s | files/s | × floor | × write floor | peak traced MiB |",
              "| ---: | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
@@ -191,12 +253,71 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variants", default="lean", help="lean, embedded or both (comma-separated)")
     ap.add_argument("--no-write", action="store_true", help="print only; leave BENCHMARKS.md alone")
+    ap.add_argument("--labelme2yolo", default=shutil.which("labelme2yolo"),
+                    help="labelme2yolo 0.4.0 executable for the head-to-head (default: the one on PATH)")
+    ap.add_argument("--h2h-repeats", type=int, default=2, help="head-to-head: best of this many alternated runs")
+    ap.add_argument("--serial", action="store_true", help="head-to-head: also time --workers 1")
+    ap.add_argument("--no-floors", action="store_true", help="only the head-to-head (skip the floor table)")
     args = ap.parse_args(argv)
     results = []
+    h2h: dict[str, object] | None = None
     with tempfile.TemporaryDirectory(prefix="dfpe-bench-convert-") as d:
-        for v in args.variants.split(","):
+        if args.labelme2yolo:
+            h2h = head_to_head(args.n, args.h2h_repeats, args.labelme2yolo, Path(d), args.serial)
+            print(json.dumps(h2h, default=str), file=sys.stderr)
+        for v in ([] if args.no_floors else args.variants.split(",")):
             results.append(bench(args.n, args.repeats, v.strip() == "embedded", Path(d)))
             print(json.dumps({k: v for k, v in results[-1].items() if k != "runs"}, default=str), file=sys.stderr)
+    md = markdown(results, h2h, args)
+    print(md)
+    if not args.no_write:
+        from bench.report import update_section
+
+        update_section("convert", md)
+
+
+def markdown(results: list[dict[str, object]], h2h: dict[str, object] | None, args: argparse.Namespace) -> str:
+    cmd = "python -m bench.convert" + ("" if args.n == N_PAPER else f" --n {args.n}") + \
+        ("" if args.repeats == 3 else f" --repeats {args.repeats}") + \
+        ("" if args.variants == "lean" else f" --variants {args.variants}") + \
+        (f" --labelme2yolo {args.labelme2yolo}" if args.labelme2yolo else "") + \
+        ("" if args.h2h_repeats == 2 else f" --h2h-repeats {args.h2h_repeats}") + \
+        (" --serial" if args.serial else "") + (" --no-floors" if args.no_floors else "")
+    md = f"""## convert — LabelMe folder → YOLO dataset
+
+Command: `{cmd}`
+"""
+    if h2h is not None:
+        best: dict[str, tuple[float, float]] = h2h["best"]  # type: ignore[assignment]
+        ratio_w = best["dfpe"][0] / best["labelme2yolo"][0]
+        ratio_c = best["dfpe"][1] / best["labelme2yolo"][1]
+        verdict = ("met" if ratio_w <= 1.0 else f"**not met**: {ratio_w:.1f}× labelme2yolo's wall time "
+                   f"({ratio_c:.1f}× its CPU time)")
+        md += f"""
+### Head to head with labelme2yolo 0.4.0
+
+{h2h_table(h2h)}
+
+Goal (issue 16): at or below labelme2yolo's time while doing all that `dfpe convert` does —
+{verdict}. Both are the installed commands as a user runs them (interpreter start and
+imports included), on one folder of {int(h2h['n']):,} LabelMe 5.2.1 files with each JSON beside its
+JPEG (bench/convert.py's generator: 4 fruits each, overlapping pairs, shapes shuffled),
+alternated (who goes first swaps each round), best of {h2h['repeats']}; CPU = user + system
+time of the child, the fairer figure on this shared machine, where wall time also counts
+waiting for a core. labelme2yolo (Rust, threads) writes boxes only, copies the images and
+checks nothing; `dfpe convert` validates every file (hostile-input bounds, imagePath
+containment, each image header opened for its size after EXIF orientation, the keypoint
+rule and assignment, the label validator), writes 17-number pose labels and image links, and
+moves the dataset into place only when every file passed. Its warnings: {int(h2h['warnings']):,}
+on this folder, printed as {int(h2h['stderr_lines'])} line(s) on stderr (one per kind, `--verbose` lists
+them all).
+"""
+    if results:
+        md += floors_md(results, args)
+    return md
+
+
+def floors_md(results: list[dict[str, object]], args: argparse.Namespace) -> str:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     lean = next((r for r in results if not r["embed"]), results[0])
     med: dict[str, float] = lean["median_s"]  # type: ignore[assignment]
@@ -206,16 +327,12 @@ def main(argv: list[str] | None = None) -> None:
     verdict = "met" if ratio <= 2.0 else f"**missed**: {ratio:.1f}× the floor"
     per_file_us = {k: 1e6 * v / int(lean["n"]) for k, v in med.items()}  # type: ignore[call-overload]
     mem: dict[str, float] = lean["peak_mib"]  # type: ignore[assignment]
-    cmd = "python -m bench.convert" + ("" if args.n == N_PAPER else f" --n {args.n}") + \
-        ("" if args.repeats == 3 else f" --repeats {args.repeats}") + \
-        ("" if args.variants == "lean" else f" --variants {args.variants}")
     limit = ("Creating the two files per image that the Ultralytics layout needs already costs more than the "
              "goal allows here, so no converter writing this layout can meet it on this filesystem."
              if write_ratio > 2.0 else
              "The two file creations per image that the layout needs take most of the goal's allowance.")
-    md = f"""## convert — LabelMe folder → YOLO dataset
-
-Command: `{cmd}`
+    return f"""
+### Against the I/O floor (in-process, one reader)
 
 {table(results)}
 
@@ -239,11 +356,6 @@ summary (here 4 ambiguity warnings per file, one output name per image). Process
 {rss:.0f} MiB including the numpy/scipy/pydantic imports. The machine is shared (2 cores, other
 jobs running), so absolute times are noisy; compare the ratios of interleaved runs.
 """
-    print(md)
-    if not args.no_write:
-        from bench.report import update_section
-
-        update_section("convert", md)
 
 
 if __name__ == "__main__":
