@@ -29,7 +29,7 @@ import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from dfpe.errors import DfpeError, FormatError
 from dfpe.schema import Annotation
@@ -259,15 +259,25 @@ class _ParallelReads:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        self._chunk = max(8, min(256, len(files) // (workers * 8) or 1))
+        self._chunk = max(8, min(64, len(files) // (workers * 8) or 1))
+        #: Chunks in flight at most: the workers never run far ahead of the writer, so a
+        #: folder of embedded images is not held in memory whole.
+        self._window = 4 * workers
         self._files = files
         self._pool = ctx.Pool(workers, initializer=_init_worker, initargs=(job,))
 
     def __iter__(self) -> Iterator[_Read]:
+        from collections import deque
+
         try:
             files, c = self._files, self._chunk
-            for part in self._pool.imap(_read_chunk, [files[i:i + c] for i in range(0, len(files), c)]):
-                yield from part
+            pending: deque[Any] = deque()
+            for i in range(0, len(files), c):
+                pending.append(self._pool.apply_async(_read_chunk, (files[i:i + c],)))
+                if len(pending) >= self._window:
+                    yield from pending.popleft().get()
+            while pending:
+                yield from pending.popleft().get()
         finally:
             self.close()
 
