@@ -210,6 +210,7 @@ def head_to_head(n: int, repeats: int, l2y: str, tmp: Path, serial: bool) -> dic
     shutil.rmtree(src)
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
     return {"n": n, "repeats": repeats, "runs": runs, "best": best, "stderr_lines": stderr_lines,
+            "load": " / ".join(f"{x:.1f}" for x in os.getloadavg()) + " (1, 5, 15 min)",
             "warnings": warnings, "workers": len(os.sched_getaffinity(0))}
 
 
@@ -310,7 +311,14 @@ containment, each image header opened for its size after EXIF orientation, the k
 rule and assignment, the label validator), writes 17-number pose labels and image links, and
 moves the dataset into place only when every file passed. Its warnings: {int(h2h['warnings']):,}
 on this folder, printed as {int(h2h['stderr_lines'])} line(s) on stderr (one per kind, `--verbose` lists
-them all).
+them all). Load average during the run: {h2h['load']}.
+"""
+        if "dfpe_serial" in best:
+            (pw, pc), (sw, sc) = best["dfpe"], best["dfpe_serial"]
+            md += f"""
+{h2h['workers']} reader processes against one: {sw / pw:.2f}× the speed in wall time for {pc / sc:.2f}× the
+CPU (fork, pickling the prepared labels, the writer's share). The pool can only use cores
+that are idle; where other jobs keep them busy it gains little.
 """
     if results:
         md += floors_md(results, args)
