@@ -130,3 +130,41 @@ def test_refine_reads_the_body_box_only_with_a_body_head(v2: list[Sample]) -> No
     assert (bodied.body_boxes[:, 2:] >= bodied.body_boxes[:, :2]).all()
     low = refine(PoleRefiner(TINY_BODY), img, det, RefineSettings(min_score=0.95))  # nothing refined
     np.testing.assert_array_equal(low.body_boxes, det.boxes)
+
+
+@pytest.fixture(scope="module")
+def v2_mature(tmp_path_factory: pytest.TempPathFactory) -> list[Sample]:
+    """v2 renders labelled as the paper labels: mature fruit only (the unripe are background)."""
+    from dfpe.synth import write_dataset
+
+    folder = tmp_path_factory.mktemp("v2m")
+    write_dataset(folder, 12, seed=12, size=(480, 480), progress=False, renderer="v2")
+    return [s for s, _ in load_samples(folder, progress=False) if len(s)]
+
+
+def test_the_shipped_orchard_weights_read_the_body_box(v2_mature: list[Sample]) -> None:
+    """``orchard`` (trained on renderer v2) resolves everywhere a MODEL does, carries a body
+    head, and on v2 renders finds the fruit with a pose box nearer the true body than its box."""
+    v2 = v2_mature
+    from dfpe.imageio import read_image
+    from dfpe.model.predict import Predictor
+    from dfpe.model.registry import resolve_ref
+
+    ref = resolve_ref("orchard")
+    assert ref.kind == "dfpe" and ref.path.name == "orchard.pt"
+    found = load_refiner(ref.path)
+    assert found is not None and found[0].config.body
+    p = Predictor("orchard", score_threshold=0.3)
+    dets = p.predict([read_image(s.image) for s in v2])
+    rep = evaluate_detections(v2, dets)
+    assert rep["matched"]["recall"] >= 0.8, rep["matched"]
+    from dfpe.metrics import iou_matrix
+    from dfpe.model.evaluate import match
+
+    body_iou, box_iou = [], []
+    for s, d in zip(v2, dets):
+        gi, di = match(s.boxes, d.boxes)
+        truth = s.extra["body_boxes"][gi]
+        body_iou += list(np.diag(iou_matrix(truth, d.body_boxes[di])))
+        box_iou += list(np.diag(iou_matrix(truth, d.boxes[di])))
+    assert np.mean(body_iou) > np.mean(box_iou) + 0.03, (np.mean(body_iou), np.mean(box_iou))

@@ -18,15 +18,19 @@ if TYPE_CHECKING:
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.pt"
+#: Weights shipped in the package, by the name a MODEL reference gives them: ``default``
+#: (trained on renderer v1) and ``orchard`` (renderer v2: bracts, ripeness stages, camera
+#: effects; its refiner reads the body box). README "The shipped weights" compares them.
+BUILTIN_WEIGHTS = {"default": DEFAULT_WEIGHTS, "orchard": WEIGHTS_DIR / "orchard.pt"}
 FORMAT = "dfpe-fruitnet-1"
 
 
 def resolve(model: str | Path) -> Path:
-    """``default`` means the shipped weights."""
-    if str(model) == "default":
-        if not DEFAULT_WEIGHTS.exists():
-            raise FormatError(DEFAULT_WEIGHTS, "the shipped default weights are missing from this installation")
-        return DEFAULT_WEIGHTS
+    """``default`` and ``orchard`` mean the shipped weights of that name."""
+    if (path := BUILTIN_WEIGHTS.get(str(model))) is not None:
+        if not path.exists():
+            raise FormatError(path, f"the shipped {model!r} weights are missing from this installation")
+        return path
     return Path(model)
 
 

@@ -81,16 +81,16 @@ def kind_of_file(path: Path) -> str:
 def resolve_ref(ref: str | Path, project: Project | None = None) -> ModelRef:
     """``default``, a registered name (when a project is given) or a file."""
     text = str(ref)
-    if text == "default":
-        from .io import resolve
+    from .io import BUILTIN_WEIGHTS, resolve
 
-        return ModelRef(text, "default", resolve(text), "dfpe")
+    if text in BUILTIN_WEIGHTS:
+        return ModelRef(text, text, resolve(text), "dfpe")
     if project is not None and (row := project.model(text)) is not None:
         return ModelRef(text, row.name, row.abs_path, row.kind)
     path = Path(text)
     if not path.exists():
         where = f" nor a model registered in {project.root} (dfpe models {project.root})" if project is not None else ""
-        raise FormatError(path, f"no such model: not 'default', not a file{where}")
+        raise FormatError(path, f"no such model: not 'default' or 'orchard', not a file{where}")
     return ModelRef(text, path.stem, path, kind_of_file(path))
 
 
