@@ -75,52 +75,41 @@ def _stats(values: list[float]) -> dict:
 
 
 def bench_browser(reps: int) -> dict:
-    from playwright.sync_api import sync_playwright
-
+    from bench.browsed import browsed_app
     from dfpe.schema import Box, Fruit, Keypoint, Orientation
-    from tests.app_harness import AppUnderTest, launch_browser, wait_for, write_jpeg
-    from tests.test_app_browser import VIEWPORT, drag, to_page
+    from tests.app_harness import write_jpeg
+    from tests.test_app_browser import drag, to_page
 
     tmp = Path(tempfile.mkdtemp(prefix="dfpe-bench-app-"))
     try:
         for i in range(reps + 2):
             write_jpeg(tmp / "proj" / "images" / f"frame_{i:03d}.jpg", 1920, 1080, 1000 + i)
-        app = AppUnderTest(tmp / "proj", user="bench")  # token mode: the app's user is "bench"
-        try:
-            with sync_playwright() as pw:
-                browser = launch_browser(pw)
-                page = browser.new_page(viewport=VIEWPORT)
-                page.goto(app.url)
-                s = wait_for(lambda: app.sessions()[0], what="session")
-                wait_for(lambda: s.image is not None, what="first image")
+        # token mode: the app's user is "bench"
+        with browsed_app(tmp / "proj", user="bench") as (app, browser, page, s):
+            time.sleep(1.0)
+            page.mouse.move(5, 5)
+            s.timings.clear()
+            browser_ms = []
+            for _ in range(reps):
+                ms = page.evaluate(_JS_NEXT, "d")
                 s.worker.idle()
-                time.sleep(1.0)
-                page.mouse.move(5, 5)
-                s.timings.clear()
-                browser_ms = []
-                for _ in range(reps):
-                    ms = page.evaluate(_JS_NEXT, "d")
-                    s.worker.idle()
-                    if ms >= 0:
-                        browser_ms.append(ms)
-                server_ms = [1000 * t for t in s.timings.get("show", [])]
-                floor_ms = _floor(page, s, reps)
-                # drag: one fruit with stem and navel, selected, dragged by real mouse moves
-                w, h = s.image.width, s.image.height
-                fruit = Fruit(box=Box(x1=0.3 * w, y1=0.2 * h, x2=0.5 * w, y2=0.8 * h), orientation=Orientation.front,
-                              stem=Keypoint(x=0.4 * w, y=0.25 * h), navel=Keypoint(x=0.41 * w, y=0.75 * h))
-                s.run(lambda: (s.commit([fruit], select=0)))
+                if ms >= 0:
+                    browser_ms.append(ms)
+            server_ms = [1000 * t for t in s.timings.get("show", [])]
+            floor_ms = _floor(page, s, reps)
+            # drag: one fruit with stem and navel, selected, dragged by real mouse moves
+            w, h = s.image.width, s.image.height
+            fruit = Fruit(box=Box(x1=0.3 * w, y1=0.2 * h, x2=0.5 * w, y2=0.8 * h), orientation=Orientation.front,
+                          stem=Keypoint(x=0.4 * w, y=0.25 * h), navel=Keypoint(x=0.41 * w, y=0.75 * h))
+            s.run(lambda: (s.commit([fruit], select=0)))
+            s.worker.idle()
+            s.timings.pop("drag_update", None)
+            for k in range(6):
+                f = s.fruits[0]
+                a = to_page(page, s, f.stem.x, f.stem.y)
+                drag(page, a, (a[0] + (25 if k % 2 == 0 else -25), a[1] + 12), steps=40)
                 s.worker.idle()
-                s.timings.pop("drag_update", None)
-                for k in range(6):
-                    f = s.fruits[0]
-                    a = to_page(page, s, f.stem.x, f.stem.y)
-                    drag(page, a, (a[0] + (25 if k % 2 == 0 else -25), a[1] + 12), steps=40)
-                    s.worker.idle()
-                drag_ms = [1000 * t for t in s.timings.get("drag_update", [])]
-                browser.close()
-        finally:
-            app.stop()
+            drag_ms = [1000 * t for t in s.timings.get("drag_update", [])]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"next_browser_ms": _stats(browser_ms), "next_server_ms": _stats(server_ms), "drag_server_ms": _stats(drag_ms),

@@ -34,40 +34,27 @@ CATEGORIES = ["devtools.timeline", "disabled-by-default-devtools.timeline", "bli
 
 def run_trace(steps: int, path: Path) -> list[float]:
     """``steps`` next-image presses under tracing (trace written to ``path``); their times (ms)."""
-    from playwright.sync_api import sync_playwright
-
     from bench.app import _JS_NEXT
-    from tests.app_harness import AppUnderTest, launch_browser, wait_for, write_jpeg
-    from tests.test_app_browser import VIEWPORT
+    from bench.browsed import browsed_app
+    from tests.app_harness import write_jpeg
 
     tmp = Path(tempfile.mkdtemp(prefix="dfpe-bench-trace-"))
     try:
         for i in range(steps + 4):
             write_jpeg(tmp / "proj" / "images" / f"frame_{i:03d}.jpg", 1920, 1080, 1000 + i)
-        app = AppUnderTest(tmp / "proj", user="bench")
-        try:
-            with sync_playwright() as pw:
-                browser = launch_browser(pw)
-                page = browser.new_page(viewport=VIEWPORT)
-                page.goto(app.url)
-                s = wait_for(lambda: app.sessions()[0], what="session")
-                wait_for(lambda: s.image is not None, what="first image")
+        with browsed_app(tmp / "proj", user="bench") as (app, browser, page, s):
+            time.sleep(1.0)
+            page.mouse.move(5, 5)
+            for _ in range(2):  # warm: the first switches compile shaders
+                page.evaluate(_JS_NEXT, "d")
                 s.worker.idle()
-                time.sleep(1.0)
-                page.mouse.move(5, 5)
-                for _ in range(2):  # warm: the first switches compile shaders
-                    page.evaluate(_JS_NEXT, "d")
-                    s.worker.idle()
-                browser.start_tracing(page=page, path=str(path), categories=CATEGORIES)
-                times = []
-                for k in range(steps):
-                    page.evaluate(f"() => performance.mark('dfpe-step-{k}')")
-                    times.append(page.evaluate(_JS_NEXT, "d"))
-                    s.worker.idle()
-                browser.stop_tracing()
-                browser.close()
-        finally:
-            app.stop()
+            browser.start_tracing(page=page, path=str(path), categories=CATEGORIES)
+            times = []
+            for k in range(steps):
+                page.evaluate(f"() => performance.mark('dfpe-step-{k}')")
+                times.append(page.evaluate(_JS_NEXT, "d"))
+                s.worker.idle()
+            browser.stop_tracing()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return times

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from bench.report import update_section
+from bench.weights import add_weight_args, mean_sd, weight_names, weights_command
 
 #: (label, getter, format, bar: (comparison, value) or None)
 FIGURES: list[tuple[str, Any, str, tuple[str, float] | None]] = [
@@ -37,14 +38,6 @@ FIGURES: list[tuple[str, Any, str, tuple[str, float] | None]] = [
 ]
 
 
-def _ms(v: list[float], fmt: str) -> str:
-    a = np.asarray(v, float)
-    if not np.isfinite(a).any():
-        return "—"
-    sd = a.std(ddof=1) if len(a) > 1 else 0.0
-    return f"{fmt.format(a.mean())} ± {fmt.format(sd)}"
-
-
 def _met(v: list[float], bar: tuple[str, float] | None) -> str:
     if bar is None:
         return ""
@@ -57,8 +50,7 @@ def _met(v: list[float], bar: tuple[str, float] | None) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--weights", nargs="+", default=["default"])
-    ap.add_argument("--names", nargs="+", default=None, help="a name per weight for the tables")
+    add_weight_args(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[20261601, 20261602, 20261603])
     ap.add_argument("--count", type=int, default=200)
     ap.add_argument("--renderers", nargs="+", default=["v2", "v1"])
@@ -67,9 +59,7 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
-    names = args.names or args.weights
-    if len(names) != len(args.weights):
-        ap.error("--names needs one name per weight")
+    names = weight_names(ap, args)
 
     import torch
 
@@ -107,9 +97,7 @@ def main() -> None:
 def _markdown(args: argparse.Namespace, names: list[str], results: dict[str, dict[str, list[dict[str, Any]]]],
               fruits: dict[str, int], wall: float) -> str:
     seeds = ", ".join(str(s) for s in args.seeds)
-    cmd = "python -m bench.model_seeds --weights " + " ".join(args.weights)
-    if args.names:
-        cmd += " --names " + " ".join(args.names)
+    cmd = weights_command("bench.model_seeds", args)
     cmd += f" --seeds {' '.join(str(s) for s in args.seeds)} --count {args.count} --renderers {' '.join(args.renderers)}"
     if args.style:
         cmd += f" --style {args.style} --style-count {args.style_count}"
@@ -131,7 +119,7 @@ def _markdown(args: argparse.Namespace, names: list[str], results: dict[str, dic
             cells = []
             for n in names:
                 vals = [float(get(r)) for r in by_name[n]]
-                cell = _ms(vals, fmt)
+                cell = mean_sd(vals, fmt)
                 if bar is not None:
                     cell += f" — {_met(vals, bar)}"
                 cells.append(cell)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from bench.report import update_section
+from bench.weights import add_weight_args, mean_sd, weight_names, weights_command
 
 CONF = 0.3
 RECALL_GOAL = 0.9
@@ -59,8 +60,7 @@ def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) ->
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--weights", nargs="+", default=["default"])
-    ap.add_argument("--names", nargs="+", default=None, help="a name per weight for the tables")
+    add_weight_args(ap)
     ap.add_argument("--renderer", default="v1", choices=("v1", "v2"))
     ap.add_argument("--count", type=int, default=60, help="close-up renders per seed")
     ap.add_argument("--corrupt-count", type=int, default=40, help="held-out renders, each corrupted at every level")
@@ -70,9 +70,7 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
-    names = args.names or args.weights
-    if len(names) != len(args.weights):
-        ap.error("--names needs one name per weight")
+    names = weight_names(ap, args)
 
     import torch
 
@@ -175,17 +173,10 @@ def _plot(results: dict[str, dict[str, dict[int, dict[str, float]]]], severities
     plt.close(fig)
 
 
-def _ms(values: Sequence[float], fmt: str = "{:.2f}") -> str:
-    v = np.asarray(values, float)
-    return f"{fmt.format(v.mean())} ± {fmt.format(v.std(ddof=1) if len(v) > 1 else 0.0)}"
-
-
 def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, list[dict[str, float]]],
               results: dict[str, dict[str, dict[int, dict[str, float]]]], samples: Sequence[Any], wall: float, precision: str) -> str:
     seeds = ", ".join(str(s) for s in args.closeup_seeds)
-    cmd = "python -m bench.robustness --weights " + " ".join(args.weights)
-    if args.names:
-        cmd += " --names " + " ".join(args.names)
+    cmd = weights_command("bench.robustness", args)
     cmd += (f" --renderer {args.renderer} --count {args.count} --closeup-seeds {' '.join(map(str, args.closeup_seeds))}"
             f" --corrupt-count {args.corrupt_count} --seed {args.seed}")
     first = per_seed[names[0]]
@@ -207,7 +198,7 @@ def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, li
     ]
     for label, key, fmt in (("false boxes per image", "false", "{:.2f}"), ("boxes per fruit (goal ≤ 1.1)", "per_fruit", "{:.2f}"),
                             ("images with exactly one box per fruit", "exact", "{:.1%}"), ("box recall (IoU ≥ 0.5)", "recall", "{:.3f}")):
-        cells = [f"{_ms([r[f'{key}_off'] for r in per_seed[n]], fmt)} | {_ms([r[f'{key}_on'] for r in per_seed[n]], fmt)}" for n in names]
+        cells = [f"{mean_sd([r[f'{key}_off'] for r in per_seed[n]], fmt)} | {mean_sd([r[f'{key}_on'] for r in per_seed[n]], fmt)}" for n in names]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [
         "",

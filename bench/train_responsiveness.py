@@ -29,51 +29,38 @@ def main() -> None:
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
 
-    from playwright.sync_api import sync_playwright
-
-    from tests.app_harness import AppUnderTest, launch_browser, make_project, wait_for
-    from tests.test_app_browser import VIEWPORT
+    from bench.browsed import browsed_app
+    from tests.app_harness import make_project, wait_for
 
     tmp = Path(tempfile.mkdtemp(prefix="dfpe-bench-train-"))
     results: dict[str, dict[str, list[float]]] = {"idle": {"browser": [], "server": []}, "training": {"browser": [], "server": []}}
     loads: dict[str, list[float]] = {"idle": [], "training": []}
     try:
-        app = AppUnderTest(make_project(tmp / "proj"))
-        job = app.app.training
-        try:
-            with sync_playwright() as pw:
-                browser = launch_browser(pw)
-                page = browser.new_page(viewport=VIEWPORT)
-                page.goto(app.url)
-                s = wait_for(lambda: app.sessions()[0], what="session")
-                wait_for(lambda: s.image is not None, what="first image")
-                # the identity is the token mode's user (the OS user): no name to set
+        with browsed_app(make_project(tmp / "proj")) as (app, browser, page, s):
+            job = app.app.training
+            # the identity is the token mode's user (the OS user): no name to set
+            first = s.image
+            page.mouse.move(5, 5)
+            for block, mode in enumerate(("idle", "training", "idle", "training")):
+                if mode == "training":
+                    job.start(f"bench{block}", "default", 30.0)
+                    wait_for(lambda: job.state.last.get("stage") == "detector", timeout=300, what="training steps")
+                s.run(lambda: s.show(first))
                 s.worker.idle()
-                first = s.image
-                page.mouse.move(5, 5)
-                for block, mode in enumerate(("idle", "training", "idle", "training")):
-                    if mode == "training":
-                        job.start(f"bench{block}", "default", 30.0)
-                        wait_for(lambda: job.state.last.get("stage") == "detector", timeout=300, what="training steps")
-                    s.run(lambda: s.show(first))
+                time.sleep(1.0)
+                s.timings.clear()
+                for _ in range(args.reps):
+                    ms = page.evaluate(_JS_NEXT, "d")
                     s.worker.idle()
-                    time.sleep(1.0)
-                    s.timings.clear()
-                    for _ in range(args.reps):
-                        ms = page.evaluate(_JS_NEXT, "d")
-                        s.worker.idle()
-                        if ms >= 0:
-                            results[mode]["browser"].append(ms)
-                    results[mode]["server"] += [1000 * t for t in s.timings.get("show", [])]
-                    loads[mode].append(os.getloadavg()[0])
-                    if mode == "training":
-                        assert job.state.status == "running", f"the training job stopped: {job.state.error}"
-                        job.cancel()
-                        wait_for(lambda: job.state.status == "cancelled" and job._proc.poll() is not None, timeout=60,
-                                 what="training cancelled")
-                browser.close()
-        finally:
-            app.stop()
+                    if ms >= 0:
+                        results[mode]["browser"].append(ms)
+                results[mode]["server"] += [1000 * t for t in s.timings.get("show", [])]
+                loads[mode].append(os.getloadavg()[0])
+                if mode == "training":
+                    assert job.state.status == "running", f"the training job stopped: {job.state.error}"
+                    job.cancel()
+                    wait_for(lambda: job.state.status == "cancelled" and job._proc.poll() is not None, timeout=60,
+                             what="training cancelled")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     st = {m: {k: _stats(v) for k, v in r.items()} for m, r in results.items()}

@@ -406,10 +406,11 @@ def test_threads_use_their_own_connections(sqlite_project: Project) -> None:
 
 def test_migration_from_v1(tmp_path: Path) -> None:
     from dfpe.store import db as dbmod
+    from dfpe.store.dialect import split_sql
 
     path = tmp_path / "old.sqlite"
     conn = sqlite3.connect(path, isolation_level=None)
-    for stmt in dbmod._split_sql(dbmod.MIGRATIONS[0]):
+    for stmt in split_sql(dbmod.MIGRATIONS[0]):
         conn.execute(stmt)
     conn.execute("PRAGMA user_version = 1")
     conn.execute("INSERT INTO images (path, sha256, width, height, added_at, n_labelled, state) "

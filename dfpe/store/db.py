@@ -26,6 +26,8 @@ from typing import Any
 
 from dfpe.errors import DfpeError
 
+from .dialect import split_sql
+
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
@@ -423,7 +425,7 @@ class Database:
                 raise StoreError(f"{self.path}: an SQLite file, but not a DFPE project")
             while version < SCHEMA_VERSION:
                 script = MIGRATIONS[version]
-                for stmt in _split_sql(script() if callable(script) else script):
+                for stmt in split_sql(script() if callable(script) else script):  # executescript would commit our transaction
                     c.execute(stmt)
                 version += 1
                 c.execute(f"PRAGMA user_version = {version}")
@@ -438,19 +440,3 @@ def _close_all(conns: list[sqlite3.Connection]) -> None:
             conn.close()
         except sqlite3.Error:
             pass
-
-
-def _split_sql(script: str) -> list[str]:
-    """Statements of a script (``executescript`` would commit our transaction)."""
-    out: list[str] = []
-    buf = ""
-    for line in script.splitlines(keepends=True):
-        if line.strip().startswith("--"):
-            continue
-        buf += line
-        if sqlite3.complete_statement(buf):
-            out.append(buf.strip())
-            buf = ""
-    if buf.strip():
-        out.append(buf.strip())
-    return out
