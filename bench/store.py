@@ -40,7 +40,8 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _fruits(k: int):
+def fruits(k: int):
+    """Two fruits for image ``k``: varied enough to exercise every column, cheap to make."""
     from dfpe.schema import Box, Fruit, Keypoint, Orientation
 
     out = []
@@ -86,10 +87,10 @@ def step_generate(out: Path, n: int) -> dict:
     fruits_written = 0
     with p.db.write():
         for k, iid in enumerate(labelled):
-            p.save(iid, "alice", _fruits(k), None)
+            p.save(iid, "alice", fruits(k), None)
             fruits_written += 2
             if iid in second:
-                p.save(iid, "bob", _fruits(k + 1), None)
+                p.save(iid, "bob", fruits(k + 1), None)
                 fruits_written += 2
     t_save = time.perf_counter() - t1
     disputed = rng.sample(sorted(second), min(1500, len(second)))
@@ -166,7 +167,7 @@ def step_queries(out: Path, n: int) -> dict:
     state = {"base": p.head(iid, "alice").id}
 
     def edit():
-        r = p.save(iid, "alice", _fruits(rng.randint(0, 99)), state["base"])
+        r = p.save(iid, "alice", fruits(rng.randint(0, 99)), state["base"])
         state["base"] = r.id
 
     res["save (fsync'd commit)"] = list(_timed(edit, 50))

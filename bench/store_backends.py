@@ -24,21 +24,11 @@ import threading
 import time
 from pathlib import Path
 
+from bench.store import fruits
+
 ROOT = Path(__file__).resolve().parent.parent
 FILTERS = [("unlabelled", None), ("disputed", None), ("mine", "alice"), ("mine", "bob"),
            ("needs_second_pass", "bob"), ("done", None), ("all", None)]
-
-
-def _fruits(k: int):
-    from dfpe.schema import Box, Fruit, Keypoint, Orientation
-
-    out = []
-    for j in range(2):
-        x = 2.0 + j * 30 + (k % 7) * 0.5
-        out.append(Fruit(box=Box(x1=x, y1=4.0, x2=x + 24.0, y2=40.0),
-                         orientation=Orientation.front if (k + j) % 3 else Orientation.back,
-                         stem=Keypoint(x=x + 12.0, y=6.0), navel=Keypoint(x=x + 12.0, y=37.0, visible=(k + j) % 5 != 0)))
-    return out
 
 
 def _timed(fn, reps: int) -> list[float]:
@@ -63,9 +53,9 @@ def generate(root: Path, n: int, db: str | None) -> float:
         for k, iid in enumerate(ids):
             if k % 10 == 9:
                 continue
-            ra = p.save(iid, "alice", _fruits(k), None)
+            ra = p.save(iid, "alice", fruits(k), None)
             if k % 10 == 0:
-                p.save(iid, "bob", _fruits(k + 1), None)
+                p.save(iid, "bob", fruits(k + 1), None)
             if k % 100 == 1:
                 p.open_dispute(iid, "iou", {}, ra.id, None, k % 3)
     p.close()
@@ -97,7 +87,7 @@ def measure(root: Path) -> dict[str, list[float]]:
     state = {"base": p.head(mine[0], "alice").id}
 
     def edit() -> None:
-        state["base"] = p.save(mine[0], "alice", _fruits(rng.randint(0, 99)), state["base"]).id
+        state["base"] = p.save(mine[0], "alice", fruits(rng.randint(0, 99)), state["base"]).id
 
     out["save"] = _timed(edit, 100)
     times: list[float] = []
@@ -107,7 +97,7 @@ def measure(root: Path) -> dict[str, list[float]]:
         base = p.head(iid, "alice").id
         for k in range(50):
             t0 = time.perf_counter()
-            base = p.save(iid, "alice", _fruits(k), base).id
+            base = p.save(iid, "alice", fruits(k), base).id
             with lock:
                 times.append((time.perf_counter() - t0) * 1000)
 
