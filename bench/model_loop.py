@@ -2,18 +2,20 @@
 minutes of ``dfpe train PROJECT --register``, until pre-annotation is good there; and whether
 labelling the most doubtful images first (``dfpe rank``) gets there with fewer labels.
 
-    python -m bench.model_loop [--sizes 20 50 100] [--minutes 10] [--orders random uncertainty]
+    python -m bench.model_loop [--init default] [--renderer v1] [--hue 0] [--sizes 20 50 100]
+                               [--minutes 10] [--orders random uncertainty] [--seeds S1 S2 S3]
 
 The domain: renders of fresh seeds (a labelled pool and a held-out set, never used for any
-choice) whose hue is turned by ``--hue`` degrees (default 40: magenta skin turns red / hot
-pink, the foliage teal — a look the shipped weights never trained on, where their box
-recall falls from 1.0 to about 0.7). For each order and size, a fresh project holds that
-many labelled pool images; the shipped weights are fine-tuned on them (both stages, the
-whole budget, nothing held out of the pool) and measured on the held-out set against the
-rendered truth. Orders: ``random`` (a seeded shuffle of the pool) and ``uncertainty`` (the
-pool ranked once by the shipped weights' doubt, :func:`dfpe.model.uncertainty.image_doubt`,
-as the app's Rank images does). Writes the section "model_loop" of BENCHMARKS.md and
-bench/plots/model_loop.png.
+choice) whose look the starting weights (``--init``) never trained on: renderer v1 for
+weights trained on v2 (the issue's "v1 renders for a v2 model"), and/or the hue turned by
+``--hue`` degrees. For each order and size, a fresh project holds that many labelled pool
+images; the starting weights are fine-tuned on them (both stages, the whole budget, nothing
+held out of the pool) and measured on the held-out set against the rendered truth. Orders:
+``random`` (a seeded shuffle of the pool) and ``uncertainty`` (the pool ranked once by the
+starting weights' doubt, :func:`dfpe.model.uncertainty.image_doubt`, as the app's Rank
+images does). The full grid runs on the first seed (pool seed S, held-out S + 1); further
+seeds rerun the goal cell (random order, 50 images) for the spread. Writes the section
+"model_loop" of BENCHMARKS.md and bench/plots/model_loop.png.
 """
 
 from __future__ import annotations
@@ -45,11 +47,12 @@ def shift_hue(folder: Path, degrees: float) -> None:
         cv2.imwrite(str(p), cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
 
 
-def render(out: Path, count: int, seed: int, hue: float) -> Path:
+def render(out: Path, count: int, seed: int, hue: float, renderer: str = "v1") -> Path:
     from dfpe.synth import write_dataset
 
-    write_dataset(out, count, seed, size=(640, 640), progress=False)
-    shift_hue(out, hue)
+    write_dataset(out, count, seed, size=(640, 640), progress=False, renderer=renderer)
+    if hue:
+        shift_hue(out, hue)
     return out
 
 
@@ -65,11 +68,11 @@ def project_of(pool: Path, names: list[str], dst: Path) -> Path:
     return dst
 
 
-def doubt_order(pool: Path) -> list[str]:
+def doubt_order(pool: Path, init: str = "default") -> list[str]:
     from dfpe.model.predict import Predictor
     from dfpe.model.uncertainty import image_doubt
 
-    pred = Predictor("default", score_threshold=0.01, precision="fp32")
+    pred = Predictor(init, score_threshold=0.01, precision="fp32")
     paths = sorted((pool / "images").glob("*.jpg"))
     doubts = [image_doubt(d)[0] for _, _, d in pred.predict_paths(paths)]
     return [paths[i].stem for i in np.argsort(-np.array(doubts), kind="stable")]
@@ -83,15 +86,24 @@ def measure(model: str | Path, heldout: list[Any]) -> dict[str, float]:
     return heldout_figures(evaluate_model(Predictor(model, score_threshold=0.001, precision="fp32"), heldout, progress=False))
 
 
+def _cell(runs: list[dict[str, Any]], key: str) -> str:
+    v = [r[key] for r in runs]
+    fmt = "{:.1f}°" if key.endswith("_deg") else "{:.3f}"
+    return fmt.format(float(np.mean(v))) + (f" ± {fmt.format(float(np.std(v, ddof=1)))}" if len(v) > 1 else "")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--init", default="default", help="the starting weights (a MODEL reference)")
+    ap.add_argument("--renderer", default="v1", choices=("v1", "v2"), help="the domain's renderer")
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 50, 100])
     ap.add_argument("--orders", nargs="+", default=["random", "uncertainty"], choices=("random", "uncertainty"))
     ap.add_argument("--minutes", type=float, default=10.0, help="fine-tuning budget per run (CPU minutes, wall clock)")
     ap.add_argument("--hue", type=float, default=40.0)
     ap.add_argument("--pool", type=int, default=120)
     ap.add_argument("--heldout", type=int, default=60)
-    ap.add_argument("--seed", type=int, default=20261401, help="the pool's seed; the held-out set renders seed + 1")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[20261401],
+                    help="pool seeds (held-out: seed + 1); the grid runs on the first, the goal cell on all")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--no-report", action="store_true")
@@ -104,73 +116,95 @@ def main() -> None:
     from dfpe.store import Project
 
     torch.set_num_threads(args.threads)
+    t_all = time.perf_counter()
     work = args.work or Path(tempfile.mkdtemp(prefix="dfpe_loop_"))
-    pool = work / "pool"
-    held = work / "heldout"
-    if not (pool / "manifest.json").exists():
-        render(pool, max(args.pool, max(args.sizes)), args.seed, args.hue)
-    if not (held / "manifest.json").exists():
-        render(held, args.heldout, args.seed + 1, args.hue)
-    heldout = [s for s, _ in load_labelme_folder(held, progress=False)]
-    names = sorted(p.stem for p in (pool / "images").glob("*.jpg"))
-    orders = {"random": [names[i] for i in np.random.default_rng(0).permutation(len(names))]}
-    if "uncertainty" in args.orders:
-        orders["uncertainty"] = doubt_order(pool)
-    before = measure("default", heldout)
-    print("default on the held-out set:", before, flush=True)
     runs: list[dict[str, Any]] = []
-    for order in args.orders:
-        for k in sorted(args.sizes):
-            proj_dir = project_of(pool, orders[order][:k], work / f"proj_{order}_{k}")
+    befores: list[dict[str, float]] = []
+    heldout_fruits = heldout_images = 0
+    for si, seed in enumerate(args.seeds):
+        pool, held = work / f"pool_{seed}", work / f"heldout_{seed}"
+        if not (pool / "manifest.json").exists():
+            render(pool, max(args.pool, max(args.sizes)), seed, args.hue, args.renderer)
+        if not (held / "manifest.json").exists():
+            render(held, args.heldout, seed + 1, args.hue, args.renderer)
+        heldout = [s for s, _ in load_labelme_folder(held, progress=False)]
+        heldout_images += len(heldout)
+        heldout_fruits += sum(len(s) for s in heldout)
+        names = sorted(p.stem for p in (pool / "images").glob("*.jpg"))
+        orders = {"random": [names[i] for i in np.random.default_rng(0).permutation(len(names))]}
+        grid = si == 0
+        cells = [(o, k) for o in args.orders for k in sorted(args.sizes)] if grid else [("random", GOAL_IMAGES)]
+        if any(o == "uncertainty" for o, _ in cells):
+            orders["uncertainty"] = doubt_order(pool, args.init)
+        befores.append({**measure(args.init, heldout), "seed": seed})
+        print(f"{args.init} on the held-out set of seed {seed}:", befores[-1], flush=True)
+        for order, k in cells:
+            proj_dir = project_of(pool, orders[order][:k], work / f"proj_{seed}_{order}_{k}")
             project = Project.open(proj_dir)
-            cfg = FinetuneConfig(init="default", time_limit_s=args.minutes * 60, heldout_fraction=0.0, min_heldout=0,
+            cfg = FinetuneConfig(init=args.init, time_limit_s=args.minutes * 60, heldout_fraction=0.0, min_heldout=0,
                                  threads=args.threads)
             t0 = time.perf_counter()
-            summary = finetune_project(project, work / f"run_{order}_{k}", cfg)
+            summary = finetune_project(project, work / f"run_{seed}_{order}_{k}", cfg)
             wall = time.perf_counter() - t0
             project.close()
             after = measure(summary["model_path"], heldout)
-            runs.append({"order": order, "labelled": k, "wall_s": wall, "epochs": summary["detector_epochs"],
+            runs.append({"seed": seed, "order": order, "labelled": k, "wall_s": wall, "epochs": summary["detector_epochs"],
                          "refiner_steps": summary["refiner_steps"], **after})
             print(runs[-1], flush=True)
 
     def reached(r: dict[str, Any]) -> bool:
         return all(r[key] >= bar for key, bar in GOAL.items())
 
-    needed = {o: min((r["labelled"] for r in runs if r["order"] == o and reached(r)), default=None) for o in args.orders}
+    first = args.seeds[0]
+    grid_runs = [r for r in runs if r["seed"] == first]
+    needed = {o: min((r["labelled"] for r in grid_runs if r["order"] == o and reached(r)), default=None) for o in args.orders}
+    domain = f"renderer {args.renderer}" + (f", hue turned {args.hue:g}°" if args.hue else "")
     lines = [
-        "Fine-tuning the shipped weights on a new domain (renders with their hue turned "
-        f"{args.hue:g}°, seeds {args.seed} pool / {args.seed + 1} held-out, never used for any choice): "
-        f"{args.minutes:g} CPU minutes per run on {args.threads} threads, held-out set {len(heldout)} images "
-        f"({sum(len(s) for s in heldout)} fruits), figures against the rendered truth.",
+        f"Fine-tuning `{args.init}` on a domain it never trained on ({domain}; pool seeds "
+        f"{', '.join(map(str, args.seeds))}, held-out seed + 1, never used for any choice): {args.minutes:g} CPU minutes per "
+        f"run on {args.threads} threads, {args.heldout} held-out images per seed ({heldout_fruits} fruits over "
+        f"{len(args.seeds)} seed(s)), figures against the rendered truth. The full grid ran on seed {first}; "
+        + ("the goal cell (random order, 50 images) on every seed, mean ± sd over seeds. " if len(args.seeds) > 1 else "")
+        + f"Measured in {(time.perf_counter() - t_all) / 60:.0f} min.",
         "",
-        "| order | labelled images | wall | detector epochs | refiner steps | box recall | box mAP50 | kp mAP50 (tight) | orientation | yaw median | yaw p95 |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-        f"| shipped weights | 0 | – | – | – | {before['box_recall']:.3f} | {before['box_mAP50']:.3f} | {before['kp_mAP50_tight']:.3f} | "
-        f"{before['orientation_accuracy']:.3f} | {before['yaw_median_deg']:.1f}° | {before['yaw_p95_deg']:.1f}° |",
+        "| order | labelled images | seeds | wall | detector epochs | refiner steps | box recall | box mAP50 | kp mAP50 (tight) | orientation | yaw median | yaw p95 |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"| `{args.init}`, no labels | 0 | {len(befores)} | – | – | – | {_cell(befores, 'box_recall')} | {_cell(befores, 'box_mAP50')} | "
+        f"{_cell(befores, 'kp_mAP50_tight')} | {_cell(befores, 'orientation_accuracy')} | {_cell(befores, 'yaw_median_deg')} | "
+        f"{_cell(befores, 'yaw_p95_deg')} |",
     ]
-    for r in runs:
-        lines.append(
-            f"| {r['order']} | {r['labelled']} | {r['wall_s'] / 60:.1f} min | {r['epochs']} | {r['refiner_steps']} | "
-            f"{r['box_recall']:.3f} | {r['box_mAP50']:.3f} | {r['kp_mAP50_tight']:.3f} | {r['orientation_accuracy']:.3f} | "
-            f"{r['yaw_median_deg']:.1f}° | {r['yaw_p95_deg']:.1f}° |")
-    goal_run = next((r for r in runs if r["order"] == "random" and r["labelled"] == GOAL_IMAGES), None)
+    for order in args.orders:
+        for k in sorted(args.sizes):
+            rs = [r for r in runs if r["order"] == order and r["labelled"] == k]
+            if not rs:
+                continue
+            lines.append(
+                f"| {order} | {k} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]) / 60:.1f} min | {np.mean([r['epochs'] for r in rs]):.0f} | "
+                f"{np.mean([r['refiner_steps'] for r in rs]):.0f} | {_cell(rs, 'box_recall')} | {_cell(rs, 'box_mAP50')} | "
+                f"{_cell(rs, 'kp_mAP50_tight')} | {_cell(rs, 'orientation_accuracy')} | {_cell(rs, 'yaw_median_deg')} | {_cell(rs, 'yaw_p95_deg')} |")
+    goal_runs = [r for r in runs if r["order"] == "random" and r["labelled"] == GOAL_IMAGES]
+    if goal_runs:
+        mean = {key: float(np.mean([r[key] for r in goal_runs])) for key in GOAL}
+        ok = all(mean[key] >= bar for key, bar in GOAL.items()) and args.minutes <= 10
+        verdict = (f"{'**met**' if ok else '**not met**'} (random order, mean over {len(goal_runs)} seed(s): recall "
+                   f"{mean['box_recall']:.3f}, kp mAP50 {mean['kp_mAP50_tight']:.3f}, in {args.minutes:g} min; seeds reaching it: "
+                   f"{sum(map(reached, goal_runs))}/{len(goal_runs)}).")
+    else:
+        verdict = "not measured in this run."
     lines += ["", f"Goal: with {GOAL_IMAGES} labelled images and ≤ 10 CPU minutes, box recall ≥ {GOAL['box_recall']} and tight "
-              f"keypoint mAP50 ≥ {GOAL['kp_mAP50_tight']}: "
-              + ("not measured in this run." if goal_run is None else
-                 f"{'**met**' if reached(goal_run) and args.minutes <= 10 else '**not met**'} (random order: recall "
-                 f"{goal_run['box_recall']:.3f}, kp mAP50 {goal_run['kp_mAP50_tight']:.3f}, in {args.minutes:g} min).")]
+              f"keypoint mAP50 ≥ {GOAL['kp_mAP50_tight']}: " + verdict]
     if len(needed) == 2:
         r, u = needed["random"], needed["uncertainty"]
         ratio = f"{u / r:.2f}×" if r and u else "not computable on this grid"
-        lines.append(f"Labelled images needed to reach that (smallest size on the grid {sorted(args.sizes)}): random {r or 'not reached'}, "
-                     f"uncertainty first {u or 'not reached'}: {ratio} (goal ≤ 0.7×).")
+        lines.append(f"Labelled images needed to reach that on seed {first} (smallest size on the grid {sorted(args.sizes)}): random "
+                     f"{r or 'not reached'}, uncertainty first {u or 'not reached'}: {ratio} (goal ≤ 0.7×).")
     lines += ["", "![recall and keypoint mAP against labelled images](bench/plots/model_loop.png)", "",
-              f"Command: `python -m bench.model_loop --sizes {' '.join(map(str, args.sizes))} --minutes {args.minutes:g} "
-              f"--orders {' '.join(args.orders)} --hue {args.hue:g}`"]
+              f"Command: `python -m bench.model_loop --init {args.init} --renderer {args.renderer} --hue {args.hue:g} --sizes "
+              f"{' '.join(map(str, args.sizes))} --minutes {args.minutes:g} --orders {' '.join(args.orders)} --seeds "
+              f"{' '.join(map(str, args.seeds))}`"]
     text = "\n".join(lines)
     print(text)
-    plot(runs, before, ROOT / "bench" / "plots" / "model_loop.png")
+    plot(grid_runs, befores[0], ROOT / "bench" / "plots" / "model_loop.png")
     if not args.no_report:
         update_section("model_loop", "## model_loop\n\n" + text)
 

@@ -81,6 +81,41 @@ def test_train_loop_checkpoints_resume_and_determinism(tmp_path: Path, standin: 
     assert r3["history"][:2] == r1["history"]
 
 
+def test_decoded_cache_and_throttled_checkpoints_change_nothing_but_the_work(tmp_path: Path, standin: list[Sample],
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fine-tune keeps decoded images in memory and writes ``last.pt`` at most every so
+    often: the same losses, the same final checkpoint, fewer writes."""
+    import dfpe.model.train as train_mod
+    from dfpe.model.data import DecodedCache
+    from dfpe.model.train import TrainConfig, train
+
+    writes: list[str] = []
+    real = train_mod.save_checkpoint
+    monkeypatch.setattr(train_mod, "save_checkpoint", lambda path, *a, **k: (writes.append(Path(path).name), real(path, *a, **k))[1])
+    plain = TrainConfig(epochs=4, batch=4, size=128, workers=0, warmup_iters=2, seed=5)
+    lean = TrainConfig(epochs=4, batch=4, size=128, workers=0, warmup_iters=2, seed=5, cache_mb=64, save_every_s=1e9)
+    r_plain = train(standin[:8], [], tmp_path / "plain", plain, net=TINY, progress=False)
+    n_plain = writes.count("last.pt")
+    writes.clear()
+    r_lean = train(standin[:8], [], tmp_path / "lean", lean, net=TINY, progress=False)
+    assert [h["loss"] for h in r_lean["history"]] == [h["loss"] for h in r_plain["history"]]
+    assert n_plain == 4 and writes.count("last.pt") == 2  # the first epoch and the last
+    a, b = (torch.load(tmp_path / d / "last.pt", weights_only=False) for d in ("plain", "lean"))
+    assert a["epoch"] == b["epoch"] == 3
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert (tmp_path / "lean" / "best.pt").is_file()
+
+    cache = DecodedCache(limit_mb=1.0)
+    img = cache.load(standin[0].image)
+    assert img is cache.load(standin[0].image) and not img.flags.writeable  # decoded once, never written into
+    assert cache.used <= cache.limit
+    while cache.used + img.nbytes <= cache.limit:  # fill it up with copies of the same size
+        cache.images[("x", len(cache.images))] = img
+        cache.used += img.nbytes
+    other = cache.load(standin[1].image)
+    assert other is not cache.load(standin[1].image)  # full: decoded each time, nothing more kept
+
+
 def test_bfloat16_training_is_finite_deterministic_and_differs_from_float32(tmp_path: Path, standin: list[Sample]) -> None:
     from dfpe.model.train import TrainConfig, train
 

@@ -12,7 +12,7 @@ render would otherwise resample 1920² pixels to keep 128² of them.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -280,7 +280,30 @@ def augment(img: NDArray[np.uint8], s: Sample, rng: np.random.Generator, out_siz
     return _make_view(img, s, view, rng, cfg)
 
 
-def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConfig, base_size: int = 640) -> Augmented:
+class DecodedCache:
+    """Decoded images kept in memory up to ``limit_mb``: a fine-tune on a small project runs
+    hundreds of epochs over the same few images, and decoding them again every epoch took a
+    quarter of its time. Once full it stops taking more (no eviction: the set is fixed)."""
+
+    def __init__(self, limit_mb: float) -> None:
+        self.limit = int(limit_mb * 2**20)
+        self.used = 0
+        self.images: dict[tuple[str, int], NDArray[np.uint8]] = {}
+
+    def load(self, path: Path, reduced: int = 1) -> NDArray[np.uint8]:
+        key = (str(path), reduced)
+        if (img := self.images.get(key)) is not None:
+            return img
+        img = load_rgb(path, reduced)
+        if self.used + img.nbytes <= self.limit:
+            img.setflags(write=False)  # a view must never change the cached pixels
+            self.images[key] = img
+            self.used += img.nbytes
+        return img
+
+
+def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConfig, base_size: int = 640,
+                 load: Callable[[Path, int], NDArray[np.uint8]] = load_rgb) -> Augmented:
     """``augment`` of the sample's image file, read no larger than the view needs: where the
     sample knows its image size, a view that shrinks a JPEG to half or less has the decoder
     shrink it (its scaled IDCT keeps the pixel grid: pixel i covers source pixels
@@ -291,11 +314,11 @@ def augment_file(s: Sample, seed: Sequence[int], out_size: int, cfg: AugmentConf
         h, w = (int(v) for v in size)  # type: ignore[union-attr]
         view = plan_view(s, (w, h), rng, out_size, cfg, base_size)
         r = view.reduction()
-        img = load_rgb(s.image, r)
+        img = load(s.image, r)
         if img.shape[:2] == (-(-h // r), -(-w // r)):
             return _make_view(img, s, view, rng, cfg, r)
         rng = np.random.default_rng(seed)  # the record's size is not the file's: start again
-    return augment(load_rgb(s.image), s, rng, out_size, cfg, base_size)
+    return augment(load(s.image, 1), s, rng, out_size, cfg, base_size)
 
 
 def letterbox(img: NDArray[np.uint8], size: int, multiple: int = 32, square: bool = False) -> tuple[NDArray[np.uint8], float]:
@@ -321,8 +344,10 @@ def to_tensor(imgs: Sequence[NDArray[np.uint8]]) -> torch.Tensor:
 class TrainDataset(torch.utils.data.Dataset):
     """Augmented views with dense targets; ``epoch`` is set by the trainer."""
 
-    def __init__(self, samples: Sequence[Sample], size: int, seed: int, cfg: AugmentConfig | None = None, stride: int = 4) -> None:
+    def __init__(self, samples: Sequence[Sample], size: int, seed: int, cfg: AugmentConfig | None = None, stride: int = 4,
+                 cache_mb: float = 0.0) -> None:
         self.samples = list(samples)
+        self.cache = DecodedCache(cache_mb) if cache_mb > 0 else None
         self.size = size
         self.seed = seed
         self.cfg = cfg or AugmentConfig()
@@ -337,7 +362,8 @@ class TrainDataset(torch.utils.data.Dataset):
         cv2.setNumThreads(1)  # the loader must not compete with the training threads
         epoch, i = divmod(k, len(self.samples)) if k >= len(self.samples) else (self.epoch, k)
         s = self.samples[i]
-        img, boxes, kps, state, back, ignore = augment_file(s, [self.seed, epoch, i], self.size, self.cfg)
+        load = self.cache.load if self.cache is not None else load_rgb
+        img, boxes, kps, state, back, ignore = augment_file(s, [self.seed, epoch, i], self.size, self.cfg, load=load)
         t = encode(boxes, kps, state, back, (self.size, self.size), self.stride, ignore=ignore)
         out = t.arrays()
         out["image"] = img

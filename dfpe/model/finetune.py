@@ -156,6 +156,7 @@ def finetune_project(
     tcfg = TrainConfig(
         epochs=100_000, batch=cfg.batch, size=cfg.size, lr=cfg.lr, seed=cfg.seed, workers=0, threads=cfg.threads,
         warmup_iters=20, precision=cfg.precision, time_limit_s=det_budget,  # type: ignore[arg-type]
+        cache_mb=1024.0, save_every_s=60.0,
         augment=AugmentConfig(**({"fruit_centred": 1.0, "fruit_px": fruit_px} if fruit_px else {})),
     )
 

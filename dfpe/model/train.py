@@ -54,6 +54,11 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     time_limit_s: float | None = None  #: stop cleanly after this much training time
     precision: Precision = "fp32"  #: "bf16": bfloat16 autocast for the forward pass
+    #: Keep decoded images in memory (MB, per loader process; 0 = decode every time).
+    cache_mb: float = 0.0
+    #: Write ``last.pt`` at most this often (seconds; 0 = every epoch) and at the end: a
+    #: small project's epochs last a second, and a checkpoint per epoch cost a sixth of it.
+    save_every_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -218,12 +223,13 @@ def train(
     t_start = time.perf_counter()
     elapsed_before = float(history[-1]["elapsed_s"]) if history else 0.0
     stopped_early = False
+    last_saved = -math.inf
     loaders: dict[int, tuple[torch.utils.data.DataLoader, EpochSampler]] = {}
     for epoch in range(start_epoch, total_epochs):
         if sizes[epoch] not in loaders:
             # One loader per crop size, its workers kept for the whole run: re-forking workers
             # after the validation has started threads can deadlock, so workers are spawned.
-            ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride)
+            ds = TrainDataset(train_samples, sizes[epoch], cfg.seed, cfg.augment, model.config.stride, cfg.cache_mb)
             sampler = EpochSampler(len(ds), cfg.seed, cfg.batch, place.rank, place.world)
             loaders[sizes[epoch]] = (
                 torch.utils.data.DataLoader(
@@ -280,9 +286,17 @@ def train(
             "history": history,
             "best": max(best, score),
         }
-        if place.main:
+        final = stopped_early or epoch + 1 == total_epochs
+        due = final or not cfg.save_every_s or time.perf_counter() - last_saved >= cfg.save_every_s
+        if place.main and due:
             save_checkpoint(last, ema.ema, info, {**train_state, **carried})
-        if score > best:
+            last_saved = time.perf_counter()
+        if validate is None and cfg.save_every_s:
+            # Throttled and unvalidated: no score worth keeping an epoch for, best is the last.
+            best = max(best, score)
+            if place.main and due:
+                save_checkpoint(out_dir / "best.pt", ema.ema, info, carried or None)
+        elif score > best:
             best = score
             if place.main:
                 save_checkpoint(out_dir / "best.pt", ema.ema, info, carried or None)
