@@ -32,9 +32,7 @@ def box_only_text(fruits: Sequence[Fruit]) -> str:
 def blind(s: "Session", image_id: int) -> bool:
     """Whether this tab is in a blind pass of the image: then nothing of others' work on it
     (their "no fruit", their comments, who labelled it, how many fruits) is sent to it."""
-    from .panels.review import blind_pending
-
-    return blind_pending(s, image_id)
+    return s.blind_pending(image_id)
 
 
 def author(s: "Session") -> str:

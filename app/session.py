@@ -21,7 +21,7 @@ from dfpe.errors import ConflictError, DfpeError, ImageError
 from dfpe.geometry import PoseResult, pose_of_fruits
 from dfpe.schema import Fruit
 
-from . import edits, framing, goto
+from . import actions, edits, framing, goto
 from .adjust import ViewAdjust
 from .overlay import DrawOptions, Overlay
 from .view import CameraState, screen_scale
@@ -70,6 +70,10 @@ class Session:
         self.threshold = 0.3
         #: Images each ranked walk ("uncertainty", "qc") has shown.
         self.ranked_seen: dict[str, set[int]] = {}
+        # the second pass (DESIGN §7): kept here so that panels read it instead of each other
+        self.review_mode = "off"  # "off" | "cross-verify" | "blind"
+        self.blind_images: set[int] = set()  # blind passes started in this tab, not yet submitted
+        self._review_view: Any = None  # the panel drawing the review overlay now
         # the view
         self._view_size: tuple[int, int] | None = None
         self.canvas = framing.CanvasSize()
@@ -203,6 +207,34 @@ class Session:
             time.sleep(0.02)
         return False
 
+    def run_action(self, name: str) -> None:
+        """Run one of :data:`app.actions.ACTIONS` (buttons and hotkeys alike)."""
+        actions.run_action(self, name)
+
+    # -- the second pass ----------------------------------------------------------------------
+    def blind_pending(self, image_id: int) -> bool:
+        """Whether this tab started a blind pass of the image and has not submitted it: until
+        then nothing of anyone else's work on it is sent to this tab."""
+        return self.review_mode == "blind" or image_id in self.blind_images
+
+    def claim_review_view(self, panel: Any) -> None:
+        """One review view at a time: ``panel`` takes the review overlay, and the panel that
+        held it is told to let go (``release_review_view``)."""
+        previous, self._review_view = self._review_view, panel
+        if previous is not None and previous is not panel:
+            previous.release_review_view()
+
+    def drop_review_view(self, panel: Any) -> None:
+        """``panel`` no longer draws the review overlay."""
+        if self._review_view is panel:
+            self._review_view = None
+
+    def request_review(self, mode: str, whose: str | None = None) -> None:
+        """Switch this tab's review mode from any panel (the review panel answers; a refusal
+        reaches the user)."""
+        for p in self.panels:
+            p.on_review_request(mode, whose)
+
     # -- identity ---------------------------------------------------------------------------
     def set_annotator(self, name: str, remember: bool = True) -> None:
         name = (name or "").strip()
@@ -326,9 +358,7 @@ class Session:
         blind = (lambda _i: False)
         if kind == "qc":  # checking others' labels is review work, and a blind pass sees none of them
             self.require_role("reviewer", "checking labels")
-            from app.panels.review import blind_pending
-
-            blind = (lambda i: blind_pending(self, i))
+            blind = self.blind_pending
         seen = self.ranked_seen.setdefault(kind, set())
         offset = 0
         while rows := self.project.image_scores(kind, name, limit=50, offset=offset, state=state):

@@ -31,10 +31,8 @@ class Panel:
 
     def group(self, label: str, actions: dict[str, str]) -> Any:
         """A row of buttons (``{button text: action name}``) running ``app.actions`` entries."""
-        from app.actions import run_action
-
         g = self.gui.add_button_group(label, tuple(actions))
-        g.on_click(self.s.handler(lambda e: run_action(self.s, actions[g.value]), user_only=False))
+        g.on_click(self.s.handler(lambda e: self.s.run_action(actions[g.value]), user_only=False))
         return g
 
     # Hooks, all run on the client's worker.
@@ -46,3 +44,11 @@ class Panel:
     def on_model(self) -> None: ...
     def on_training(self) -> None: ...
     def on_close(self) -> None: ...
+    def on_review_mode(self) -> None:
+        """The tab's review mode (``session.review_mode``) changed."""
+
+    def on_review_request(self, mode: str, whose: str | None) -> None:
+        """Another panel asks for review mode ``mode`` (``whose``: the annotator to cross-verify)."""
+
+    def release_review_view(self) -> None:
+        """Another panel took the review overlay (``session.claim_review_view``): stop drawing it."""

@@ -75,9 +75,7 @@ class DisputesPanel(Panel):
         """Why this client may not see the queue now (None: it may)."""
         if not self.s.may("reviewer"):
             return "_Disputes are settled by reviewers._"
-        from app.panels.review import ReviewPanel
-
-        if any(isinstance(p, ReviewPanel) and p.mode == "blind" for p in getattr(self.s, "panels", ())):
+        if self.s.review_mode == "blind":
             return "_Hidden during your blind second pass: submit it (or leave blind mode) first._"
         return None
 
@@ -130,17 +128,11 @@ class DisputesPanel(Panel):
         if self._locked() is not None:
             raise PermissionError("the dispute queue is hidden during a blind second pass; submit it first")
         d = s.project.dispute(dispute_id)
-        from app.panels.review import blind_pending
-
-        if blind_pending(s, d.image_id):
+        if s.blind_pending(d.image_id):
             raise PermissionError("submit your blind pass of this image before looking at its disputes")
         if d.status != "open":
             raise ValueError(f"dispute {dispute_id} is already {d.status}")
-        from app.panels.review import ReviewPanel
-
-        for p in s.panels:  # one review view at a time
-            if isinstance(p, ReviewPanel) and p.mode == "cross-verify":
-                p.set_mode("off")
+        s.claim_review_view(self)  # one review view at a time: cross-verification here stops
         self.current = d
         if not self.active:
             self.active = True
@@ -221,8 +213,14 @@ class DisputesPanel(Panel):
         self.resolve_edit.visible = False
         self.open_next()
 
+    def release_review_view(self) -> None:
+        """Cross-verification started in this tab: the dispute view closes."""
+        if self.active:
+            self.deactivate()
+
     def deactivate(self) -> None:
         s = self.s
+        s.drop_review_view(self)
         self.active = False
         self.current = None
         clear(s, ROOT)

@@ -17,12 +17,7 @@ ROOT = "/review/peek"
 
 def _blind_here(s) -> bool:  # noqa: ANN001 - app.session.Session
     """A blind pass of this image is under way in this tab: others' work stays hidden."""
-    from app.panels import review
-
-    pending = getattr(review, "blind_pending", None)  # main's rule, where it exists
-    if pending is not None and s.image is not None:
-        return bool(pending(s, s.image.id))
-    return any(isinstance(p, review.ReviewPanel) and p.mode == "blind" for p in s.panels)
+    return s.image is not None and s.blind_pending(s.image.id)
 
 
 def _may_review(s) -> bool:  # noqa: ANN001
@@ -78,6 +73,7 @@ class OthersPanel(Panel):
             self.cross_b.label = f"Cross-verify {self.others[0][0]}"
 
     on_identity = on_image
+    on_review_mode = on_image
 
     def toggle_view(self) -> None:
         if self.viewing is not None:
@@ -104,18 +100,11 @@ class OthersPanel(Panel):
                 self.view_b.label = f"View {self.others[0][0]}'s labels"
 
     def cross_verify(self) -> None:
-        from app.panels.review import ReviewPanel
-
         if not self.others:
             return
         self._stop_view()
         name = self.others[0][0]
-        for p in self.s.panels:
-            if isinstance(p, ReviewPanel):
-                p.set_mode("cross-verify")
-                if name in p.whose.options:
-                    p.whose.value = name
-                    p._load_target()
+        self.s.request_review("cross-verify", name)
         self.s.notify("Cross-verifying", f"{name}'s fruits, one at a time: see the Second pass panel below.")
 
 

@@ -12,7 +12,6 @@ import threading
 import time
 from collections.abc import Callable
 
-from app.actions import run_action
 from app.model_runner import ModelUnavailable
 from app.panels.base import Panel
 
@@ -63,9 +62,9 @@ class PreannotatePanel(Panel):
         self.threshold.on_update(s.handler(self._threshold))
         self.pick = self.gui.add_dropdown("Proposal", ("none",), initial_value="none")
         self.pick.on_update(s.handler(self._pick))
-        self.button("Accept proposal (Enter)", lambda: run_action(s, "accept"))
-        self.button("Accept all ≥ threshold (K)", lambda: run_action(s, "accept_all"))
-        self.button("Reject proposals (X)", lambda: run_action(s, "reject_all"))
+        self.button("Accept proposal (Enter)", lambda: s.run_action("accept"))
+        self.button("Accept all ≥ threshold (K)", lambda: s.run_action("accept_all"))
+        self.button("Reject proposals (X)", lambda: s.run_action("reject_all"))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         #: The last ranking pass's counts (or its error), for whoever asks.

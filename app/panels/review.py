@@ -16,20 +16,22 @@ MODES = {"Off": "off", "Cross-verify": "cross-verify", "Blind": "blind"}
 ROOT = "/review/cross"
 
 
-def blind_pending(s, image_id: int) -> bool:  # noqa: ANN001 - app.session.Session
-    """Whether this client started a blind pass of the image and has not submitted it: until
-    then nothing of anyone else's work on it is sent to this client."""
-    return any(isinstance(p, ReviewPanel) and (p.mode == "blind" or image_id in p.blind_images) for p in getattr(s, "panels", ()))
-
-
 class ReviewPanel(Panel):
     title = "Second pass"
     order = 62
     expand = False
 
+    @property
+    def mode(self) -> str:
+        """The tab's review mode (the session's: other panels read it there)."""
+        return self.s.review_mode
+
+    @property
+    def blind_images(self) -> set[int]:
+        """Blind passes started in this tab, not yet submitted (the session's)."""
+        return self.s.blind_images
+
     def build(self) -> None:
-        self.mode = "off"
-        self.blind_images: set[int] = set()  # blind passes started here, not yet submitted
         self.rev = None  # the revision under review
         self.k: int | None = None  # its fruit being looked at; None: a missed fruit being drawn
         self.mode_bg = self.gui.add_button_group("Review mode", tuple(MODES))
@@ -60,25 +62,31 @@ class ReviewPanel(Panel):
                 raise PermissionError(why)
         if mode == "blind" and s.image is not None:
             self.blind_images.add(s.image.id)
-        self.mode = mode
+        s.review_mode = mode
         cross = mode == "cross-verify"
         for h in (self.whose, self.prev_b, self.next_b, self.agree_b, self.comment, self.dispute_b):
             h.visible = cross
         self.editor.set_visible(cross)
         self.submit_b.visible = mode == "blind"
         if cross:
-            from app.panels.disputes import DisputesPanel
-
-            for p in self.s.panels:  # one review view at a time
-                if isinstance(p, DisputesPanel) and p.active:
-                    p.deactivate()
-            self.s.interaction.set_tool("edit")
+            s.claim_review_view(self)  # one review view at a time: a dispute open here closes
+            s.interaction.set_tool("edit")
         else:
-            clear(self.s, ROOT)
+            s.drop_review_view(self)
+            clear(s, ROOT)
         self.on_image()
-        for p in self.s.panels:  # "Labelled by" hides others' work during a blind pass
-            if type(p).__name__ == "OthersPanel":
-                p.on_image()
+        s.emit("on_review_mode")  # e.g. "Labelled by" hides others' work during a blind pass
+
+    def release_review_view(self) -> None:
+        """A dispute was opened in this tab: cross-verification stops."""
+        if self.mode == "cross-verify":
+            self.set_mode("off")
+
+    def on_review_request(self, mode: str, whose: str | None) -> None:
+        self.set_mode(mode)
+        if whose is not None and whose in self.whose.options:
+            self.whose.value = whose
+            self._load_target()
 
     def _show_mode(self) -> None:
         label = next(k for k, v in MODES.items() if v == self.mode)

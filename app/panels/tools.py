@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from app.actions import run_action
 from app.panels.base import Panel
 
 TOOL_LABELS = {"box": "Box", "stem": "Stem", "navel": "Navel", "edit": "Select"}
@@ -23,7 +22,7 @@ class ToolsPanel(Panel):
         self.detail = self.gui.add_markdown("")
         for text, name in (("Front/back (F)", "flip"), ("Stem visible/occluded (1)", "stem_vis"),
                            ("Navel visible/occluded (2)", "navel_vis")):
-            self.button(text, lambda n=name: run_action(s, n))
+            self.button(text, lambda n=name: s.run_action(n))
         self.group("Fruits", {"Delete (Del)": "delete", "Copy previous (R)": "copy_prev"})
         self.group("History", {"Undo (Ctrl+Z)": "undo", "Redo (Ctrl+Y)": "redo"})
         self.pose_all = self.gui.add_checkbox("Pose for all fruits (P)", initial_value=False)
