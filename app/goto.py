@@ -13,22 +13,27 @@ import hashlib
 import logging
 from typing import Any
 
+from .image_list import StoreList
+
 log = logging.getLogger("dfpe.app")
 
 
-def resolve_jump(project: Any, text: str, filter: str, annotator: str | None) -> Any:
-    """The image a "Jump to" text means; ValueError saying what was looked for."""
+def resolve_jump(project: Any, text: str, filter: str, annotator: str | None, walk: Any = None) -> Any:
+    """The image a "Jump to" text means; ValueError saying what was looked for. ``walk``: the
+    list positions count in (app.image_list; default the store's ``filter``)."""
     text = (text or "").strip()
     if not text:
         raise ValueError("type a position (12, #12) or part of a file name")
-    count = project.image_count(filter, annotator)
+    if walk is None:
+        walk = StoreList(project, filter, annotator)
+    count = walk.count()
     as_index = text[1:] if text.startswith("#") else text
     if as_index.isdigit() and (text.startswith("#") or (not text.startswith("0") and 1 <= int(text) <= count)):
         k = int(as_index)
-        rows = project.page(filter, annotator, offset=max(k - 1, 0), limit=1) if k >= 1 else []
-        if not rows:
+        row = walk.at(k - 1) if k >= 1 else None
+        if row is None:
             raise ValueError(f"no image #{k} in filter '{filter}' ({count} images)")
-        return rows[0]
+        return row
     rows = project.find(text, limit=50)
     if not rows:
         raise ValueError(f"no image whose name contains {text!r}")

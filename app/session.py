@@ -20,8 +20,10 @@ from pydantic import ValidationError
 from dfpe.errors import ConflictError, DfpeError, ImageError
 from dfpe.geometry import PoseResult, pose_of_fruits
 from dfpe.schema import Fruit
+from dfpe.store.models import QC_ABOVE
 
 from . import actions, edits, framing, goto
+from .image_list import QC_FILTER, image_list
 from .adjust import ViewAdjust
 from .overlay import DrawOptions, Overlay
 from .view import CameraState, screen_scale
@@ -174,7 +176,7 @@ class Session:
         self.wait_camera()
         self._resuming = True  # until the browser says where it was, showing an image must not overwrite that
         threading.Thread(target=self._resume, name=f"resume{self.client.client_id}", daemon=True).start()
-        self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
+        self.show(self.listing().neighbour(None, 1))
         # what the answer is compared with (read on the worker, after this method: no race
         # with a tab that answers before the first image is up)
         self._first_shown = (self.image, self._shows)
@@ -288,11 +290,12 @@ class Session:
             self.fruits, self.head_id, self.pose, self.proposals = [], None, None, []
             self.overlay.clear_image()
             self.overlay.clear()
-            self.index, self.count = None, self.project.image_count(self.filter, self.annotator)
+            self.index, self.count = None, self.listing().count()
             self.emit("on_image")
             return
-        self.count = self.project.image_count(self.filter, self.annotator)
-        self.index = index if index is not None else self.project.index_of(row.id, self.filter, self.annotator)
+        walk = self.listing()
+        self.count = walk.count()
+        self.index = index if index is not None else walk.index_of(row.id)
         try:
             rgb = self.app.images.get(row.abs_path)
             if rgb.shape[0] <= 0:
@@ -311,24 +314,27 @@ class Session:
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
         if not getattr(self, "_resuming", False):
             goto.remember(self.client, self.project, self.annotator, row)
-        nxt = self.project.neighbour(row.id, 1, self.filter, self.annotator)
+        nxt = walk.neighbour(row.id, 1)
         self.app.images.prefetch(None if nxt is None else nxt.abs_path)
 
     def step(self, step: int) -> None:
+        walk = self.listing()
         if self.image is None:
-            self.show(self.project.neighbour(None, 1, self.filter, self.annotator))
+            self.show(walk.neighbour(None, 1))
+            self._say_if_unranked()
             return
         if self._hold_leaving():
             return
-        row = self.project.neighbour(self.image.id, step, self.filter, self.annotator)
+        row = walk.neighbour(self.image.id, step)
         if row is None:
-            self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
+            if not self._say_if_unranked():
+                self.notify("End of the list", f"No {'next' if step > 0 else 'previous'} image in filter '{self.filter}'.")
             return
         # Carry the position: the neighbour before is one back; the one after is one on, unless
         # the current image has just left the filter (then the next one took its place).
         index = None
         if self.index is not None:
-            here = self.project.contains(self.image.id, self.filter, self.annotator)
+            here = walk.contains(self.image.id)
             index = self.index - 1 if step < 0 else self.index + (1 if here else 0)
         self.show(row, index=index)
 
@@ -352,16 +358,18 @@ class Session:
     def next_ranked(self, kind: str) -> None:
         """The next image of a model pass's ranking ("uncertainty": the most doubtful image
         still unlabelled; "qc": the labels the model disagrees with most), skipping those
-        this walk has shown."""
+        this walk has shown. QC lists only labels the model disagrees with (above QC_ABOVE),
+        as the navigation's QC filter does."""
         name = self.app.model.name
         state = "unlabelled" if kind == "uncertainty" else None
+        above = QC_ABOVE if kind == "qc" else None
         blind = (lambda _i: False)
         if kind == "qc":  # checking others' labels is review work, and a blind pass sees none of them
             self.require_role("reviewer", "checking labels")
             blind = self.blind_pending
         seen = self.ranked_seen.setdefault(kind, set())
         offset = 0
-        while rows := self.project.image_scores(kind, name, limit=50, offset=offset, state=state):
+        while rows := self.project.image_scores(kind, name, limit=50, offset=offset, state=state, above=above):
             for r in rows:
                 if r.image_id not in seen and (self.image is None or r.image_id != self.image.id) and not blind(r.image_id):
                     seen.add(r.image_id)
@@ -373,6 +381,8 @@ class Session:
             offset += len(rows)
         if not self.project.image_scores(kind, name, limit=1):
             self.notify("No ranking yet", f"Press “Rank images” in Pre-annotate: model {name} has not ranked this project.")
+        elif kind == "qc" and not self.project.image_scores(kind, name, limit=1, above=above):
+            self.notify("Nothing to check", f"Model {name} agrees with every ranked label.")
         else:
             seen.clear()
             self.notify("End of the ranking", "Every ranked image has been shown; the walk starts again.")
@@ -381,17 +391,45 @@ class Session:
         text = (text or "").strip()
         if not text or self._hold_leaving():
             return
-        self.show(goto.resolve_jump(self.project, text, self.filter, self.annotator))
+        self.show(goto.resolve_jump(self.project, text, self.filter, self.annotator, walk=self.listing()))
+
+    def listing(self) -> Any:
+        """The list Prev/Next walk now (app.image_list): the filter's, or the QC ranking."""
+        return image_list(self)
 
     def set_filter(self, name: str) -> None:
+        if name == QC_FILTER:  # the Q walk as a list: checking others' labels is review work
+            self.require_role("reviewer", "the label-QC filter")
         self.filter = name
         current = self.image
-        self.count = self.project.image_count(self.filter, self.annotator)
-        if current is not None and self.project.index_of(current.id, name, self.annotator) is not None:
-            self.index = self.project.index_of(current.id, name, self.annotator)
+        walk = self.listing()
+        self.count = walk.count()
+        here = walk.index_of(current.id) if current is not None else None
+        if here is not None:
+            self.index = here
             self.emit("on_image")
             return
-        self.show(self.project.neighbour(None, 1, name, self.annotator))
+        self.show(walk.neighbour(None, 1))
+        self._say_if_unranked()
+
+    def qc_note(self) -> str | None:
+        """Why the QC filter is empty, when it is and there is a reason to give (else None)."""
+        if self.filter != QC_FILTER or self.count:
+            return None
+        walk = self.listing()
+        name = self.app.model.name
+        if getattr(walk, "hidden", False):
+            return "Label QC is hidden during your blind second pass: submit it (or leave blind mode) first."
+        if not walk.ranked():
+            return (f"No ranking yet: model {name} has not ranked this project. Press “Rank images” in "
+                    "Pre-annotate, then this filter lists the labels it disagrees with, most first.")
+        return f"Model {name} agrees with every ranked label: nothing to check (rank again after new labels)."
+
+    def _say_if_unranked(self) -> bool:
+        note = self.qc_note()
+        if note is not None:
+            self.notify("Label QC: nothing to walk", note, seconds=8.0)
+        return note is not None
 
     # -- the view ---------------------------------------------------------------------------
     def camera(self) -> CameraState:

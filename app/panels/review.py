@@ -26,6 +26,10 @@ class ReviewPanel(Panel):
         """The tab's review mode (the session's: other panels read it there)."""
         return self.s.review_mode
 
+    @mode.setter
+    def mode(self, mode: str) -> None:
+        self.s.review_mode = mode
+
     @property
     def blind_images(self) -> set[int]:
         """Blind passes started in this tab, not yet submitted (the session's)."""

@@ -152,6 +152,12 @@ class ModelRow:
     info: dict[str, Any]
 
 
+#: Label QC lists a labelled image whose disagreement score is above this. Each disagreement
+#: weighs at least 0.3 (dfpe.model.uncertainty: a confident model's score times its
+#: confidence) and full agreement scores 0, so above 0 is "the model disagrees somewhere".
+QC_ABOVE = 0.0
+
+
 @dataclass(frozen=True)
 class ImageScore:
     """One image's score from a model's background pass ("uncertainty" or "qc")."""

@@ -13,7 +13,7 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -117,20 +117,85 @@ class ModelsMixin(StoreBase):
         return len(rows)
 
     def image_scores(self, kind: str, model_name: str, limit: int = 100, offset: int = 0,
-                     state: str | None = None) -> list[ImageScore]:
-        """Highest score first; ``state`` keeps images in that state now (e.g. still unlabelled)."""
+                     state: str | None = None, above: float | None = None,
+                     exclude: Collection[int] = ()) -> list[ImageScore]:
+        """Highest score first; ``state`` keeps images in that state now (e.g. still unlabelled),
+        ``above`` those scoring more than it, ``exclude`` leaves those images out."""
         join, args = "", [kind, model_name]
         if state is not None:
             join = " JOIN images i ON i.id = s.image_id AND i.state = ?"
             args = [state, *args]
+        where, wargs = _ranked_where(above, exclude)
         rows = self.db.conn.execute(
-            f"SELECT s.image_id, s.score, s.detail FROM image_scores s{join} WHERE s.kind = ? AND s.model_name = ? "
+            f"SELECT s.image_id, s.score, s.detail FROM image_scores s{join} WHERE s.kind = ? AND s.model_name = ?{where} "
             "ORDER BY s.score DESC, s.image_id LIMIT ? OFFSET ?",
-            [*args, int(limit), int(offset)],
+            [*args, *wargs, int(limit), int(offset)],
         ).fetchall()
         return [ImageScore(i, s, json.loads(d) if d else {}) for i, s, d in rows]
+
+    # A ranking as a list to step through (the app's "QC" filter): highest score first, ties
+    # by image id; the same ``above`` / ``exclude`` as image_scores; keyset queries on the
+    # image_scores_rank index, so a step costs the same deep in a long ranking.
+    def ranked_count(self, kind: str, model_name: str, above: float | None = None, exclude: Collection[int] = ()) -> int:
+        where, wargs = _ranked_where(above, exclude)
+        return self.db.conn.execute(
+            f"SELECT count(*) FROM image_scores s WHERE s.kind = ? AND s.model_name = ?{where}",
+            [kind, model_name, *wargs]).fetchone()[0]
+
+    def _ranked_score(self, kind: str, model_name: str, image_id: int, above: float | None,
+                      exclude: Collection[int]) -> float | None:
+        """The image's score if it is in the list, else None."""
+        where, wargs = _ranked_where(above, exclude)
+        row = self.db.conn.execute(
+            f"SELECT s.score FROM image_scores s WHERE s.kind = ? AND s.model_name = ? AND s.image_id = ?{where}",
+            [kind, model_name, int(image_id), *wargs]).fetchone()
+        return None if row is None else float(row[0])
+
+    def ranked_neighbour(self, kind: str, model_name: str, image_id: int | None, step: int = 1,
+                         above: float | None = None, exclude: Collection[int] = ()) -> int | None:
+        """The image id ``step`` places after (before, for step < 0) ``image_id`` in the ranking;
+        an image not in the list (or None) starts from the top (the bottom for step < 0).
+        None past the end."""
+        where, wargs = _ranked_where(above, exclude)
+        score = None if image_id is None else self._ranked_score(kind, model_name, image_id, above, exclude)
+        if score is None:
+            cmp, cargs = "", []
+        elif step > 0:
+            cmp, cargs = " AND (s.score < ? OR (s.score = ? AND s.image_id > ?))", [score, score, int(image_id)]
+        else:
+            cmp, cargs = " AND (s.score > ? OR (s.score = ? AND s.image_id < ?))", [score, score, int(image_id)]
+        order = "s.score DESC, s.image_id ASC" if step > 0 else "s.score ASC, s.image_id DESC"
+        row = self.db.conn.execute(
+            f"SELECT s.image_id FROM image_scores s WHERE s.kind = ? AND s.model_name = ?{where}{cmp} "
+            f"ORDER BY {order} LIMIT 1 OFFSET ?",
+            [kind, model_name, *wargs, *cargs, max(1, abs(int(step))) - 1]).fetchone()
+        return None if row is None else int(row[0])
+
+    def ranked_index(self, kind: str, model_name: str, image_id: int, above: float | None = None,
+                     exclude: Collection[int] = ()) -> int | None:
+        """The image's 0-based position in the ranking, None if it is not in it."""
+        score = self._ranked_score(kind, model_name, image_id, above, exclude)
+        if score is None:
+            return None
+        where, wargs = _ranked_where(above, exclude)
+        return self.db.conn.execute(
+            f"SELECT count(*) FROM image_scores s WHERE s.kind = ? AND s.model_name = ?{where} "
+            "AND (s.score > ? OR (s.score = ? AND s.image_id < ?))",
+            [kind, model_name, *wargs, score, score, int(image_id)]).fetchone()[0]
 
     def scored_image_ids(self, kind: str, model_name: str) -> set[int]:
         rows = self.db.conn.execute("SELECT image_id FROM image_scores WHERE kind = ? AND model_name = ?",
                                     (kind, model_name)).fetchall()
         return {r[0] for r in rows}
+
+
+def _ranked_where(above: float | None, exclude: Collection[int]) -> tuple[str, list[Any]]:
+    """The ``AND …`` that keeps scores above ``above`` and drops the ``exclude`` images."""
+    sql, args = "", []
+    if above is not None:
+        sql, args = " AND s.score > ?", [float(above)]
+    ids = sorted({int(i) for i in exclude})
+    if ids:
+        sql += f" AND s.image_id NOT IN ({', '.join('?' * len(ids))})"
+        args += ids
+    return sql, args
