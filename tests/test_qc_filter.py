@@ -18,6 +18,12 @@ from .raw_client import RawClient, login_cookie, numbers_and_text
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
+    import importlib
+
+    from app.panels import PANEL_MODULES
+
+    for name in PANEL_MODULES:  # imported once here: a first connection on a busy machine is then quick
+        importlib.import_module(name)
     a = AppUnderTest(make_project(tmp_path_factory.mktemp("qc") / "proj"),
                      users={"ann": "annotator", "rex": "reviewer"})
     yield a
