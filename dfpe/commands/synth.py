@@ -66,12 +66,15 @@ def synth(
 
 def synth_sample(
     out: Annotated[Path, typer.Argument(help="Folder to (re)create, e.g. sample_data.")] = Path("sample_data"),
-    seed: Annotated[int, typer.Option("--seed", "-s")] = 7,
+    seed: Annotated[int, typer.Option("--seed", "-s", help="The shipped sample's is 7 (another seed may not fit all of bob's planned disagreements).")] = 7,
+    renderer: Annotated[str, typer.Option(help="'v2' (the default: the shipped sample_data) or 'v1' (with --seed 7, the earlier sample byte for byte).")] = "v2",
 ) -> None:
     """Make the ready sample project: images, alice's and bob's LabelMe labels, ground truth."""
     from dfpe.synth.sample import make_sample_project
 
-    report = make_sample_project(out, seed=seed)
+    if renderer not in ("v1", "v2"):
+        raise typer.BadParameter(f"{renderer!r} is not 'v1' or 'v2'", param_hint="--renderer")
+    report = make_sample_project(out, seed=seed, renderer=renderer)
     print(report, file=sys.stderr)
 
 

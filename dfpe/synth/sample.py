@@ -12,7 +12,8 @@ Alice's labels are the ground-truth labels. Bob's second pass covers a few of he
 with the small noise of a second person (σ 0.7 px) and a handful of real disagreements,
 chosen where they happen in practice: occluded keypoints above all, one front/back swap and
 one missed fruit. A few images are left unlabelled. Usage:
-``dfpe synth-sample sample_data --seed 7`` (or ``python -m dfpe.synth.sample sample_data``).
+``dfpe synth-sample sample_data`` (renderer v2, seed 7; or ``python -m dfpe.synth.sample
+sample_data``). ``--renderer v1`` remakes the earlier sample byte for byte.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ N_UNLABELLED = 4
 N_BOB = 8
 JPEG_QUALITY = 85
 BOB_SIGMA_PX = 0.7
+#: The seed the shipped sample is made with, for either renderer: every planned
+#: disagreement finds a fruit it fits under it (another seed may not, and says so).
+SEED = 7
 
 
 @dataclass
@@ -127,9 +131,33 @@ def _bob_pass(samples: list[SynthSample], rng: np.random.Generator) -> tuple[dic
     return out, notes
 
 
-def _readme(samples: list[SynthSample], alice: list[str], bob: dict[str, Annotation], notes: list[Disagreement], seed: int, unlabelled: list[str]) -> str:
+def _readme(
+    samples: list[SynthSample], alice: list[str], bob: dict[str, Annotation], notes: list[Disagreement], seed: int, unlabelled: list[str],
+    renderer: str = "v1",
+) -> str:
     big = sum(1 for s in samples if s.image.shape[1] == 1920)
     n_fruits = sum(len(s.annotation.fruits) for s in samples)
+    if renderer == "v1":  # v1's README stays what it always was, byte for byte
+        command = f"dfpe synth-sample sample_data --seed {seed}"
+        truth_lines = [
+            "- `truth/`: per image the true 3D pose of every fruit (axis, roll, yaw, m, semi-axes,",
+            "  visibility, occlusion; fruits > 50 % occluded are recorded as ignored and not labelled).",
+        ]
+        rendered = "orthographic camera"
+    else:
+        command = f"dfpe synth-sample sample_data --renderer {renderer} --seed {seed}"
+        stages = sorted({st for s in samples for st in (s.truth.label_stages or [])})
+        n_all = sum(len(s.truth.fruits) for s in samples)
+        n_unlab = sum(1 for s in samples for f in s.truth.fruits if f.unlabelled_reason)
+        truth_lines = [
+            "- `truth/`: per image the true 3D pose of every fruit (axis, roll, yaw, m, semi-axes,",
+            "  visibility, occlusion; fruits > 50 % occluded are recorded as ignored and not labelled),",
+            "  each fruit's ripeness stage, its box with the bracts (the label's) and its body-only box.",
+            f"- Renderer {renderer}: {n_all} fruits are drawn, of every ripeness stage; only the mature ones",
+            f"  ({', '.join(stages)}: the paper's convention) are labelled, so {n_unlab} unripe or turning fruits",
+            "  are in the images without a label, as a labeller following that convention leaves them.",
+        ]
+        rendered = f"orthographic camera, renderer {renderer}"
     lines = [
         "# sample_data — a small ready DFPE project",
         "",
@@ -137,20 +165,19 @@ def _readme(samples: list[SynthSample], alice: list[str], bob: dict[str, Annotat
         "data set), laid out as a project the app opens as it is. Made by one command:",
         "",
         "```bash",
-        f"dfpe synth-sample sample_data --seed {seed}",
+        command,
         "```",
         "",
         "It is deterministic: rerunning it rewrites the same labels and truth files.",
         "",
         f"- `images/`: {len(samples)} JPEGs (quality {JPEG_QUALITY}): {len(samples) - big} close-ups at 640×640, "
-        f"{big} field frames at 1920×1080; {n_fruits} labelled fruits, orthographic camera.",
+        f"{big} field frames at 1920×1080; {n_fruits} labelled fruits, {rendered}.",
         f"- `labels/alice/`: LabelMe 5.2.1 files for {len(alice)} images (`imagePath` "
         "`../../images/NAME.jpg`). Alice's labels are the renderer's ground-truth labels.",
         f"- `labels/bob/`: a second annotator's pass on {len(bob)} of alice's images: his points "
         f"carry a second person's noise (σ {BOB_SIGMA_PX} px) and the disagreements below.",
         f"- {len(unlabelled)} images are not labelled by anyone yet: " + ", ".join(f"`{u}`" for u in unlabelled) + ".",
-        "- `truth/`: per image the true 3D pose of every fruit (axis, roll, yaw, m, semi-axes,",
-        "  visibility, occlusion; fruits > 50 % occluded are recorded as ignored and not labelled).",
+        *truth_lines,
         "",
         "No database is committed: opening the folder as a project builds it from these files.",
         "",
@@ -176,12 +203,16 @@ def ambiguous(annotation: Annotation) -> bool:
     return False
 
 
-def make_sample_project(out: str | Path, seed: int = 7, progress: bool = True) -> str:
+def make_sample_project(out: str | Path, seed: int = SEED, progress: bool = True, renderer: str = "v2") -> str:
     """(Re)create the sample project in ``out``; returns a one-line summary."""
     from tqdm import tqdm
 
     from ..formats.labelme import write_labelme
+    from .render import RENDERERS
 
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer = {renderer!r} is not one of {RENDERERS}")
+    seed = int(seed)
     out = Path(out)
     samples: list[SynthSample] = []
     index = 0
@@ -189,7 +220,7 @@ def make_sample_project(out: str | Path, seed: int = 7, progress: bool = True) -
     while len(samples) < N_IMAGES:
         # Field frames interleaved with close-ups; every image shows at least one labelled fruit.
         large = len(samples) % 3 == 2 and sum(s.image.shape[1] == 1920 for s in samples) < N_LARGE
-        s = render_sample(seed, index, (1920, 1080) if large else (640, 640))
+        s = render_sample(seed, index, (1920, 1080) if large else (640, 640), renderer=renderer)
         index += 1
         if s.annotation.fruits and not ambiguous(s.annotation):
             samples.append(s)
@@ -214,7 +245,7 @@ def make_sample_project(out: str | Path, seed: int = 7, progress: bool = True) -
             write_labelme(tmp / "labels" / "alice" / f"{s.name}.json", ann, f"../../images/{s.name}.jpg")
         for name, ann in bob.items():
             write_labelme(tmp / "labels" / "bob" / f"{name}.json", ann, f"../../images/{name}.jpg")
-        atomic_write_text(tmp / "README.md", _readme(samples, [s.name for s in labelled], bob, notes, seed, unlabelled))
+        atomic_write_text(tmp / "README.md", _readme(samples, [s.name for s in labelled], bob, notes, seed, unlabelled, renderer))
         old = None
         if out.exists():
             old = out.with_name(f".{out.name}.old")
@@ -232,4 +263,4 @@ def make_sample_project(out: str | Path, seed: int = 7, progress: bool = True) -
 
 
 if __name__ == "__main__":
-    print(make_sample_project(sys.argv[1] if len(sys.argv) > 1 else "sample_data", int(sys.argv[2]) if len(sys.argv) > 2 else 7))
+    print(make_sample_project(sys.argv[1] if len(sys.argv) > 1 else "sample_data", int(sys.argv[2]) if len(sys.argv) > 2 else SEED))
