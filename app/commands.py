@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
         certfile: Path = typer.Option(None, "--certfile", help="TLS certificate (PEM) to serve https/wss."),
         keyfile: Path = typer.Option(None, "--keyfile", help="TLS private key (PEM), unless it is in --certfile."),
         origin: list[str] = typer.Option([], "--origin", help="Another exact origin allowed (a reverse proxy's https://name)."),
-        model: str = typer.Option("default", "--model", "-m", help="Pre-annotation model: 'default', a model registered in "
+        model: str = typer.Option("default", "--model", "-m", help="Pre-annotation model: 'default' (or 'default-v1': the shipped weights), a model registered in "
                                   "the project (dfpe models), a DFPE checkpoint, or an Ultralytics YOLO-pose .onnx/.pt."),
         device: str = typer.Option("cpu", "--device", help="Where the model runs: cpu or cuda."),
     ) -> None:

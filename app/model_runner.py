@@ -54,9 +54,9 @@ class ModelRunner:
 
     def choices(self) -> list[str]:
         """What the picker offers: the shipped weights, the command line's model, the project's models."""
-        from dfpe.model.io import BUILTIN_WEIGHTS
+        from dfpe.model.io import BUILTIN_ALIASES, BUILTIN_WEIGHTS
 
-        out = [name for name, path in BUILTIN_WEIGHTS.items() if path.exists()]
+        out = [name for name, path in BUILTIN_WEIGHTS.items() if path.exists() and name not in BUILTIN_ALIASES]
         if self.initial not in out:
             out.append(self.initial)
         if self.project is not None:

@@ -10,6 +10,7 @@ import pytest
 
 from dfpe.formats.labelme import read_labelme
 from dfpe.synth import read_truth
+from dfpe.synth.fruit_v2 import MATURE, STAGES
 from dfpe.synth.sample import make_sample_project
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,6 +86,23 @@ def test_alice_is_the_truth_and_bob_disagrees_where_planned() -> None:
     assert kinds.get("visibility", 0) >= 2 and kinds.get("moved", 0) >= 2
 
 
+def test_sample_data_is_rendered_with_v2_and_labels_the_mature_fruit(tmp_path: Path) -> None:
+    """v2 truth: every fruit's stage and body box; alice labels exactly the mature ones that
+    are not too occluded, and the unripe ones are in the images unlabelled."""
+    stages: dict[str, int] = {}
+    for path in sorted((SAMPLE / "truth").glob("*.json")):
+        truth = read_truth(path)
+        assert truth.renderer == "v2" and truth.label_stages == list(MATURE)
+        for f in truth.fruits:
+            assert f.ripeness in STAGES and f.body_box is not None and f.label_box is not None
+            bx, lb = f.body_box, f.label_box  # the labeller's box (bracts included) holds the body's
+            assert lb[0] <= bx[0] + 1e-6 and lb[1] <= bx[1] + 1e-6 and lb[2] >= bx[2] - 1e-6 and lb[3] >= bx[3] - 1e-6
+            labelled = f.label_index is not None
+            assert labelled == (f.ripeness in MATURE and not f.ignored), (path.name, f.index)
+            stages[f.ripeness] = stages.get(f.ripeness, 0) + 1
+    assert set(stages) >= {"unripe", "ripe"}, stages  # look-alikes to leave alone are in the sample
+
+
 def test_the_documented_command_makes_sample_data(tmp_path: Path) -> None:
     out = tmp_path / "sample_data"
     make_sample_project(out, seed=7, progress=False)
@@ -94,6 +112,31 @@ def test_the_documented_command_makes_sample_data(tmp_path: Path) -> None:
     for rel in made:
         assert (out / rel).read_bytes() == (SAMPLE / rel).read_bytes(), f"{rel} differs from a fresh run"
     assert (out / "README.md").read_text() == (SAMPLE / "README.md").read_text()
+
+
+#: sha256 of the labels, truth and README of the sample_data/ that renderer v1 made with
+#: seed 7 (shipped until sample_data moved to v2): ``--renderer v1 --seed 7`` must still
+#: remake them byte for byte. (The JPEGs were identical too when v2 replaced them; their
+#: bytes also depend on the JPEG encoder's build, so they are not pinned here.)
+V1_SAMPLE_SHA256 = Path(__file__).with_name("fixtures") / "sample_v1_seed7.sha256"
+
+
+def test_renderer_v1_remakes_the_earlier_sample_byte_for_byte(tmp_path: Path) -> None:
+    import hashlib
+
+    out = tmp_path / "v1"
+    make_sample_project(out, seed=7, progress=False, renderer="v1")
+    want = dict(line.split("  ./")[::-1] for line in V1_SAMPLE_SHA256.read_text().splitlines())
+    got = {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+           for p in sorted(out.rglob("*")) if p.is_file() and p.suffix != ".jpg"}
+    assert got == want
+    assert len(list((out / "images").glob("*.jpg"))) == 24
+
+
+def test_an_unknown_renderer_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="renderer = 'v3'"):
+        make_sample_project(tmp_path / "x", renderer="v3", progress=False)
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("seed", [7])

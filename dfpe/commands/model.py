@@ -15,7 +15,8 @@ if TYPE_CHECKING:
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 ModelArg = Annotated[str, typer.Argument(help=(
-    "'default' (the shipped weights), a model registered in the project (dfpe models), a DFPE checkpoint (.pt), "
+    "'default' (the shipped weights, trained on renderer v2; 'default-v1': the earlier ones, trained on v1), "
+    "a model registered in the project (dfpe models), a DFPE checkpoint (.pt), "
     "or an Ultralytics YOLO-pose model (.onnx; .pt with the ultralytics extra)."))]
 
 
@@ -48,7 +49,7 @@ def _inference_precision(value: str) -> InferencePrecision:
 
 
 def model_info(
-    model: Annotated[str, typer.Argument(help="A checkpoint, 'default', or 'new' (an untrained network).")] = "default",
+    model: Annotated[str, typer.Argument(help="A checkpoint, 'default', 'default-v1' (the shipped weights), or 'new' (an untrained network).")] = "default",
     size: Annotated[int, typer.Option(help="Square input size for FLOPs and latency.")] = 640,
     latency: Annotated[bool, typer.Option(help="Measure CPU latency (batch 1).")] = True,
     runs: Annotated[int, typer.Option(help="Timed forward passes.")] = 30,
@@ -68,6 +69,8 @@ def model_info(
         sys.stdout.write("\n")
         return
     print(f"model:       {out['model']}")
+    if "shipped" in out:
+        print(f"shipped:     {out['shipped']}")
     print(f"parameters:  {out['params']:,} ({out['params'] / 1e6:.3f} M; budget 2.65 M)")
     print(f"GFLOPs:      {out['gflops']:.3f} at {size}x{size} (FLOPs = 2 x MACs = {out['gmacs']:.3f} GMACs; budget 6.6)")
     if "refiner" in out:
@@ -105,7 +108,7 @@ def train(
     seed: Annotated[int, typer.Option(help="Everything random derives from it.")] = 0,
     workers: Annotated[int, typer.Option(help="Data-loader worker processes.")] = 1,
     device: Annotated[str | None, typer.Option(help="cpu or cuda (default: cuda when present).")] = None,
-    init: Annotated[str | None, typer.Option(help="Start from these weights ('default' to fine-tune the shipped ones).")] = None,
+    init: Annotated[str | None, typer.Option(help="Start from these weights ('default' to fine-tune the shipped ones, 'default-v1' the earlier v1-trained ones).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue OUT/last.pt where it stopped.")] = False,
     val_data: Annotated[list[Path] | None, typer.Option(help="Validation data (default: the val split of DATA).")] = None,
     val_images: Annotated[int, typer.Option(help="At most this many validation images per epoch.")] = 100,

@@ -66,7 +66,7 @@ def models(
 
 def rank(
     project: ProjectArg,
-    model: Annotated[str, typer.Option("--model", "-m", help="'default', a registered model, or a model file.")] = "default",
+    model: Annotated[str, typer.Option("--model", "-m", help="'default' (or 'default-v1': the shipped weights), a registered model, or a model file.")] = "default",
     top: Annotated[int, typer.Option(help="Show this many of each list.")] = 10,
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,

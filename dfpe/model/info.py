@@ -84,18 +84,21 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
     if threads:
         torch.set_num_threads(threads)
     refiner: PoleRefiner | None = None
+    shipped: str | None = None
     if model == "new":
         net, meta = FruitNet(), {}
     else:
-        from .io import load_model, load_refiner, resolve
+        from .io import BUILTIN_NOTES, BUILTIN_WEIGHTS, load_model, load_refiner, resolve
 
         net, meta = load_model(model)
         found = load_refiner(model)
         refiner = found[0] if found else None
+        shipped = BUILTIN_NOTES.get(resolve(model).name) if model in BUILTIN_WEIGHTS else None
         model = str(resolve(model))
     flops = count_flops(net, (size, size))
     out: dict[str, Any] = {
         "model": model,
+        **({"shipped": shipped} if shipped else {}),
         "params": count_params(net),
         "gflops": flops / 1e9,
         "gmacs": flops / 2e9,

@@ -17,16 +17,35 @@ if TYPE_CHECKING:
     from .refiner import PoleRefiner
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+#: Trained on renderer v2 (bracts, ripeness stages, camera effects; its refiner reads the
+#: body box) by scripts/train_orchard.
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.pt"
-#: Weights shipped in the package, by the name a MODEL reference gives them: ``default``
-#: (trained on renderer v1) and ``orchard`` (renderer v2: bracts, ripeness stages, camera
-#: effects; its refiner reads the body box). README "The shipped weights" compares them.
-BUILTIN_WEIGHTS = {"default": DEFAULT_WEIGHTS, "orchard": WEIGHTS_DIR / "orchard.pt"}
+#: The earlier default, trained on renderer v1's bract-less spheroids.
+V1_WEIGHTS = WEIGHTS_DIR / "default-v1.pt"
+#: Weights shipped in the package, by the name a MODEL reference gives them: ``default``,
+#: ``default-v1``, and ``orchard``, the name the v2 weights shipped under before they became
+#: the default (an alias, so earlier references keep working). README "The shipped weights".
+BUILTIN_WEIGHTS = {"default": DEFAULT_WEIGHTS, "default-v1": V1_WEIGHTS, "orchard": DEFAULT_WEIGHTS}
+#: Names that mean the same file as an earlier name: the app's picker leaves them out.
+BUILTIN_ALIASES = frozenset({"orchard"})
+#: What each shipped file is, for ``dfpe model-info``.
+BUILTIN_NOTES = {
+    DEFAULT_WEIGHTS.name: "the shipped default: trained on renderer v2 (bracts, every ripeness stage, mature ones "
+    "labelled, camera effects) by scripts/train_orchard; also known as 'orchard'",
+    V1_WEIGHTS.name: "the shipped 'default-v1': trained on renderer v1 (the default until sample_data moved to v2); "
+    "best on v1's bract-less renders",
+}
 FORMAT = "dfpe-fruitnet-1"
 
 
+def builtin_names() -> str:
+    """The shipped names, for messages: 'default', 'default-v1' or 'orchard'."""
+    names = [f"'{n}'" for n in BUILTIN_WEIGHTS]
+    return ", ".join(names[:-1]) + " or " + names[-1]
+
+
 def resolve(model: str | Path) -> Path:
-    """``default`` and ``orchard`` mean the shipped weights of that name."""
+    """A name of :data:`BUILTIN_WEIGHTS` means the shipped weights of that name."""
     if (path := BUILTIN_WEIGHTS.get(str(model))) is not None:
         if not path.exists():
             raise FormatError(path, f"the shipped {model!r} weights are missing from this installation")

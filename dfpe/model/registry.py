@@ -79,9 +79,10 @@ def kind_of_file(path: Path) -> str:
 
 
 def resolve_ref(ref: str | Path, project: Project | None = None) -> ModelRef:
-    """``default``, a registered name (when a project is given) or a file."""
+    """A shipped name (``default``, ``default-v1``, ``orchard``), a registered name (when a
+    project is given) or a file."""
     text = str(ref)
-    from .io import BUILTIN_WEIGHTS, resolve
+    from .io import BUILTIN_WEIGHTS, builtin_names, resolve
 
     if text in BUILTIN_WEIGHTS:
         return ModelRef(text, text, resolve(text), "dfpe")
@@ -90,7 +91,7 @@ def resolve_ref(ref: str | Path, project: Project | None = None) -> ModelRef:
     path = Path(text)
     if not path.exists():
         where = f" nor a model registered in {project.root} (dfpe models {project.root})" if project is not None else ""
-        raise FormatError(path, f"no such model: not 'default' or 'orchard', not a file{where}")
+        raise FormatError(path, f"no such model: not {builtin_names()} (the shipped weights), not a file{where}")
     return ModelRef(text, path.stem, path, kind_of_file(path))
 
 

@@ -23,8 +23,9 @@ from dfpe.store.models import ImageScore, ModelRow
 
 MODELS_DIR = "models"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-#: Names that mean something else wherever a model is asked for.
-RESERVED = {"default", "none"}
+#: Names that mean something else wherever a model is asked for: the shipped weights'
+#: (``dfpe.model.io.BUILTIN_WEIGHTS``, which a reference resolves first) and "none".
+RESERVED = {"default", "default-v1", "orchard", "none"}
 _COLS = "name, kind, path, sha256, source, created_at, created_by, info"
 
 
