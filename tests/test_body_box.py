@@ -142,19 +142,20 @@ def v2_mature(tmp_path_factory: pytest.TempPathFactory) -> list[Sample]:
     return [s for s, _ in load_samples(folder, progress=False) if len(s)]
 
 
-def test_the_shipped_orchard_weights_read_the_body_box(v2_mature: list[Sample]) -> None:
-    """``orchard`` (trained on renderer v2) resolves everywhere a MODEL does, carries a body
-    head, and on v2 renders finds the fruit with a pose box nearer the true body than its box."""
+def test_the_shipped_default_weights_read_the_body_box(v2_mature: list[Sample]) -> None:
+    """The default (trained on renderer v2; ``orchard``, its earlier name, still resolves)
+    carries a body head, and on v2 renders finds the fruit with a pose box nearer the true
+    body than its box."""
     v2 = v2_mature
     from dfpe.imageio import read_image
     from dfpe.model.predict import Predictor
     from dfpe.model.registry import resolve_ref
 
-    ref = resolve_ref("orchard")
-    assert ref.kind == "dfpe" and ref.path.name == "orchard.pt"
+    ref = resolve_ref("default")
+    assert ref.kind == "dfpe" and ref.path.name == "default.pt" and resolve_ref("orchard").path == ref.path
     found = load_refiner(ref.path)
     assert found is not None and found[0].config.body
-    p = Predictor("orchard", score_threshold=0.3)
+    p = Predictor("default", score_threshold=0.3)
     dets = p.predict([read_image(s.image) for s in v2])
     rep = evaluate_detections(v2, dets)
     assert rep["matched"]["recall"] >= 0.8, rep["matched"]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dfpe.errors import FormatError
-from dfpe.model.io import DEFAULT_WEIGHTS
+from dfpe.model.io import DEFAULT_WEIGHTS, V1_WEIGHTS
 from dfpe.model.registry import kind_of_file, load, resolve_ref
 from dfpe.store import ModelNameError, Project
 
@@ -36,7 +36,7 @@ def test_register_list_and_remove_keep_a_copy_and_refuse_bad_names(project, tmp_
     row = project.register_model("v1", DEFAULT_WEIGHTS, "dfpe", info={"note": "x"}, actor="alice")
     assert row.abs_path == project.root / "models" / "v1.pt" and row.abs_path.read_bytes() == DEFAULT_WEIGHTS.read_bytes()
     assert [m.name for m in project.models()] == ["v1"] and project.model("v1").info == {"note": "x"}
-    for bad in ("default", "none", "../x", "", "a b"):
+    for bad in ("default", "default-v1", "orchard", "none", "../x", "", "a b"):  # the shipped names too
         with pytest.raises(ModelNameError):
             project.register_model(bad, DEFAULT_WEIGHTS, "dfpe")
     with pytest.raises(ModelNameError, match="already registered"):
@@ -51,6 +51,8 @@ def test_register_list_and_remove_keep_a_copy_and_refuse_bad_names(project, tmp_
 
 def test_references_resolve_default_names_and_files_and_refuse_the_rest(project, tmp_path):
     assert resolve_ref("default").kind == "dfpe" and resolve_ref("default").path == DEFAULT_WEIGHTS
+    assert resolve_ref("orchard").path == DEFAULT_WEIGHTS  # the v2 weights' earlier name keeps working
+    assert resolve_ref("default-v1").path == V1_WEIGHTS and V1_WEIGHTS.read_bytes() != DEFAULT_WEIGHTS.read_bytes()
     project.register_model("mine", DEFAULT_WEIGHTS, "dfpe")
     ref = resolve_ref("mine", project)
     assert ref.name == "mine" and ref.path == project.root / "models" / "mine.pt"

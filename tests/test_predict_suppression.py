@@ -107,8 +107,8 @@ def test_empty_and_off() -> None:
 def closeup():
     from dfpe.synth import render_sample
 
-    # A representative close-up of a fresh seed: without the suppression the shipped
-    # weights put two more boxes on bracts of the fruit (3 at conf 0.3).
+    # A representative v1 close-up of a fresh seed: without the suppression the v1-trained
+    # shipped weights put two more boxes on bracts of the fruit (3 at conf 0.3).
     return render_sample(20261400, 3, (640, 640), "ortho", 60.0, "closeup")
 
 
@@ -118,7 +118,7 @@ def test_a_closeup_gives_one_box_at_the_default_confidence(closeup, precision: s
 
     truth = np.array([f.box for f in closeup.truth.fruits])
     assert len(truth) == 1
-    p = Predictor("default", device="cpu", precision=precision)
+    p = Predictor("default-v1", device="cpu", precision=precision)
     assert p.suppress == SuppressSettings()  # on by default
     full = p.predict([closeup.image])[0]
     p.suppress = None

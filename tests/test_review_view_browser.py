@@ -10,6 +10,7 @@ server's view of the camera gives.
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,23 @@ from .app_harness import ARTIFACTS, harness, wait_for
 from .test_app_browser import canvas_box, clear_notifications, field, open_as, to_page
 
 pytestmark = pytest.mark.browser
+SAMPLE = Path(__file__).resolve().parent.parent / "sample_data"
+
+
+def _both_labelled() -> str:
+    """The first image alice and bob both labelled with a visible stem and an occluded
+    keypoint in alice's labels (what the peek and cross-verify tests look at), by its number."""
+    from dfpe.formats.labelme import read_labelme
+
+    for path in sorted((SAMPLE / "labels" / "bob").glob("*.json")):
+        fruits = read_labelme(SAMPLE / "labels" / "alice" / path.name, roots=[SAMPLE]).annotation.fruits
+        kps = [kp for f in fruits for kp in (f.stem, f.navel) if kp is not None]
+        if any(f.stem is not None and f.stem.visible for f in fruits) and any(not kp.visible for kp in kps):
+            return path.stem.rsplit("_", 1)[-1]
+    raise AssertionError("sample_data: no image of bob's has a visible stem and an occluded keypoint")
+
+
+BOTH = _both_labelled() if (SAMPLE / "labels" / "bob").is_dir() else "000000"
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +101,7 @@ def test_a_labelled_image_says_who_labelled_it_and_shows_their_labels(env):
     page, s = open_as(env, "newbie")
     project = env["app"].app.project
     env["page"], env["s"] = page, s
-    go_to(page, s, "000005")
+    go_to(page, s, BOTH)
     alice = project.head(s.image.id, "alice")
     want = f"alice labelled this image ({len(alice.fruits)} fruits)"
     wait_for(lambda: want in page.locator("body").inner_text(), what=f"'{want}' on the page")
@@ -109,7 +127,7 @@ def test_a_blind_pass_sees_only_how_many_labelled_and_an_annotator_cannot_view(e
     """In a tab of its own (a blind pass stays blind until it is submitted, so the reviewer's
     main tab, which cross-verifies this image next, must not start one)."""
     page, s = open_as(env, "newbie")
-    go_to(page, s, "000005")
+    go_to(page, s, BOTH)
     rp = panel(s, "ReviewPanel")
     s.run(lambda: rp.set_mode("blind"))
     wait_for(lambda: "2 other annotators labelled this image (hidden: blind pass)" in page.locator("body").inner_text(),
@@ -124,7 +142,7 @@ def test_a_blind_pass_sees_only_how_many_labelled_and_an_annotator_cannot_view(e
     page.context.close()
     # an annotator (no reviewer role) is told who labelled it, but may not view or cross-verify
     page, a = open_as(env, "annie")
-    go_to(page, a, "000005")
+    go_to(page, a, BOTH)
     wait_for(lambda: "needs the reviewer role" in page.locator("body").inner_text(), what="the role note")
     assert "alice labelled this image" in page.locator("body").inner_text()
     assert not page.get_by_role("button", name="View alice's labels").is_visible()
@@ -188,7 +206,8 @@ def test_dispute_header_counts_and_the_dispute_is_framed_with_both_versions_apar
     open_ = project.disputes("open", limit=1000)
     occl_pos = sum(1 for d in open_ if d.cause == "occluded_keypoint_position")
     tier = sum(1 for d in open_ if d.priority >= 100)
-    assert occl_pos == 2 and tier > occl_pos  # sample_data's two moved occluded points, and more in the tier
+    moved = (SAMPLE / "README.md").read_text().count("_moved |")
+    assert occl_pos == moved > 0 and tier > occl_pos  # sample_data's moved occluded points, and more in the tier
     dp = panel(s, "DisputesPanel")
     s.run(dp.refresh_queue)
     s.worker.idle()

@@ -1,0 +1,58 @@
+"""Issue 14: the shipped weights load and predict on sample_data with the new renderer's look.
+
+The default weights (trained on renderer v2) on sample_data/ (rendered with v2): at the
+default confidence of 0.3 they find nearly every fruit alice labelled, at IoU ≥ 0.5, and
+propose few boxes beyond them (unlabelled unripe fruit, bracts, leaves are such boxes).
+Measured when sample_data moved to v2: 58 of 58 fruits found, 14 unmatched boxes on 20
+images (0.70 per image); the bars below leave a margin of six fruits and of about twice the
+unmatched boxes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfpe.formats.labelme import read_labelme
+from dfpe.imageio import read_image
+from dfpe.model.evaluate import match
+from dfpe.model.io import DEFAULT_WEIGHTS
+from dfpe.synth import read_truth
+
+SAMPLE = Path(__file__).resolve().parent.parent / "sample_data"
+MIN_RECALL = 0.9
+MAX_UNMATCHED_PER_IMAGE = 1.5
+
+
+@pytest.fixture(scope="module")
+def alice() -> list[tuple[str, np.ndarray]]:
+    files = sorted((SAMPLE / "labels" / "alice").glob("*.json"))
+    if not files:
+        pytest.fail("sample_data/labels/alice is empty: dfpe synth-sample sample_data")
+    out = []
+    for f in files:
+        ann = read_labelme(f, roots=[SAMPLE]).annotation
+        out.append((f.stem, np.array([x.box.as_tuple() for x in ann.fruits], np.float64).reshape(-1, 4)))
+    return out
+
+
+def test_sample_data_has_the_new_renderers_look(alice) -> None:
+    assert {read_truth(SAMPLE / "truth" / f"{name}.json").renderer for name, _ in alice} == {"v2"}
+
+
+def test_the_default_weights_find_alices_fruits_on_sample_data(alice) -> None:
+    from dfpe.model.predict import Predictor
+
+    assert DEFAULT_WEIGHTS.is_file()
+    p = Predictor("default", device="cpu", score_threshold=0.3)
+    found = total = unmatched = 0
+    for name, truth in alice:
+        det = p.predict([read_image(SAMPLE / "images" / f"{name}.jpg")])[0]
+        det = det.select(det.scores >= 0.3)
+        gi, _ = match(truth, det.boxes, min_iou=0.5)
+        found, total, unmatched = found + len(gi), total + len(truth), unmatched + len(det) - len(gi)
+    assert total == sum(len(t) for _, t in alice) and total > 0
+    assert found / total >= MIN_RECALL, f"{found} of {total} of alice's fruits found at IoU >= 0.5"
+    assert unmatched / len(alice) <= MAX_UNMATCHED_PER_IMAGE, f"{unmatched} boxes on no fruit of alice's in {len(alice)} images"
