@@ -53,6 +53,9 @@ def test_references_resolve_default_names_and_files_and_refuse_the_rest(project,
     assert resolve_ref("default").kind == "dfpe" and resolve_ref("default").path == DEFAULT_WEIGHTS
     assert resolve_ref("orchard").path == DEFAULT_WEIGHTS  # the v2 weights' earlier name keeps working
     assert resolve_ref("default-v1").path == V1_WEIGHTS and V1_WEIGHTS.read_bytes() != DEFAULT_WEIGHTS.read_bytes()
+    from app.model_runner import ModelRunner
+
+    assert ModelRunner("default").choices() == ["default", "default-v1"]  # the app's picker: no alias twice
     project.register_model("mine", DEFAULT_WEIGHTS, "dfpe")
     ref = resolve_ref("mine", project)
     assert ref.name == "mine" and ref.path == project.root / "models" / "mine.pt"

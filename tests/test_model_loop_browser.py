@@ -49,7 +49,8 @@ def test_pick_a_registered_model_and_a_broken_one_keeps_the_previous(env):
     app = env["app"].app
     pre = panel(s, "PreannotatePanel")
     open_folder(page, "Pre-annotate", "Run model on this image")
-    assert {"default", "copy", "broken"} <= set(pre.picker.options)
+    assert {"default", "default-v1", "copy", "broken"} <= set(pre.picker.options)
+    assert "orchard" not in pre.picker.options  # an alias of default, not a second entry
     choose(page, pre.picker, "copy")
     wait_for(lambda: app.model.model == "copy" and app.model.status() is None, timeout=60, what="model 'copy' in use")
     page.get_by_role("button", name="Run model on this image").click()

@@ -42,7 +42,9 @@ class TrainPanel(Panel):
 
     def _inits(self) -> list[str]:
         runner = self.s.app.model
-        out = ["default"]
+        from dfpe.model.io import BUILTIN_ALIASES, BUILTIN_WEIGHTS
+
+        out = [n for n, path in BUILTIN_WEIGHTS.items() if n not in BUILTIN_ALIASES and path.exists()] or ["default"]
         try:
             out += [m.name for m in self.s.project.models() if m.kind == "dfpe"]
         except Exception:  # noqa: BLE001
