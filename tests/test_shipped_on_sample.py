@@ -3,9 +3,10 @@
 The default weights (trained on renderer v2) on sample_data/ (rendered with v2): at the
 default confidence of 0.3 they find nearly every fruit alice labelled, at IoU ≥ 0.5, and
 propose few boxes beyond them (unlabelled unripe fruit, bracts, leaves are such boxes).
-Measured when sample_data moved to v2: 58 of 58 fruits found, 14 unmatched boxes on 20
-images (0.70 per image); the bars below leave a margin of six fruits and of about twice the
-unmatched boxes.
+Measured on all 20 of alice's images when sample_data moved to v2: 58 of 58 fruits found,
+14 boxes on no fruit of hers (0.70 per image). The test predicts her close-ups and her
+first field frame (a 1920×1080 frame costs the pyramid about nine close-ups) and holds
+them to bars with a margin: ≥ 90 % found, ≤ 1.5 unmatched boxes per image.
 """
 
 from __future__ import annotations
@@ -42,17 +43,22 @@ def test_sample_data_has_the_new_renderers_look(alice) -> None:
     assert {read_truth(SAMPLE / "truth" / f"{name}.json").renderer for name, _ in alice} == {"v2"}
 
 
+@pytest.mark.slow
 def test_the_default_weights_find_alices_fruits_on_sample_data(alice) -> None:
     from dfpe.model.predict import Predictor
 
     assert DEFAULT_WEIGHTS.is_file()
+    width = {name: read_truth(SAMPLE / "truth" / f"{name}.json").camera.width for name, _ in alice}
+    field = [(n, t) for n, t in alice if width[n] > 640]
+    chosen = [(n, t) for n, t in alice if width[n] <= 640] + field[:1]
+    assert field and len(chosen) > len(field[:1])
     p = Predictor("default", device="cpu", score_threshold=0.3)
     found = total = unmatched = 0
-    for name, truth in alice:
+    for name, truth in chosen:
         det = p.predict([read_image(SAMPLE / "images" / f"{name}.jpg")])[0]
         det = det.select(det.scores >= 0.3)
         gi, _ = match(truth, det.boxes, min_iou=0.5)
         found, total, unmatched = found + len(gi), total + len(truth), unmatched + len(det) - len(gi)
-    assert total == sum(len(t) for _, t in alice) and total > 0
-    assert found / total >= MIN_RECALL, f"{found} of {total} of alice's fruits found at IoU >= 0.5"
-    assert unmatched / len(alice) <= MAX_UNMATCHED_PER_IMAGE, f"{unmatched} boxes on no fruit of alice's in {len(alice)} images"
+    print(f"{found} of {total} of alice's fruits found, {unmatched} boxes on none, in {len(chosen)} images")
+    assert total > 0 and found / total >= MIN_RECALL, f"{found} of {total} of alice's fruits found at IoU >= 0.5"
+    assert unmatched / len(chosen) <= MAX_UNMATCHED_PER_IMAGE, f"{unmatched} boxes on no fruit of alice's in {len(chosen)} images"
