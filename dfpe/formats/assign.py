@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,24 +55,28 @@ def _injective_maps(choices: list[list[int]], n_boxes: int) -> list[tuple[tuple[
 
 
 def _best_joint(
-    s_choices: list[list[int]], n_choices: list[list[int]], n_boxes: int, pair_cost: Callable[[int, int, int], float]
+    s_choices: list[list[int]], n_choices: list[list[int]], n_boxes: int, pair: list[list[list[float]]]
 ) -> tuple[tuple[float, tuple[int, ...], tuple[int, ...]], float]:
     """The cheapest joint (stem, navel) assignment by enumeration, and the runner-up's cost.
 
-    ``pair_cost(si, ni, b)``: stem ``si`` and navel ``ni`` both in box ``b``; a box with one
-    of them costs SINGLE_COST, an unassigned point UNASSIGNED_COST.
+    ``pair[si][ni][b]``: the cost of stem ``si`` and navel ``ni`` both in box ``b``; a box
+    with one of them costs SINGLE_COST, an unassigned point UNASSIGNED_COST.
     """
     best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
     second = math.inf
     n_maps = _injective_maps(n_choices, n_boxes)
+    boxes = range(n_boxes)
     for s_box, s_un in _injective_maps(s_choices, n_boxes):
+        # Per box: the pair costs of its stem with each navel (None: no stem in it).
+        rows = [pair[si] if si >= 0 else None for si in s_box]
         for n_box, n_un in n_maps:
             cost = UNASSIGNED_COST * (s_un + n_un)
-            for b in range(n_boxes):
-                si, ni = s_box[b], n_box[b]
-                if si >= 0 and ni >= 0:
-                    cost += pair_cost(si, ni, b)
-                elif si >= 0 or ni >= 0:
+            for b in boxes:  # the same additions in the same order as ever: the same float
+                ni = n_box[b]
+                row = rows[b]
+                if row is not None:
+                    cost += row[ni][b] if ni >= 0 else SINGLE_COST
+                elif ni >= 0:
                     cost += SINGLE_COST
             if cost < best[0] - 1e-12:
                 second = min(second, best[0])
@@ -153,8 +156,7 @@ class _Cluster:
         if total > BRUTE_FORCE_LIMIT:
             return None
 
-        pair = self.pair.tolist()
-        best, second = _best_joint(s_choices, n_choices, nb, lambda si, ni, b: pair[si][ni][b])
+        best, second = _best_joint(s_choices, n_choices, nb, self.pair.tolist())
         return (np.array(best[1], dtype=np.int64), np.array(best[2], dtype=np.int64), float(best[0]), float(second))
 
     def _best_second(self, fixed: NDArray[np.int64], free_c: NDArray[np.bool_],
@@ -338,15 +340,16 @@ def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: li
             return None
         k = len(bl)
 
-        pair: dict[tuple[int, int, int], float] = {}
-        for i, sp in enumerate(sl):
+        pair: list[list[list[float]]] = []
+        for sp in sl:
             sx, sy = stems[sp]
-            for j, npi in enumerate(nl):
+            per_navel = []
+            for npi in nl:
                 nx, ny = navels[npi]
-                for lb, b in enumerate(bl):
-                    cx, cy, diag = centre[b]
-                    pair[i, j, lb] = math.hypot((sx + nx) / 2.0 - cx, (sy + ny) / 2.0 - cy) / diag
-        best, second = _best_joint(s_choices, n_choices, k, lambda si, ni, b: pair[si, ni, b])
+                mx, my = (sx + nx) / 2.0, (sy + ny) / 2.0
+                per_navel.append([math.hypot(mx - cx, my - cy) / diag for cx, cy, diag in (centre[b] for b in bl)])
+            pair.append(per_navel)
+        best, second = _best_joint(s_choices, n_choices, k, pair)
         if k > 1 and second - best[0] < CLOSE_CALL:
             result.close_calls.append((tuple(bl), float(second - best[0])))
         for lb, b in enumerate(bl):

@@ -216,10 +216,25 @@ class _ReadJob:
 _Read = tuple[Path, object, "Path | None", "bytes | None", list[str], "str | None"]
 _JOB: _ReadJob | None = None
 _CACHE: dict[str, str] = {}
+_FAST: Any = None
 
 
-def _read_one(f: Path, job: _ReadJob, cache: dict[str, str]) -> _Read:
-    """Read and check one LabelMe file; a bad file comes back as its refusal, not raised."""
+def _fast_reader(job: _ReadJob, cache: dict[str, str]) -> Any:
+    """The YOLO fast path (:mod:`dfpe.formats.labelme_yolo`) for this job, or None."""
+    if job.yolo is None:
+        return None
+    from dfpe.formats.labelme_yolo import FastReader
+
+    return FastReader([str(r) for r in job.allowed], job.annotator, job.check_image, *job.yolo, cache)
+
+
+def _read_one(f: Path, job: _ReadJob, cache: dict[str, str], fast: Any = None) -> _Read:
+    """Read and check one LabelMe file; a bad file comes back as its refusal, not raised.
+    ``fast``: a :class:`~dfpe.formats.labelme_yolo.FastReader` tried first."""
+    if fast is not None:
+        got = fast.read(str(f))
+        if got is not None:
+            return f, got[0], got[1], None, got[2], None
     from dfpe.formats.labelme import read_labelme
 
     try:
@@ -241,14 +256,15 @@ def _read_one(f: Path, job: _ReadJob, cache: dict[str, str]) -> _Read:
 
 
 def _init_worker(job: _ReadJob) -> None:
-    global _JOB
+    global _JOB, _FAST
     _JOB = job
     _CACHE.clear()
+    _FAST = _fast_reader(job, _CACHE)
 
 
 def _read_chunk(files: list[Path]) -> list[_Read]:
     assert _JOB is not None
-    return [_read_one(f, _JOB, _CACHE) for f in files]
+    return [_read_one(f, _JOB, _CACHE, _FAST) for f in files]
 
 
 class _ParallelReads:
@@ -307,7 +323,8 @@ def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (),
         reads: Iterable[_Read] = pool  # type: ignore[assignment]
     else:
         cache: dict[str, str] = {}
-        pool, reads = None, (_read_one(f, job, cache) for f in files)
+        fast = _fast_reader(job, cache)
+        pool, reads = None, (_read_one(f, job, cache, fast) for f in files)
 
     def gen() -> Iterator[Source]:
         for f, payload, image_path, blob, warnings, refusal in reads:

@@ -272,6 +272,29 @@ def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray
             of_box[b] = p
 
 
+def assignment_warnings(result: Any, kps: dict[str, list[tuple[float, float, bool, int]]], box_shape: list[int],
+                        path: Path | str, warnings: list[str]) -> None:
+    """The words for every choice the keypoint assignment made (points outside every box
+    are :func:`_outside_points`' business)."""
+    for kind, p, reason, cand, got in result.notes:
+        x, y, _, k = kps[kind][p]
+        pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
+        cands = ", ".join(f"shapes[{box_shape[b]}]" for b in cand)
+        if reason == "outside":
+            continue
+        elif reason == "unassigned":
+            warnings.append(f"{path}: {pt} not used: every box containing it ({cands}) already has a {kind}")
+        else:
+            warnings.append(f"{path}: {pt} lies in {len(cand)} boxes ({cands}); assigned to shapes[{box_shape[got]}]")
+    for cluster, margin in result.close_calls:
+        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
+        warnings.append(f"{path}: keypoint assignment among overlapping boxes {names} is a close call "
+                        f"(next best differs by {margin:.3f}); check it")
+    for cluster in result.approximate:
+        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
+        warnings.append(f"{path}: {len(cluster)} overlapping boxes ({names}); assignment solved approximately")
+
+
 def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",
                  check_image: bool = True, *, path_cache: dict[str, str] | None = None,
                  outside_box: Literal["refuse", "nearest"] = "refuse") -> LabelmeResult:
@@ -411,23 +434,7 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
     box_arr = np.array(boxes, dtype=np.float64).reshape(-1, 4)
     result = assign_keypoints(box_arr, stems, navels)
     _outside_points(result, box_arr, {"stem": stems, "navel": navels}, kps, box_shape, path, outside_box, warnings)
-    for kind, p, reason, cand, got in result.notes:
-        x, y, _, k = kps[kind][p]
-        pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
-        cands = ", ".join(f"shapes[{box_shape[b]}]" for b in cand)
-        if reason == "outside":
-            continue
-        elif reason == "unassigned":
-            warnings.append(f"{path}: {pt} not used: every box containing it ({cands}) already has a {kind}")
-        else:
-            warnings.append(f"{path}: {pt} lies in {len(cand)} boxes ({cands}); assigned to shapes[{box_shape[got]}]")
-    for cluster, margin in result.close_calls:
-        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
-        warnings.append(f"{path}: keypoint assignment among overlapping boxes {names} is a close call "
-                        f"(next best differs by {margin:.3f}); check it")
-    for cluster in result.approximate:
-        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
-        warnings.append(f"{path}: {len(cluster)} overlapping boxes ({names}); assignment solved approximately")
+    assignment_warnings(result, kps, box_shape, path, warnings)
 
     ip, rp = str(image_path), str(root)
     rel = ip[len(rp):].lstrip(os.sep).replace(os.sep, "/") if ip != rp else image_path.name

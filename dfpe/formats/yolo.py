@@ -103,6 +103,42 @@ def _row_text(row: np.ndarray) -> str:
     return _BARE_POINT.sub("", _TRAILING_ZEROS.sub("", text))
 
 
+_TRAILING_ZEROS_ML = re.compile(r"(?:(?<=\.)|(?<=[1-9]))0+(?=[ \n]|$)")
+_BARE_POINT_ML = re.compile(r"\.(?=[ \n]|$)")
+_ZERO_TRIPLE = (0.0, 0.0, 0.0)
+
+
+def plain_rows(boxes: list[tuple[float, float, float, float]], fronts: list[bool],
+               kps: list[tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]],
+               width: int, height: int, single_class: bool = False) -> list[str]:
+    """:func:`fruits_to_array` then :func:`_row_text` on plain floats, for the few fruits of
+    one image where numpy's per-call cost is most of the work: the same operations in the
+    same order, so the same bytes (tests/test_convert_fast.py). ``kps`` per fruit: (stem,
+    navel), each (x, y, v) with v 2.0 visible / 1.0 occluded, or None."""
+    if not boxes:
+        return []
+    w, h = float(width), float(height)
+    texts = []
+    for (x1, y1, x2, y2), front, pair in zip(boxes, fronts, kps):
+        # np.clip(x, lo, hi) keeps x when it equals a bound, as min(max(x, lo), hi) does.
+        b0, b1 = min(max(x1, 0.0), w) / w, min(max(y1, 0.0), h) / h
+        b2, b3 = min(max(x2, 0.0), w) / w, min(max(y2, 0.0), h) / h
+        row: list[float] = [0.0 if front or single_class else 1.0, (b0 + b2) / 2.0, (b1 + b3) / 2.0, b2 - b0, b3 - b1]
+        triple: list[float] = []
+        for k in pair:
+            if k is None:
+                triple.extend(_ZERO_TRIPLE)
+                continue
+            x, y, v = k
+            cx, cy = min(max(x, x1), x2), min(max(y, y1), y2)  # clamp_xy
+            triple.extend((min(max(cx / w, 0.0), 1.0), min(max(cy / h, 0.0), 1.0), v))
+        row.extend(triple if front else _ZERO_TRIPLE * 2)
+        row.extend(_ZERO_TRIPLE * 2 if front else triple)
+        texts.append(_ROW_FORMAT % tuple(row))
+    text = _BARE_POINT_ML.sub("", _TRAILING_ZEROS_ML.sub("", "\n".join(texts)))
+    return text.split("\n")
+
+
 def fruits_to_yolo_lines(fruits: Iterable[Fruit], width: int, height: int, single_class: bool = False) -> list[str]:
     """One 17-number line per fruit (Algorithm 1)."""
     return [_row_text(r) for r in fruits_to_array(fruits, width, height, single_class)]
