@@ -64,9 +64,21 @@ def _best_joint(
     """
     best: tuple[float, tuple[int, ...], tuple[int, ...]] = (math.inf, (), ())
     second = math.inf
+    s_maps = _injective_maps(s_choices, n_boxes)
     n_maps = _injective_maps(n_choices, n_boxes)
+    # Every box costs at most `top`, so a joint assignment leaving a point more unassigned
+    # than the fewest possible costs more than every one that does not, by more than a
+    # close call: it can be neither the best nor a runner-up worth a word. Leaving those
+    # out keeps the best (found first in the same order) and any runner-up within
+    # CLOSE_CALL, bit for bit; only a far runner-up's cost, never reported, may differ.
+    top = max([SINGLE_COST, *(c for per_navel in pair for per_box in per_navel for c in per_box)])
+    if s_maps and n_maps and UNASSIGNED_COST - n_boxes * top > 5 * CLOSE_CALL:
+        s_min = min(u for _, u in s_maps)
+        n_min = min(u for _, u in n_maps)
+        s_maps = [m for m in s_maps if m[1] == s_min]
+        n_maps = [m for m in n_maps if m[1] == n_min]
     boxes = range(n_boxes)
-    for s_box, s_un in _injective_maps(s_choices, n_boxes):
+    for s_box, s_un in s_maps:
         # Per box: the pair costs of its stem with each navel (None: no stem in it).
         rows = [pair[si] if si >= 0 else None for si in s_box]
         for n_box, n_un in n_maps:
