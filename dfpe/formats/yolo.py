@@ -404,6 +404,20 @@ def _place_image(src: str | bytes, dst: str, mode: str) -> None:
             shutil.copyfile(src, dst)
 
 
+_NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+
+
+def _write_new(path: str, data: bytes) -> None:
+    """open(path, "w").write(text) in fewer steps (no text layer): thousands of label files."""
+    fd = os.open(path, _NEW_FILE, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
 def _check_replaceable(out_dir: Path) -> None:
     if not out_dir.exists():
         return
@@ -490,8 +504,7 @@ def export_yolo_dataset(items: Iterable[tuple[Annotation | PreparedLabel, Path]
                 continue
             split, text = prep.split, prep.text
             names[stem] = src_id
-            with open(os.path.join(tmp_s, "labels", split, stem + ".txt"), "w", encoding="utf-8") as fh:
-                fh.write(text)
+            _write_new(os.path.join(tmp_s, "labels", split, stem + ".txt"), text.encode("utf-8"))
             # Link to the final target, not to a link (a re-export may replace the folder holding it).
             target = os.path.realpath(src_id) if blob is None and os.path.islink(src_id) else src_id
             _place_image(blob if blob is not None else target, os.path.join(tmp_s, "images", split, stem + suffix), images)
