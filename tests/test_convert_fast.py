@@ -1,0 +1,183 @@
+"""The fast LabelMe → YOLO path (dfpe.formats.labelme_yolo, dfpe.jpeghead) answers exactly
+as the general reader does, or not at all."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bench.convert import generate
+from dfpe import imageio, jpeghead
+from dfpe.formats.labelme import read_labelme
+from dfpe.formats.labelme_yolo import FastReader
+from dfpe.formats.yolo import _row_text, fruits_to_array, plain_rows, prepare_label
+from dfpe.imageio import image_size
+from dfpe.schema import Box, Fruit, Keypoint
+
+
+def test_max_pixels_is_imageios() -> None:
+    assert jpeghead.MAX_PIXELS == imageio.MAX_PIXELS
+
+
+@pytest.mark.parametrize("orientation", [None, 1, 2, 3, 4, 5, 6, 7, 8])
+@pytest.mark.parametrize("mode,progressive", [("RGB", False), ("RGB", True), ("L", False), ("CMYK", False)])
+def test_jpeg_header_gives_pillows_displayed_size(tmp_path: Path, orientation: int | None, mode: str,
+                                                  progressive: bool) -> None:
+    p = tmp_path / "a.jpg"
+    kw: dict[str, object] = {"progressive": progressive}
+    if orientation is not None:
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        exif[0x010F] = "a camera maker whose name is long enough to sit outside the entry"
+        kw["exif"] = exif
+    Image.new(mode, (64, 40)).save(p, **kw)
+    got = jpeghead.jpeg_size(str(p))
+    assert got is not None  # the plain case is answered, not handed back
+    assert got == image_size(p)
+    assert got == ((40, 64) if orientation in (5, 6, 7, 8) else (64, 40))
+
+
+def test_jpeg_header_hands_back_what_it_cannot_vouch_for(tmp_path: Path) -> None:
+    png = tmp_path / "a.png"
+    Image.new("RGB", (20, 10)).save(png)
+    xmp = tmp_path / "xmp.jpg"
+    Image.new("RGB", (20, 10)).save(xmp, xmp=b'<x:xmpmeta><tiff:Orientation>6</tiff:Orientation></x:xmpmeta>')
+    good = tmp_path / "good.jpg"
+    Image.new("RGB", (20, 10)).save(good)
+    truncated = tmp_path / "cut.jpg"
+    truncated.write_bytes(good.read_bytes()[:40])
+    for p in (png, xmp, truncated, tmp_path):
+        assert jpeghead.jpeg_size(str(p)) is None, p
+    assert image_size(xmp) == (10, 20)  # Pillow reads the XMP orientation: the fallback is needed
+    assert jpeghead.jpeg_size(str(tmp_path / "missing.jpg")) is None
+    os.mkfifo(tmp_path / "fifo.jpg")
+    assert jpeghead.jpeg_size(str(tmp_path / "fifo.jpg")) is None  # does not block
+
+
+def _general(path: Path, roots: list[Path], check_image: bool, single_class: bool) -> tuple[object, str, list[str]]:
+    r = read_labelme(path, roots=roots, check_image=check_image, path_cache={})
+    return prepare_label(r.annotation, os.path.abspath(r.image_path), single_class, 0.2), str(r.image_path), r.warnings
+
+
+def _variants(src: Path) -> list[Path]:
+    """The generator's files plus the shapes the fast path must handle the same way."""
+    generate(src, 40, embed=False, beside=True)
+    base = json.loads((src / "img_00001.json").read_text())
+    out = sorted(src.glob("*.json"))
+
+    def add(name: str, doc: dict, image: str = "img_00001.jpg") -> None:
+        (src / f"{name}.json").write_text(json.dumps(dict(doc, imagePath=image)))
+        out.append(src / f"{name}.json")
+
+    four = dict(base, shapes=[dict(s, points=[s["points"][0], [s["points"][1][0], s["points"][0][1]], s["points"][1],
+                                              [s["points"][0][0], s["points"][1][1]]])
+                              if s["shape_type"] == "rectangle" else s for s in base["shapes"]])
+    add("four_corners", four)
+    named = dict(base, shapes=[dict(s, label="fruit_back" if s["group_id"] else "fruit_front", group_id=None)
+                               if s["shape_type"] == "rectangle" else s for s in base["shapes"]])
+    add("named", named)
+    ints = dict(base, shapes=[dict(s, points=[[int(x), int(y)] for x, y in s["points"]]) for s in base["shapes"]])
+    add("ints", ints)
+    reversed_corners = dict(base, shapes=[dict(s, points=s["points"][::-1]) for s in base["shapes"]])
+    add("reversed", reversed_corners)
+    edge = {"version": "5.2.1", "flags": {"x": True}, "imageData": None, "imageWidth": 320, "imageHeight": 240,
+            "shapes": [{"label": "dragon_fruit", "points": [[-1.5, -0.0], [320.0, 241.0]], "group_id": 1,
+                        "shape_type": "rectangle", "flags": {}, "description": ""},
+                       {"label": "stem", "points": [[-0.5, 120.0]], "group_id": 1, "shape_type": "point"},
+                       {"label": "navel", "points": [[320.0, 240.0]], "group_id": 0, "shape_type": "point"}]}
+    add("edge", edge)
+    twin = dict(edge, shapes=[*edge["shapes"], *edge["shapes"]])  # a duplicate fruit is dropped
+    add("twin", twin)
+    add("nested", base, image="sub/../img_00002.jpg")
+    add("empty", dict(base, shapes=[]))
+    return out
+
+
+@pytest.mark.parametrize("check_image,single_class", [(True, False), (False, False), (True, True)])
+def test_fast_path_answers_as_the_general_reader(tmp_path: Path, check_image: bool, single_class: bool) -> None:
+    src = tmp_path / "src"
+    files = _variants(src)
+    (src / "sub").mkdir()
+    reader = FastReader([str(src)], "imported", check_image, single_class, 0.2, {})
+    answered = 0
+    for f in files:
+        fast = reader.read(str(f))
+        if fast is None:
+            continue
+        answered += 1
+        assert fast == _general(f, [src], check_image, single_class), f
+    assert answered == len(files)  # every one of these is a plain file the fast path takes
+
+
+def test_fast_path_hands_back_everything_else(tmp_path: Path) -> None:
+    """Each of these must reach the general reader (which refuses or warns in its own words)."""
+    src = tmp_path / "src"
+    generate(src, 2, embed=False, beside=True)
+    raw = (src / "img_00001.json").read_text()
+    doc = json.loads(raw)
+    cases = {
+        "dup_key": raw.replace('"version": "5.2.1",', '"version": "5.2.1", "version": "5.2.1",'),
+        "dup_in_flags": raw.replace('"flags": {}', '"flags": {"a": true, "a": false}', 1),
+        "old_version": json.dumps(dict(doc, version="4.0")),
+        "colon_in_label": json.dumps(dict(doc, shapes=[*doc["shapes"], dict(doc["shapes"][0], label="x:y")])),
+        "ignored_shape": json.dumps(dict(doc, shapes=[*doc["shapes"], {"label": "leaf", "points": [[1, 2]],
+                                                                         "shape_type": "point", "group_id": 0}])),
+        "no_group_id": json.dumps(dict(doc, shapes=[dict(s, group_id=None) if s["shape_type"] == "point" else s
+                                                    for s in doc["shapes"]])),
+        "unknown_key": json.dumps(dict(doc, extra=1)),
+        "missing_image": json.dumps(dict(doc, imagePath="nowhere.jpg")),
+        "escape": json.dumps(dict(doc, imagePath="../../etc/passwd")),
+        "size_mismatch": json.dumps(dict(doc, imageWidth=321)),
+        "outside": json.dumps(dict(doc, shapes=[*doc["shapes"], {"label": "stem", "points": [[1.0, 239.0]],
+                                                                   "group_id": 0, "shape_type": "point"}])),
+        "bool_coord": json.dumps(dict(doc, shapes=[dict(doc["shapes"][0], points=[[True, 1.0]]), *doc["shapes"][1:]])),
+        "huge": json.dumps(dict(doc, imageWidth=10**7)),
+        "not_json": "{",
+        "utf16": "",
+    }
+    reader = FastReader([str(src)], "imported", True, False, 0.2, {})
+    for name, text in cases.items():
+        p = src / f"{name}.json"
+        if name == "utf16":
+            p.write_bytes(raw.encode("utf-16"))
+        else:
+            p.write_text(text)
+        assert reader.read(str(p)) is None, name
+    assert reader.read(str(src / "img_00001.json")) is not None
+    assert FastReader([str(src)], "", True, False, 0.2, {}).read(str(src / "img_00001.json")) is None
+
+
+def test_plain_rows_are_numpys_bytes() -> None:
+    rng = np.random.default_rng(7)
+    w, h = 640, 480
+    specials = [0.0, -0.0, -1.999, float(w), w + 1.999, 1e-9, 123.4567891234]
+    for trial in range(300):
+        n = int(rng.integers(1, 6))
+        fruits = []
+        for _ in range(n):
+            x1 = float(rng.choice(specials)) if trial % 3 == 0 else float(rng.uniform(-2, w - 20))
+            y1 = float(rng.uniform(-2, h - 20))
+            x2 = min(w + 1.5, x1 + float(rng.uniform(1, 200)))
+            y2 = min(h + 1.5, y1 + float(rng.uniform(1, 200)))
+            if not x1 < x2:
+                x1, x2 = 0.0, 10.0
+            box = Box(x1=x1, y1=y1, x2=x2, y2=y2)
+
+            def kp() -> Keypoint | None:
+                if rng.random() < 0.2:
+                    return None
+                return Keypoint(x=float(rng.uniform(x1 - 1, x2 + 1)), y=float(rng.uniform(y1 - 1, y2 + 1)),
+                                visible=bool(rng.random() < 0.7))
+            fruits.append(Fruit(box=box, orientation="front" if rng.random() < 0.5 else "back", stem=kp(), navel=kp()))
+        for single in (False, True):
+            want = [_row_text(r) for r in fruits_to_array(fruits, w, h, single)]
+            got = plain_rows([f.box.as_tuple() for f in fruits], [f.orientation.value == "front" for f in fruits],
+                             [tuple(None if k is None else (k.x, k.y, 2.0 if k.visible else 1.0)
+                                    for k in (f.stem, f.navel)) for f in fruits],  # type: ignore[misc]
+                             w, h, single)
+            assert got == want
