@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.bulk import BulkMixin
 from dfpe.store.db import Database, StoreError
 from dfpe.store.flags import FlagsMixin
 from dfpe.store.listing import ListingMixin
@@ -85,7 +86,7 @@ def db_path_of(root: Path) -> Path:
 
 
 class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, ModelsMixin, UsersMixin,
-              FlagsMixin, ListingMixin, StoreBase):
+              FlagsMixin, ListingMixin, BulkMixin, StoreBase):
     """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
 
     def __init__(self, root: Path, db: Database) -> None:
