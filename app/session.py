@@ -31,6 +31,8 @@ if TYPE_CHECKING:
     from .server import AnnotateApp
 
 log = logging.getLogger("dfpe.app")
+#: One debug line per save and per refused stale save (a load bench turns it on: bench.annotators).
+save_log = logging.getLogger("dfpe.app.save")
 
 #: Width the floating control panel covers on the right of the canvas (CSS px).
 PANEL_PX = 430
@@ -462,11 +464,15 @@ class Session:
             rev = self.project.save(self.image.id, self.annotator, list(fruits),
                                     base_revision_id=self.head_id, provenance=provenance)
         except ConflictError:
+            save_log.debug("conflict image=%d annotator=%s base=%s ms=%.3f", self.image.id, self.annotator,
+                           self.head_id, 1000 * (time.perf_counter() - t0))
             self._load_head()
             self.refresh_fruits()
             self.notify("Reloaded", "This image was changed in another window under your name; "
                         "its latest version is shown now. Please redo your last edit.", error=True)
             return False
+        save_log.debug("saved image=%d annotator=%s revision=%s ms=%.3f", self.image.id, self.annotator,
+                       rev.id if rev is not None else None, 1000 * (time.perf_counter() - t0))
         self.head_id = rev.id if rev is not None else self.head_id
         self.fruits = list(rev.fruits) if rev is not None else list(fruits)
         if select != "keep":

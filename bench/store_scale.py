@@ -1,0 +1,266 @@
+"""The store at the issue's scale on SQLite and on PostgreSQL, side by side in one run.
+
+Run: nice -n 19 python -m bench.store_scale [--images 1000000] [--files 100000] [--dsn postgresql://…]
+
+The same project on each backend: ``--images`` images (1,000 a folder), alice labels 90 % of
+them with two fruits, bob a second pass on 10 % (two fruits): 2 fruits an image in heads; 1 %
+get an open dispute. Rows go in through the store's bulk loader (``Project.bulk_load``, which
+writes what ``register_images`` + ``save`` write, set-wise) and the disputes through
+``open_dispute``. Image files exist only for the first ``--files`` images (hard links of one
+tiny 64×48 JPEG per folder, in a temp folder shared by both projects as ``../images/…``): the
+measured reads never open the others. Measured per backend: open (``Project.open`` + count +
+first unlabelled + settings), ``status_counts`` and ``dfpe status`` as a subprocess, next image
+and keyset page of the image list under every filter (the worst filter is reported),
+``import_labelme`` of ``--files`` real LabelMe files (written once by the bench, as carol's
+work on the images that have files) and ``export('yolo', which='carol')`` of those images.
+Without ``--dsn`` a throwaway PostgreSQL cluster is started on loopback (``tests/pg.py``);
+every temp file, database and cluster is removed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import random
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from bench.store import fruits
+from bench.store_backends import FILTERS
+
+ROOT = Path(__file__).resolve().parent.parent
+PER_FOLDER = 1000
+
+
+def _ms(fn, reps: int) -> list[float]:
+    """[median, p95] of ``reps`` calls, ms."""
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t) * 1000)
+    ts.sort()
+    return [statistics.median(ts), ts[int(0.95 * (len(ts) - 1))]]
+
+
+def _rel(i: int) -> str:
+    return f"images/g{i // PER_FOLDER:04d}/img_{i:07d}.jpg"
+
+
+def make_files(work: Path, files: int) -> None:
+    """The real image files (hard links of a tiny JPEG) and carol's LabelMe file for each."""
+    import cv2
+    import numpy as np
+
+    from dfpe.formats.labelme import to_labelme_dict
+    from dfpe.schema import Annotation, ImageRecord
+
+    tiny = work / "tiny.jpg"
+    cv2.imwrite(str(tiny), np.full((48, 64, 3), 120, np.uint8))
+    for i in range(files):
+        dst = work / _rel(i)
+        if i % PER_FOLDER == 0:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            src = dst.parent / ".tiny.jpg"  # one source per folder: file systems cap links per inode
+            shutil.copyfile(tiny, src)
+        os.link(src, dst)
+        js = work / "labelme" / dst.parent.name / (dst.stem + ".json")
+        js.parent.mkdir(parents=True, exist_ok=True)
+        ann = Annotation(image=ImageRecord(path=dst.name, width=64, height=48), annotator="carol",
+                         fruits=fruits(i + 3))
+        # the format's own writer's dict, without its per-file fsync (set-up, not measured)
+        js.write_text(json.dumps(to_labelme_dict(ann, os.path.relpath(dst, js.parent)), indent=2) + "\n")
+
+
+def generate(root: Path, n: int, db: str | None) -> dict[str, float]:
+    from dfpe.store import NewImage, Project
+
+    t0 = time.perf_counter()
+    p = Project.init(root, [], progress=False, db=db)
+    images = [NewImage("../" + _rel(i), 64, 48, hashlib.sha256(str(i).encode()).hexdigest(),
+                       f"g{i // PER_FOLDER:04d}") for i in range(n)]
+
+    def labels():
+        for k in range(n):
+            if k % 10 == 9:
+                continue
+            yield k, "alice", fruits(k)
+            if k % 10 == 0:
+                yield k, "bob", fruits(k + 1)
+
+    p.bulk_load(images, labels())
+    t_load = time.perf_counter() - t0
+    with p.db.write():
+        for k in range(1, n, 100):
+            p.open_dispute(k + 1, "iou", {}, p.head(k + 1, "alice").id, None, k % 3)  # ids are 1-based
+    out = {"load_s": t_load, "disputes_s": time.perf_counter() - t0 - t_load, "total_s": time.perf_counter() - t0}
+    p.close()
+    return out
+
+
+def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
+    from dfpe.store import Project
+
+    out: dict[str, list[float]] = {}
+    opens = []
+    for _ in range(5):
+        t = time.perf_counter()
+        p = Project.open(root)
+        p.image_count()
+        p.neighbour(None, +1, "unlabelled")
+        _ = p.settings
+        opens.append(time.perf_counter() - t)
+        p.close()
+    out["open (s)"] = [statistics.median(opens), max(opens)]
+    exe = Path(sys.executable).parent / "dfpe"
+    runs = []
+    for _ in range(3):
+        t = time.perf_counter()
+        r = subprocess.run([str(exe), "status", str(root)], capture_output=True, text=True, timeout=600)
+        runs.append(time.perf_counter() - t)
+        if r.returncode != 0:
+            raise SystemExit(f"dfpe status {root} failed: {r.stderr}")
+    out["`dfpe status` subprocess (s)"] = [statistics.median(runs), max(runs)]
+    p = Project.open(root)
+    rng = random.Random(1)
+    total = p.image_count()
+    out["status counts"] = _ms(p.status_counts, 20)
+    worst_next, worst_page = [0.0, 0.0], [0.0, 0.0]
+    which_next = which_page = ""
+    for flt, who in FILTERS:
+        nxt = _ms(lambda: p.neighbour(rng.randint(1, total), rng.choice((1, -1)), flt, who), 200)
+        page = _ms(lambda: p.page(flt, who, limit=50, after_id=rng.randint(1, total)), 100)
+        name = flt if who is None else f"{flt}({who})"
+        if nxt[1] >= worst_next[1]:
+            worst_next, which_next = nxt, name
+        if page[1] >= worst_page[1]:
+            worst_page, which_page = page, name
+    out[f"next image (worst filter: {which_next})"] = worst_next
+    out[f"keyset page of 50 (worst filter: {which_page})"] = worst_page
+    t = time.perf_counter()
+    rep = p.import_labelme(work / "labelme", "carol", progress=False)
+    dt = time.perf_counter() - t
+    if rep.imported != files or rep.rejected:
+        raise SystemExit(f"import_labelme: {rep}")
+    out[f"import {files:,} LabelMe files (s)"] = [dt]
+    dst = work / "yolo"
+    t = time.perf_counter()
+    ex = p.export("yolo", dst, which="carol", progress=False)
+    dt = time.perf_counter() - t
+    shutil.rmtree(dst, ignore_errors=True)
+    if ex.exported != files:
+        raise SystemExit(f"export: {ex.exported} exported, expected {files}")
+    out[f"YOLO export of {files:,} images (s)"] = [dt]
+    counts = p.status_counts()
+    if counts != p.status_counts(exact=True):
+        raise SystemExit("stats disagree with a scan")
+    p.close()
+    return out
+
+
+def _cell(v: list[float], key: str) -> str:
+    if key.endswith("(s)"):
+        return f"{v[0]:.2f}" if len(v) == 1 else f"{v[0]:.2f} (max {v[1]:.2f})"
+    return f"{v[0]:.2f} / {v[1]:.2f}"
+
+
+def _goal(key: str, sq: list[float], pg: list[float]) -> str:
+    within = pg[-1] <= 2 * sq[-1]
+    if key.startswith("open"):
+        ok, goal = pg[0] <= 1.0 and within, "≤ 1 s and ≤ 2× SQLite"
+    elif key.startswith("next image"):
+        ok, goal = pg[1] <= 20 and within, "≤ 20 ms p95 and ≤ 2× SQLite"
+    elif key.startswith(("status counts", "keyset")):
+        ok, goal = within, "≤ 2× SQLite (p95)"
+    else:
+        return "— (bulk, not interactive)"
+    return f"{goal}: {'met' if ok else '**not met**'}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--images", type=int, default=1_000_000)
+    ap.add_argument("--files", type=int, default=100_000, help="images with real files, imported and exported")
+    ap.add_argument("--dsn", help="an empty PostgreSQL database or schema (default: a throwaway cluster)")
+    ap.add_argument("--no-report", action="store_true", help="do not write BENCHMARKS.md")
+    args = ap.parse_args()
+    files = min(args.files, args.images)
+    sys.path.insert(0, str(ROOT))
+    loads = [os.getloadavg()[0]]
+    cluster = None
+    dsn = args.dsn
+    work = Path(tempfile.mkdtemp(prefix="dfpe-bench-scale-"))
+    try:
+        if dsn is None:
+            from tests.pg import Cluster
+
+            cluster = Cluster()
+            dsn = cluster.new_schema()
+        t = time.perf_counter()
+        make_files(work, files)
+        t_files = time.perf_counter() - t
+        print(f"files: {files:,} images + LabelMe files in {t_files:.0f} s", flush=True)
+        gen, res = {}, {}
+        for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
+            gen[name] = generate(work / name, args.images, db)
+            loads.append(os.getloadavg()[0])
+            print(name, "generated", gen[name], flush=True)
+            res[name] = measure(work / name, work, files)
+            loads.append(os.getloadavg()[0])
+            print(name, res[name], flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        if cluster is not None:
+            cluster.stop()
+    md = _markdown(args, files, gen, res, loads)
+    print(md)
+    if not args.no_report:
+        from bench.report import update_section
+
+        update_section("store_scale", md)
+
+
+def _markdown(args, files: int, gen: dict, res: dict, loads: list[float]) -> str:
+    n = args.images
+    n_fruits = 2 * (n - n // 10) + 2 * len(range(0, n, 10))
+    lines = [
+        f"## Store at scale: {n:,} images on SQLite and PostgreSQL",
+        "",
+        f"Command: `nice -n 19 python -m bench.store_scale --images {n} --files {args.files}`. One run, the same "
+        f"project on each backend: {n:,} images, {n_fruits:,} fruits in heads (alice 90 %, bob 10 %), "
+        f"{len(range(1, n, 100)):,} open disputes; loaded with `Project.bulk_load`, disputes through `open_dispute`. "
+        f"PostgreSQL 15 on loopback in a throwaway cluster (fsync on, default settings). Only the first {files:,} "
+        "images have files (hard links of a 64×48 JPEG); the import and export use those. Interactive figures: "
+        "median / p95 ms.",
+        "",
+        "| | SQLite | PostgreSQL | PostgreSQL ÷ SQLite | goal |",
+        "| --- | ---: | ---: | ---: | --- |",
+        f"| load (bulk_load, s) | {gen['SQLite']['load_s']:.0f} | {gen['PostgreSQL']['load_s']:.0f} | "
+        f"{gen['PostgreSQL']['load_s'] / gen['SQLite']['load_s']:.1f}× | — |",
+        f"| {len(range(1, n, 100)):,} × open_dispute in one transaction (s) | {gen['SQLite']['disputes_s']:.1f} | "
+        f"{gen['PostgreSQL']['disputes_s']:.1f} | {gen['PostgreSQL']['disputes_s'] / gen['SQLite']['disputes_s']:.1f}× | — |",
+    ]
+    sq_keys, pg_keys = list(res["SQLite"]), list(res["PostgreSQL"])
+    for ks, kp in zip(sq_keys, pg_keys):
+        a, b = res["SQLite"][ks], res["PostgreSQL"][kp]
+        label = ks if ks == kp else f"{ks} / PostgreSQL: {kp.split('worst filter: ')[-1].rstrip(')')}"
+        ratio = b[-1] / a[-1] if a[-1] else float("nan")
+        lines.append(f"| {label} | {_cell(a, ks)} | {_cell(b, kp)} | {ratio:.1f}× | {_goal(ks, a, b)} |")
+    lines += [
+        "",
+        f"Machine load (1-minute load average, {os.cpu_count()} cores) at start, after each backend's load and "
+        f"after its measurements: {', '.join(f'{x:.1f}' for x in loads)}. The machine is shared with a model "
+        "training run at higher priority (this bench runs under `nice -n 19`), so tails are partly scheduling.",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
