@@ -104,19 +104,38 @@ def test_import_failure_mid_write_rolls_back_everything(tmp_path: Path, monkeypa
     import dfpe.store.importexport as ie
 
     p, labels = _labelled_batch(tmp_path, new_project)
-    real = ie.insert_revision
-    calls = []
+    real = ie.write_first_revisions
 
-    def failing(*args, **kwargs):  # a real failure inside the transaction (disk full, …)
-        calls.append(1)
-        if len(calls) == 3:
-            raise OSError("disk full")
-        return real(*args, **kwargs)
+    def failing(*args, **kwargs):  # a real failure inside the transaction (disk full, …), rows already written
+        real(*args, **kwargs)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ie, "write_first_revisions", failing)
+    with pytest.raises(OSError):
+        p.import_labelme(labels, "carol", progress=False)
+    assert p.status_counts()["revisions"] == 0 and p.annotators() == []
+    assert p.status_counts() == p.status_counts(exact=True)
+    p.close()
+
+
+def test_import_failure_on_top_of_heads_rolls_back_everything(tmp_path: Path, monkeypatch, new_project) -> None:
+    """Images the annotator already has heads on go revision by revision; a failure there undoes the batch too."""
+    import dfpe.store.importexport as ie
+
+    p, labels = _labelled_batch(tmp_path, new_project)
+    ids = [r.id for r in p.page()]
+    mine = p.save(ids[0], "carol", [fruit(50)], None)
+    real = ie.insert_revision
+
+    def failing(*args, **kwargs):
+        real(*args, **kwargs)
+        raise OSError("disk full")
 
     monkeypatch.setattr(ie, "insert_revision", failing)
     with pytest.raises(OSError):
         p.import_labelme(labels, "carol", progress=False)
-    assert p.status_counts()["revisions"] == 0 and p.annotators() == []
+    assert p.status_counts()["revisions"] == 1 and p.head(ids[0], "carol").id == mine.id
+    assert p.status_counts() == p.status_counts(exact=True)
     p.close()
 
 
@@ -297,3 +316,23 @@ def test_export_while_another_process_writes(tmp_path: Path) -> None:
     assert all(r.exported == 6 and not r.skipped for r in reports)
     with Project.open(folder) as p:
         assert p.head(iid, "alice").fruits[0].box.x1 == 69 and len(p.history(iid, "alice")) == 61
+
+
+def test_import_audits_each_revision_and_builds_on_undone_heads(tmp_path: Path, new_project) -> None:
+    """First revisions go in set-wise, the rest one by one: the rows are what a save writes either way."""
+    p, labels = _labelled_batch(tmp_path, new_project)
+    ids = [r.id for r in p.page()]
+    first = p.save(ids[1], "carol", [fruit(70)], None)
+    assert p.undo(ids[1], "carol", first.id) is None  # a head row that holds nothing
+    r = p.import_labelme(labels, "carol", progress=False)
+    assert r.imported == 4 and r.unchanged == 0
+    assert [_xs(p.head(i, "carol")) for i in ids[:4]] == [[10], [11], [12], [13]]
+    assert [h.parent_id for h in p.history(ids[1], "carol")] == [None, None]
+    rows = [e for e in p.audit_log() if e["action"] == "import_labelme"]
+    assert sorted(e["image_id"] for e in rows) == ids[:4]
+    for e in rows:
+        assert e["actor"] == "carol" and e["revision_id"] == p.head(e["image_id"], "carol").id
+        assert e["detail"] == {"annotator": "carol", "parent": None, "provenance": "manual", "n_fruits": 1}
+    assert p.status_counts() == p.status_counts(exact=True)
+    assert p.status_counts()["labelled_by"] == {"carol": 4}
+    p.close()

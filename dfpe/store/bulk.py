@@ -19,7 +19,7 @@ from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
 from dfpe.errors import DfpeError
-from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.base import StoreBase, audit, current_actor, now
 from dfpe.store.images import NewImage, _scan_stats
 from dfpe.store.models import fruits_to_json
 from dfpe.store.revisions import validate_fruits
@@ -77,9 +77,9 @@ class BulkMixin(StoreBase):
                 valid = validate_fruits(fruits, im.width, im.height, annotator)
                 chunk.append((ids[index], annotator, fruits_to_json(valid), len(valid)))
                 if len(chunk) >= batch:
-                    written += _write_labels(conn, chunk, stamp)
+                    written += write_first_revisions(conn, chunk, stamp)
                     chunk = []
-            written += _write_labels(conn, chunk, stamp)
+            written += write_first_revisions(conn, chunk, stamp)
             conn.execute(_REFRESH.replace("WHERE id = ?", ""))
             conn.execute(_STATE.replace("WHERE id = ?", ""))
             if pg:
@@ -91,8 +91,10 @@ class BulkMixin(StoreBase):
         return written
 
 
-def _write_labels(conn, chunk: list[tuple[int, str, str, int]], stamp: str) -> int:
-    """One batch of first revisions, their heads and their audit rows (as ``save`` writes them)."""
+def write_first_revisions(conn, chunk: list[tuple[int, str, str, int]], stamp: str, action: str = "save") -> int:
+    """A batch of first revisions ``(image id, annotator, validated payload, fruits)`` of
+    annotators with no head row on those images yet, their heads and their audit rows, as
+    ``insert_revision`` writes them one by one (inside the caller's write transaction)."""
     if not chunk:
         return 0
     last = conn.execute("SELECT coalesce(max(id), 0) FROM revisions").fetchone()[0]
@@ -106,9 +108,11 @@ def _write_labels(conn, chunk: list[tuple[int, str, str, int]], stamp: str) -> i
         raise DfpeError(f"bulk_load: {len(rows)} revisions appeared for {len(chunk)} written (another writer?)")
     conn.executemany("INSERT INTO heads (image_id, annotator, revision_id) VALUES (?, ?, ?)",
                      [(iid, ann, rid) for rid, iid, ann, _ in rows])
+    who = current_actor()
+    session, peer = (None, None) if who is None else (who.session, who.peer)
     conn.executemany(
         "INSERT INTO audit (at, actor, action, image_id, revision_id, detail, session, peer) "
-        "VALUES (?, ?, 'save', ?, ?, ?, NULL, NULL)",
-        [(stamp, ann, iid, rid, json.dumps({"annotator": ann, "parent": None, "provenance": "manual", "n_fruits": n}))
-         for rid, iid, ann, n in rows])
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        [(stamp, ann, action, iid, rid, json.dumps({"annotator": ann, "parent": None, "provenance": "manual", "n_fruits": n}),
+          session, peer) for rid, iid, ann, n in rows])
     return len(rows)

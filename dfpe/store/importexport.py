@@ -27,9 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from dfpe.errors import DfpeError, FormatError
-from dfpe.store.base import StoreBase, audit
+from dfpe.store.base import StoreBase, audit, now
+from dfpe.store.bulk import write_first_revisions
 from dfpe.store.models import CONSENSUS, fruits_from_json, fruits_to_json
-from dfpe.store.revisions import _head_id, insert_revision
+from dfpe.store.revisions import insert_revision
 from dfpe.store.state import refresh
 
 
@@ -137,8 +138,16 @@ class ImportExportMixin(StoreBase):
             report.applied = False
             return report
         with self.db.write() as conn:
+            heads = _heads_of(conn, [a.image_id for a in unique], report.annotator)
+            first = [a for a in unique if a.image_id not in heads]  # no head row yet (not even an undone one)
+            for k in range(0, len(first), _BATCH):  # first revisions: set-wise (one round trip a batch)
+                report.imported += write_first_revisions(
+                    conn, [(a.image_id, report.annotator, a.payload, a.n_fruits) for a in first[k:k + _BATCH]],
+                    now(), action)
             for a in unique:
-                head = _head_id(conn, a.image_id, report.annotator)
+                if a.image_id not in heads:
+                    continue
+                head = heads[a.image_id]
                 rid = insert_revision(conn, a.image_id, report.annotator, a.payload, a.n_fruits, head, "manual",
                                       None, report.annotator, action)
                 if rid == head:
@@ -156,11 +165,15 @@ class ImportExportMixin(StoreBase):
         rows = self.db.conn.execute("SELECT DISTINCT rtrim(path, replace(path, '/', '')) FROM images").fetchall()
         return sorted({Path(os.path.normpath(self.root / (r[0] or "."))) for r in rows})
 
-    def _match_image(self, image_path: Path) -> int:
-        """The registered image a label file refers to: by path, else by content hash."""
+    def _match_image(self, image_path: Path, size: tuple[int, int, Path] | None = None) -> int:
+        """The registered image a label file refers to: by path, else by content hash; with
+        ``size`` (width, height, label file) checked against the registration, in the same query."""
         rel = Path(os.path.relpath(image_path, self.root)).as_posix()
-        row = self.db.conn.execute("SELECT id FROM images WHERE path = ?", (rel,)).fetchone()
+        row = self.db.conn.execute("SELECT id, width, height FROM images WHERE path = ?", (rel,)).fetchone()
         if row is not None:
+            if size is not None and (row[1], row[2]) != size[:2]:
+                raise FormatError(size[2], f"labelled for a {size[0]}x{size[1]} image, but the registered image "
+                                           f"is {row[1]}x{row[2]}")
             return row[0]
         if image_path.is_file():
             from dfpe.imageio import sha256_of
@@ -169,6 +182,8 @@ class ImportExportMixin(StoreBase):
                 "SELECT id FROM images WHERE sha256 = ? ORDER BY id LIMIT 1", (sha256_of(image_path),)
             ).fetchone()
             if row is not None:
+                if size is not None:
+                    self._check_size(row[0], size[0], size[1], size[2])
                 return row[0]
         raise FormatError(image_path, "image is not registered in the project (run `dfpe add-images` first)")
 
@@ -193,17 +208,18 @@ class ImportExportMixin(StoreBase):
         around = project_root(folder.resolve())
         roots = [self.root, folder.resolve(), *([around] if around is not None else []), *self._image_dirs()]
         accepted: list[_Accepted] = []
-        for f in _progress(files, progress, f"reading {folder.name}"):
-            try:
-                res = read_labelme(f, roots=roots, annotator=annotator)
-                image_id = self._match_image(res.image_path)
-                self._check_size(image_id, res.annotation.image.width, res.annotation.image.height, f)
-            except FormatError as exc:
-                report.rejected.append((str(f), exc.reason))
-                continue
-            report.warnings.extend(res.warnings)
-            fruits = res.annotation.fruits
-            accepted.append(_Accepted(image_id, fruits_to_json(fruits), len(fruits), str(f)))
+        with self.db.read():  # one connection and snapshot for the look-ups (no pool round trip each)
+            for f in _progress(files, progress, f"reading {folder.name}"):
+                try:
+                    res = read_labelme(f, roots=roots, annotator=annotator)
+                    image_id = self._match_image(res.image_path, (res.annotation.image.width,
+                                                                  res.annotation.image.height, f))
+                except FormatError as exc:
+                    report.rejected.append((str(f), exc.reason))
+                    continue
+                report.warnings.extend(res.warnings)
+                fruits = res.annotation.fruits
+                accepted.append(_Accepted(image_id, fruits_to_json(fruits), len(fruits), str(f)))
         return self._apply_import(report, accepted, "import_labelme")
 
     def import_yolo(self, dir: str | Path, annotator: str, strict: bool = False, progress: bool = True) -> ImportReport:
@@ -335,6 +351,20 @@ class ImportExportMixin(StoreBase):
         if on_progress is not None:
             on_progress(total, total)
         return report
+
+
+_BATCH = 5000
+
+
+def _heads_of(conn, image_ids: list[int], annotator: str) -> dict[int, int | None]:
+    """The annotator's head revision on each of these images (absent: no head row)."""
+    out: dict[int, int | None] = {}
+    for k in range(0, len(image_ids), 900):
+        chunk = image_ids[k:k + 900]
+        q = ",".join("?" * len(chunk))
+        out.update(conn.execute(f"SELECT image_id, revision_id FROM heads WHERE annotator = ? AND image_id IN ({q})",
+                                (annotator, *chunk)).fetchall())
+    return out
 
 
 # -- format adapters -------------------------------------------------------------------
