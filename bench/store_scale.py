@@ -177,6 +177,8 @@ def _goal(key: str, sq: list[float], pg: list[float]) -> str:
         ok, goal = pg[0] <= 1.0 and within, "≤ 1 s and ≤ 2× SQLite"
     elif key.startswith("next image"):
         ok, goal = pg[1] <= 20 and within, "≤ 20 ms p95 and ≤ 2× SQLite"
+    elif key.startswith("`dfpe status`"):
+        ok, goal = pg[0] <= 1.0 and within, "≤ 1 s and ≤ 2× SQLite"
     elif key.startswith(("status counts", "keyset")):
         ok, goal = within, "≤ 2× SQLite (p95)"
     else:

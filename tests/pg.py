@@ -73,7 +73,7 @@ class Cluster:
         self.dsn = f"postgresql://postgres@127.0.0.1:{self.port}/postgres"
 
     def _run(self, cmd: list[str]) -> None:
-        r = subprocess.run(self.as_user + cmd, capture_output=True, text=True, timeout=120)
+        r = subprocess.run(self.as_user + cmd, capture_output=True, text=True, timeout=600)  # initdb on a starved machine
         if r.returncode != 0:
             log = (self.dir / "log").read_text() if (self.dir / "log").exists() else ""
             raise RuntimeError(f"{' '.join(cmd)} failed: {r.stdout}{r.stderr}{log}")

@@ -334,13 +334,17 @@ class ImagesMixin(StoreBase):
     def status_counts(self, exact: bool = False) -> dict[str, Any]:
         """Project counts. Read from the trigger-kept ``stats`` table (a few rows, whatever the
         project's size); ``exact`` recomputes them by scanning instead (they must agree)."""
-        with self.db.read() as conn:
-            if exact:
+        if exact:
+            with self.db.read() as conn:
                 stats = _scan_stats(conn)
-            else:
-                stats = dict(conn.execute("SELECT key, n FROM stats").fetchall())
-            open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
-            revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
+                open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
+                revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
+        else:  # one statement, so one snapshot without a transaction: one round trip on PostgreSQL, not five
+            stats = dict(self.db.conn.execute(
+                "SELECT key, n FROM stats UNION ALL "
+                "SELECT ' open_disputes', count(*) FROM disputes WHERE status = 'open' UNION ALL "
+                "SELECT ' revisions', coalesce(max(id), 0) FROM revisions").fetchall())
+            open_disputes, revisions = stats.pop(" open_disputes"), stats.pop(" revisions")
         states = {s: stats.get(f"state:{s}", 0) for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
         labelled_by = {k.split(":", 1)[1]: n for k, n in sorted(stats.items()) if k.startswith("labelled_by:") and n}
         images = stats.get("images", 0)
