@@ -175,7 +175,8 @@ class Client:
             self.edit(k)
             k += 1
             time.sleep(max(0.0, 1.0 - (time.perf_counter() - t0)))
-        time.sleep(3.0)  # the last edits' answers
+
+    def measure_round_trips(self) -> None:
         for t in self.sent:
             after = [a for a in self.arrivals if a > t]
             if after:
@@ -216,6 +217,13 @@ def run_setup(project: Path, processes: int, clients: int, seconds: float, work:
             t.start()
         for t in threads:
             t.join()
+        sent = sum(len(c.sent) for c in cl)
+        deadline = time.monotonic() + 600  # a starved server works through its backlog before it is stopped
+        while sum(len(LINE.findall(s.log.read_text())) for s in servers) < sent and time.monotonic() < deadline:
+            time.sleep(1.0)
+        time.sleep(2.0)  # the last answers' frames
+        for c in cl:
+            c.measure_round_trips()
         loads.append(os.getloadavg()[0])
     finally:
         for c in cl:
