@@ -520,7 +520,8 @@ def test_box_corner_and_centre_handles(env):
     drag(page, a, (a[0] + 20, a[1] + 15))
     rev = wait_head(env, s, "tester", lambda r: abs(r.fruits[i].box.x2 - b0.x2) > 2, "the resized box")
     b1 = rev.fruits[i].box
-    assert abs(b1.x2 - (b0.x2 + 20 / scale)) <= 1 and abs(b1.y2 - (b0.y2 + 15 / scale)) <= 1, (b0, b1)
+    tol = max(1.0, 0.6 / scale)  # the mouse lands on whole page pixels: half a page pixel, in image pixels
+    assert abs(b1.x2 - (b0.x2 + 20 / scale)) <= tol and abs(b1.y2 - (b0.y2 + 15 / scale)) <= tol, (b0, b1, scale)
     assert (b1.x1, b1.y1) == (b0.x1, b0.y1)
     s.worker.idle()
     c = to_page(page, s, (b1.x1 + b1.x2) / 2, (b1.y1 + b1.y2) / 2)  # the centre handle moves the box

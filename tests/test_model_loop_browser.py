@@ -91,7 +91,8 @@ def test_train_from_the_app_then_use_the_new_model(env):
     s.run(lambda: (setattr(tr.name, "value", "from-app"), setattr(tr.minutes, "value", 1)))
     s.worker.idle()
     page.get_by_role("button", name="Train on this project").click()
-    wait_for(lambda: app.training.state.status == "running", what="training started")
+    # a fresh process imports torch first: on a cold page cache (a new venv) that alone takes seconds
+    wait_for(lambda: app.training.state.status == "running", timeout=90, what="training started")
     wait_for(lambda: "Training `from-app`" in tr.status.content and tr.bar.visible, timeout=60, what="progress shown")
     page.screenshot(path=str(ARTIFACTS / "loop_02_training.png"))
     wait_for(lambda: app.training.state.status != "running", timeout=300, what="training to finish")

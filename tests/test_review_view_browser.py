@@ -20,6 +20,7 @@ from app.view import image_to_screen, screen_scale
 
 from .app_harness import ARTIFACTS, harness, wait_for
 from .test_app_browser import canvas_box, clear_notifications, field, open_as, to_page
+from .test_review_browser import settle
 
 pytestmark = pytest.mark.browser
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_data"
@@ -71,6 +72,15 @@ def like(px: np.ndarray, colour) -> np.ndarray:
 def patch(img: np.ndarray, xy: tuple[float, float], r: int = 1) -> np.ndarray:
     x, y = int(round(xy[0])), int(round(xy[1]))
     return img[y - r: y + r + 1, x - r: x + r + 1].reshape(-1, 3)
+
+
+def reach(img: np.ndarray, xy: tuple[float, float], step: tuple[int, int], colour, limit: int = 40) -> int:
+    """How many pixels from ``xy`` along ``step`` stay ``colour``."""
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    n = 0
+    while n < limit and like(img[y + (n + 1) * step[1], x + (n + 1) * step[0]][None], colour).all():
+        n += 1
+    return n
 
 
 def ring(img: np.ndarray, xy: tuple[float, float], radius: float, colour) -> float:
@@ -166,7 +176,8 @@ def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
         s.run(lambda: (setattr(rp, "k", j), rp.editor.start(rp._fruit()),
                        s.frame_box((b.x1, b.y1, b.x2, b.y2)), rp._redraw()))
         s.worker.idle()
-        time.sleep(0.6)
+        settle(s)  # the framing has landed: the camera the points are mapped with is the one shown
+        time.sleep(0.3)
         clear_notifications(page)
         page.mouse.move(5, 5)
         return shot(page, name)
@@ -178,7 +189,12 @@ def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
     stem = to_page(page, s, fruits[j].stem.x, fruits[j].stem.y)
     # a visible stem: a filled red square (its corner is filled too; a disc's would not be)
     assert like(patch(img, stem), STEM).all(), patch(img, stem)
-    assert like(patch(img, (stem[0] + 0.8 * r, stem[1] + 0.8 * r), 0), STEM).all()
+    # The marker's extent as drawn (its on-screen size follows the rendered resolution, which
+    # viser lowers while busy): a square fills the point 3/4 of the way to both of its edges
+    # on the diagonal; a disc does not (that point lies 1.06 radii out).
+    right, down = reach(img, stem, (1, 0), STEM), reach(img, stem, (0, 1), STEM)
+    assert right >= 2 and down >= 2, (right, down)
+    assert like(patch(img, (stem[0] + 0.75 * right, stem[1] + 0.75 * down), 0), STEM).all()
     if fruits[j].navel is not None and fruits[j].navel.visible:  # and a visible navel: a blue disc
         assert like(patch(img, to_page(page, s, fruits[j].navel.x, fruits[j].navel.y)), NAVEL).all()
     j, which = next((j, w) for j, f in enumerate(fruits) for w in ("navel", "stem")
