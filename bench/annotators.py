@@ -307,7 +307,7 @@ def _markdown(args, results: dict[str, dict]) -> str:
     lines = [
         f"## {args.clients} simulated annotators on `dfpe annotate`",
         "",
-        f"Command: `nice -n 19 python -m bench.annotators --clients {args.clients} --seconds {args.seconds:g}`. "
+        f"Command: `python -m bench.annotators --clients {args.clients} --seconds {args.seconds:g}`. "
         "Each client is a websocket logged in as its own account that sends a shift-drag rectangle once a "
         "second (the app adds a box and saves it against the window's base revision); two accounts have two "
         "windows each on the same image (on different processes in the two-process set-up), so one of each "
@@ -329,8 +329,9 @@ def _markdown(args, results: dict[str, dict]) -> str:
     lines += [
         "",
         f"Machine load (1-minute load average, {os.cpu_count()} cores) before and after each set-up: "
-        f"{', '.join(f'{x:.1f}' for x in loads)}. The machine is shared with a model training run at higher "
-        "priority; the servers and clients run under `nice -n 19`, so latencies include waiting for a core.",
+        f"{', '.join(f'{x:.1f}' for x in loads)}" + (
+            ": the machine was busy, so the latencies include waiting for a core." if max(loads) > os.cpu_count() else
+            ": the machine was otherwise quiet. 20 clients, their servers and PostgreSQL share its cores."),
     ]
     return "\n".join(lines)
 
