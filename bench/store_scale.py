@@ -235,7 +235,7 @@ def _markdown(args, files: int, gen: dict, res: dict, loads: list[float]) -> str
     lines = [
         f"## Store at scale: {n:,} images on SQLite and PostgreSQL",
         "",
-        f"Command: `nice -n 19 python -m bench.store_scale --images {n} --files {args.files}`. One run, the same "
+        f"Command: `python -m bench.store_scale --images {n} --files {args.files}`. One run, the same "
         f"project on each backend: {n:,} images, {n_fruits:,} fruits in heads (alice 90 %, bob 10 %), "
         f"{len(range(1, n, 100)):,} open disputes; loaded with `Project.bulk_load`, disputes through `open_dispute`. "
         f"PostgreSQL 15 on loopback in a throwaway cluster (fsync on, default settings). Only the first {files:,} "
@@ -258,8 +258,9 @@ def _markdown(args, files: int, gen: dict, res: dict, loads: list[float]) -> str
     lines += [
         "",
         f"Machine load (1-minute load average, {os.cpu_count()} cores) at start, after each backend's load and "
-        f"after its measurements: {', '.join(f'{x:.1f}' for x in loads)}. The machine is shared with a model "
-        "training run at higher priority (this bench runs under `nice -n 19`), so tails are partly scheduling.",
+        f"after its measurements: {', '.join(f'{x:.1f}' for x in loads)}" + (
+            ": the machine was busy, so tails are partly scheduling." if max(loads) > (os.cpu_count() or 1) else
+            ": the machine was otherwise quiet."),
     ]
     return "\n".join(lines)
 
