@@ -33,6 +33,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench.timing import repeat_ms
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -106,16 +108,6 @@ def step_generate(out: Path, n: int) -> dict:
             "total_s": time.perf_counter() - t0, "db_mb": (out / "project" / ".dfpe" / "project.sqlite").stat().st_size / 1e6}
 
 
-def _timed(fn, reps: int) -> tuple[float, float, float]:
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1000)
-    ts.sort()
-    return statistics.median(ts), ts[int(0.95 * (len(ts) - 1))], ts[-1]
-
-
 def step_open(out: Path, n: int) -> dict:
     t0 = time.perf_counter()
     from dfpe.store import Project
@@ -156,13 +148,13 @@ def step_queries(out: Path, n: int) -> dict:
             p.page(flt, who, limit=50, after_id=rng.randint(1, total))
 
         key = flt if who is None else f"{flt}({who})"
-        res[f"next {key}"] = list(_timed(nxt, 200))
-        res[f"page {key}"] = list(_timed(page, 100))
-        res[f"page-after {key}"] = list(_timed(keyset, 100))
-        res[f"index_of {key}"] = list(_timed(idx, 50))
+        res[f"next {key}"] = list(repeat_ms(nxt, 200))
+        res[f"page {key}"] = list(repeat_ms(page, 100))
+        res[f"page-after {key}"] = list(repeat_ms(keyset, 100))
+        res[f"index_of {key}"] = list(repeat_ms(idx, 50))
         res[f"count {key}"] = [count]
-    res["status_counts"] = list(_timed(p.status_counts, 10))
-    res["head+image"] = list(_timed(lambda: (p.image(rng.randint(1, total)), p.head(rng.randint(1, total), "alice")), 200))
+    res["status_counts"] = list(repeat_ms(p.status_counts, 10))
+    res["head+image"] = list(repeat_ms(lambda: (p.image(rng.randint(1, total)), p.head(rng.randint(1, total), "alice")), 200))
     iid = p.page("mine", "alice", limit=1)[0].id
     state = {"base": p.head(iid, "alice").id}
 
@@ -170,8 +162,8 @@ def step_queries(out: Path, n: int) -> dict:
         r = p.save(iid, "alice", fruits(rng.randint(0, 99)), state["base"])
         state["base"] = r.id
 
-    res["save (fsync'd commit)"] = list(_timed(edit, 50))
-    res["find"] = list(_timed(lambda: p.find("img_0500"), 20))
+    res["save (fsync'd commit)"] = list(repeat_ms(edit, 50))
+    res["find"] = list(repeat_ms(lambda: p.find("img_0500"), 20))
     p.close()
     return {"queries": res}
 

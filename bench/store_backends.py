@@ -25,20 +25,11 @@ import time
 from pathlib import Path
 
 from bench.store import fruits
+from bench.timing import repeat_ms
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTERS = [("unlabelled", None), ("disputed", None), ("mine", "alice"), ("mine", "bob"),
            ("needs_second_pass", "bob"), ("done", None), ("all", None)]
-
-
-def _timed(fn, reps: int) -> list[float]:
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1000)
-    ts.sort()
-    return [statistics.median(ts), ts[int(0.95 * (len(ts) - 1))]]
 
 
 def generate(root: Path, n: int, db: str | None) -> float:
@@ -74,11 +65,11 @@ def measure(root: Path) -> dict[str, list[float]]:
     out["open (s)"] = [time.perf_counter() - t]
     rng = random.Random(1)
     total = p.image_count()
-    out["status counts"] = _timed(p.status_counts, 20)
+    out["status counts"] = list(repeat_ms(p.status_counts, 20)[:2])
     worst_next, worst_page = [0.0, 0.0], [0.0, 0.0]
     for flt, who in FILTERS:
-        nxt = _timed(lambda: p.neighbour(rng.randint(1, total), rng.choice((1, -1)), flt, who), 200)
-        page = _timed(lambda: p.page(flt, who, limit=50, after_id=rng.randint(1, total)), 100)
+        nxt = list(repeat_ms(lambda: p.neighbour(rng.randint(1, total), rng.choice((1, -1)), flt, who), 200)[:2])
+        page = list(repeat_ms(lambda: p.page(flt, who, limit=50, after_id=rng.randint(1, total)), 100)[:2])
         worst_next = max(worst_next, nxt, key=lambda v: v[1])
         worst_page = max(worst_page, page, key=lambda v: v[1])
     out["next image (worst filter)"] = worst_next
@@ -89,7 +80,7 @@ def measure(root: Path) -> dict[str, list[float]]:
     def edit() -> None:
         state["base"] = p.save(mine[0], "alice", fruits(rng.randint(0, 99)), state["base"]).id
 
-    out["save"] = _timed(edit, 100)
+    out["save"] = list(repeat_ms(edit, 100)[:2])
     times: list[float] = []
     lock = threading.Lock()
 

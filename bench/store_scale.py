@@ -34,20 +34,10 @@ from pathlib import Path
 
 from bench.store import fruits
 from bench.store_backends import FILTERS
+from bench.timing import repeat_ms
 
 ROOT = Path(__file__).resolve().parent.parent
 PER_FOLDER = 1000
-
-
-def _ms(fn, reps: int) -> list[float]:
-    """[median, p95] of ``reps`` calls, ms."""
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1000)
-    ts.sort()
-    return [statistics.median(ts), ts[int(0.95 * (len(ts) - 1))]]
 
 
 def _rel(i: int) -> str:
@@ -131,12 +121,12 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
     p = Project.open(root)
     rng = random.Random(1)
     total = p.image_count()
-    out["status counts"] = _ms(p.status_counts, 20)
+    out["status counts"] = list(repeat_ms(p.status_counts, 20)[:2])
     worst_next, worst_page = [0.0, 0.0], [0.0, 0.0]
     which_next = which_page = ""
     for flt, who in FILTERS:
-        nxt = _ms(lambda: p.neighbour(rng.randint(1, total), rng.choice((1, -1)), flt, who), 200)
-        page = _ms(lambda: p.page(flt, who, limit=50, after_id=rng.randint(1, total)), 100)
+        nxt = list(repeat_ms(lambda: p.neighbour(rng.randint(1, total), rng.choice((1, -1)), flt, who), 200)[:2])
+        page = list(repeat_ms(lambda: p.page(flt, who, limit=50, after_id=rng.randint(1, total)), 100)[:2])
         name = flt if who is None else f"{flt}({who})"
         if nxt[1] >= worst_next[1]:
             worst_next, which_next = nxt, name
