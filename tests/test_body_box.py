@@ -169,3 +169,26 @@ def test_the_shipped_default_weights_read_the_body_box(v2_mature: list[Sample]) 
         body_iou += list(np.diag(iou_matrix(truth, d.body_boxes[di])))
         box_iou += list(np.diag(iou_matrix(truth, d.boxes[di])))
     assert np.mean(body_iou) > np.mean(box_iou) + 0.03, (np.mean(body_iou), np.mean(box_iou))
+
+
+def test_a_pole_called_hidden_is_placed_by_the_symmetry_of_the_body(v2: list[Sample]) -> None:
+    """With the shipped refiner (body head): a fruit whose stem is visible and navel hidden
+    gets the stem mirrored about its body box's centre; switched off, the refiner's own
+    guess stays."""
+    from dfpe.imageio import read_image
+
+    model = load_refiner("default")[0]
+    s = v2[0]
+    det = _truth_detections(s, None)  # type: ignore[arg-type]
+    det.kp_visible = np.tile([0.9, 0.1], (len(s), 1))
+    img = read_image(s.image)
+    on = refine(model, img, det, RefineSettings(min_score=0.0, mirror_hidden=True))
+    off = refine(model, img, det, RefineSettings(min_score=0.0, mirror_hidden=False))
+    np.testing.assert_allclose(on.kps[:, 0], off.kps[:, 0])  # the visible stem is the refiner's either way
+    np.testing.assert_allclose(on.body_boxes, off.body_boxes)
+    c = (on.body_boxes[:, :2] + on.body_boxes[:, 2:]) / 2
+    want = 2 * c - on.kps[:, 0]
+    kept = ((want >= on.boxes[:, :2]) & (want <= on.boxes[:, 2:])).all(1)  # (a point beyond its box is clipped to it)
+    assert kept.any()
+    np.testing.assert_allclose(on.kps[kept, 1], want[kept], atol=1e-6)
+    assert np.abs(off.kps[kept, 1] - want[kept]).max() > 0.5

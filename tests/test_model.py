@@ -271,6 +271,8 @@ def test_pyramid_levels_cover_every_fruit_size_once_merged() -> None:
         for (s1, _, hi1), (s2, lo2, _) in zip(lv, lv[1:]):
             assert s2 == pytest.approx(s1 / 2)
             assert lo2 / s2 < hi1 / s1  # the bands, in image pixels, overlap
+        if min(shape) >= 640:  # a close-up's fruit (85 % of the short side) meets the band at the coarsest level
+            assert 0.85 * min(shape) * np.sqrt(2) * lv[-1][0] <= 110.0
     torch.manual_seed(2)
     model = FruitNet(TINY)
     with torch.no_grad():

@@ -234,3 +234,17 @@ def test_fine_tuning_the_detector_keeps_its_refiner(standin: list[Sample], tmp_p
         assert loaded is not None and loaded[1] == {"command": "x"}, name
         for a, b in zip(loaded[0].state_dict().values(), ref.state_dict().values()):
             assert torch.equal(a, b)
+
+
+def test_a_hidden_pole_is_the_visible_one_mirrored_about_the_body_centre() -> None:
+    from dfpe.model.refine import mirror_hidden
+
+    kps = np.array([[[10.0, 50.0], [90.0, 40.0]], [[10.0, 50.0], [90.0, 40.0]], [[10.0, 50.0], [90.0, 40.0]], [[10.0, 50.0], [90.0, 40.0]]])
+    body = np.tile([0.0, 20.0, 100.0, 80.0], (4, 1))  # centre (50, 50)
+    visible = np.array([[True, False], [False, True], [True, True], [False, False]])
+    out = mirror_hidden(kps, body, visible)
+    assert np.allclose(out[0], [[10.0, 50.0], [90.0, 50.0]])  # navel hidden: the stem mirrored
+    assert np.allclose(out[1], [[10.0, 60.0], [90.0, 40.0]])  # stem hidden: the navel mirrored
+    assert np.allclose(out[2:], kps[2:])  # both seen or both hidden: left alone
+    assert np.allclose(kps[0, 1], [90.0, 40.0])  # the input is not written to
+

@@ -119,6 +119,7 @@ def train(
     infer_size: Annotated[int, typer.Option(help="Inference size stored with the weights (and used to validate); unused with --fruit-px.")] = 416,
     fruit_px: Annotated[tuple[float, float] | None, typer.Option(help="Fruit-centred views: box diagonals LO HI (px) one fruit per view is scaled to; the weights then predict over an image pyramid.")] = None,
     fruit_centred: Annotated[float, typer.Option(help="Share of fruit-centred views when --fruit-px is given (the rest use --zoom).")] = 1.0,
+    camera: Annotated[float, typer.Option(help="Probability of each camera degradation of a view (defocus, flat exposure, sensor noise); 0: none.")] = 0.0,
     precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
     register: Annotated[str | None, typer.Option(help="With one PROJECT: fine-tune both stages (detector and refiner) on its labels "
                                                  "within --time-limit (default 10 min), measure them on a held-out split, and "
@@ -153,14 +154,15 @@ def train(
     with distributed.process_group(place, device) if place is not None else nullcontext():
         _train_detector(data, out, epochs, batch, size, final_size, final_epochs, lr, seed, workers, device, init, resume,
                         val_data, val_images, val_every, time_limit, threads, zoom, infer_size, fruit_px, fruit_centred,
-                        prec, main)
+                        camera, prec, main)
 
 
 def _train_detector(data: list[Path], out: Path, epochs: int, batch: int, size: int, final_size: int, final_epochs: int,
                     lr: float, seed: int, workers: int, device: str | None, init: str | None, resume: bool,
                     val_data: list[Path] | None, val_images: int, val_every: int, time_limit: float | None,
                     threads: int | None, zoom: tuple[float, float], infer_size: int,
-                    fruit_px: tuple[float, float] | None, fruit_centred: float, prec: Precision, main: bool) -> None:
+                    fruit_px: tuple[float, float] | None, fruit_centred: float, camera: float, prec: Precision,
+                    main: bool) -> None:
     """The detector's training run; ``main``: this process reports and writes (rank 0, or alone)."""
     import numpy as np
 
@@ -195,7 +197,7 @@ def _train_detector(data: list[Path], out: Path, epochs: int, batch: int, size: 
         epochs=epochs, batch=batch, size=size, lr=lr, seed=seed, workers=workers, device=device,
         final_size=final_size, final_epochs=final_epochs, threads=threads, val_every=val_every,
         precision=prec, time_limit_s=time_limit * 60 if time_limit else None, augment=AugmentConfig(
-            scale=zoom, **({"fruit_centred": fruit_centred, "fruit_px": fruit_px} if fruit_px else {})
+            scale=zoom, camera=camera, **({"fruit_centred": fruit_centred, "fruit_px": fruit_px} if fruit_px else {})
         ),
     )
     meta = {

@@ -93,6 +93,17 @@ class AugmentConfig:
     #: far faster when fruits come at a steady size (prediction runs an image pyramid).
     fruit_centred: float = 0.0
     fruit_px: tuple[float, float] = (40.0, 120.0)
+    #: Camera degradations, each drawn with this probability (0: off, and no random draw,
+    #: so runs without them stay what they were): defocus (a disk kernel whose radius is a
+    #: fraction of the view's side in ``defocus_frac``), a flat exposure (the tones squeezed
+    #: into a span drawn from ``contrast_span`` at a random level, as haze or backlight do)
+    #: and sensor noise (Gaussian, σ a fraction of full scale in ``noise_sigma``). They are
+    #: not the corruption suite's operations (Gaussian blur, contrast about the image mean),
+    #: so that suite stays a held-out test of what they teach.
+    camera: float = 0.0
+    defocus_frac: tuple[float, float] = (0.01, 0.06)
+    contrast_span: tuple[float, float] = (0.15, 1.0)
+    noise_sigma: tuple[float, float] = (0.01, 0.08)
 
 
 def _hsv_jitter(img: NDArray[np.uint8], rng: np.random.Generator, gains: tuple[float, float, float]) -> NDArray[np.uint8]:
@@ -253,10 +264,40 @@ def carry_labels(
     return boxes[keep], kps[keep], state[keep], s.back[keep], ignore
 
 
+def _disk(radius: float) -> NDArray[np.float32]:
+    r = int(np.ceil(radius))
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    k = (x * x + y * y <= radius * radius + 0.5).astype(np.float32)
+    return k / k.sum()
+
+
+def _camera(img: NDArray[np.uint8], rng: np.random.Generator, cfg: AugmentConfig) -> NDArray[np.uint8]:
+    """Defocus, a flat exposure and sensor noise, each with probability ``cfg.camera``
+    (four draws per view whatever happens, so a view's later draws do not depend on them)."""
+    u = rng.random(4)
+    side = min(img.shape[:2])
+    if u[0] < cfg.camera:
+        radius = rng.uniform(*cfg.defocus_frac) * side
+        if radius >= 1.0:
+            img = cv2.filter2D(img, -1, _disk(radius), borderType=cv2.BORDER_REFLECT)
+    if u[1] < cfg.camera:
+        span = rng.uniform(*cfg.contrast_span)
+        low = rng.uniform(0.0, 1.0 - span) * 255.0
+        lut = np.clip(low + np.arange(256) * span + 0.5, 0, 255).astype(np.uint8)
+        img = cv2.LUT(img, lut)
+    if u[2] < cfg.camera:
+        sigma = rng.uniform(*cfg.noise_sigma) * 255.0
+        seed = int(u[3] * 2**31)
+        noise = np.random.default_rng(seed).standard_normal(img.shape, dtype=np.float32) * np.float32(sigma)
+        img = np.clip(img.astype(np.float32) + noise + 0.5, 0, 255).astype(np.uint8)
+    return img
+
+
 def _photometric(canvas: NDArray[np.uint8], rng: np.random.Generator, cfg: AugmentConfig) -> NDArray[np.uint8]:
     if rng.random() < cfg.blur:
         canvas = cv2.GaussianBlur(canvas, (3, 3), 0)
-    return _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
+    out = _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
+    return _camera(out, rng, cfg) if cfg.camera > 0 else out
 
 
 Augmented = tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]

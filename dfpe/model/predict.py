@@ -35,9 +35,12 @@ from .suppress import apply as apply_suppression
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
-#: ``MIN_SIDE``; each level is ``LEVEL_RATIO`` times smaller than the one before.
+#: ``MIN_SIDE``; each level is ``LEVEL_RATIO`` times smaller than the one before. At 96 a
+#: 640-px close-up stopped at a 160-px level, where a fruit filling the frame is still
+#: ~180 px across, beyond the band: on 60 close-up renders (seed 20261902, kept for this
+#: choice) recall 0.909 → 1.000 and tight keypoint mAP50 0.505 → 0.672 with 64.
 MAX_SIDE = 1920
-MIN_SIDE = 96
+MIN_SIDE = 64
 LEVEL_RATIO = 2.0
 #: A level keeps fruits within the band widened by this factor either way. On the validation
 #: renders (seed 7, 120 images) the trained band itself did best: tight keypoint mAP50 0.79

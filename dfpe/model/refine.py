@@ -36,6 +36,15 @@ class RefineSettings:
     #: its score times its mean keypoint confidence to this power (0: the score itself).
     #: The fruit's own score, which thresholds and the app use, is left alone.
     rescore: float = 1.0
+    #: A pole the detector calls hidden while the other is visible is put where the
+    #: spheroid's symmetry says: the visible one mirrored about the body box's centre (the
+    #: poles are symmetric about the centre of the silhouette's ellipse; on renders of v2
+    #: the true poles' midpoint is within 1e-4 of the diagonal of the body box's centre).
+    #: The refiner's own reading of a hidden pole, which it has to guess from the outline,
+    #: was the worse of the two: on 120 v2 renders (seed 20261901, kept for this choice)
+    #: tight keypoint mAP50 0.578 → 0.632; default-v1 on 80 v1 renders (seed 20261903):
+    #: 0.915 either way.
+    mirror_hidden: bool = True
 
 
 def _mirror_x(p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -130,7 +139,21 @@ def refine(model: PoleRefiner, image: NDArray[np.uint8], det: Detections, settin
     res.kp_confidence[sel] = conf
     if st.rescore > 0:
         res.pose_scores[sel] = det.scores[sel] * np.clip(conf.mean(1), 1e-6, 1.0) ** st.rescore
+    if st.mirror_hidden:
+        body = res.body_boxes[sel] if "body" in out else res.boxes[sel]
+        res.kps[sel] = mirror_hidden(res.kps[sel], body, det.kp_visible[sel] >= 0.5)
     res = clip_to_image(res, image.shape[:2])
     if "body" not in out:  # no body head: the geometry gets the (refined) box, as before
         res.body_boxes = res.boxes.copy()
     return res
+
+
+def mirror_hidden(kps: NDArray[np.float64], body: NDArray[np.float64], visible: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """``kps`` (N×2×2, stem and navel) with each pole that is hidden while the other is
+    visible moved to the visible one mirrored about the centre of ``body`` (N×4)."""
+    centre = np.stack([(body[:, 0] + body[:, 2]) / 2, (body[:, 1] + body[:, 3]) / 2], axis=1)
+    out = kps.copy()
+    for hidden, seen in ((1, 0), (0, 1)):
+        sel = visible[:, seen] & ~visible[:, hidden]
+        out[sel, hidden] = 2 * centre[sel] - kps[sel, seen]
+    return out
