@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from bench.report import update_section
-from bench.weights import add_weight_args, mean_sd, weight_names, weights_command
+from bench.weights import add_weight_args, make_predictors, mean_sd, weight_names, weights_command
 
 #: (label, getter, format, bar: (comparison, value) or None)
 FIGURES: list[tuple[str, Any, str, tuple[str, float] | None]] = [
@@ -64,13 +64,12 @@ def main() -> None:
     import torch
 
     from dfpe.model.evaluate import evaluate_model
-    from dfpe.model.predict import Predictor
     from dfpe.model.sources import load_samples
     from dfpe.synth import write_dataset
 
     torch.set_num_threads(2)
     t0 = time.perf_counter()
-    predictors = [Predictor(w, score_threshold=0.001, precision=args.precision) for w in args.weights]
+    predictors = make_predictors(ap, args, score_threshold=0.001, precision=args.precision)
     tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_seeds_")
     sets: list[tuple[str, int, dict[str, Any]]] = [(r, s, {"renderer": r}) for r in args.renderers for s in args.seeds]
     if args.style:

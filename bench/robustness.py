@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from bench.report import update_section
-from bench.weights import add_weight_args, mean_sd, weight_names, weights_command
+from bench.weights import add_weight_args, make_predictors, mean_sd, weight_names, weights_command
 
 CONF = 0.3
 RECALL_GOAL = 0.9
@@ -78,13 +78,12 @@ def main() -> None:
     from dfpe.imageio import read_image
     from dfpe.model import suppress
     from dfpe.model.evaluate import evaluate_detections
-    from dfpe.model.predict import Predictor
     from dfpe.model.sources import load_samples
     from dfpe.synth import write_dataset
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    predictors = {n: Predictor(w, score_threshold=0.001, precision=args.precision, suppress=None) for n, w in zip(names, args.weights)}
+    predictors = dict(zip(names, make_predictors(ap, args, score_threshold=0.001, precision=args.precision, suppress=None)))
     settings = suppress.SuppressSettings()
     tmp = tempfile.TemporaryDirectory(prefix="dfpe_bench_robust_")
     root = Path(tmp.name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -12,6 +13,42 @@ import numpy as np
 def add_weight_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--weights", nargs="+", default=["default"])
     ap.add_argument("--names", nargs="+", default=None, help="a name per weight for the tables")
+    ap.add_argument("--options", nargs="+", default=None,
+                    help="per weight, how it predicts: '-' (the defaults) or KEY=VALUE,… with keys "
+                         f"{', '.join(sorted(OPTION_KEYS))} (e.g. min_side=96,mirror_hidden=0: the prediction path before issue 14's fixes)")
+
+
+#: Prediction options a bench can set per weight: Predictor arguments and refiner settings.
+OPTION_KEYS = {"min_side": int, "mirror_hidden": bool}
+
+
+def _parse(text: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in filter(None, text.split(",")) if text != "-" else ():
+        key, _, value = item.partition("=")
+        if key not in OPTION_KEYS:
+            raise SystemExit(f"--options: unknown key {key!r} (known: {', '.join(sorted(OPTION_KEYS))})")
+        out[key] = value.lower() in ("1", "true", "yes") if OPTION_KEYS[key] is bool else OPTION_KEYS[key](value)
+    return out
+
+
+def make_predictors(ap: argparse.ArgumentParser, args: argparse.Namespace, **kw: Any) -> list[Any]:
+    """One :class:`~dfpe.model.predict.Predictor` per ``--weights``, with its ``--options``."""
+    from dataclasses import replace
+
+    from dfpe.model.predict import Predictor
+
+    opts = args.options or ["-"] * len(args.weights)
+    if len(opts) != len(args.weights):
+        ap.error("--options needs one entry per weight ('-' for the defaults)")
+    out = []
+    for w, o in zip(args.weights, opts):
+        o = _parse(o)
+        p = Predictor(w, **kw, **({"min_side": o["min_side"]} if "min_side" in o else {}))
+        if "mirror_hidden" in o:
+            p.refine_settings = replace(p.refine_settings, mirror_hidden=o["mirror_hidden"])
+        out.append(p)
+    return out
 
 
 def weight_names(ap: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
@@ -25,7 +62,8 @@ def weight_names(ap: argparse.ArgumentParser, args: argparse.Namespace) -> list[
 def weights_command(module: str, args: argparse.Namespace) -> str:
     """``python -m MODULE --weights … [--names …]``: the rest of the options follow."""
     cmd = f"python -m {module} --weights " + " ".join(args.weights)
-    return cmd + (" --names " + " ".join(args.names) if args.names else "")
+    cmd += " --names " + " ".join(args.names) if args.names else ""
+    return cmd + (" --options " + " ".join(args.options) if args.options else "")
 
 
 def mean_sd(values: Sequence[float], fmt: str = "{:.2f}") -> str:

@@ -59,6 +59,7 @@ class Predictor:
         nms_iou: float = 0.6,
         fruit_px: tuple[float, float] | None = None,
         max_side: int = MAX_SIDE,
+        min_side: int = MIN_SIDE,
         refiner: PoleRefiner | None = None,
         refine: bool = True,
         refine_settings: RefineSettings | None = None,
@@ -96,6 +97,7 @@ class Predictor:
         #: (lo, hi) box diagonals of the pyramid's band, or None for one letterbox size.
         self.fruit_px: tuple[float, float] | None = (float(band[0]), float(band[1])) if band and size is None else None
         self.max_side = max_side
+        self.min_side = min_side
         #: The precision in use ("auto" resolved for this device).
         self.precision: Precision = resolve_precision(precision, self.device)  # refuses an unknown one here, not mid-batch
         #: Boxes-inside-boxes handling, or None (off).
@@ -111,7 +113,7 @@ class Predictor:
         out = []
         while True:
             out.append([s, lo / BAND_SLACK, hi * BAND_SLACK])
-            if hi / s >= float(np.hypot(*shape)) or long_side * s / LEVEL_RATIO < MIN_SIDE:
+            if hi / s >= float(np.hypot(*shape)) or long_side * s / LEVEL_RATIO < self.min_side:
                 break
             s /= LEVEL_RATIO
         out[0][1] = 0.0
