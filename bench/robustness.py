@@ -32,13 +32,15 @@ CONF = 0.3
 RECALL_GOAL = 0.9
 
 
-def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF) -> tuple[int, int, int]:
+def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF) -> tuple[int, int, int, int]:
     """(boxes at ``conf``, of which matched one-to-one to a labelled fruit at IoU ≥ 0.5, false
-    boxes): a box on an ignored (> 50 % hidden) fruit is neither matched nor false."""
+    boxes, of which duplicates: on a labelled fruit that has its own box already — IoU ≥ 0.1
+    with it or half inside it): a box on an ignored (> 50 % hidden) fruit is neither matched
+    nor false."""
     from dfpe.metrics import iou_matrix
     from dfpe.model.evaluate import match
 
-    n = matched = false = 0
+    n = matched = false = dup = 0
     for s, d in zip(samples, dets):
         d = d.select(d.scores >= conf)
         gi, di = match(s.boxes.reshape(-1, 4), d.boxes)
@@ -48,7 +50,13 @@ def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF)
         n += len(d)
         matched += len(gi)
         false += int((~on_ignored).sum())
-    return n, matched, false
+        if len(rest) and len(s):
+            b, g = d.boxes[rest][~on_ignored], s.boxes.reshape(-1, 4)
+            ix = np.clip(np.minimum(b[:, None, 2], g[None, :, 2]) - np.maximum(b[:, None, 0], g[None, :, 0]), 0, None)
+            iy = np.clip(np.minimum(b[:, None, 3], g[None, :, 3]) - np.maximum(b[:, None, 1], g[None, :, 1]), 0, None)
+            inside = ix * iy / np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)[:, None]
+            dup += int(((iou_matrix(b, g) >= 0.1) | (inside >= 0.5)).any(1).sum())
+    return n, matched, false, dup
 
 
 def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) -> list[Any]:
@@ -100,9 +108,10 @@ def main() -> None:
             raw = predict_all(predictor, images)
             row: dict[str, float] = {"seed": seed, "images": len(samples), "fruits": fruits}
             for tag, dets in (("off", raw), ("on", [suppress.apply(d, settings) for d in raw])):
-                n, matched, false = false_boxes(samples, dets)
+                n, matched, false, dup = false_boxes(samples, dets)
                 one = sum(int((d.scores >= CONF).sum()) == len(s) for s, d in zip(samples, dets))
                 row |= {f"false_{tag}": false / len(samples), f"per_fruit_{tag}": n / max(fruits, 1),
+                        f"on_fruit_{tag}": (matched + dup) / max(matched, 1),
                         f"recall_{tag}": matched / max(fruits, 1), f"exact_{tag}": one / len(samples)}
             per_seed[name].append(row)
             print(name, row, flush=True)
@@ -117,8 +126,8 @@ def main() -> None:
         raw = predict_all(predictor, images)
         on = [suppress.apply(d, settings) for d in raw]
         rep = evaluate_detections(samples, on, conf=CONF)
-        _, _, f_off = false_boxes(samples, raw)
-        _, _, f_on = false_boxes(samples, on)
+        f_off = false_boxes(samples, raw)[2]
+        f_on = false_boxes(samples, on)[2]
         return {"recall": rep["matched"]["recall"], "box_map50": rep["box"]["mAP50"], "kp_map50": rep["pose_tight"]["mAP50"],
                 "false_on": f_on / len(samples), "false_off": f_off / len(samples)}
 
@@ -195,7 +204,8 @@ def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, li
         "| | " + " | ".join(f"{n}: without suppression | {n}: with (default)" for n in names) + " |",
         "| --- |" + " --- | --- |" * len(names),
     ]
-    for label, key, fmt in (("false boxes per image", "false", "{:.2f}"), ("boxes per fruit (goal ≤ 1.1)", "per_fruit", "{:.2f}"),
+    for label, key, fmt in (("false boxes per image", "false", "{:.2f}"), ("boxes per fruit: all boxes ÷ labelled fruits (goal ≤ 1.1)", "per_fruit", "{:.2f}"),
+                            ("boxes on a found fruit: its own + duplicates on it ÷ fruits found", "on_fruit", "{:.2f}"),
                             ("images with exactly one box per fruit", "exact", "{:.1%}"), ("box recall (IoU ≥ 0.5)", "recall", "{:.3f}")):
         cells = [f"{mean_sd([r[f'{key}_off'] for r in per_seed[n]], fmt)} | {mean_sd([r[f'{key}_on'] for r in per_seed[n]], fmt)}" for n in names]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -221,7 +231,10 @@ def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, li
     lines += ["", "![recall, keypoint mAP50 and false boxes vs severity](bench/plots/robustness.png)", "", "Goals of issue 14 measured here:", ""]
     for n in names:
         on_pf = float(np.mean([r["per_fruit_on"] for r in per_seed[n]]))
-        lines.append(f"- `{n}`: boxes per fruit on close-ups ≤ 1.1: {'**met**' if on_pf <= 1.1 else '**not met**'} ({on_pf:.2f} with suppression).")
+        on_fruit = float(np.mean([r["on_fruit_on"] for r in per_seed[n]]))
+        lines.append(f"- `{n}`: boxes per fruit on close-ups ≤ 1.1: {'**met**' if on_pf <= 1.1 else '**not met**'} ({on_pf:.2f} with suppression, "
+                     f"every box counted, those on background and on unlabelled turning or unripe fruit included; "
+                     f"boxes on each found fruit: {on_fruit:.2f}).")
         if 3 in args.severities:
             res = results[n]
             met = [c for c, b in res.items() if c != "clean" and b[3]["recall"] >= RECALL_GOAL]
