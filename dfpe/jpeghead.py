@@ -118,20 +118,35 @@ def _parse(head: bytes) -> tuple[int, int] | None:
     return None
 
 
-def jpeg_size(path: str) -> tuple[int, int] | None:
-    """(width, height) after EXIF orientation of the regular JPEG file at ``path``, or None
-    when this reader cannot vouch for it (not a plain JPEG, odd header, not a regular file):
-    then ask :func:`dfpe.imageio.image_size`."""
+def read_head(path: str, follow_symlinks: bool = True) -> bytes | None:
+    """The first :data:`HEAD_BYTES` of the regular file at ``path``; None when it cannot be
+    opened or is no regular file (a FIFO does not block), or, with ``follow_symlinks``
+    False, when ``path`` itself is a symlink."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+    if not follow_symlinks:
+        flags |= getattr(os, "O_NOFOLLOW", 0)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        fd = os.open(path, flags)
     except OSError:
         return None
     try:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             return None
-        head = os.read(fd, HEAD_BYTES)
+        return os.read(fd, HEAD_BYTES)
     except OSError:
         return None
     finally:
         os.close(fd)
+
+
+def head_size(head: bytes) -> tuple[int, int] | None:
+    """:func:`jpeg_size` of a file whose :func:`read_head` this is."""
     return _parse(head)
+
+
+def jpeg_size(path: str) -> tuple[int, int] | None:
+    """(width, height) after EXIF orientation of the regular JPEG file at ``path``, or None
+    when this reader cannot vouch for it (not a plain JPEG, odd header, not a regular file):
+    then ask :func:`dfpe.imageio.image_size`."""
+    head = read_head(path)
+    return None if head is None else _parse(head)

@@ -24,6 +24,36 @@ def test_max_pixels_is_imageios() -> None:
     assert jpeghead.MAX_PIXELS == imageio.MAX_PIXELS
 
 
+def test_fast_path_numbers_are_the_libraries() -> None:
+    """The fast path copies these instead of importing numpy and pydantic with them."""
+    from dfpe import keypoints, schema
+    from dfpe.formats import labelme, labelme_base, labelme_yolo
+
+    assert labelme_yolo.EDGE_TOLERANCE_PX == schema.EDGE_TOLERANCE_PX
+    assert labelme_yolo.MAX_FRUITS_PER_IMAGE == schema.MAX_FRUITS_PER_IMAGE
+    assert (labelme_yolo.FRACTION, labelme_yolo.MIN_PX) == (keypoints.FRACTION, keypoints.MIN_PX)
+    assert labelme_base.ORIENTATION_FRONT == {k: v is schema.Orientation.front
+                                              for k, v in labelme.ORIENTATION_LABELS.items()}
+
+
+def test_convert_on_fast_path_files_loads_neither_numpy_nor_our_models(tmp_path: Path) -> None:
+    """Their imports were most of a small conversion's time; the CLI as a user runs it (typer
+    loads pydantic itself, for its parameters)."""
+    import subprocess
+    import sys
+
+    src = tmp_path / "src"
+    generate(src, 3, embed=False, beside=True)
+    probe = ("import sys, runpy; sys.argv = ['dfpe', 'convert', sys.argv[1], sys.argv[2], '--to', 'yolo', '-q']\n"
+             "try:\n    runpy.run_module('dfpe.cli', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in ('numpy', 'dfpe.schema', 'PIL', 'tqdm', 'rich') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", probe, str(src), str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "[]", done.stdout
+    assert len(list((tmp_path / "out" / "labels").rglob("*.txt"))) == 3
+
+
 @pytest.mark.parametrize("orientation", [None, 1, 2, 3, 4, 5, 6, 7, 8])
 @pytest.mark.parametrize("mode,progressive", [("RGB", False), ("RGB", True), ("L", False), ("CMYK", False)])
 def test_jpeg_header_gives_pillows_displayed_size(tmp_path: Path, orientation: int | None, mode: str,
@@ -110,7 +140,8 @@ def test_fast_path_answers_as_the_general_reader(tmp_path: Path, check_image: bo
         if fast is None:
             continue
         answered += 1
-        assert fast == _general(f, [src], check_image, single_class), f
+        assert fast[0].verified  # it opened the image itself: the writer need not stat it again
+        assert (fast[0]._replace(verified=False), *fast[1:]) == _general(f, [src], check_image, single_class), f
     assert answered == len(files)  # every one of these is a plain file the fast path takes
 
 

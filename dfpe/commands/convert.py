@@ -79,6 +79,11 @@ def convert(
 
 _NUMBER = re.compile(r"-?\d+(?:[.,]\d+)*(?:e[-+]?\d+)?")
 _QUOTED = re.compile(r"'[^']*'")
+#: Every ASCII digit to 0: the kind of a text is that of its zeroed copy (the patterns above
+#: see digits only as digits), and warnings of one kind have few zeroed copies, so the two
+#: substitutions run once per copy, not once per warning (23,250 on the bench folder).
+_ZERO_DIGITS = bytes.maketrans(b"0123456789", b"0000000000")
+_KIND_MEMO = 4096
 
 
 def warning_kinds(warnings: list[str]) -> list[tuple[int, str]]:
@@ -86,10 +91,16 @@ def warning_kinds(warnings: list[str]) -> list[tuple[int, str]]:
     kind is its text without the file it names, numbers and quoted names (25,693 lines of
     "navel … lies in 2 boxes" on one folder become one line)."""
     kinds: dict[str, list] = {}
+    memo: dict[bytes, str] = {}
     for w in warnings:
         head, sep, rest = w.partition(": ")
         text = rest if sep and ("/" in head or "\\" in head or head.endswith(".json")) else w
-        key = _QUOTED.sub("'…'", _NUMBER.sub("#", text))
+        zeroed = text.encode("utf-8", "surrogatepass").translate(_ZERO_DIGITS)
+        key = memo.get(zeroed)
+        if key is None:
+            key = _QUOTED.sub("'…'", _NUMBER.sub("#", text))
+            if len(memo) < _KIND_MEMO:
+                memo[zeroed] = key
         entry = kinds.get(key)
         if entry is None:
             kinds[key] = [1, w]

@@ -29,11 +29,13 @@ import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from dfpe.errors import DfpeError, FormatError
 from dfpe.fsutil import _MODE
-from dfpe.schema import Annotation
+
+if TYPE_CHECKING:  # pydantic's import is a tenth of a second that the YOLO fast path does without
+    from dfpe.schema import Annotation
 
 Format = Literal["labelme", "yolo", "coco"]
 
@@ -519,7 +521,7 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
         raise FormatError(src, "does not exist")
     fmt = source_format or detect_format(src)
     if to == "yolo":
-        from dfpe.formats.yolo import split_of
+        from dfpe.formats.yolo_write import split_of
 
         split_of("", val_fraction)  # a bad fraction fails before any worker starts
     summary = ConvertSummary()
@@ -538,7 +540,7 @@ def convert(src: str | Path, dst: str | Path, to: Format, source_format: Format 
 
     try:
         if to == "yolo":
-            from dfpe.formats.yolo import export_yolo_dataset
+            from dfpe.formats.yolo_write import export_yolo_dataset
 
             items = ((s.annotation, s.image_path, s.image_bytes) for s in sources)
             total = len(sources) if isinstance(sources, _Sized) else None

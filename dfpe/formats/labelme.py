@@ -33,21 +33,15 @@ from pydantic import ValidationError
 
 from dfpe.errors import FormatError, ImageError
 from dfpe.formats.assign import assign_keypoints
+from dfpe.formats.labelme_base import (FRUIT_LABEL, KEYPOINT_LABELS, MAX_COORD, MAX_JSON_BYTES,  # noqa: F401
+                                       MAX_PATH_CHARS, MAX_SHAPES, _fmt, _realpath, _within, assignment_warnings)
 from dfpe.fsutil import atomic_write_text
 from dfpe.imageio import image_size, image_size_from_bytes
 from dfpe.schema import MAX_FRUITS_PER_IMAGE, Annotation, Box, Fruit, ImageRecord, Keypoint, Orientation
 
 LABELME_VERSION = "5.2.1"
-FRUIT_LABEL = "dragon_fruit"
 ORIENTATION_LABELS = {"fruit_front": Orientation.front, "fruit_back": Orientation.back}
-KEYPOINT_LABELS = ("stem", "navel")
 
-#: Refuse JSON files bigger than this (an embedded 20 MP JPEG is ~13 MB of base64).
-MAX_JSON_BYTES = 50 * 1024 * 1024
-MAX_SHAPES = 100_000
-#: Largest coordinate or image side accepted (pixels); far beyond any camera.
-MAX_COORD = 1e6
-MAX_PATH_CHARS = 4096
 
 
 @dataclass
@@ -173,31 +167,6 @@ def _size_field(doc: dict[str, Any], key: str, path: Path) -> int | None:
     return v
 
 
-def _within(p: str, roots: Sequence[str]) -> str | None:
-    """The deepest root that contains ``p`` (all resolved, absolute strings), or None."""
-    best = None
-    for r in roots:
-        if p == r or p.startswith(r if r.endswith(os.sep) else r + os.sep):
-            if best is None or len(r) > len(best):
-                best = r
-    return best
-
-
-def _realpath(p: str, cache: dict[str, str] | None) -> str:
-    """os.path.realpath, with the folder part memoised in ``cache`` (one conversion's worth:
-    thousands of images share a folder, and realpath lstat()s every component)."""
-    if cache is None:
-        return os.path.realpath(p)
-    head, name = os.path.split(p)
-    real_head = cache.get(head)
-    if real_head is None:
-        real_head = cache[head] = os.path.realpath(head)
-    joined = os.path.join(real_head, name)
-    if name in ("", ".", "..") or os.path.islink(joined):
-        return os.path.realpath(joined)
-    return joined
-
-
 def resolve_image_path(json_path: Path, image_path: str, roots: Sequence[str | Path],
                        cache: dict[str, str] | None = None) -> tuple[Path, Path]:
     """(resolved image path, the root containing it); FormatError when it escapes every root.
@@ -230,10 +199,6 @@ def _validation_message(exc: ValidationError) -> str:
         parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
     more = len(exc.errors()) - 5
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
-
-
-def _fmt(x: float, y: float) -> str:
-    return f"({x:.6g}, {y:.6g})"
 
 
 def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray],
@@ -270,29 +235,6 @@ def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray
                             f"has a {kind} already; ignored")
         else:
             of_box[b] = p
-
-
-def assignment_warnings(result: Any, kps: dict[str, list[tuple[float, float, bool, int]]], box_shape: list[int],
-                        path: Path | str, warnings: list[str]) -> None:
-    """The words for every choice the keypoint assignment made (points outside every box
-    are :func:`_outside_points`' business)."""
-    for kind, p, reason, cand, got in result.notes:
-        x, y, _, k = kps[kind][p]
-        pt = f"shapes[{k}] {kind} at {_fmt(x, y)}"
-        cands = ", ".join(f"shapes[{box_shape[b]}]" for b in cand)
-        if reason == "outside":
-            continue
-        elif reason == "unassigned":
-            warnings.append(f"{path}: {pt} not used: every box containing it ({cands}) already has a {kind}")
-        else:
-            warnings.append(f"{path}: {pt} lies in {len(cand)} boxes ({cands}); assigned to shapes[{box_shape[got]}]")
-    for cluster, margin in result.close_calls:
-        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
-        warnings.append(f"{path}: keypoint assignment among overlapping boxes {names} is a close call "
-                        f"(next best differs by {margin:.3f}); check it")
-    for cluster in result.approximate:
-        names = ", ".join(f"shapes[{box_shape[b]}]" for b in cluster)
-        warnings.append(f"{path}: {len(cluster)} overlapping boxes ({names}); assignment solved approximately")
 
 
 def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",

@@ -26,18 +26,23 @@ from typing import Any
 
 import msgspec
 
-from dfpe.formats.assign import BRUTE_FORCE_LIMIT, SMALL_PROBLEM, _assign_small
-from dfpe.formats.labelme import (FRUIT_LABEL, KEYPOINT_LABELS, MAX_COORD, MAX_JSON_BYTES, MAX_PATH_CHARS, MAX_SHAPES,
-                                  ORIENTATION_LABELS, _realpath, _within, assignment_warnings)
-from dfpe.formats.yolo import PreparedLabel, _all_valid, plain_rows, split_of
-from dfpe.jpeghead import jpeg_size
-from dfpe.keypoints import FRACTION, MIN_PX
-from dfpe.schema import EDGE_TOLERANCE_PX, MAX_FRUITS_PER_IMAGE, Orientation
+from dfpe.formats.assign_small import SMALL_PROBLEM, solve_small
+from dfpe.formats.labelme_base import (FRUIT_LABEL, KEYPOINT_LABELS, MAX_COORD, MAX_JSON_BYTES, MAX_PATH_CHARS,
+                                       MAX_SHAPES, ORIENTATION_FRONT, _realpath, _within, assignment_warnings)
+from dfpe.formats.yolo_write import PreparedLabel, _all_valid, plain_rows, split_of
+from dfpe.jpeghead import head_size, read_head
+
+#: dfpe.schema's and dfpe.keypoints' numbers, not imported (that would load pydantic and
+#: numpy, most of a small conversion's time); tests/test_convert_fast.py pins them equal.
+EDGE_TOLERANCE_PX = 2.0
+MAX_FRUITS_PER_IMAGE = 1000
+FRACTION = 0.02
+MIN_PX = 2.0
 
 _UNSET = msgspec.UNSET
 _Unset = msgspec.UnsetType
-_FRONT = Orientation.front
-_ORIENT = {k: v is _FRONT for k, v in ORIENTATION_LABELS.items()}
+_ORIENT = ORIENTATION_FRONT
+_READ = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
 
 
 class _Shape(msgspec.Struct, forbid_unknown_fields=True):
@@ -99,11 +104,18 @@ class FastReader:
             return None
 
     def _read(self, path: str) -> tuple[PreparedLabel, str, list[str]] | None:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_JSON_BYTES or not self.annotator_ok:
+        if not self.annotator_ok:
             return None
-        with open(path, "rb") as fh:
-            raw = fh.read()
+        fd = os.open(path, _READ)
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_JSON_BYTES:
+                return None
+            raw = os.read(fd, st.st_size + 1)
+        finally:
+            os.close(fd)
+        if len(raw) != st.st_size:  # changed while read: the general reader reads it again
+            return None
         try:
             doc = _DECODE(raw)
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -119,7 +131,15 @@ class FastReader:
         if not ip.strip() or len(ip) > MAX_PATH_CHARS or "\x00" in ip:
             return None
         rel = ip.replace("\\", "/")
-        resolved = _realpath(rel if os.path.isabs(rel) else os.path.join(os.path.dirname(path), rel), self.cache)
+        # _realpath's folder part; the file itself is proved no symlink below, where it is
+        # opened (O_NOFOLLOW) or lstat()ed, instead of by a separate lstat here.
+        head, name = os.path.split(rel if os.path.isabs(rel) else os.path.join(os.path.dirname(path), rel))
+        if name in ("", ".", ".."):
+            return None
+        real_head = self.cache.get(head)
+        if real_head is None:
+            real_head = self.cache[head] = os.path.realpath(head)
+        resolved = os.path.join(real_head, name)
         root = _within(resolved, self.roots)
         if root is None:
             return None
@@ -127,10 +147,11 @@ class FastReader:
         if not (0 < w <= MAX_COORD and 0 < h <= MAX_COORD):
             return None
         if self.check_image:
-            real = jpeg_size(resolved)
+            image_head = read_head(resolved, follow_symlinks=False)
+            if image_head is None:  # missing, no regular file, or a symlink
+                return None
+            real = head_size(image_head)
             if real is None:
-                if not os.path.isfile(resolved):
-                    return None
                 from dfpe.errors import ImageError
                 from dfpe.imageio import image_size
 
@@ -140,7 +161,7 @@ class FastReader:
                     return None
             if real != (w, h):
                 return None
-        elif not os.path.isfile(resolved):
+        elif not stat.S_ISREG(os.lstat(resolved).st_mode):
             return None
 
         boxes: list[tuple[float, float, float, float]] = []
@@ -187,7 +208,7 @@ class FastReader:
         if len(boxes) * (len(stems) + len(navels)) > SMALL_PROBLEM:
             return None
         tol = [max(MIN_PX, FRACTION * math.hypot(x2 - x1, y2 - y1)) for x1, y1, x2, y2 in boxes]
-        result = _assign_small(boxes, [[x, y] for x, y, _, _ in stems], [[x, y] for x, y, _, _ in navels], tol)
+        result = solve_small(boxes, [[x, y] for x, y, _, _ in stems], [[x, y] for x, y, _, _ in navels], tol)
         if result is None or any(note[2] == "outside" for note in result.notes):
             return None
         warnings: list[str] = []
@@ -202,7 +223,7 @@ class FastReader:
         t = EDGE_TOLERANCE_PX
         fw, fh_ = float(w), float(h)
         fruit_kps: list[tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]] = []
-        stem_of, navel_of = result.stem_of_box.tolist(), result.navel_of_box.tolist()
+        stem_of, navel_of = result.stem_of_box, result.navel_of_box
         for b, (x1, y1, x2, y2) in enumerate(boxes):
             if x1 < -t or y1 < -t or x2 > fw + t or y2 > fh_ + t:
                 return None
@@ -225,7 +246,7 @@ class FastReader:
         if not _all_valid(text, self.nc):
             return None
         return (PreparedLabel(w, h, None, text, len(rows) - len(unique), (), split_of(rel_path, self.val_fraction),
-                              len(unique)), resolved, warnings)
+                              len(unique), True), resolved, warnings)
 
 
-__all__ = ["FastReader", "BRUTE_FORCE_LIMIT"]
+__all__ = ["FastReader"]
