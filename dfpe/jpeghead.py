@@ -16,8 +16,10 @@ from __future__ import annotations
 import os
 import stat
 
-#: Bytes read at once: the whole header of a typical photo (EXIF thumbnails included).
+#: Bytes read at most: the whole header of a typical photo (EXIF thumbnails included).
 HEAD_BYTES = 1 << 16
+#: Bytes read first (most headers end well within them).
+FIRST_BYTES = 1 << 13
 _SOF = {0xC0, 0xC1, 0xC2}
 #: Segments that carry nothing Pillow looks at for the size (APPn are checked below).
 _SKIP = {0xC4, 0xDD, 0xFE, *range(0xE0, 0xF0)}
@@ -118,35 +120,36 @@ def _parse(head: bytes) -> tuple[int, int] | None:
     return None
 
 
-def read_head(path: str, follow_symlinks: bool = True) -> bytes | None:
-    """The first :data:`HEAD_BYTES` of the regular file at ``path``; None when it cannot be
-    opened or is no regular file (a FIFO does not block), or, with ``follow_symlinks``
-    False, when ``path`` itself is a symlink."""
+def read_size(path: str, follow_symlinks: bool = True) -> tuple[bool, tuple[int, int] | None]:
+    """(whether ``path`` is a regular file, its :func:`jpeg_size` or None). Not a regular
+    file: one that cannot be opened, a FIFO (it does not block), or, with
+    ``follow_symlinks`` False, a symlink."""
     flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
     if not follow_symlinks:
         flags |= getattr(os, "O_NOFOLLOW", 0)
     try:
         fd = os.open(path, flags)
     except OSError:
-        return None
+        return False, None
     try:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
-            return None
-        return os.read(fd, HEAD_BYTES)
+            return False, None
+        # The first few KiB hold a plain header; reading 64 KiB of every photo costs twice
+        # as much. A header that runs past them (an EXIF thumbnail) is read on to HEAD_BYTES.
+        head = os.read(fd, FIRST_BYTES)
+        size = _parse(head)
+        if size is None and len(head) == FIRST_BYTES:
+            head += os.read(fd, HEAD_BYTES - FIRST_BYTES)
+            size = _parse(head)
+        return True, size
     except OSError:
-        return None
+        return False, None
     finally:
         os.close(fd)
-
-
-def head_size(head: bytes) -> tuple[int, int] | None:
-    """:func:`jpeg_size` of a file whose :func:`read_head` this is."""
-    return _parse(head)
 
 
 def jpeg_size(path: str) -> tuple[int, int] | None:
     """(width, height) after EXIF orientation of the regular JPEG file at ``path``, or None
     when this reader cannot vouch for it (not a plain JPEG, odd header, not a regular file):
     then ask :func:`dfpe.imageio.image_size`."""
-    head = read_head(path)
-    return None if head is None else _parse(head)
+    return read_size(path)[1]

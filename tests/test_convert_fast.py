@@ -72,6 +72,22 @@ def test_jpeg_header_gives_pillows_displayed_size(tmp_path: Path, orientation: i
     assert got == ((40, 64) if orientation in (5, 6, 7, 8) else (64, 40))
 
 
+@pytest.mark.parametrize("maker", [8000, 8150, 30_000])
+def test_jpeg_header_past_the_first_read_is_read_on(tmp_path: Path, maker: int) -> None:
+    """An EXIF block longer than the first read (a thumbnail, a long maker note) is read on."""
+    p = tmp_path / "a.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    exif[0x010F] = "m" * maker
+    Image.new("RGB", (64, 40)).save(p, exif=exif)
+    assert p.stat().st_size > jpeghead.FIRST_BYTES
+    assert jpeghead.jpeg_size(str(p)) == image_size(p) == (40, 64)
+    assert jpeghead.read_size(str(p), follow_symlinks=False) == (True, (40, 64))
+    (tmp_path / "link.jpg").symlink_to(p)
+    assert jpeghead.read_size(str(tmp_path / "link.jpg"), follow_symlinks=False) == (False, None)
+    assert jpeghead.jpeg_size(str(tmp_path / "link.jpg")) == (40, 64)
+
+
 def test_jpeg_header_hands_back_what_it_cannot_vouch_for(tmp_path: Path) -> None:
     png = tmp_path / "a.png"
     Image.new("RGB", (20, 10)).save(png)
@@ -181,6 +197,23 @@ def test_fast_path_hands_back_everything_else(tmp_path: Path) -> None:
         assert reader.read(str(p)) is None, name
     assert reader.read(str(src / "img_00001.json")) is not None
     assert FastReader([str(src)], "", True, False, 0.2, {}).read(str(src / "img_00001.json")) is None
+
+
+@pytest.mark.parametrize("check_image", [True, False])
+def test_fast_path_hands_a_symlinked_image_back(tmp_path: Path, check_image: bool) -> None:
+    """A link is for the general reader to resolve and contain (one inside SRC, one out)."""
+    src = tmp_path / "src"
+    generate(src, 2, embed=False, beside=True)
+    outside = tmp_path / "outside.jpg"
+    outside.write_bytes((src / "img_00001.jpg").read_bytes())
+    doc = json.loads((src / "img_00001.json").read_text())
+    (src / "in.jpg").symlink_to(src / "img_00001.jpg")
+    (src / "out.jpg").symlink_to(outside)
+    reader = FastReader([str(src)], "imported", check_image, False, 0.2, {})
+    for name in ("in", "out"):
+        (src / f"{name}.json").write_text(json.dumps(dict(doc, imagePath=f"{name}.jpg")))
+        assert reader.read(str(src / f"{name}.json")) is None, name
+    assert reader.read(str(src / "img_00001.json")) is not None
 
 
 def test_plain_rows_are_numpys_bytes() -> None:

@@ -169,16 +169,17 @@ class _Sized:
             self._stop()
 
 
-def _labelme_files(src: Path) -> list[Path]:
+def _labelme_files(src: Path) -> list[str]:
     """Every *.json under src (hidden folders and files skipped), sorted; os.walk on strings
-    because pathlib's rglob + sort costs more than reading on 10k-file folders."""
+    because pathlib's rglob + sort costs more than reading on 10k-file folders (and strings
+    cross to a reader process cheaper than paths)."""
     if src.is_file():
-        return [src]
+        return [str(src)]
     found: list[str] = []
     for folder, dirs, files in os.walk(src):
         dirs[:] = [d for d in dirs if not d.startswith(".")]
         found.extend(os.path.join(folder, f) for f in files if f.endswith(".json") and not f.startswith("."))
-    return [Path(f) for f in sorted(found)]
+    return sorted(found)
 
 
 #: Below this many files a worker pool's start-up costs more than it saves.
@@ -215,7 +216,7 @@ class _ReadJob:
 
 
 #: One file read: (file, annotation or prepared label, image path, embedded image, warnings, refusal).
-_Read = tuple[Path, object, "Path | None", "bytes | None", list[str], "str | None"]
+_Read = tuple[str, object, "Path | str | None", "bytes | None", list[str], "str | None"]
 _JOB: _ReadJob | None = None
 _CACHE: dict[str, str] = {}
 _FAST: Any = None
@@ -230,11 +231,11 @@ def _fast_reader(job: _ReadJob, cache: dict[str, str]) -> Any:
     return FastReader([str(r) for r in job.allowed], job.annotator, job.check_image, *job.yolo, cache)
 
 
-def _read_one(f: Path, job: _ReadJob, cache: dict[str, str], fast: Any = None) -> _Read:
+def _read_one(f: str, job: _ReadJob, cache: dict[str, str], fast: Any = None) -> _Read:
     """Read and check one LabelMe file; a bad file comes back as its refusal, not raised.
     ``fast``: a :class:`~dfpe.formats.labelme_yolo.FastReader` tried first."""
     if fast is not None:
-        got = fast.read(str(f))
+        got = fast.read(f)
         if got is not None:
             return f, got[0], got[1], None, got[2], None
     from dfpe.formats.labelme import read_labelme
@@ -264,7 +265,7 @@ def _init_worker(job: _ReadJob) -> None:
     _FAST = _fast_reader(job, _CACHE)
 
 
-def _read_chunk(files: list[Path]) -> list[_Read]:
+def _read_chunk(files: list[str]) -> list[_Read]:
     assert _JOB is not None
     return [_read_one(f, _JOB, _CACHE, _FAST) for f in files]
 
@@ -274,7 +275,7 @@ class _ParallelReads:
     The pool starts at once (before any progress-bar thread exists) and ends when the reads
     are exhausted or :meth:`close` is called, whether or not iteration began."""
 
-    def __init__(self, files: list[Path], job: _ReadJob, workers: int) -> None:
+    def __init__(self, files: list[str], job: _ReadJob, workers: int) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
@@ -331,10 +332,10 @@ def iter_labelme(src: Path, summary: ConvertSummary, roots: Sequence[Path] = (),
     def gen() -> Iterator[Source]:
         for f, payload, image_path, blob, warnings, refusal in reads:
             if refusal is not None:
-                summary.skipped.append((str(f), refusal))
+                summary.skipped.append((f, refusal))
                 continue
             summary.warnings.extend(warnings)
-            yield Source(str(f), payload, image_path, blob)  # type: ignore[arg-type]
+            yield Source(f, payload, image_path, blob)  # type: ignore[arg-type]
 
     return _Sized(gen(), len(files), pool.close if pool is not None else None)
 

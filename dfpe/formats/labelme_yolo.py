@@ -30,7 +30,7 @@ from dfpe.formats.assign_small import SMALL_PROBLEM, solve_small
 from dfpe.formats.labelme_base import (FRUIT_LABEL, KEYPOINT_LABELS, MAX_COORD, MAX_JSON_BYTES, MAX_PATH_CHARS,
                                        MAX_SHAPES, ORIENTATION_FRONT, _realpath, _within, assignment_warnings)
 from dfpe.formats.yolo_write import PreparedLabel, _all_valid, plain_rows, split_of
-from dfpe.jpeghead import head_size, read_head
+from dfpe.jpeghead import read_size
 
 #: dfpe.schema's and dfpe.keypoints' numbers, not imported (that would load pydantic and
 #: numpy, most of a small conversion's time); tests/test_convert_fast.py pins them equal.
@@ -45,7 +45,7 @@ _ORIENT = ORIENTATION_FRONT
 _READ = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
 
 
-class _Shape(msgspec.Struct, forbid_unknown_fields=True):
+class _Shape(msgspec.Struct, forbid_unknown_fields=True, gc=False):  # no cycles: GC need not track them
     label: str
     points: list[tuple[float, float]]
     shape_type: str
@@ -55,7 +55,7 @@ class _Shape(msgspec.Struct, forbid_unknown_fields=True):
     mask: None | _Unset = _UNSET
 
 
-class _Doc(msgspec.Struct, forbid_unknown_fields=True):
+class _Doc(msgspec.Struct, forbid_unknown_fields=True, gc=False):
     version: str
     shapes: list[_Shape]
     imagePath: str
@@ -147,10 +147,9 @@ class FastReader:
         if not (0 < w <= MAX_COORD and 0 < h <= MAX_COORD):
             return None
         if self.check_image:
-            image_head = read_head(resolved, follow_symlinks=False)
-            if image_head is None:  # missing, no regular file, or a symlink
+            regular, real = read_size(resolved, follow_symlinks=False)
+            if not regular:  # missing, no regular file, or a symlink
                 return None
-            real = head_size(image_head)
             if real is None:
                 from dfpe.errors import ImageError
                 from dfpe.imageio import image_size
