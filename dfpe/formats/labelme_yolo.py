@@ -122,8 +122,11 @@ class FastReader:
             return None
         shapes = doc.shapes
         keys = _keys(doc, _DOC_OPTIONAL, 5)
-        for s in shapes:
-            keys += _keys(s, _SHAPE_OPTIONAL, 3)
+        u = _UNSET
+        for s in shapes:  # _keys(s, _SHAPE_OPTIONAL, 3), inlined: a dozen shapes a file
+            f = s.flags
+            keys += (3 + (s.group_id is not u) + (s.description is not u) + (s.mask is not u)
+                     + (0 if f is u else 1 + (len(f) if f else 0)))
         if keys != raw.count(b":") or not doc.version.startswith("5.") or len(shapes) > MAX_SHAPES:
             return None
         # imagePath, as resolve_image_path does it.
