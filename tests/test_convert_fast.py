@@ -24,6 +24,36 @@ def test_max_pixels_is_imageios() -> None:
     assert jpeghead.MAX_PIXELS == imageio.MAX_PIXELS
 
 
+def test_fast_path_numbers_are_the_libraries() -> None:
+    """The fast path copies these instead of importing numpy and pydantic with them."""
+    from dfpe import keypoints, schema
+    from dfpe.formats import labelme, labelme_base, labelme_yolo
+
+    assert labelme_yolo.EDGE_TOLERANCE_PX == schema.EDGE_TOLERANCE_PX
+    assert labelme_yolo.MAX_FRUITS_PER_IMAGE == schema.MAX_FRUITS_PER_IMAGE
+    assert (labelme_yolo.FRACTION, labelme_yolo.MIN_PX) == (keypoints.FRACTION, keypoints.MIN_PX)
+    assert labelme_base.ORIENTATION_FRONT == {k: v is schema.Orientation.front
+                                              for k, v in labelme.ORIENTATION_LABELS.items()}
+
+
+def test_convert_on_fast_path_files_loads_neither_numpy_nor_our_models(tmp_path: Path) -> None:
+    """Their imports were most of a small conversion's time; the CLI as a user runs it (typer
+    loads pydantic itself, for its parameters)."""
+    import subprocess
+    import sys
+
+    src = tmp_path / "src"
+    generate(src, 3, embed=False, beside=True)
+    probe = ("import sys, runpy; sys.argv = ['dfpe', 'convert', sys.argv[1], sys.argv[2], '--to', 'yolo', '-q']\n"
+             "try:\n    runpy.run_module('dfpe.cli', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in ('numpy', 'dfpe.schema', 'PIL', 'tqdm', 'rich') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", probe, str(src), str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "[]", done.stdout
+    assert len(list((tmp_path / "out" / "labels").rglob("*.txt"))) == 3
+
+
 @pytest.mark.parametrize("orientation", [None, 1, 2, 3, 4, 5, 6, 7, 8])
 @pytest.mark.parametrize("mode,progressive", [("RGB", False), ("RGB", True), ("L", False), ("CMYK", False)])
 def test_jpeg_header_gives_pillows_displayed_size(tmp_path: Path, orientation: int | None, mode: str,
@@ -40,6 +70,22 @@ def test_jpeg_header_gives_pillows_displayed_size(tmp_path: Path, orientation: i
     assert got is not None  # the plain case is answered, not handed back
     assert got == image_size(p)
     assert got == ((40, 64) if orientation in (5, 6, 7, 8) else (64, 40))
+
+
+@pytest.mark.parametrize("maker", [8000, 8150, 30_000])
+def test_jpeg_header_past_the_first_read_is_read_on(tmp_path: Path, maker: int) -> None:
+    """An EXIF block longer than the first read (a thumbnail, a long maker note) is read on."""
+    p = tmp_path / "a.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    exif[0x010F] = "m" * maker
+    Image.new("RGB", (64, 40)).save(p, exif=exif)
+    assert p.stat().st_size > jpeghead.FIRST_BYTES
+    assert jpeghead.jpeg_size(str(p)) == image_size(p) == (40, 64)
+    assert jpeghead.read_size(str(p), follow_symlinks=False) == (True, (40, 64))
+    (tmp_path / "link.jpg").symlink_to(p)
+    assert jpeghead.read_size(str(tmp_path / "link.jpg"), follow_symlinks=False) == (False, None)
+    assert jpeghead.jpeg_size(str(tmp_path / "link.jpg")) == (40, 64)
 
 
 def test_jpeg_header_hands_back_what_it_cannot_vouch_for(tmp_path: Path) -> None:
@@ -110,7 +156,8 @@ def test_fast_path_answers_as_the_general_reader(tmp_path: Path, check_image: bo
         if fast is None:
             continue
         answered += 1
-        assert fast == _general(f, [src], check_image, single_class), f
+        assert fast[0].verified  # it opened the image itself: the writer need not stat it again
+        assert (fast[0]._replace(verified=False), *fast[1:]) == _general(f, [src], check_image, single_class), f
     assert answered == len(files)  # every one of these is a plain file the fast path takes
 
 
@@ -150,6 +197,23 @@ def test_fast_path_hands_back_everything_else(tmp_path: Path) -> None:
         assert reader.read(str(p)) is None, name
     assert reader.read(str(src / "img_00001.json")) is not None
     assert FastReader([str(src)], "", True, False, 0.2, {}).read(str(src / "img_00001.json")) is None
+
+
+@pytest.mark.parametrize("check_image", [True, False])
+def test_fast_path_hands_a_symlinked_image_back(tmp_path: Path, check_image: bool) -> None:
+    """A link is for the general reader to resolve and contain (one inside SRC, one out)."""
+    src = tmp_path / "src"
+    generate(src, 2, embed=False, beside=True)
+    outside = tmp_path / "outside.jpg"
+    outside.write_bytes((src / "img_00001.jpg").read_bytes())
+    doc = json.loads((src / "img_00001.json").read_text())
+    (src / "in.jpg").symlink_to(src / "img_00001.jpg")
+    (src / "out.jpg").symlink_to(outside)
+    reader = FastReader([str(src)], "imported", check_image, False, 0.2, {})
+    for name in ("in", "out"):
+        (src / f"{name}.json").write_text(json.dumps(dict(doc, imagePath=f"{name}.jpg")))
+        assert reader.read(str(src / f"{name}.json")) is None, name
+    assert reader.read(str(src / "img_00001.json")) is not None
 
 
 def test_plain_rows_are_numpys_bytes() -> None:
