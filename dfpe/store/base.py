@@ -56,6 +56,26 @@ def current_actor() -> Actor | None:
     return _ACTOR.get()
 
 
+AUDIT_INSERT = "INSERT INTO audit (at, actor, action, image_id, revision_id, detail, session, peer) "
+
+
+def audit_row(
+    action: str,
+    *,
+    actor: str | None = None,
+    image_id: int | None = None,
+    revision_id: int | None = None,
+    detail: dict[str, Any] | None = None,
+) -> tuple:
+    """The values of one audit entry, in ``AUDIT_INSERT``'s column order (the actor bound by
+    ``acting_as`` fills in who, from which session and address)."""
+    who = _ACTOR.get()
+    if who is not None and actor is None:
+        actor = who.user
+    return (now(), actor, action, image_id, revision_id, json.dumps(detail, default=str) if detail else None,
+            None if who is None else who.session, None if who is None else who.peer)
+
+
 def audit(
     conn: sqlite3.Connection,
     action: str,
@@ -66,15 +86,13 @@ def audit(
     detail: dict[str, Any] | None = None,
 ) -> None:
     """Append one entry to the audit log (inside the caller's write transaction)."""
-    who = _ACTOR.get()
-    if who is not None and actor is None:
-        actor = who.user
-    conn.execute(
-        "INSERT INTO audit (at, actor, action, image_id, revision_id, detail, session, peer) "
-        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-        (now(), actor, action, image_id, revision_id, json.dumps(detail, default=str) if detail else None,
-         None if who is None else who.session, None if who is None else who.peer),
-    )
+    conn.execute(AUDIT_INSERT + "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                 audit_row(action, actor=actor, image_id=image_id, revision_id=revision_id, detail=detail))
+
+
+def on_postgres(conn: Any) -> bool:
+    """Whether ``conn`` is a PostgreSQL connection (where a round trip costs far more than on SQLite)."""
+    return getattr(conn, "dialect", "sqlite") == "postgres"
 
 
 class StoreBase:

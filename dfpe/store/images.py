@@ -129,6 +129,13 @@ def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any]
     raise DfpeError(f"unknown filter {filter!r}; expected one of {', '.join(FILTERS)}")
 
 
+def _rows_of(picks: str) -> str:
+    """The image rows of the ids ``picks`` selects (as ``pick``), in that order: one statement,
+    so one snapshot without a transaction and one round trip on PostgreSQL."""
+    cols = ", ".join(f"m.{c.strip()}" for c in IMAGE_COLS.split(","))
+    return f"SELECT {cols} FROM ({picks}) s JOIN images m ON m.id = s.pick ORDER BY s.pick"
+
+
 class ImagesMixin(StoreBase):
     # -- registering -------------------------------------------------------------------
     def add_images(self, dirs: Sequence[str | Path], progress: bool = True, actor: str | None = None) -> AddSummary:
@@ -264,12 +271,11 @@ class ImagesMixin(StoreBase):
         limit = max(0, int(limit))
         if after_id is not None:
             where, args = f"{where} AND {idc} > ?", [*args, int(after_id)]
-        with self.db.read() as conn:
-            ids = [r[0] for r in conn.execute(
-                f"SELECT {idc} FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?",
-                (*args, limit, max(0, int(offset))),
-            )]
-            return self._rows_by_id(ids)
+        rows = self.db.conn.execute(
+            _rows_of(f"SELECT {idc} AS pick FROM {src} WHERE {where} ORDER BY {idc} LIMIT ? OFFSET ?"),
+            (*args, limit, max(0, int(offset))),
+        ).fetchall()
+        return [self._image_row(r) for r in rows]
 
     def neighbour(self, image_id: int | None, step: int = 1, filter: str = "all", annotator: str | None = None) -> ImageRow | None:
         """The next (``step`` > 0) or previous image after ``image_id`` that matches ``filter``.
@@ -284,12 +290,11 @@ class ImagesMixin(StoreBase):
         else:
             cmp, cargs = (f"{idc} > ?" if step > 0 else f"{idc} < ?"), [int(image_id)]
         order = "ASC" if step > 0 else "DESC"
-        with self.db.read() as conn:
-            row = conn.execute(
-                f"SELECT {idc} FROM {src} WHERE {where} AND {cmp} ORDER BY {idc} {order} LIMIT 1 OFFSET ?",
-                (*args, *cargs, n - 1),
-            ).fetchone()
-            return None if row is None else self._rows_by_id([row[0]])[0]
+        row = self.db.conn.execute(
+            _rows_of(f"SELECT {idc} AS pick FROM {src} WHERE {where} AND {cmp} ORDER BY {idc} {order} LIMIT 1 OFFSET ?"),
+            (*args, *cargs, n - 1),
+        ).fetchone()
+        return None if row is None else self._image_row(row)
 
     def contains(self, image_id: int, filter: str = "all", annotator: str | None = None) -> bool:
         """Whether the image is in ``filter``'s list (one index probe, unlike ``index_of``)."""

@@ -12,13 +12,19 @@ interleave with another process's save. ``lock_timeout`` gives up after
 ``db.BUSY_TIMEOUT_MS`` with the same :class:`StoreError`. Durability is PostgreSQL's own:
 a commit returns after its WAL record is flushed (``synchronous_commit`` stays on).
 
+Round trips: a transaction runs in psycopg's pipeline mode, so a statement whose result
+nobody reads yet costs no wait: ``BEGIN``, the lock and the first SELECT travel together,
+and the writes after the last SELECT travel with the ``COMMIT``. A statement's error is then
+raised when its result is read or at the commit, inside the transaction either way, so the
+transaction still commits whole or not at all. (A save is two round trips, not eleven.)
+
 The SQL is the store's own (SQLite's dialect) rewritten by :mod:`dfpe.store.dialect`.
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -51,28 +57,47 @@ def redact(dsn: str) -> str:
 
 
 class PgCursor:
-    """The part of sqlite3's cursor the store uses: fetches, iteration, ``lastrowid``, ``rowcount``."""
+    """The part of sqlite3's cursor the store uses: fetches, iteration, ``lastrowid``, ``rowcount``.
 
-    def __init__(self, cur: Any, wants_id: bool) -> None:
+    Lazy: in a pipelined transaction the result is waited for only when something of it is read.
+    """
+
+    def __init__(self, cur: Any, wants_id: bool, sync: Callable[[], None] | None = None) -> None:
         self._cur = cur
-        self.rowcount = cur.rowcount
-        self.lastrowid = None
-        self._rows: list | None = None
-        if wants_id:
-            row = cur.fetchone()
-            self.lastrowid = None if row is None else row[0]
-            self._rows = []
+        self._wants_id = wants_id
+        self._sync = sync
+        self._id: tuple[int | None] | None = None
+
+    def _ready(self) -> Any:
+        if self._sync is not None and self._cur.pgresult is None:
+            self._sync()  # one round trip: everything queued so far, this statement included
+        self._sync = None
+        return self._cur
+
+    @property
+    def rowcount(self) -> int:
+        return self._ready().rowcount
+
+    @property
+    def lastrowid(self) -> int | None:
+        if not self._wants_id:
+            return None
+        if self._id is None:
+            row = self._ready().fetchone()
+            self._id = (None if row is None else row[0],)
+        return self._id[0]
 
     def fetchone(self) -> tuple | None:
-        if self._rows is not None:
-            return self._rows.pop(0) if self._rows else None
-        return self._cur.fetchone() if self._cur.description is not None else None
+        if self._wants_id:
+            return None
+        cur = self._ready()
+        return cur.fetchone() if cur.description is not None else None
 
     def fetchall(self) -> list[tuple]:
-        if self._rows is not None:
-            rows, self._rows = self._rows, []
-            return rows
-        return self._cur.fetchall() if self._cur.description is not None else []
+        if self._wants_id:
+            return []
+        cur = self._ready()
+        return cur.fetchall() if cur.description is not None else []
 
     def __iter__(self) -> Iterator[tuple]:
         return iter(self.fetchall())
@@ -81,8 +106,11 @@ class PgCursor:
 class PgConnection:
     """One pooled psycopg connection, spoken to in the store's SQLite dialect."""
 
-    def __init__(self, raw: Any) -> None:
+    dialect = "postgres"
+
+    def __init__(self, raw: Any, pipeline: Any = None) -> None:
         self.raw = raw
+        self._sync = None if pipeline is None else pipeline.sync
 
     @property
     def in_transaction(self) -> bool:
@@ -94,7 +122,7 @@ class PgConnection:
         text, wants_id = to_pg(sql)
         cur = self.raw.cursor()
         cur.execute(text, list(params))
-        return PgCursor(cur, wants_id)
+        return PgCursor(cur, wants_id, self._sync)
 
     def executemany(self, sql: str, rows: Sequence[Sequence[Any]]) -> PgCursor:
         text, _ = to_pg(sql, returning=False)
@@ -102,7 +130,7 @@ class PgConnection:
         rows = [list(r) for r in rows]
         if rows:
             cur.executemany(text, rows)
-        return PgCursor(cur, False)
+        return PgCursor(cur, False, self._sync if rows else None)
 
 
 class _Borrowing:
@@ -142,6 +170,35 @@ class _Fetched:
         return iter(self.fetchall())
 
 
+def _drain(pipe: Any) -> None:
+    """After a failure inside a pipelined transaction: take in what is still on its way, so
+    that the ``ROLLBACK`` that follows is the next thing the server answers."""
+    import psycopg
+
+    try:
+        pipe.sync()
+    except psycopg.Error:
+        pass
+
+
+def _first_then_new(first: Any) -> type:
+    """A connection class for the pool that hands out ``first`` (the connection that opened
+    the project) before connecting anew: opening a project connects once, not twice."""
+    import psycopg
+
+    handed = [first]
+
+    class FirstThenNew(psycopg.Connection):
+        @classmethod
+        def connect(cls, conninfo: str = "", **kwargs: Any) -> Any:
+            try:
+                return handed.pop()
+            except IndexError:
+                return psycopg.Connection.connect(conninfo, **kwargs)
+
+    return FirstThenNew
+
+
 def _configure(conn: Any) -> None:
     """Every pooled connection: numbers come back as Python ints/floats, never Decimal."""
     from psycopg.adapt import Loader
@@ -169,25 +226,29 @@ class PgDatabase:
         self._local = threading.local()
         self._closed = False
         try:
-            with psycopg.connect(dsn, autocommit=True, connect_timeout=10) as probe:
-                probe.execute("SELECT 1")
+            first = psycopg.connect(dsn, autocommit=True, connect_timeout=10)
         except psycopg.Error as exc:
             raise StoreError(f"{self.path}: cannot connect to PostgreSQL ({str(exc).strip()})") from exc
-        self._pool = psycopg_pool.ConnectionPool(
-            dsn, min_size=1, max_size=POOL_MAX, kwargs={"autocommit": True}, configure=_configure, open=True,
-            timeout=_db.BUSY_TIMEOUT_MS / 1000, name="dfpe",
-        )
-        try:
-            with self._pool.connection() as raw:
-                self._lock_key = raw.execute(
-                    "SELECT hashtext(current_database() || '/' || coalesce(current_schema(), ''))").fetchone()[0]
-                has_schema = raw.execute("SELECT current_schema() IS NOT NULL").fetchone()[0]
+        try:  # on the connection that proved the DSN, which then becomes the pool's first
+            self._lock_key, has_schema, has_table = first.execute(
+                "SELECT hashtext(current_database() || '/' || coalesce(current_schema(), '')), "
+                "current_schema() IS NOT NULL, to_regclass(%s) IS NOT NULL", [VERSION_TABLE]).fetchone()
             if not has_schema:
                 raise StoreError(f"{self.path}: the DSN's search_path names no existing schema")
-            if not create and not self._has_project():
+            if not create and not has_table:
                 raise StoreError(f"{self.path}: not a DFPE project (no {VERSION_TABLE} table); "
                                  "create one with: dfpe init PROJECT --db DSN")
-            self._migrate()
+            current = has_table and first.execute(f"SELECT version FROM {VERSION_TABLE}").fetchone() == (SCHEMA_VERSION,)
+        except BaseException:
+            first.close()
+            raise
+        self._pool = psycopg_pool.ConnectionPool(
+            dsn, min_size=1, max_size=POOL_MAX, kwargs={"autocommit": True}, configure=_configure, open=True,
+            timeout=_db.BUSY_TIMEOUT_MS / 1000, name="dfpe", connection_class=_first_then_new(first),
+        )
+        try:
+            if not current:
+                self._migrate()
         except BaseException:
             self.close()
             raise
@@ -224,27 +285,30 @@ class PgDatabase:
             yield outer
             return
         with self._pool.connection() as raw:
-            conn = PgConnection(raw)
-            if not lock:
-                raw.execute(begin)
             try:
-                if lock:  # one round trip: begin, the lock's time limit, the project's write lock
+                with raw.pipeline() as pipe:  # sent with the first statement whose result is read
+                    raw.execute(begin)
+                    if lock:
+                        raw.execute(f"SET LOCAL lock_timeout = {int(_db.BUSY_TIMEOUT_MS)}")
+                        raw.execute(f"SELECT pg_advisory_xact_lock({int(self._lock_key)})")
+                    conn = PgConnection(raw, pipe)
+                    self._local.tx = conn
                     try:
-                        raw.execute(f"{begin}; SET LOCAL lock_timeout = {int(_db.BUSY_TIMEOUT_MS)}; "
-                                    f"SELECT pg_advisory_xact_lock({int(self._lock_key)})")
-                    except psycopg.errors.LockNotAvailable as exc:
-                        raise StoreError(
-                            f"{self.path}: could not start a write ({exc}); another process has held the "
-                            f"project's write lock for more than {_db.BUSY_TIMEOUT_MS / 1000:g} s") from exc
-                self._local.tx = conn
-                try:
-                    yield conn
-                finally:
-                    self._local.tx = None
+                        yield conn
+                    except BaseException:
+                        _drain(pipe)
+                        raise
+                    finally:
+                        self._local.tx = None
+                    raw.execute("COMMIT")  # leaves with the writes not yet waited for as the pipeline closes
+            except psycopg.errors.LockNotAvailable as exc:
+                raw.execute("ROLLBACK")
+                raise StoreError(
+                    f"{self.path}: could not start a write ({exc}); another process has held the "
+                    f"project's write lock for more than {_db.BUSY_TIMEOUT_MS / 1000:g} s") from exc
             except BaseException:
                 raw.execute("ROLLBACK")
                 raise
-            raw.execute("COMMIT")
 
     @contextmanager
     def write(self) -> Iterator[PgConnection]:

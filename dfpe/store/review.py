@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from dfpe.errors import DfpeError
 from dfpe.store.base import NotFoundError, StoreBase, audit, now
+from dfpe.store.chained import insert_audited
 from dfpe.store.models import CONSENSUS, Dispute, Revision, Verdict, fruit_from_json, fruit_to_json
 from dfpe.store.revisions import _head_id, _save, validate_fruits
 from dfpe.store.state import refresh
@@ -100,24 +101,26 @@ class ReviewMixin(StoreBase):
     ) -> int:
         """Record a dispute (the image becomes ``disputed``); returns its id."""
         image_id = int(image_id)
+        refs = [None if r is None else int(r) for r in (a_revision_id, b_revision_id)]
         with self.db.write() as conn:
-            self._require_image(conn, image_id)
-            for rid in (a_revision_id, b_revision_id):
-                if rid is not None:
-                    r = conn.execute("SELECT image_id FROM revisions WHERE id = ?", (int(rid),)).fetchone()
-                    if r is None or r[0] != image_id:
-                        raise NotFoundError(f"{self.root}: revision {rid} is not a revision of image {image_id}")
-            cur = conn.execute(
+            found = conn.execute(  # one statement: on PostgreSQL it travels with BEGIN and the lock
+                "SELECT (SELECT 1 FROM images WHERE id = ?), (SELECT image_id FROM revisions WHERE id = ?), "
+                "(SELECT image_id FROM revisions WHERE id = ?)", (image_id, *refs)).fetchone()
+            if found[0] is None:
+                raise NotFoundError(f"{self.root}: no image with id {image_id}")
+            for rid, of in zip(refs, found[1:]):
+                if rid is not None and of != image_id:
+                    raise NotFoundError(f"{self.root}: revision {rid} is not a revision of image {image_id}")
+            new_id = insert_audited(
+                conn,
                 "INSERT INTO disputes (image_id, cause, detail, a_revision_id, b_revision_id, priority, created_at, created_by) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (image_id, cause, json.dumps(detail or {}, default=str), a_revision_id, b_revision_id, int(priority),
                  now(), created_by),
-            )
-            audit(conn, "dispute_open", actor=created_by, image_id=image_id,
-                  detail={"dispute": cur.lastrowid, "cause": cause, "priority": priority,
-                          "a": a_revision_id, "b": b_revision_id})
+                "dispute_open", actor=created_by, image_id=image_id, id_key="dispute",
+                detail={"cause": cause, "priority": priority, "a": a_revision_id, "b": b_revision_id})
             refresh(conn, [image_id])
-            return cur.lastrowid
+        return new_id()  # after the commit: on PostgreSQL the new id travelled with it
 
     def dispute(self, dispute_id: int) -> Dispute:
         row = self.db.conn.execute(f"SELECT {_DISPUTE_COLS} FROM disputes WHERE id = ?", (int(dispute_id),)).fetchone()

@@ -11,11 +11,11 @@ log, so "what did the annotator see at time t" can always be reconstructed.
 from __future__ import annotations
 
 import sqlite3
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from dfpe.errors import ConflictError, DfpeError
-from dfpe.store.base import REVISION_COLS, NotFoundError, StoreBase, audit, now
+from dfpe.store.base import REVISION_COLS, NotFoundError, StoreBase, audit, now, on_postgres
 from dfpe.store.models import CONSENSUS, Revision, fruits_to_json
 from dfpe.store.state import refresh
 
@@ -137,8 +137,8 @@ class RevisionsMixin(StoreBase):
         if prov not in PROVENANCES:
             raise DfpeError(f"provenance = {provenance!r} is not one of {', '.join(PROVENANCES)}")
         with self.db.write() as conn:
-            rev = _save(conn, self, int(image_id), annotator, fruits, base_revision_id, prov, comment, author)
-        return rev
+            saved = _save_pending(conn, self, int(image_id), annotator, fruits, base_revision_id, prov, comment, author)
+        return saved()  # after the commit: on PostgreSQL the new id travelled with it
 
     def undo(self, image_id: int, annotator: str, base_revision_id: int | None = _UNSET) -> Revision | None:
         """Move the head to its parent; returns the new head (None: back to nothing, or nothing to undo).
@@ -227,15 +227,59 @@ def _save(
     refresh_state: bool = True,
 ) -> Revision:
     """One save inside the caller's write transaction (imports batch many of these)."""
-    width, height = store._require_image(conn, image_id)
+    return _save_pending(conn, store, image_id, annotator, fruits, base, provenance, comment, author, action,
+                         refresh_state)()
+
+
+def _image_and_head_sql() -> str:
+    return (f"SELECT i.width, i.height, {_prefixed('r')} FROM images i "
+            "LEFT JOIN heads h ON h.image_id = i.id AND h.annotator = ? "
+            "LEFT JOIN revisions r ON r.id = h.revision_id WHERE i.id = ?")
+
+
+def _save_pending(
+    conn: sqlite3.Connection,
+    store: StoreBase,
+    image_id: int,
+    annotator: str,
+    fruits: Sequence[Fruit | dict],
+    base: int | None,
+    provenance: str,
+    comment: str | None,
+    author: str | None,
+    action: str = "save",
+    refresh_state: bool = True,
+) -> Callable[[], Revision]:
+    """``_save``, whose revision is read when asked: called after the commit, a save on
+    PostgreSQL is two round trips (the image and the head in one statement; then the writes
+    with the commit), not one a statement."""
+    row = conn.execute(_image_and_head_sql(), (annotator, image_id)).fetchone()
+    if row is None:
+        raise NotFoundError(f"{store.root}: no image with id {image_id}")
+    width, height, head = row[0], row[1], None if row[2] is None else Revision(*row[2:])
     valid = validate_fruits(fruits, width, height, annotator)
-    head_id = _head_id(conn, image_id, annotator)
+    head_id = None if head is None else head.id
     _check_base(image_id, annotator, base, head_id)
-    rev_id = insert_revision(conn, image_id, annotator, fruits_to_json(valid), len(valid), head_id, provenance,
-                             comment, author, action)
+    payload = fruits_to_json(valid)
+    if head is not None and _unchanged(head.payload, head.provenance, payload, provenance, comment):
+        return lambda: head
+    stamp = now()
+    new_id = append_revision(conn, image_id, annotator, payload, len(valid), head_id, provenance, comment, author,
+                             action, stamp)
     if refresh_state:
         refresh(conn, [image_id])
-    return Revision(*_fetch(conn, rev_id))
+    return lambda: Revision(new_id(), image_id, annotator, stamp, provenance, payload, head_id, comment,
+                            author or annotator, len(valid))
+
+
+def _unchanged(head_payload: str, head_provenance: str, payload: str, provenance: str, comment: str | None) -> bool:
+    """A save identical to the head (same fruits, same provenance, no comment) writes nothing."""
+    return head_payload == payload and head_provenance == provenance and comment is None
+
+
+#: A revision row; ``append_revision`` passes its values in this order.
+INSERT_REVISION = ("INSERT INTO revisions (image_id, annotator, author, created_at, provenance, parent_id, n_fruits, "
+                   "payload, comment) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
 
 
 def insert_revision(
@@ -254,21 +298,34 @@ def insert_revision(
     move the head; returns the new revision id, or the head's when nothing changed."""
     if head_id is not None:
         head = conn.execute("SELECT payload, provenance FROM revisions WHERE id = ?", (head_id,)).fetchone()
-        if head[0] == payload and head[1] == provenance and comment is None:
+        if _unchanged(head[0], head[1], payload, provenance, comment):
             return head_id
-    cur = conn.execute(
-        "INSERT INTO revisions (image_id, annotator, author, created_at, provenance, parent_id, n_fruits, payload, comment) "
-        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-        (image_id, annotator, author or annotator, now(), provenance, head_id, n_fruits, payload, comment),
-    )
-    rev_id = cur.lastrowid
+    return append_revision(conn, image_id, annotator, payload, n_fruits, head_id, provenance, comment, author,
+                           action, now())()
+
+
+def append_revision(
+    conn: sqlite3.Connection,
+    image_id: int,
+    annotator: str,
+    payload: str,
+    n_fruits: int,
+    head_id: int | None,
+    provenance: str,
+    comment: str | None,
+    author: str | None,
+    action: str,
+    stamp: str,
+) -> Callable[[], int]:
+    """The new revision, the head moved onto it and the audit entry; returns how to read its id
+    (on PostgreSQL one statement, whose id is waited for only when asked)."""
+    values = (image_id, annotator, author or annotator, stamp, provenance, head_id, n_fruits, payload, comment)
+    detail = {"annotator": annotator, "parent": head_id, "provenance": provenance, "n_fruits": n_fruits}
+    if on_postgres(conn):
+        from dfpe.store.chained import append_revision_pg
+
+        return append_revision_pg(conn, values, image_id, annotator, action, author or annotator, detail)
+    rev_id = conn.execute(INSERT_REVISION, values).lastrowid
     _set_head(conn, image_id, annotator, rev_id)
-    audit(
-        conn,
-        action,
-        actor=author or annotator,
-        image_id=image_id,
-        revision_id=rev_id,
-        detail={"annotator": annotator, "parent": head_id, "provenance": provenance, "n_fruits": n_fruits},
-    )
-    return rev_id
+    audit(conn, action, actor=author or annotator, image_id=image_id, revision_id=rev_id, detail=detail)
+    return lambda: rev_id

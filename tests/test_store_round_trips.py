@@ -1,0 +1,150 @@
+"""Round trips to PostgreSQL on the interactive paths, counted from libpq's own protocol trace.
+
+A round trip is a wait for the server: a simple ``Query``, a ``Flush`` request, or a
+``Sync`` not sent together with a ``Flush``. The messages the client sends are in the order
+the code sends them, so the count is exact and the same on every run (unlike timings).
+Before: a save was eleven round trips, opening a dispute (one revision named) eight and
+next image four. An annotator's save is now two (BEGIN, the lock and the read of the image and its head;
+then the writes with the COMMIT).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from dfpe.errors import ConflictError
+from dfpe.store import NewImage, Project
+
+from .store_fixtures import fruit
+
+
+class Trace:
+    """Every pooled connection of the projects opened while it is installed, traced to its own file."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.conns: list = []
+
+    def attach(self, conn) -> None:
+        from psycopg import pq
+
+        fh = open(self.folder / f"conn{len(self.conns)}.trace", "w")
+        conn.pgconn.trace(fh.fileno())
+        conn.pgconn.set_trace_flags(pq.Trace.SUPPRESS_TIMESTAMPS)
+        self.conns.append((conn, fh))
+
+    def sent(self) -> list[str]:
+        """Message types the client sent, connection by connection, since the last ``reset``."""
+        out: list[str] = []
+        for _, fh in self.conns:
+            fh.flush()
+            for line in Path(fh.name).read_text().splitlines():
+                parts = line.split("\t")
+                if parts[0] == "F" and len(parts) > 2:
+                    out.append(parts[2].split()[0])
+        return out
+
+    def round_trips(self) -> int:
+        sent = self.sent()
+        return sum(1 for i, m in enumerate(sent)
+                   if m in ("Query", "Flush") or (m == "Sync" and sent[i + 1:i + 2] != ["Flush"]))
+
+    def reset(self) -> None:
+        for _, fh in self.conns:
+            fh.flush()
+            fh.seek(0)
+            fh.truncate()
+
+    def count(self, fn: Callable[[], object]) -> int:
+        self.reset()
+        fn()
+        return self.round_trips()
+
+
+@pytest.fixture()
+def traced(pg_cluster, monkeypatch, tmp_path: Path) -> Iterator[tuple[Project, Trace]]:
+    from dfpe.store import pg as pgmod
+
+    trace = Trace(Path(tempfile.mkdtemp(dir=tmp_path)))
+    configure = pgmod._configure
+
+    def traced_configure(conn) -> None:
+        configure(conn)
+        trace.attach(conn)
+
+    monkeypatch.setattr(pgmod, "_configure", traced_configure)
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    p.register_images([NewImage(f"{i}.jpg", 200, 100, f"{i:064d}") for i in range(3)])
+    yield p, trace
+    p.close()
+    for conn, fh in trace.conns:
+        if not conn.closed:
+            conn.pgconn.untrace()
+        fh.close()
+
+
+def test_an_annotators_save_is_two_round_trips(traced) -> None:
+    p, trace = traced
+    iid = p.page()[0].id
+    first = p.save(iid, "alice", [fruit(10)], None)
+    revs = [first]
+    for k in range(3):  # later saves too (psycopg prepares a statement run five times: same count)
+        assert trace.count(lambda: revs.append(p.save(iid, "alice", [fruit(11 + k)], revs[-1].id))) == 2
+    assert trace.count(lambda: p.save(iid, "alice", [fruit(13)], revs[-1].id)) == 2  # unchanged: nothing written
+    assert p.save(iid, "alice", [fruit(13)], revs[-1].id) == revs[-1]
+    # what the save returned is what the database holds, and the audit and state followed
+    assert [p.revision(r.id) for r in revs] == revs
+    assert [r.parent_id for r in revs] == [None, *[r.id for r in revs[:-1]]]
+    saves = [e for e in p.audit_log(iid) if e["action"] == "save"]
+    assert [e["revision_id"] for e in saves] == [r.id for r in revs]
+    assert saves[-1]["detail"] == {"annotator": "alice", "parent": revs[-2].id, "provenance": "manual", "n_fruits": 1}
+    assert p.image(iid).state in ("labelled", "second_pass")  # which one: the project's second-pass sample
+    assert p.status_counts()["labelled_by"] == {"alice": 1}
+
+
+def test_a_stale_save_is_refused_across_processes_and_writes_nothing(traced, pg_cluster) -> None:
+    p, trace = traced
+    iid = p.page()[0].id
+    other = Project.open(p.root)  # its own pool: another app process on the same project
+    try:
+        a = p.save(iid, "alice", [fruit(10)], None)
+        b = other.save(iid, "alice", [fruit(20)], a.id)
+        before = (len(p.history(iid)), len(p.audit_log(iid)), p.status_counts())
+        with pytest.raises(ConflictError):
+            p.save(iid, "alice", [fruit(30)], a.id)  # a's base went stale in the other process
+        with pytest.raises(ConflictError):
+            other.save(iid, "alice", [fruit(30)], None)
+        assert (len(p.history(iid)), len(p.audit_log(iid)), p.status_counts()) == before
+        assert p.head(iid, "alice") == b
+        c = p.save(iid, "alice", [fruit(30)], b.id)  # and the project is writable afterwards
+        assert other.head(iid, "alice") == c
+    finally:
+        other.close()
+
+
+def test_open_dispute_is_two_round_trips_and_logs_its_id(traced) -> None:
+    p, trace = traced
+    iid = p.page()[1].id
+    a = p.save(iid, "alice", [fruit(10)], None)
+    ids: list[int] = []
+    assert trace.count(lambda: ids.append(p.open_dispute(iid, "iou", {"x": 1}, a.id, None, 3, "carol"))) == 2
+    d = p.dispute(ids[0])
+    assert (d.image_id, d.cause, d.a_revision_id, d.priority, d.status) == (iid, "iou", a.id, 3, "open")
+    entry = p.audit_log(iid)[-1]
+    assert entry["action"] == "dispute_open" and entry["actor"] == "carol"
+    assert entry["detail"] == {"dispute": ids[0], "cause": "iou", "priority": 3, "a": a.id, "b": None}
+    assert p.image(iid).state == "disputed"
+
+
+def test_next_image_and_a_page_are_one_round_trip(traced) -> None:
+    p, trace = traced
+    ids = [r.id for r in p.page()]
+    got: list = []
+    assert trace.count(lambda: got.append(p.neighbour(ids[0], 1, "unlabelled"))) == 1
+    assert trace.count(lambda: got.append(p.page("unlabelled", limit=2, after_id=ids[0]))) == 1
+    assert got[0].id == ids[1] and [r.id for r in got[1]] == ids[1:]
+    assert trace.count(lambda: p.status_counts()) == 1
