@@ -148,3 +148,26 @@ def test_next_image_and_a_page_are_one_round_trip(traced) -> None:
     assert trace.count(lambda: got.append(p.page("unlabelled", limit=2, after_id=ids[0]))) == 1
     assert got[0].id == ids[1] and [r.id for r in got[1]] == ids[1:]
     assert trace.count(lambda: p.status_counts()) == 1
+
+
+def test_a_write_whose_result_nobody_read_still_fails_the_whole_transaction(traced) -> None:
+    """Pipelined, a failing statement raises at the commit instead of where it was sent: the
+    transaction is still refused whole, and the connection serves the next write."""
+    import psycopg
+
+    from dfpe.store.base import audit
+
+    p, _ = traced
+    iid = p.page()[0].id
+    rev = p.save(iid, "alice", [fruit(10)], None)
+    before = p.audit_log()
+    with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
+        with p.db.write() as conn:
+            audit(conn, "probe", image_id=iid)  # sent, not waited for
+            conn.execute("UPDATE revisions SET comment = 'x'")  # refused by the trigger
+    with pytest.raises(RuntimeError):
+        with p.db.write() as conn:
+            audit(conn, "probe", image_id=iid)
+            raise RuntimeError("the caller gives up after a write it never read back")
+    assert p.audit_log() == before and p.revision(rev.id).comment is None
+    assert p.save(iid, "alice", [fruit(20)], rev.id).parent_id == rev.id
