@@ -303,6 +303,8 @@ class PgDatabase:
                     raw.execute("COMMIT")  # leaves with the writes not yet waited for as the pipeline closes
             except psycopg.errors.LockNotAvailable as exc:
                 raw.execute("ROLLBACK")
+                if not lock:
+                    raise
                 raise StoreError(
                     f"{self.path}: could not start a write ({exc}); another process has held the "
                     f"project's write lock for more than {_db.BUSY_TIMEOUT_MS / 1000:g} s") from exc
@@ -323,10 +325,6 @@ class PgDatabase:
             yield conn
 
     # -- schema ------------------------------------------------------------------------
-    def _has_project(self) -> bool:
-        with self._pool.connection() as raw:
-            return raw.execute("SELECT to_regclass(%s) IS NOT NULL", [VERSION_TABLE]).fetchone()[0]
-
     def schema_version(self) -> int:
         with self._pool.connection() as raw:
             row = raw.execute(f"SELECT version FROM {VERSION_TABLE}").fetchone()
