@@ -129,6 +129,24 @@ def _filter_sql(filter: str, annotator: str | None) -> tuple[str, str, list[Any]
     raise DfpeError(f"unknown filter {filter!r}; expected one of {', '.join(FILTERS)}")
 
 
+def _stats_keys(filter: str, annotator: str | None) -> tuple[str, ...]:
+    """The ``stats`` rows whose sum is ``filter``'s count (none: the counts do not hold it).
+
+    The rows are kept by triggers in the same transaction as every change (``db._V4``), so
+    they agree with a count at any snapshot (the store's tests check ``status_counts`` so)."""
+    if filter == "all":
+        return ("images",)
+    if filter in ("unlabelled", "labelled", "disputed", "done"):
+        return (f"state:{filter}",)
+    if filter == "needs_second_pass" and not annotator:
+        return ("state:second_pass",)
+    if filter == "problems":
+        return ("integrity:missing", "integrity:changed")
+    if filter == "mine" and annotator and annotator != CONSENSUS:  # the counts leave consensus out
+        return (f"labelled_by:{annotator}",)
+    return ()
+
+
 def _rows_of(picks: str) -> str:
     """The image rows of the ids ``picks`` selects (as ``pick``), in that order: one statement,
     so one snapshot without a transaction and one round trip on PostgreSQL."""
@@ -230,7 +248,13 @@ class ImagesMixin(StoreBase):
 
     # -- looking up --------------------------------------------------------------------
     def image_count(self, filter: str = "all", annotator: str | None = None) -> int:
+        """How many images ``filter`` lists: from the trigger-kept counts where they hold it (a row
+        or two, whatever the project's size), else counted."""
         src, where, args, _ = _filter_sql(filter, annotator)
+        keys = _stats_keys(filter, annotator)
+        if keys:
+            return self.db.conn.execute(f"SELECT coalesce(sum(n), 0) FROM stats WHERE key IN ({', '.join('?' * len(keys))})",
+                                        keys).fetchone()[0]
         return self.db.conn.execute(f"SELECT count(*) FROM {src} WHERE {where}", args).fetchone()[0]
 
     def image(self, image_id: int) -> ImageRow:
