@@ -46,6 +46,9 @@ def _psycopg():
         raise StoreError(
             "a PostgreSQL project needs psycopg 3 and psycopg-pool: pip install 'dfpe-studio[postgres]'"
         ) from exc
+    if not psycopg.Pipeline.is_supported():  # pragma: no cover - psycopg[binary] bundles a recent libpq
+        raise StoreError(f"a PostgreSQL project needs libpq 14 or newer for pipeline mode (this psycopg uses "
+                         f"libpq {psycopg.pq.version()}): pip install 'psycopg[binary]'")
     return psycopg, psycopg_pool
 
 
