@@ -171,3 +171,20 @@ def test_a_write_whose_result_nobody_read_still_fails_the_whole_transaction(trac
             raise RuntimeError("the caller gives up after a write it never read back")
     assert p.audit_log() == before and p.revision(rev.id).comment is None
     assert p.save(iid, "alice", [fruit(20)], rev.id).parent_id == rev.id
+
+
+def test_undo_and_redo_are_two_round_trips(traced) -> None:
+    p, trace = traced
+    iid = p.page()[2].id
+    a = p.save(iid, "alice", [fruit(10)], None)
+    b = p.save(iid, "alice", [fruit(20)], a.id)
+    got: list = []
+    assert trace.count(lambda: got.append(p.undo(iid, "alice", base_revision_id=b.id))) == 2
+    assert trace.count(lambda: got.append(p.undo(iid, "alice", base_revision_id=a.id))) == 2
+    assert trace.count(lambda: got.append(p.redo(iid, "alice", base_revision_id=None))) == 2
+    assert trace.count(lambda: got.append(p.redo(iid, "alice", base_revision_id=a.id))) == 2
+    assert got == [a, None, a, b] and p.head(iid, "alice") == b
+    with pytest.raises(ConflictError):
+        p.undo(iid, "alice", base_revision_id=a.id)
+    assert p.redo(iid, "alice") is None and p.head(iid, "alice") == b
+    assert [e["action"] for e in p.audit_log(iid)][-4:] == ["undo", "undo", "redo", "redo"]

@@ -147,29 +147,43 @@ class RevisionsMixin(StoreBase):
         """
         with self.db.write() as conn:
             image_id = int(image_id)
-            head_id = _head_id(conn, image_id, annotator)
+            row = conn.execute(  # the head and its parent's row in one statement (one round trip, with BEGIN)
+                f"SELECT h.hid, {_prefixed('p')} FROM ({_HEAD_ID}) h "
+                "LEFT JOIN revisions r ON r.id = h.hid LEFT JOIN revisions p ON p.id = r.parent_id",
+                (image_id, annotator)).fetchone()
+            head_id = row[0]
             _check_base(image_id, annotator, base_revision_id, head_id)
             if head_id is None:
                 return None
-            parent = conn.execute("SELECT parent_id FROM revisions WHERE id = ?", (head_id,)).fetchone()[0]
-            _set_head(conn, image_id, annotator, parent)
-            audit(conn, "undo", actor=annotator, image_id=image_id, revision_id=parent, detail={"from": head_id})
+            parent = self._revision_row(row[1:] if row[1] is not None else None)
+            parent_id = None if parent is None else parent.id
+            _set_head(conn, image_id, annotator, parent_id)
+            audit(conn, "undo", actor=annotator, image_id=image_id, revision_id=parent_id, detail={"from": head_id})
             refresh(conn, [image_id])
-            return self._revision_row(_fetch(conn, parent))
+            return parent
 
     def redo(self, image_id: int, annotator: str, base_revision_id: int | None = _UNSET) -> Revision | None:
         """Move the head to its newest child; returns the new head, or None when there is nothing to redo."""
         with self.db.write() as conn:
             image_id = int(image_id)
-            head_id = _head_id(conn, image_id, annotator)
+            row = conn.execute(  # the head and its newest child's row in one statement (as _newest_child)
+                f"SELECT h.hid, {_prefixed('c')} FROM ({_HEAD_ID}) h LEFT JOIN revisions c ON c.id = CASE "
+                "WHEN h.hid IS NULL THEN (SELECT max(id) FROM revisions WHERE image_id = ? AND annotator = ? "
+                "AND parent_id IS NULL) ELSE (SELECT max(id) FROM revisions WHERE parent_id = h.hid) END",
+                (image_id, annotator, image_id, annotator)).fetchone()
+            head_id = row[0]
             _check_base(image_id, annotator, base_revision_id, head_id)
-            child = _newest_child(conn, image_id, annotator, head_id)
+            child = self._revision_row(row[1:] if row[1] is not None else None)
             if child is None:
                 return None
-            _set_head(conn, image_id, annotator, child)
-            audit(conn, "redo", actor=annotator, image_id=image_id, revision_id=child, detail={"from": head_id})
+            _set_head(conn, image_id, annotator, child.id)
+            audit(conn, "redo", actor=annotator, image_id=image_id, revision_id=child.id, detail={"from": head_id})
             refresh(conn, [image_id])
-            return self._revision_row(_fetch(conn, child))
+            return child
+
+
+#: One row whatever the heads table holds: ``hid``, the annotator's head (NULL: none, or undone to nothing).
+_HEAD_ID = "SELECT (SELECT revision_id FROM heads WHERE image_id = ? AND annotator = ?) AS hid"
 
 
 def _prefixed(alias: str) -> str:
