@@ -90,3 +90,14 @@ def test_bulk_load_refuses_bad_input_and_writes_nothing(new_project, tmp_path):
     with pytest.raises(DfpeError, match="already has images"):
         p.bulk_load(_images(8)[5:], [])
     assert p.image_count() == 5
+
+
+def test_bulk_load_of_large_batches_in_one_transaction(new_project, tmp_path):
+    """Batches of thousands of rows, several in the one pipelined transaction on PostgreSQL
+    (a statement prepared for one batch was once gone by the next)."""
+    n = 4500
+    p = new_project(tmp_path / "big", progress=False)
+    labels = [(i, "alice", [fruit(5 + i % 7)]) for i in range(0, n, 3)]
+    assert p.bulk_load(_images(n), labels, batch=2000) == len(labels)
+    assert sum(1 for _ in p.iter_images()) == n
+    assert p.status_counts()["labelled"] == len(labels)

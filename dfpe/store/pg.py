@@ -132,7 +132,14 @@ class PgConnection:
         cur = self.raw.cursor()
         rows = [list(r) for r in rows]
         if rows:
-            cur.executemany(text, rows)
+            # Unprepared: inside our pipelined transaction a statement executemany prepared for
+            # one batch was gone by the next ("prepared statement _pg3_2 does not exist", a
+            # bulk load of 45,000 images); the pipeline already sends the rows without waits.
+            threshold, self.raw.prepare_threshold = self.raw.prepare_threshold, None
+            try:
+                cur.executemany(text, rows)
+            finally:
+                self.raw.prepare_threshold = threshold
         return PgCursor(cur, False, self._sync if rows else None)
 
 
