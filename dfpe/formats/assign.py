@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dfpe.formats.assign_small import (BRUTE_FORCE_LIMIT, CLOSE_CALL, SINGLE_COST, SMALL_PROBLEM,  # noqa: F401
-                                       UNASSIGNED_COST, _best_joint, _injective_maps, solve_small)
+                                       UNASSIGNED_COST, _best_joint, _injective_maps, box_clusters, solve_small)
 
 #: Clusters with more stem assignments than this are solved approximately (and say so).
 MAX_ENUMERATION = 4096
@@ -201,31 +201,7 @@ class _Cluster:
 
 def _clusters(cs: NDArray[np.bool_], cn: NDArray[np.bool_]) -> list[tuple[list[int], list[int], list[int]]]:
     """Connected components of boxes linked by shared points, with their points."""
-    nb = cs.shape[1]
-    parent = list(range(nb))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for c in (cs, cn):
-        for row in c:
-            idx = np.nonzero(row)[0]
-            for j in idx[1:]:
-                a, b = find(int(idx[0])), find(int(j))
-                if a != b:
-                    parent[b] = a
-    groups: dict[int, tuple[list[int], list[int], list[int]]] = {}
-    for b in range(nb):
-        groups.setdefault(find(b), ([], [], []))[0].append(b)
-    for kind, c in ((1, cs), (2, cn)):
-        for p, row in enumerate(c):
-            idx = np.nonzero(row)[0]
-            if len(idx):
-                groups[find(int(idx[0]))][kind].append(p)
-    return list(groups.values())
+    return box_clusters(cs.shape[1], [np.flatnonzero(r).tolist() for r in cs], [np.flatnonzero(r).tolist() for r in cn])
 
 
 def _assign_small(boxes: list[list[float]], stems: list[list[float]], navels: list[list[float]],

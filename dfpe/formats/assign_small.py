@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 
 UNASSIGNED_COST = 10.0
 SINGLE_COST = 0.25
@@ -119,6 +120,34 @@ class SmallAssignment:
         self.approximate: list[tuple[int, ...]] = []
 
 
+def box_clusters(nb: int, stem_boxes: Sequence[Sequence[int]], navel_boxes: Sequence[Sequence[int]]
+                 ) -> list[tuple[list[int], list[int], list[int]]]:
+    """Connected components of ``nb`` boxes linked by points inside several of them, each
+    with its stems and navels (``*_boxes[p]``: the boxes point p may go to), in order of
+    their first box."""
+    parent = list(range(nb))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for c in (*stem_boxes, *navel_boxes):
+        for b in c[1:]:
+            ra, rb = find(c[0]), find(b)
+            if ra != rb:
+                parent[rb] = ra
+    clusters: dict[int, tuple[list[int], list[int], list[int]]] = {}
+    for b in range(nb):
+        clusters.setdefault(find(b), ([], [], []))[0].append(b)
+    for kind, cand in ((1, stem_boxes), (2, navel_boxes)):
+        for p, c in enumerate(cand):
+            if c:
+                clusters[find(c[0])][kind].append(p)
+    return list(clusters.values())
+
+
 def solve_small(boxes: list[list[float]] | list[tuple[float, float, float, float]],
                 stems: list[list[float]], navels: list[list[float]], tol: list[float],
                 limit: int = BRUTE_FORCE_LIMIT) -> SmallAssignment | None:
@@ -136,29 +165,9 @@ def solve_small(boxes: list[list[float]] | list[tuple[float, float, float, float
         for p, c in enumerate(cand):
             if not c:
                 result.notes.append((kind, p, "outside", (), -1))
-    # Clusters: boxes linked by points inside several of them.
-    parent = list(range(nb))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for c in inside:
-        for b in c[1:]:
-            ra, rb = find(c[0]), find(b)
-            if ra != rb:
-                parent[rb] = ra
-    clusters: dict[int, tuple[list[int], list[int], list[int]]] = {}
-    for b in range(nb):
-        clusters.setdefault(find(b), ([], [], []))[0].append(b)
-    for kind, cand in ((1, s_in), (2, n_in)):
-        for p, c in enumerate(cand):
-            if c:
-                clusters[find(c[0])][kind].append(p)
+    clusters = box_clusters(nb, s_in, n_in)
     centre: list[tuple[float, float, float]] | None = None
-    for bl, sl, nl in clusters.values():
+    for bl, sl, nl in clusters:
         if not sl and not nl:
             continue
         if len(bl) == 1 and len(sl) <= 1 and len(nl) <= 1:  # nothing to choose
