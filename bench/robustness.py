@@ -39,6 +39,7 @@ def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF)
     nor false."""
     from dfpe.metrics import iou_matrix
     from dfpe.model.evaluate import match
+    from dfpe.model.suppress import containment_matrix
 
     n = matched = false = dup = 0
     for s, d in zip(samples, dets):
@@ -52,9 +53,7 @@ def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF)
         false += int((~on_ignored).sum())
         if len(rest) and len(s):
             b, g = d.boxes[rest][~on_ignored], s.boxes.reshape(-1, 4)
-            ix = np.clip(np.minimum(b[:, None, 2], g[None, :, 2]) - np.maximum(b[:, None, 0], g[None, :, 0]), 0, None)
-            iy = np.clip(np.minimum(b[:, None, 3], g[None, :, 3]) - np.maximum(b[:, None, 1], g[None, :, 1]), 0, None)
-            inside = ix * iy / np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)[:, None]
+            inside = containment_matrix(g, b).T  # each false box's share inside each fruit
             dup += int(((iou_matrix(b, g) >= 0.1) | (inside >= 0.5)).any(1).sum())
     return n, matched, false, dup
 
