@@ -25,6 +25,10 @@ INFER_PRECISION_HELP = (
     "auto: bf16 where the CPU or GPU computes it natively, else fp32; fp32; or bf16: both networks under bfloat16 "
     "autocast (1.3-1.5x faster here, within 0.002 tight mAP; BENCHMARKS.md)."
 )
+CONDITION_HELP = (
+    "Stretch a flat (low-contrast) image and smooth a noisy one before the model reads it (DFPE weights; "
+    "the image itself is never changed; BENCHMARKS.md \"robustness\")."
+)
 
 
 def _fail(msg: str) -> None:
@@ -342,6 +346,7 @@ def predict(
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
+    condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
     commit_every: Annotated[int, typer.Option(help="With --into: images per write transaction (each a few ms; annotators' saves go in between).")] = 64,
     redo: Annotated[bool, typer.Option(help="With --into: predict again the images that already have proposals from this model.")] = False,
@@ -369,7 +374,7 @@ def predict(
         except DfpeError as exc:
             _fail(str(exc))
     try:
-        loaded = load(model, project, size=size, device=device, score_threshold=conf, refine=refine,
+        loaded = load(model, project, size=size, device=device, score_threshold=conf, refine=refine, condition=condition,
                       precision=_inference_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
@@ -517,6 +522,7 @@ def evaluate(
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
+    condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
 ) -> None:
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
@@ -533,7 +539,7 @@ def evaluate(
             from dfpe.store import Project
 
             project = Project.open(data)
-        predictor = load(model, project, size=size, device=device, score_threshold=0.001, refine=refine,
+        predictor = load(model, project, size=size, device=device, score_threshold=0.001, refine=refine, condition=condition,
                          precision=_inference_precision(precision)).detector
     except DfpeError as exc:
         _fail(str(exc))

@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 
 from dfpe.errors import DfpeError
 
+from .condition import ConditionSettings
+from .condition import condition as condition_image
 from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
 from .io import load_model, load_refiner
@@ -65,12 +67,15 @@ class Predictor:
         refine_settings: RefineSettings | None = None,
         precision: InferencePrecision = "auto",
         suppress: SuppressSettings | None = SuppressSettings(),
+        condition: ConditionSettings | None = ConditionSettings(),
     ) -> None:
         """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
         ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32);
         "auto" (default): bf16 where the device computes it natively, else fp32.
         ``suppress``: how boxes inside boxes are rescored and dropped (:mod:`suppress`;
-        None: every box NMS kept is returned with its own score)."""
+        None: every box NMS kept is returned with its own score).
+        ``condition``: when a flat or noisy image is stretched or smoothed before both stages
+        look (:mod:`condition`; None: images are read as they are)."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -102,6 +107,8 @@ class Predictor:
         self.precision: Precision = resolve_precision(precision, self.device)  # refuses an unknown one here, not mid-batch
         #: Boxes-inside-boxes handling, or None (off).
         self.suppress = suppress
+        #: Contrast and noise conditioning of the input, or None (off).
+        self.condition = condition
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
@@ -148,6 +155,8 @@ class Predictor:
             return []
         was_training = self.model.training
         self.model.eval()
+        if self.condition is not None:
+            images = [condition_image(im, self.condition, self.max_side) for im in images]
         try:
             if self.fruit_px is None:
                 dets = self._forward(images, [self.size] * len(images))

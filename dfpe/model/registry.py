@@ -103,14 +103,17 @@ def open_detector(
     size: int | None = None,
     refine: bool = True,
     precision: str = "auto",
+    condition: bool = True,
 ) -> Detector:
-    """The backend for a resolved reference. ``refine`` and ``precision`` apply to DFPE
-    weights; a YOLO model runs as Ultralytics runs it (float32)."""
+    """The backend for a resolved reference. ``refine``, ``precision`` and ``condition`` (flat
+    and noisy images stretched and smoothed first) apply to DFPE weights; a YOLO model runs
+    as Ultralytics runs it (float32)."""
     if ref.kind == "dfpe":
+        from .condition import ConditionSettings
         from .predict import Predictor
 
         return Predictor(ref.path, size=size, device=device, score_threshold=score_threshold, refine=refine,
-                         precision=precision)  # type: ignore[arg-type]
+                         precision=precision, condition=ConditionSettings() if condition else None)  # type: ignore[arg-type]
     from .yolo import YoloPose
 
     return YoloPose(ref.path, device=device, score_threshold=score_threshold, size=size)
