@@ -75,7 +75,7 @@ def test_a_noisy_image_is_smoothed_to_the_residual_noise() -> None:
     settings = ConditionSettings()
     image = read_image(SAMPLE / "images" / "synth_s7_000001.jpg")
     grainy = noise(image, 3)
-    assert measure(grainy).noise > 5 * settings.max_noise
+    assert measure(grainy).noise > 2 * settings.max_noise
     out = condition(grainy, settings)
     assert measure(out).noise <= settings.residual_noise * 1.5
     assert measure(out).contrast >= settings.min_contrast  # not stretched on top
@@ -85,8 +85,8 @@ def test_grain_is_judged_at_the_size_the_detector_reads() -> None:
     """A phone photo's grain averages away when it is shrunk to the first pyramid level; the
     same grain on a small image is what the detector sees."""
     settings = ConditionSettings()
-    big = _grain(_scene(3000, 4000), 10)
-    small = _grain(_scene(480, 640), 10)
+    big = _grain(_scene(3000, 4000), 25)
+    small = _grain(_scene(480, 640), 25)
     assert measure(big, 1920).noise < settings.max_noise < measure(small, 1920).noise
     assert condition(big, settings, 1920) is big
     assert condition(small, settings, 1920) is not small

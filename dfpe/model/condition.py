@@ -23,8 +23,10 @@ matter: a 12-megapixel phone photo shrunk to 1920 px averages most of its grain 
 
 The constants were chosen on diagnostic renders (seed 20261904, never a benchmark seed);
 the training renders' grey-level std spans 6–82 (5th percentile 12, median 31) and their
-noise σ is under 1 for most and under 10 for all (v2's own camera noise: 5 % above 5.6, which
-the smoothing touches lightly). On that seed (40 renders), at severity 3 of ImageNet-C, contrast
+noise σ is under 1 for most and under 10 for all (v2's own camera noise: 5 % above 5.6), so
+smoothing starts above the training range (12) and then aims low (5): starting at 5 touched
+11 of 120 clean diagnostic renders (seed 20261905) for a small loss (box recall 0.988 →
+0.982), starting at 12 none, with the same figures under noise. On that seed (40 renders), at severity 3 of ImageNet-C, contrast
 went from box recall 0.25 to 0.97 (3.6 boxes per image against 2.0 clean), noise from 24 boxes
 per image to 2.0 and recall 0.93 to 0.98, blur from recall 0.69 to 0.72; the clean renders kept
 their figures (tight keypoint mAP50 0.693 → 0.694, 2.0 boxes per image). Of the training renders 3.7 % count as
@@ -50,7 +52,7 @@ class ConditionSettings:
     min_contrast: float = 15.0  #: grey-level std below which the image is stretched (0: never)
     target_contrast: float = 31.0  #: the std it is stretched to
     max_relative_contrast: float = 0.15  #: …and only while std ÷ mean stays below this
-    max_noise: float = 5.0  #: noise σ (grey levels) above which the image is smoothed (inf: never)
+    max_noise: float = 12.0  #: noise σ (grey levels) above which the image is smoothed (inf: never)
     residual_noise: float = 5.0  #: the σ the smoothing aims for
 
 
