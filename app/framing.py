@@ -33,7 +33,8 @@ class CanvasSize:
         return self.size
 
 
-def _camera_size(camera: Any, canvas: CanvasSize) -> tuple[int, int]:
+def canvas_size(camera: Any, canvas: CanvasSize) -> tuple[int, int]:
+    """The canvas's full size (:class:`CanvasSize`), given the camera's latest report."""
     try:
         return canvas.update(int(camera.image_width), int(camera.image_height))
     except AssertionError:  # no camera report yet
@@ -54,7 +55,7 @@ def place(camera: Any, centre_u: float, centre_v: float, scale: float, canvas_he
 def fit_image(camera: Any, canvas: CanvasSize, w: int, h: int, fov: float, panel_px: int,
               scale: float | None = None) -> float:
     """The whole image beside the control panel (or ``scale`` screen px per image px); returns the scale."""
-    cw, ch = _camera_size(camera, canvas)
+    cw, ch = canvas_size(camera, canvas)
     s = scale if scale is not None else fit_scale(w, h, cw, ch, panel_px)
     cu = w / 2 + (panel_px / 2) / s if cw - panel_px > w * s else w / 2
     place(camera, cu, h / 2, s, ch, fov)
@@ -66,7 +67,7 @@ def frame_box(camera: Any, canvas: CanvasSize, box: tuple[float, float, float, f
     """Centre ``box`` (x1, y1, x2, y2 in image px) in the canvas left of the panel, filling
     :data:`FRAME_FILL` of it; returns the scale."""
     x1, y1, x2, y2 = box
-    cw, ch = _camera_size(camera, canvas)
+    cw, ch = canvas_size(camera, canvas)
     free_w = max(cw - panel_px, 64)
     s = min(FRAME_MAX_SCALE, FRAME_FILL * free_w / max(x2 - x1, 1.0), FRAME_FILL * ch / max(y2 - y1, 1.0))
     # the free area's centre lies panel_px / 2 screen px left of the canvas centre

@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
@@ -475,8 +476,14 @@ class Session:
         self.refresh_fruits(redraw_panels=False)  # handles keep their size on screen
 
     def screen_scale(self) -> float:
+        """Screen px per image px at the canvas's full resolution. The camera reports the
+        canvas's *rendered* size, which viser's adaptive resolution lowers while the browser
+        is busy (787 px for a 900-px canvas): markers sized from that would be drawn larger
+        than meant, by as much as the resolution happened to be lowered at draw time."""
         try:
-            return screen_scale(self.camera())
+            cam = self.camera()
+            full_w, full_h = framing.canvas_size(self.client.camera, self.canvas)
+            return screen_scale(replace(cam, width=full_w, height=full_h))
         except (AssertionError, ValueError):
             return 1.0
 

@@ -213,6 +213,52 @@ def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
     wait_for(lambda: rp.mode == "off", what="review mode off")
 
 
+def half_size(img: np.ndarray, xy: tuple[float, float], colour) -> tuple[float, float]:
+    """A filled square's half-size in page px, across and down, from its centre."""
+    across = (reach(img, xy, (1, 0), colour) + reach(img, xy, (-1, 0), colour) + 1) / 2
+    down = (reach(img, xy, (0, 1), colour) + reach(img, xy, (0, -1), colour) + 1) / 2
+    return across, down
+
+
+def test_review_markers_are_marker_px_on_screen_once_the_camera_lands(env):
+    """Markers are sized in image units for the zoom at draw time; a view framed afterwards
+    (``C``, ``V``, the wheel, a framing the browser applies late) must still show them at
+    MARKER_PX, not at whatever size the earlier zoom gave them."""
+    import time
+
+    from app.panels.review_overlay import MARKER_PX
+
+    page, s = env["page"], env["s"]
+    project = env["app"].app.project
+    go_to(page, s, BOTH)
+    clear_notifications(page)
+    page.get_by_role("button", name="Cross-verify alice").click()
+    rp = panel(s, "ReviewPanel")
+    wait_for(lambda: rp.mode == "cross-verify" and rp.rev is not None and rp.rev.annotator == "alice",
+             what="cross-verifying alice")
+    fruits = project.head(s.image.id, "alice").fruits
+    j = min((j for j, f in enumerate(fruits) if f.stem is not None and f.stem.visible),
+            key=lambda j: fruits[j].box.x2 - fruits[j].box.x1)  # the smallest: framing zooms in most
+    b = fruits[j].box
+    s.run(lambda: (s.reset_view(), setattr(rp, "k", j), rp.editor.start(rp._fruit()), rp._redraw()))
+    s.worker.idle()
+    settle(s)
+    s.run(lambda: s.frame_box((b.x1, b.y1, b.x2, b.y2)))  # the camera moves after the markers were drawn
+    s.worker.idle()
+    settle(s)
+    s.worker.idle()
+    time.sleep(0.4)
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    img = shot(page, "markers_after_framing")
+    stem = to_page(page, s, fruits[j].stem.x, fruits[j].stem.y)
+    assert screen_scale(s.camera()) > 2  # framed: zoomed well in from the whole-image view
+    across, down = half_size(img, stem, STEM)
+    assert abs(across - MARKER_PX) <= 1.5 and abs(down - MARKER_PX) <= 1.5, (across, down)
+    s.run(lambda: rp.set_mode("off"))
+    wait_for(lambda: rp.mode == "off", what="review mode off")
+
+
 def test_dispute_header_counts_and_the_dispute_is_framed_with_both_versions_apart(env):
     page, s = env["page"], env["s"]
     project = env["app"].app.project

@@ -10,7 +10,7 @@ four different marks.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -50,7 +50,9 @@ def draw_versions(
     ``stack_labels`` False when the versions are different fruits (their labels need no offset)."""
     scene = session.client.scene
     st = session.settings()
-    r = MARKER_PX / max(_scale(session), 1e-3)
+    scale = max(_scale(session), 1e-3)
+    _drawn(session, root, scale, lambda: draw_versions(session, root, versions, context, stack_labels))
+    r = MARKER_PX / scale
     with session.client.atomic():
         scene.remove_by_name(root)
         for j, f in enumerate(context):
@@ -82,6 +84,37 @@ def draw_versions(
                 sn = np.array([[fruit.stem.x, fruit.stem.y], [fruit.navel.x, fruit.navel.y]])
                 scene.add_line_segments(f"{base}/axis", _segments(sn, False), colour, thickness=2.0,
                                         thickness_units="screen")
+
+
+#: Redraw once the zoom differs this much from the one the markers were sized for.
+RESCALE_TOLERANCE = 0.03
+#: The session attribute holding root → (the scale its markers were sized for, how to draw it again).
+_DRAWN = "_review_markers"
+
+
+def _drawn(session: Any, root: str, scale: float, redraw: Callable[[], None]) -> None:
+    """Remember how ``root`` was drawn. Markers are sized in image units for the zoom at draw
+    time; the camera lands after that (a framing is a message to the browser, which reports
+    back, and the user zooms), so on every camera report whose zoom differs from the one
+    drawn for, the versions are drawn again and the markers are MARKER_PX on screen."""
+    views: dict[str, tuple[float, Callable[[], None]]] | None = getattr(session, _DRAWN, None)
+    if views is None:
+        views = {}
+        setattr(session, _DRAWN, views)
+
+        async def _moved(_camera: Any) -> None:  # on the event loop: only queue the work
+            if not session.closed:
+                session.worker.post(session._guarded, lambda _e: _rescale(session), True, key="review-markers")
+
+        session.client.camera.on_update(_moved)
+    views[root] = (scale, redraw)
+
+
+def _rescale(session: Any) -> None:
+    now = max(_scale(session), 1e-3)
+    for scale, redraw in list(getattr(session, _DRAWN, {}).values()):
+        if abs(now / scale - 1.0) > RESCALE_TOLERANCE:
+            redraw()
 
 
 def _scale(session: Any) -> float:
@@ -126,4 +159,5 @@ def _draw_keypoint(scene: Any, name: str, which: str, x: float, y: float, visibl
 
 
 def clear(session: Any, root: str) -> None:
+    getattr(session, _DRAWN, {}).pop(root, None)
     session.client.scene.remove_by_name(root)
