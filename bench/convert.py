@@ -206,10 +206,25 @@ def head_to_head(n: int, repeats: int, l2y: str, tmp: Path, serial: bool) -> dic
                 assert labels == n, labels
                 stderr_lines = len(done.stderr.splitlines())
                 warnings = int(next(ln.split()[0] for ln in done.stdout.splitlines() if ln.endswith("warning(s)")))
+    # Start-up: the same commands on a folder of one file (interpreter, imports, pool-free run).
+    one = tmp / "one"
+    one.mkdir()
+    for f in ("img_00000.json", "img_00000.jpg"):
+        shutil.copyfile(src / f, one / f)
+    startup: dict[str, list[tuple[float, float]]] = {"dfpe": [], "labelme2yolo": []}
+    for r in range(2 * repeats):
+        for name in (["dfpe", "labelme2yolo"] if r % 2 == 0 else ["labelme2yolo", "dfpe"]):
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [*dfpe[:4], str(one), *dfpe[5:]] if name == "dfpe" else [l2y, "--json_dir", str(one), "--output_dir",
+                                                                              str(out)]
+            wall, cpu, _ = _child(cmd)
+            startup[name].append((wall, cpu))
     shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(one)
     shutil.rmtree(src)
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
     return {"n": n, "repeats": repeats, "runs": runs, "best": best, "stderr_lines": stderr_lines,
+            "startup": {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in startup.items()},
             "load": " / ".join(f"{x:.1f}" for x in os.getloadavg()) + " (1, 5, 15 min)",
             "warnings": warnings, "workers": len(os.sched_getaffinity(0))}
 
@@ -312,6 +327,12 @@ rule and assignment, the label validator), writes 17-number pose labels and imag
 moves the dataset into place only when every file passed. Its warnings: {int(h2h['warnings']):,}
 on this folder, printed as {int(h2h['stderr_lines'])} line(s) on stderr (one per kind, `--verbose` lists
 them all). Load average during the run: {h2h['load']}.
+"""
+        su: dict[str, tuple[float, float]] = h2h["startup"]  # type: ignore[assignment]
+        md += f"""
+Start-up, the same commands on a folder of one file (best of {2 * int(h2h['repeats'])}, alternated): `dfpe convert`
+{su['dfpe'][0]:.2f} s wall / {su['dfpe'][1]:.2f} s CPU (interpreter, imports, the plain-argument parser instead of
+typer's), labelme2yolo {su['labelme2yolo'][0]:.3f} s / {su['labelme2yolo'][1]:.3f} s.
 """
         if "dfpe_serial" in best:
             (pw, pc), (sw, sc) = best["dfpe"], best["dfpe_serial"]
