@@ -331,8 +331,8 @@ them all). Load average during the run: {h2h['load']}.
         su: dict[str, tuple[float, float]] = h2h["startup"]  # type: ignore[assignment]
         md += f"""
 Start-up, the same commands on a folder of one file (best of {2 * int(h2h['repeats'])}, alternated): `dfpe convert`
-{su['dfpe'][0]:.2f} s wall / {su['dfpe'][1]:.2f} s CPU (interpreter, imports, the plain-argument parser instead of
-typer's), labelme2yolo {su['labelme2yolo'][0]:.3f} s / {su['labelme2yolo'][1]:.3f} s.
+{su['dfpe'][0]:.2f} s wall / {su['dfpe'][1]:.2f} s CPU (interpreter start, imports, the
+command line), labelme2yolo {su['labelme2yolo'][0]:.3f} s / {su['labelme2yolo'][1]:.3f} s.
 """
         if "dfpe_serial" in best:
             (pw, pc), (sw, sc) = best["dfpe"], best["dfpe_serial"]
