@@ -1,5 +1,5 @@
-"""Input conditioning (issue 14, robustness): a flat or noisy photo is stretched or smoothed
-before the detector looks; an ordinary one passes untouched."""
+"""Input conditioning (issue 14, robustness): a noisy photo is smoothed before the detector
+looks (and a flat one stretched, when asked); an ordinary one passes untouched."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ from dfpe.imageio import read_image
 from dfpe.model.condition import ConditionSettings, condition, measure
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_data"
+#: The stretch is off by default; these are the constants it was tried with.
+STRETCH = ConditionSettings(min_contrast=15.0)
 
 
 def _scene(h: int = 480, w: int = 640) -> np.ndarray:
@@ -52,7 +54,7 @@ def test_an_ordinary_image_passes_untouched() -> None:
 def test_a_dark_image_is_not_taken_for_a_flat_one() -> None:
     """Small deviations about a small mean are a dark scene: stretching one painted the soil
     of a diagnostic render magenta (16 false boxes)."""
-    settings = ConditionSettings()
+    settings = STRETCH
     image = read_image(SAMPLE / "images" / "synth_s7_000001.jpg")
     dark = (image.astype(np.float32) * 0.15).astype(np.uint8)
     m = measure(dark)
@@ -61,10 +63,11 @@ def test_a_dark_image_is_not_taken_for_a_flat_one() -> None:
     assert measure(contrast(image, 3)).flat(settings)  # the same deviations about a mid-grey mean
 
 
-def test_a_flat_image_is_stretched_about_its_mean() -> None:
-    settings = ConditionSettings()
+def test_a_flat_image_is_stretched_about_its_mean_only_when_asked() -> None:
+    settings = STRETCH
     image = read_image(SAMPLE / "images" / "synth_s7_000001.jpg")
     flat = contrast(image, 3)
+    assert condition(flat, ConditionSettings()) is flat  # the default leaves contrast alone
     assert measure(flat).contrast < settings.min_contrast
     out = condition(flat, settings)
     assert measure(out).contrast == pytest.approx(settings.target_contrast, abs=1.5)
@@ -78,7 +81,7 @@ def test_a_noisy_image_is_smoothed_to_the_residual_noise() -> None:
     assert measure(grainy).noise > 2 * settings.max_noise
     out = condition(grainy, settings)
     assert measure(out).noise <= settings.residual_noise * 1.5
-    assert measure(out).contrast >= settings.min_contrast  # not stretched on top
+    assert measure(out).contrast >= STRETCH.min_contrast  # not flat: a stretch would not add to it
 
 
 def test_grain_is_judged_at_the_size_the_detector_reads() -> None:
@@ -99,9 +102,9 @@ def test_off_means_off() -> None:
 
 
 @pytest.mark.slow
-def test_the_shipped_weights_find_fruit_in_a_flat_photo_only_when_conditioned() -> None:
-    """Contrast at severity 3 (ImageNet-C) on sample_data's close-ups: without conditioning the
-    shipped weights lose most of alice's fruits; with it they keep them."""
+def test_the_shipped_weights_see_through_grain_only_when_conditioned() -> None:
+    """Gaussian noise at severity 3 (ImageNet-C) on sample_data's close-ups: without
+    conditioning the shipped weights propose boxes on the grain; with it, about one a fruit."""
     from dfpe.formats.labelme import read_labelme
     from dfpe.model.evaluate import match
     from dfpe.model.predict import Predictor
@@ -109,19 +112,22 @@ def test_the_shipped_weights_find_fruit_in_a_flat_photo_only_when_conditioned() 
     on = Predictor("default", device="cpu", score_threshold=0.3)
     off = Predictor("default", device="cpu", score_threshold=0.3, condition=None)
     found = {"on": 0, "off": 0}
+    extra = {"on": 0, "off": 0}
     total = 0
-    for f in sorted((SAMPLE / "labels" / "alice").glob("*.json"))[:8]:
+    for k, f in enumerate(sorted((SAMPLE / "labels" / "alice").glob("*.json"))[:8]):
         image = read_image(SAMPLE / "images" / f"{f.stem}.jpg")
         if max(image.shape) > 640:
             continue
         truth = np.array([x.box.as_tuple() for x in read_labelme(f, roots=[SAMPLE]).annotation.fruits], np.float64).reshape(-1, 4)
-        flat = contrast(image, 3)
+        grainy = noise(image, 3, seed=k)
         total += len(truth)
         for name, p in (("on", on), ("off", off)):
-            det = p.predict([flat])[0]
+            det = p.predict([grainy])[0]
             det = det.select(det.scores >= 0.3)
-            found[name] += len(match(truth, det.boxes, min_iou=0.5)[0])
-    print(found, total)
+            hit = len(match(truth, det.boxes, min_iou=0.5)[0])
+            found[name] += hit
+            extra[name] += len(det) - hit
+    print(found, extra, total)
     assert total >= 5
     assert found["on"] >= 0.8 * total
-    assert found["off"] < found["on"]
+    assert extra["on"] <= total and extra["on"] < extra["off"]

@@ -26,8 +26,8 @@ INFER_PRECISION_HELP = (
     "autocast (1.3-1.5x faster here, within 0.002 tight mAP; BENCHMARKS.md)."
 )
 CONDITION_HELP = (
-    "Stretch a flat (low-contrast) image and smooth a noisy one before the model reads it (DFPE weights; "
-    "the image itself is never changed; BENCHMARKS.md \"robustness\")."
+    "Smooth a noisy image before the model reads it (DFPE weights; the image itself is never changed; "
+    "BENCHMARKS.md \"robustness\")."
 )
 
 

@@ -1,36 +1,32 @@
-"""Input conditioning: a flat or a noisy photo is brought back into the range of images the
-detector was trained on before it looks.
+"""Input conditioning: a noisy photo is smoothed into the range of images the detector was
+trained on before it looks; a flat one can be stretched (off by default: see below).
 
-Two camera conditions sink a render-trained detector while a labeller still sees every fruit
-(`bench.robustness`): low contrast (haze, backlight, a flat exposure: under ImageNet-C's
-contrast at severity 3 box recall fell to 0.24) and sensor noise (high ISO at dusk: tens of
-false boxes per image on the grain). Both are measured cheaply on the image itself, and each
-is undone only where the measure says so, so an ordinary photo passes unchanged:
+Sensor noise (high ISO at dusk) sinks a render-trained detector while a labeller still sees
+every fruit: under ImageNet-C's Gaussian noise at severity 3, tens of false boxes per image on
+the grain (`bench.robustness`). Noise is measured cheaply on the image itself and undone only
+where the measure says so, so an ordinary photo passes unchanged:
 
-- *contrast*: the standard deviation of the grey levels. Below ``min_contrast`` the image is
-  stretched about its mean to ``target_contrast`` (the training renders' median): a low
-  contrast image is most likely a typical scene seen flat, not a flat scene. A *dark* one is
-  left alone: its deviations are small because its mean is, and stretching one (grey-level
-  std over mean above ``max_relative_contrast``) turned brown soil into magenta blotches, 16
-  false boxes on one diagnostic render.
 - *noise*: σ of additive noise by Immerkær's estimator (1996: the mean absolute response to a
   Laplacian-difference mask, which cancels smooth image content). Above ``max_noise`` a
-  Gaussian filter wide enough to bring white noise of that σ down to ``max_noise`` is applied
-  (a Gaussian of width s divides white noise by about 2·√π·s).
+  Gaussian filter wide enough to bring white noise of that σ down to ``residual_noise`` is
+  applied (a Gaussian of width s divides white noise by about 2·√π·s). The training renders'
+  noise σ is under 1 for most and under 10 for all (v2's own camera noise: 5 % above 5.6), so
+  smoothing starts above the training range (12) and then aims low (5): starting at 5 touched
+  11 of 120 clean diagnostic renders (seed 20261905) for a small loss (box recall 0.988 →
+  0.982), starting at 12 none, with the same figures under noise. On diagnostic seed 20261904
+  (40 renders), noise at severity 3 went from 24 boxes per image to 2.0 and box recall from
+  0.93 to 0.98, the clean renders keeping their figures.
+- *contrast* (``min_contrast`` > 0 turns it on): an image whose grey-level std is below
+  ``min_contrast`` (and below ``max_relative_contrast`` × its mean: a dark scene's deviations
+  are small because its mean is) is stretched about its mean to ``target_contrast`` (the
+  training renders' median, 31). On diagnostic renders it lifted box recall under ImageNet-C
+  contrast at severity 3 from 0.25 to 0.97, but on the renders that are flat by nature (29 of
+  800 of seed 20261906, which the detector was trained to read) it took tight keypoint mAP50
+  from 0.905 to 0.587 and boxes per image from 1.3 to 3.7; no global statistic tried (std,
+  std ÷ mean, chroma) told the two apart. Flat photos want contrast in training, not a stretch.
 
 Both are measured at the detector's first pyramid level (``analysis_side``), where they
 matter: a 12-megapixel phone photo shrunk to 1920 px averages most of its grain away.
-
-The constants were chosen on diagnostic renders (seed 20261904, never a benchmark seed);
-the training renders' grey-level std spans 6–82 (5th percentile 12, median 31) and their
-noise σ is under 1 for most and under 10 for all (v2's own camera noise: 5 % above 5.6), so
-smoothing starts above the training range (12) and then aims low (5): starting at 5 touched
-11 of 120 clean diagnostic renders (seed 20261905) for a small loss (box recall 0.988 →
-0.982), starting at 12 none, with the same figures under noise. On that seed (40 renders), at severity 3 of ImageNet-C, contrast
-went from box recall 0.25 to 0.97 (3.6 boxes per image against 2.0 clean), noise from 24 boxes
-per image to 2.0 and recall 0.93 to 0.98, blur from recall 0.69 to 0.72; the clean renders kept
-their figures (tight keypoint mAP50 0.693 → 0.694, 2.0 boxes per image). Of the training renders 3.7 % count as
-flat (12.7 % by the std alone), of their contrast-reduced copies at severity 3, 99 %.
 """
 
 from __future__ import annotations
@@ -49,7 +45,7 @@ _MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 @dataclass(frozen=True)
 class ConditionSettings:
-    min_contrast: float = 15.0  #: grey-level std below which the image is stretched (0: never)
+    min_contrast: float = 0.0  #: grey-level std below which the image is stretched (0: never; 15 was tried)
     target_contrast: float = 31.0  #: the std it is stretched to
     max_relative_contrast: float = 0.15  #: …and only while std ÷ mean stays below this
     max_noise: float = 12.0  #: noise σ (grey levels) above which the image is smoothed (inf: never)

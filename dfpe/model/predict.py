@@ -74,7 +74,7 @@ class Predictor:
         "auto" (default): bf16 where the device computes it natively, else fp32.
         ``suppress``: how boxes inside boxes are rescored and dropped (:mod:`suppress`;
         None: every box NMS kept is returned with its own score).
-        ``condition``: when a flat or noisy image is stretched or smoothed before both stages
+        ``condition``: when a noisy image is smoothed (a flat one stretched) before both stages
         look (:mod:`condition`; None: images are read as they are)."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):

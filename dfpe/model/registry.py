@@ -105,8 +105,8 @@ def open_detector(
     precision: str = "auto",
     condition: bool = True,
 ) -> Detector:
-    """The backend for a resolved reference. ``refine``, ``precision`` and ``condition`` (flat
-    and noisy images stretched and smoothed first) apply to DFPE weights; a YOLO model runs
+    """The backend for a resolved reference. ``refine``, ``precision`` and ``condition`` (noisy
+    images smoothed first) apply to DFPE weights; a YOLO model runs
     as Ultralytics runs it (float32)."""
     if ref.kind == "dfpe":
         from .condition import ConditionSettings
