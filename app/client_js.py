@@ -10,6 +10,16 @@
   ``D`` types into it instead of stepping; the script blurs it once an option is chosen.
 * **Enter in "Jump to"** presses the Go button (and hands the keyboard back to the hotkeys).
 * **Sliders keep their arrow keys** (←/→ would otherwise also step to another image).
+* **A cheaper photo texture.** viser draws an image node as a blended plane whose texture
+  three.js gives a full mipmap chain and trilinear filtering. In a browser without a GPU
+  (SwiftShader, headless chromium) that is what a next image waits for: the mipmaps are
+  built on the CPU at each upload, and every frame samples 8 texels a screen pixel and
+  blends the plane with what is behind it. The photo (:data:`PHOTO_NODES`) is a JPEG with
+  no alpha, so its material is made opaque, and its texture gets no mipmaps unless it is
+  more than :data:`MIPMAPS_ABOVE` times the canvas (bilinear filtering of a texture up to
+  twice the screen shows every texel's detail; beyond that it would alias). The texture is
+  still the full-resolution one the server sent. ``window.__dfpe.setPhotoTextures("viser")``
+  restores viser's own settings (bench.app times both).
 
 Everything is best effort: when a viser upgrade moves what the script looks for, the app
 works as before (centre zoom) and ``window.__dfpe`` says what was found.
@@ -17,6 +27,7 @@ works as before (centre zoom) and ``window.__dfpe`` says what was found.
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -26,12 +37,19 @@ log = logging.getLogger("dfpe.app")
 #: double the scale); 1.0 is about 10 % a notch (7 to double), measured by
 #: tests/test_canvas_browser.py; trackpads send small deltas and stay fine.
 DOLLY_SPEED = 1.0
+#: The scene nodes that show the photo (app.overlay's and app.detail's image nodes).
+PHOTO_NODES = ("/image", "/image_detail")
+#: A photo texture gets mipmaps only when it is more than this many times the canvas (at the
+#: fitted view it is then minified past 2:1, where bilinear filtering skips texels).
+MIPMAPS_ABOVE = 2.0
 
 SCRIPT = r"""
 (function () {
   if (window.__dfpe && window.__dfpe.installed) return;
   const state = (window.__dfpe = { installed: true, zoomToCursor: false, controls: null });
   const DOLLY_SPEED = __DOLLY_SPEED__;
+  const PHOTO_NODES = __PHOTO_NODES__;
+  const MIPMAPS_ABOVE = __MIPMAPS_ABOVE__;
 
   function viewerMutable() {
     const canvases = Array.from(document.querySelectorAll("canvas"));
@@ -60,8 +78,57 @@ SCRIPT = r"""
     return state.zoomToCursor;
   }
   // The controls are created after the first render and again if React remounts them.
-  setInterval(applyZoomToCursor, 500);
+  setInterval(() => { applyZoomToCursor(); hookPhotoTextures(); }, 500);
   applyZoomToCursor();
+
+  // The photo's texture and material, set before three.js first uploads or draws them: the
+  // check runs at the start of every render (scene.onBeforeRender), so a new texture never
+  // reaches the GPU with viser's settings. three.js constants: LinearFilter 1006,
+  // LinearMipmapLinearFilter 1008 (its Texture default).
+  state.photoTextures = "auto";
+  state.photos = {};  // per node: what its texture is now (the tests read it)
+  state.setPhotoTextures = (mode) => { state.photoTextures = mode === "viser" ? "viser" : "auto"; };
+  function tunePhotos(m) {
+    const canvas = m.canvas;
+    for (const name of PHOTO_NODES) {
+      const group = m.nodeRefFromName && m.nodeRefFromName[name];
+      if (!group) { delete state.photos[name]; continue; }
+      group.traverse((o) => {
+        const mat = o.material, tex = mat && mat.map;
+        if (!tex || !tex.image || !tex.image.width) return;
+        const mode = state.photoTextures;
+        if (tex.__dfpe !== mode) {
+          const big = !canvas || tex.image.width > MIPMAPS_ABOVE * canvas.width
+            || tex.image.height > MIPMAPS_ABOVE * canvas.height;
+          const mip = mode === "viser" || (big && name === PHOTO_NODES[0]);
+          tex.generateMipmaps = mip;
+          tex.minFilter = mip ? 1008 : 1006;
+          tex.needsUpdate = true;  // a fresh texture is uploaded once either way
+          tex.__dfpe = mode;
+        }
+        if (mat.__dfpe !== mode) {
+          mat.transparent = mode === "viser";
+          mat.needsUpdate = true;
+          mat.__dfpe = mode;
+        }
+        state.photos[name] = { width: tex.image.width, height: tex.image.height, mipmaps: tex.generateMipmaps,
+          transparent: mat.transparent, uuid: tex.uuid, canvas: canvas ? [canvas.width, canvas.height] : null };
+      });
+    }
+  }
+  function hookPhotoTextures() {
+    const m = viewerMutable();
+    const scene = m && m.scene;
+    if (!scene || scene.__dfpeHooked) return;
+    const before = scene.onBeforeRender;
+    scene.onBeforeRender = function (...args) {
+      try { tunePhotos(m); } catch (e) { state.photoError = String(e); }
+      return before.apply(this, args);
+    };
+    scene.__dfpeHooked = true;
+    state.photoHook = true;
+  }
+  hookPhotoTextures();
 
   // A chosen dropdown option hands the keyboard back to the hotkeys: Mantine keeps (and may
   // take back) the focus after a choice, so blur it for a moment after the click ...
@@ -119,7 +186,9 @@ def install(client: Any) -> None:
     try:
         from viser import _messages
 
-        source = SCRIPT.replace("__DOLLY_SPEED__", repr(float(DOLLY_SPEED)))
+        source = (SCRIPT.replace("__DOLLY_SPEED__", repr(float(DOLLY_SPEED)))
+                  .replace("__PHOTO_NODES__", json.dumps(list(PHOTO_NODES)))
+                  .replace("__MIPMAPS_ABOVE__", repr(float(MIPMAPS_ABOVE))))
         client.scene._websock_interface.queue_message(_messages.RunJavascriptMessage(source=source))
     except Exception:  # noqa: BLE001 - a viser without this message: centre zoom, as before
         log.warning("client %s: browser helpers not installed", getattr(client, "client_id", "?"), exc_info=True)
