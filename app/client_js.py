@@ -18,8 +18,20 @@
   no alpha, so its material is made opaque, and its texture gets no mipmaps unless it is
   more than :data:`MIPMAPS_ABOVE` times the canvas (bilinear filtering of a texture up to
   twice the screen shows every texel's detail; beyond that it would alias). The texture is
-  still the full-resolution one the server sent. ``window.__dfpe.setPhotoTextures("viser")``
-  restores viser's own settings (bench.app times both).
+  still the full-resolution one the server sent.
+* **The next photo decoded as it arrives.** viser turns a photo's new bytes into a texture
+  only after the frame that applies the message, a React commit, and an ``<img>`` loading a
+  blob URL (a hop through the browser process), and then decodes the JPEG on the main thread
+  while uploading it. A next image waited for all of that, with the canvas busy drawing frames
+  meanwhile. The script reads each in-place update of the photo node as it is queued (it
+  changes nothing in viser's queue), decodes the bytes off the main thread
+  (``createImageBitmap``) and puts them on the photo's texture at once when the size is
+  unchanged (the server swaps the texture in place only then); viser's own texture for the
+  same bytes then gets that bitmap instead of decoding the JPEG again. Same bytes, same
+  decoder: the pixels are those viser would show, only sooner.
+
+``window.__dfpe.setPhotoTextures("viser")`` restores viser's own path for both ("texture":
+the cheaper texture only); bench.app times them side by side.
 
 Everything is best effort: when a viser upgrade moves what the script looks for, the app
 works as before (centre zoom) and ``window.__dfpe`` says what was found.
@@ -87,7 +99,12 @@ SCRIPT = r"""
   // LinearMipmapLinearFilter 1008 (its Texture default).
   state.photoTextures = "auto";
   state.photos = {};  // per node: what its texture is now (the tests read it)
-  state.setPhotoTextures = (mode) => { state.photoTextures = mode === "viser" ? "viser" : "auto"; };
+  state.early = { seq: 0, shown: 0, reused: 0, bitmap: null, bitmapSeq: 0, format: "jpeg" };
+  state.setPhotoTextures = (mode) => {
+    state.photoTextures = ["viser", "texture"].includes(mode) ? mode : "auto";
+    const m = viewerMutable();
+    if (m) m.requestRender();  // the shown photo is redrawn with the mode's settings now
+  };
   function tunePhotos(m) {
     const canvas = m.canvas;
     for (const name of PHOTO_NODES) {
@@ -96,7 +113,17 @@ SCRIPT = r"""
       group.traverse((o) => {
         const mat = o.material, tex = mat && mat.map;
         if (!tex || !tex.image || !tex.image.width) return;
-        const mode = state.photoTextures;
+        const mode = state.photoTextures === "viser" ? "viser" : "auto";
+        const e = state.early;
+        if (name === PHOTO_NODES[0] && !tex.__dfpeSeen && state.photoTextures === "auto" && e.bitmap
+            && e.bitmapSeq === e.seq && tex.image instanceof HTMLImageElement
+            && tex.image.naturalWidth === e.bitmap.width && tex.image.naturalHeight === e.bitmap.height) {
+          tex.image = e.bitmap;  // viser's texture of the bytes already decoded: no second decode
+          tex.flipY = false;  // the bitmap is decoded flipped, as three.js flips an <img>
+          tex.needsUpdate = true;
+          e.reused += 1;
+        }
+        tex.__dfpeSeen = true;
         if (tex.__dfpe !== mode) {
           const big = !canvas || tex.image.width > MIPMAPS_ABOVE * canvas.width
             || tex.image.height > MIPMAPS_ABOVE * canvas.height;
@@ -112,12 +139,61 @@ SCRIPT = r"""
           mat.__dfpe = mode;
         }
         state.photos[name] = { width: tex.image.width, height: tex.image.height, mipmaps: tex.generateMipmaps,
-          transparent: mat.transparent, uuid: tex.uuid, canvas: canvas ? [canvas.width, canvas.height] : null };
+          transparent: mat.transparent, uuid: tex.uuid, bitmap: tex.image instanceof ImageBitmap, canvas: canvas ? [canvas.width, canvas.height] : null };
       });
     }
   }
+  // The photo's bytes as they are queued: decoded at once, shown on the current texture.
+  function earlyPhoto(m, msg) {
+    if (!msg || msg.name !== PHOTO_NODES[0]) return;
+    const e = state.early;
+    if (msg.type === "ImageMessage") {  // a new node (a new size): viser's own path
+      e.seq += 1;
+      e.format = (msg.props && msg.props._format) || e.format;
+      return;
+    }
+    const u = msg.type === "SceneNodeUpdateMessage" ? msg.updates : null;
+    if (!u || !(u._data instanceof Uint8Array)) return;
+    const seq = (e.seq += 1);
+    e.format = u._format || e.format;
+    if (state.photoTextures !== "auto") return;
+    const arrived = performance.now();
+    createImageBitmap(new Blob([u._data], { type: "image/" + e.format }),
+      { imageOrientation: "flipY", colorSpaceConversion: "none", premultiplyAlpha: "none" }).then((bmp) => {
+      if (seq !== e.seq) return;  // a newer photo is on its way
+      e.bitmap = bmp;
+      e.bitmapSeq = seq;
+      e.last = { arrived, decoded: performance.now(), swapped: false };
+      const group = m.nodeRefFromName && m.nodeRefFromName[PHOTO_NODES[0]];
+      let mesh = null;
+      if (group) group.traverse((o) => { if (!mesh && o.material && o.material.map) mesh = o; });
+      const tex = mesh && mesh.material.map;
+      const w = tex && tex.image && (tex.image.naturalWidth || tex.image.width);
+      const h = tex && tex.image && (tex.image.naturalHeight || tex.image.height);
+      if (!tex || w !== bmp.width || h !== bmp.height) return;  // only a same-size swap
+      tex.image = bmp;
+      tex.flipY = false;
+      tex.needsUpdate = true;
+      e.shown += 1;
+      e.last.swapped = true;
+      m.requestRender();
+    }, (err) => { state.photoError = String(err); });
+  }
+  function watchPhotoMessages(m) {
+    const q = m.messageQueue;
+    if (!q || q.__dfpe) return;
+    const push = q.push;
+    q.push = function (...msgs) {
+      for (const msg of msgs) {
+        try { earlyPhoto(m, msg); } catch (err) { state.photoError = String(err); }
+      }
+      return push.apply(this, msgs);
+    };
+    q.__dfpe = true;
+  }
   function hookPhotoTextures() {
     const m = viewerMutable();
+    if (m) watchPhotoMessages(m);
     const scene = m && m.scene;
     if (!scene || scene.__dfpeHooked) return;
     const before = scene.onBeforeRender;

@@ -7,7 +7,9 @@ Run: python -m bench.app [--reps 30] [--images 100000] [--no-report]
    (sampled through a 32×18 2D copy each animation frame); the time is from the key press
    to the first frame that shows the new image (the frame whose sample the canvas then
    keeps). The server's own share (decode, JPEG encode, store reads, overlay) is reported
-   beside it.
+   beside it. Steps alternate between three page-side paths (app/client_js.py), side by side
+   in one run: the app's (the photo decoded as its bytes arrive, an opaque texture without
+   mipmaps), the cheaper texture alone, and viser's own (the path before).
 2. **keypoint drag → overlay sent** (goal p95 ≤ 30 ms): real mouse drags of a stem in the
    browser; server time from the drag event's arrival on the client's worker to the updated
    overlay (handles, box, pose ellipse, axis, spheroid, label) queued to the websocket.
@@ -31,6 +33,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "app"
+#: window.__dfpe.setPhotoTextures modes, alternated step by step: the app's path, the cheaper
+#: texture alone, viser's own.
+TEXTURE_MODES = ("auto", "texture", "viser")
 
 _JS_NEXT = """
 async (key) => {
@@ -82,19 +87,25 @@ def bench_browser(reps: int) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="dfpe-bench-app-"))
     try:
-        for i in range(reps + 2):
+        for i in range(len(TEXTURE_MODES) * reps + 2):
             write_jpeg(tmp / "proj" / "images" / f"frame_{i:03d}.jpg", 1920, 1080, 1000 + i)
         # token mode: the app's user is "bench"
         with browsed_app(tmp / "proj", user="bench") as (app, browser, page, s):
             time.sleep(1.0)
             page.mouse.move(5, 5)
+            page.wait_for_function("() => !!(window.__dfpe && window.__dfpe.photoHook)", timeout=20000)
             s.timings.clear()
-            browser_ms = []
+            by_mode: dict[str, list[float]] = {mode: [] for mode in TEXTURE_MODES}
             for _ in range(reps):
-                ms = page.evaluate(_JS_NEXT, "d")
-                s.worker.idle()
-                if ms >= 0:
-                    browser_ms.append(ms)
+                for mode in TEXTURE_MODES:
+                    page.evaluate("(m) => window.__dfpe.setPhotoTextures(m)", mode)
+                    time.sleep(0.7)  # the shown photo redrawn in this mode before the probe's "before"
+                    ms = page.evaluate(_JS_NEXT, "d")
+                    s.worker.idle()
+                    if ms >= 0:
+                        by_mode[mode].append(ms)
+            page.evaluate("() => window.__dfpe.setPhotoTextures('auto')")
+            browser_ms = by_mode["auto"]
             server_ms = [1000 * t for t in s.timings.get("show", [])]
             floor_ms = _floor(page, s, reps)
             # drag: one fruit with stem and navel, selected, dragged by real mouse moves
@@ -112,7 +123,9 @@ def bench_browser(reps: int) -> dict:
             drag_ms = [1000 * t for t in s.timings.get("drag_update", [])]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"next_browser_ms": _stats(browser_ms), "next_server_ms": _stats(server_ms), "drag_server_ms": _stats(drag_ms),
+    return {"next_browser_ms": _stats(browser_ms), "next_texture_only_ms": _stats(by_mode["texture"]),
+            "next_viser_ms": _stats(by_mode["viser"]),
+            "next_server_ms": _stats(server_ms), "drag_server_ms": _stats(drag_ms),
             "floor_ms": _stats(floor_ms), "reps": reps, "load": os.getloadavg()}
 
 
@@ -219,7 +232,11 @@ def _markdown(b: dict, m: dict | None) -> str:
         "",
         "| measure | n | median ms | p95 ms | max ms | goal |",
         "| --- | --- | --- | --- | --- | --- |",
-        row("next image → new image rendered (1920×1080 JPEG, in the browser)", nb, "p95 ≤ 150 ms", 150),
+        row("next image → new image rendered (1920×1080 JPEG, in the browser; the app's path)", nb, "p95 ≤ 150 ms", 150),
+        row("  alternated: the cheaper texture only (opaque, no mipmaps; the JPEG decoded by viser's <img>)",
+            b["next_texture_only_ms"], "p95 ≤ 150 ms", 150),
+        row("  alternated: viser's own path (blended, mipmapped texture from an <img>: before)", b["next_viser_ms"],
+            "p95 ≤ 150 ms", 150),
         row("  of which server: decode + JPEG encode + store + overlay", ns, "", None),
         row("  harness floor: a sphere moved by the server → rendered (no image)", b["floor_ms"], "", None),
         row("keypoint drag event → updated overlay sent (server)", dr, "p95 ≤ 30 ms", 30),
@@ -228,13 +245,37 @@ def _markdown(b: dict, m: dict | None) -> str:
         "shared); the browser's software renderer, the server and the load share those cores, so the "
         "floor row says how much of the image-switch time any scene update costs here.",
     ]
-    if m is not None:
+    if m is None:
+        old = _previous_memory_line()
+        if old:
+            lines += ["", old]
+    else:
         verdict = "met" if m["peak_rss_mb"] <= 400 else "**missed**"
         lines += ["", f"Server memory with a {m['images']:,}-image project open (bench.store's generator), after a "
                       f"browser stepped through 25 images: peak RSS **{m['peak_rss_mb']:.0f} MB** (goal ≤ 400 MB: "
                       f"{verdict}); {m['idle_rss_mb']:.0f} MB before any browser connected; ready to serve "
                       f"{m['ready_s']:.1f} s after start (Python start-up included)."]
     return "\n".join(lines)
+
+
+def _previous_memory_line() -> str | None:
+    """The memory paragraph of the section as last written, with its date (``--skip-memory``
+    re-measures only the browser rows)."""
+    import re
+
+    from bench.report import BENCHMARKS
+
+    text = BENCHMARKS.read_text() if BENCHMARKS.exists() else ""
+    sec = re.search(r"<!-- BEGIN app -->(.*?)<!-- END app -->", text, re.S)
+    if sec is None:
+        return None
+    line = next((ln for ln in sec.group(1).splitlines() if ln.startswith("Server memory with")), None)
+    if line is None:
+        return None
+    if "(not re-measured" in line:
+        return line
+    when = re.search(r"_Measured (.+?) on ", sec.group(1))
+    return f"{line} (not re-measured in this run: from {when.group(1) if when else 'an earlier run'}, `--skip-memory`)"
 
 
 def main() -> None:

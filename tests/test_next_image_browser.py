@@ -116,6 +116,7 @@ def test_next_image_settles_on_the_right_photo_with_the_cheap_texture(env):
     seen = {}
     for step in range(2):
         before, old = s.image.name, current_uuid(page)
+        shown = page.evaluate("() => window.__dfpe.early.shown")
         page.mouse.move(5, 5)
         page.keyboard.press("d")
         wait_for(lambda: s.image is not None and s.image.name != before, what="the next image")
@@ -127,11 +128,29 @@ def test_next_image_settles_on_the_right_photo_with_the_cheap_texture(env):
         assert (state["width"], state["height"]) == (W, H)
         assert state["mipmaps"] is False and state["transparent"] is False, state
         assert state["uuid"] not in seen.values(), "a new texture for a new photo"
-        seen[name] = state["uuid"]
+        # the bytes were decoded as they arrived, and that bitmap is what the texture ends up holding
+        wait_for(lambda: page.evaluate("() => window.__dfpe.early.shown") > shown, what="the early decode shown")
+        wait_for(lambda: page.evaluate("() => window.__dfpe.photos['/image'].bitmap"), what="the bitmap on the texture")
         errs = block_colours_on_screen(page, s, env["photos"][name])
         assert errs.max() < 14, (name, errs)  # this photo's colours ...
         other = next(v for k, v in env["photos"].items() if k != name)
         assert block_colours_on_screen(page, s, other).max() > 30  # ... not another one's
+
+
+def test_quick_presses_settle_on_the_last_photo(env):
+    page, s = env["page"], env["s"]
+    jump(env, "next_0.png")
+    photo_state(page, s)
+    page.mouse.move(5, 5)
+    page.keyboard.press("d")
+    page.keyboard.press("d")  # before the first photo's bytes are even decoded
+    wait_for(lambda: s.image is not None and s.image.name == "next_2.png", what="two images on")
+    s.worker.idle()
+    time.sleep(1.0)
+    state = photo_state(page, s)
+    assert (state["width"], state["height"]) == (W, H)
+    assert block_colours_on_screen(page, s, env["photos"]["next_2.png"]).max() < 14
+    assert block_colours_on_screen(page, s, env["photos"]["next_1.png"]).max() > 30
 
 
 def test_zoomed_in_the_photo_shows_its_real_pixels(env):
@@ -163,6 +182,6 @@ def test_a_texture_far_larger_than_the_canvas_keeps_its_mipmaps(env):
     page.evaluate("() => window.__dfpe.setPhotoTextures('viser')")
     jump(env, "next_2.png")
     state = photo_state(page, s, not_uuid=state["uuid"])
-    assert state["mipmaps"] is True and state["transparent"] is True, state
+    assert state["mipmaps"] is True and state["transparent"] is True and state["bitmap"] is False, state
     assert block_colours_on_screen(page, s, env["photos"]["next_2.png"]).max() < 14
     page.evaluate("() => window.__dfpe.setPhotoTextures('auto')")
