@@ -10,6 +10,12 @@
   ``D`` types into it instead of stepping; the script blurs it once an option is chosen.
 * **Enter in "Jump to"** presses the Go button (and hands the keyboard back to the hotkeys).
 * **Sliders keep their arrow keys** (←/→ would otherwise also step to another image).
+* **The app's hotkeys do not drive viser's keyboard camera.** viser moves the camera while
+  W/A/S/D/Q/E or an arrow key is held (←/→ orbit it 50° a second) and shows a crosshair; the
+  app binds A/D/←/→ (previous/next), S, E and Q to its own actions, so holding → to skim
+  images tilted the photo, and every next image started with a burst of frames (a render
+  request per key) that the software renderer drew for nothing. Those keys stop at ``<html>``,
+  after viser's hotkeys (the command palette listens there) ran.
 * **A cheaper photo texture.** viser draws an image node as a blended plane whose texture
   three.js gives a full mipmap chain and trilinear filtering. In a browser without a GPU
   (SwiftShader, headless chromium) that is what a next image waits for: the mipmaps are
@@ -238,6 +244,19 @@ SCRIPT = r"""
     if (e.target && e.target.closest && e.target.closest("[role='slider']")) e.stopPropagation();
   });
 
+  // The app's hotkeys among viser's camera keys end at <html> (viser's hotkeys listen there,
+  // its keyboard camera on the document below): this listener is added after viser's.
+  const APP_CAMERA_KEYS = new Set(__APP_CAMERA_KEYS__);
+  function stopCameraKey(e) {
+    if (e.ctrlKey || e.metaKey || e.altKey || !APP_CAMERA_KEYS.has(e.code)) return;
+    const t = e.target;
+    if (t && (t.tagName === "INPUT" || t.tagName === "TEXTAREA" || t.isContentEditable)) return;
+    e.stopPropagation();
+    state.cameraKeysStopped = (state.cameraKeysStopped || 0) + 1;
+  }
+  document.documentElement.addEventListener("keydown", stopCameraKey);
+  document.documentElement.addEventListener("keyup", stopCameraKey);
+
   // Enter in the "Jump to" box presses Go (after viser's 50 ms input throttle has sent the text).
   document.addEventListener("keydown", (e) => {
     if (e.key !== "Enter" || !e.target || e.target.tagName !== "INPUT") return;
@@ -257,6 +276,26 @@ SCRIPT = r"""
 """
 
 
+#: viser 1.1.1's keyboard camera keys (``event.code``; CameraControls.tsx CAMERA_MOVEMENT_KEYS).
+VISER_CAMERA_KEYS = ("KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE", "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight")
+
+
+def app_camera_keys() -> list[str]:
+    """The ``event.code`` of every plain app hotkey that viser would also take for the camera."""
+    from .actions import ACTIONS
+
+    codes = set()
+    for action in ACTIONS.values():
+        for key, mod in action.keys:
+            if mod is not None:
+                continue
+            code = f"Key{key.upper()}" if len(key) == 1 and key.isalpha() else \
+                {"arrowleft": "ArrowLeft", "arrowright": "ArrowRight", "arrowup": "ArrowUp", "arrowdown": "ArrowDown"}.get(key)
+            if code in VISER_CAMERA_KEYS:
+                codes.add(code)
+    return sorted(codes)
+
+
 def install(client: Any) -> None:
     """Send the script to one browser tab (viser runs it with ``new Function``)."""
     try:
@@ -264,7 +303,8 @@ def install(client: Any) -> None:
 
         source = (SCRIPT.replace("__DOLLY_SPEED__", repr(float(DOLLY_SPEED)))
                   .replace("__PHOTO_NODES__", json.dumps(list(PHOTO_NODES)))
-                  .replace("__MIPMAPS_ABOVE__", repr(float(MIPMAPS_ABOVE))))
+                  .replace("__MIPMAPS_ABOVE__", repr(float(MIPMAPS_ABOVE)))
+                  .replace("__APP_CAMERA_KEYS__", json.dumps(app_camera_keys())))
         client.scene._websock_interface.queue_message(_messages.RunJavascriptMessage(source=source))
     except Exception:  # noqa: BLE001 - a viser without this message: centre zoom, as before
         log.warning("client %s: browser helpers not installed", getattr(client, "client_id", "?"), exc_info=True)

@@ -185,3 +185,25 @@ def test_a_texture_far_larger_than_the_canvas_keeps_its_mipmaps(env):
     assert state["mipmaps"] is True and state["transparent"] is True and state["bitmap"] is False, state
     assert block_colours_on_screen(page, s, env["photos"]["next_2.png"]).max() < 14
     page.evaluate("() => window.__dfpe.setPhotoTextures('auto')")
+
+
+def test_holding_an_app_hotkey_leaves_the_camera_alone(env):
+    """viser moves its camera while W/A/S/D/Q/E or an arrow is held; the app's hotkeys among
+    them (S: stem tool, E: select tool here) must not nudge, dolly or orbit the photo."""
+    page, s = env["page"], env["s"]
+    jump(env, "next_1.png")
+    photo_state(page, s)
+    time.sleep(0.5)
+    before = s.camera()
+    stopped = page.evaluate("() => window.__dfpe.cameraKeysStopped || 0")
+    page.mouse.move(5, 5)
+    for key in ("s", "e"):
+        page.keyboard.down(key)
+        time.sleep(0.7)  # viser: 2 scene units a second forward (S); E elevates
+        page.keyboard.up(key)
+    time.sleep(0.5)
+    after = s.camera()
+    assert np.allclose(before.position, after.position, atol=1e-3), (before.position, after.position)
+    assert np.allclose(before.wxyz, after.wxyz, atol=1e-6)
+    assert s.tool == "edit"  # the hotkeys themselves still ran (S, then E)
+    assert page.evaluate("() => window.__dfpe.cameraKeysStopped") > stopped
