@@ -36,8 +36,8 @@
   same bytes then gets that bitmap instead of decoding the JPEG again. Same bytes, same
   decoder: the pixels are those viser would show, only sooner.
 
-``window.__dfpe.setPhotoTextures("viser")`` restores viser's own path for both ("texture":
-the cheaper texture only); bench.app times them side by side.
+``window.__dfpe.setPhotoTextures("viser")`` restores viser's own path for the last three
+("texture": the cheaper texture alone); bench.app times them side by side.
 
 Everything is best effort: when a viser upgrade moves what the script looks for, the app
 works as before (centre zoom) and ``window.__dfpe`` says what was found.
@@ -249,6 +249,7 @@ SCRIPT = r"""
   const APP_CAMERA_KEYS = new Set(__APP_CAMERA_KEYS__);
   function stopCameraKey(e) {
     if (e.ctrlKey || e.metaKey || e.altKey || !APP_CAMERA_KEYS.has(e.code)) return;
+    if (state.photoTextures !== "auto") return;  // bench.app's other paths (set below)
     const t = e.target;
     if (t && (t.tagName === "INPUT" || t.tagName === "TEXTAREA" || t.isContentEditable)) return;
     e.stopPropagation();

@@ -8,8 +8,9 @@ Run: python -m bench.app [--reps 30] [--images 100000] [--no-report]
    to the first frame that shows the new image (the frame whose sample the canvas then
    keeps). The server's own share (decode, JPEG encode, store reads, overlay) is reported
    beside it. Steps alternate between three page-side paths (app/client_js.py), side by side
-   in one run: the app's (the photo decoded as its bytes arrive, an opaque texture without
-   mipmaps), the cheaper texture alone, and viser's own (the path before).
+   in one run: the app's (D no longer also drives viser's keyboard camera, the photo decoded
+   as its bytes arrive, an opaque texture without mipmaps), the cheaper texture alone, and
+   viser's own (the path before).
 2. **keypoint drag → overlay sent** (goal p95 ≤ 30 ms): real mouse drags of a stem in the
    browser; server time from the drag event's arrival on the client's worker to the updated
    overlay (handles, box, pose ellipse, axis, spheroid, label) queued to the websocket.
@@ -235,7 +236,8 @@ def _markdown(b: dict, m: dict | None) -> str:
         row("next image → new image rendered (1920×1080 JPEG, in the browser; the app's path)", nb, "p95 ≤ 150 ms", 150),
         row("  alternated: the cheaper texture only (opaque, no mipmaps; the JPEG decoded by viser's <img>)",
             b["next_texture_only_ms"], "p95 ≤ 150 ms", 150),
-        row("  alternated: viser's own path (blended, mipmapped texture from an <img>: before)", b["next_viser_ms"],
+        row("  alternated: viser's own path (D also drives its camera; blended, mipmapped texture from an <img>: before)",
+            b["next_viser_ms"],
             "p95 ≤ 150 ms", 150),
         row("  of which server: decode + JPEG encode + store + overlay", ns, "", None),
         row("  harness floor: a sphere moved by the server → rendered (no image)", b["floor_ms"], "", None),
