@@ -162,3 +162,29 @@ def test_a_later_sqlite_migration_translates_as_written(tmp_path: Path, pg_clust
         row = c.execute(to_pg("SELECT count(*) FROM later_flags WHERE flag LIKE ? AND weight IS NOT ?")[0],
                         ["BLUR%", 1.0]).fetchone()
         assert row == (1,)  # LIKE ignores case and IS NOT is null-safe (NULL differs from 1.0), as in SQLite
+
+
+_INSERT_IMAGE = ("INSERT INTO images (path, sha256, width, height, grp, file_size, file_mtime, added_at, second_pass) "
+                 "VALUES (?, ?, ?, ?, ?, NULL, NULL, 'now', 0)")
+
+
+def test_a_trigger_toggle_then_prepared_batches_in_one_pipelined_transaction(tmp_path: Path, pg_cluster) -> None:
+    """psycopg drops its prepared-statement cache when an ``ALTER``'s result comes in and then
+    sends ``DEALLOCATE ALL``; in pipeline mode that result is read late, after the next
+    ``executemany`` prepared its INSERT, so the server forgot a statement the cache still
+    named and the next batch failed (``prepared statement "_pg3_4" does not exist``, a bulk
+    load of 45,000 images). The batches must run and run prepared (the fast path)."""
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    n, batch = 3000, 1000
+    with p.db.write() as conn:
+        conn.execute("ALTER TABLE images DISABLE TRIGGER images_stats_insert")
+        for k in range(0, n, batch):
+            conn.executemany(_INSERT_IMAGE, [(f"{i}.jpg", f"{i:064d}", 200, 100, "g") for i in range(k, k + batch)])
+        prepared = conn.execute("SELECT count(*) FROM pg_prepared_statements "
+                                "WHERE statement LIKE 'INSERT INTO images%'").fetchone()[0]
+        conn.execute("ALTER TABLE images ENABLE TRIGGER images_stats_insert")
+        conn.executemany(_INSERT_IMAGE, [(f"{i}.jpg", f"{i:064d}", 200, 100, "g") for i in range(n, n + batch)])
+    assert prepared >= 1
+    assert p.db.conn.execute("SELECT count(*) FROM images").fetchone()[0] == n + batch
+    assert p.db.conn.execute("SELECT n FROM stats WHERE key = 'images'").fetchone()[0] == batch  # trigger off, then on
+    p.close()

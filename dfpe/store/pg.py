@@ -23,6 +23,7 @@ The SQL is the store's own (SQLite's dialect) rewritten by :mod:`dfpe.store.dial
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -34,6 +35,9 @@ from dfpe.store.dialect import script_to_pg, to_pg
 
 #: The table holding the schema version (SQLite keeps it in ``PRAGMA user_version``).
 VERSION_TABLE = "dfpe_schema"
+#: Statements whose result makes psycopg drop its prepared-statement cache (the pattern of
+#: ``psycopg._preparing.PrepareManager._should_discard``, plus the ``DISCARD``/``DEALLOCATE`` variants).
+_CLEARS_CACHE = re.compile(r"^\s*(?:DROP|ALTER|ROLLBACK|DISCARD|DEALLOCATE)\b", re.I)
 #: Connections the pool may open (the app holds one only while a statement or transaction runs).
 POOL_MAX = 20
 
@@ -124,7 +128,21 @@ class PgConnection:
     def execute(self, sql: str, params: Sequence[Any] = ()) -> PgCursor:
         text, wants_id = to_pg(sql)
         cur = self.raw.cursor()
-        cur.execute(text, list(params))
+        if self._sync is not None and _CLEARS_CACHE.match(text):
+            # Untracked by psycopg's statement cache. psycopg empties that cache when such a
+            # statement's result is read and sends ``DEALLOCATE ALL`` at the end of the call that
+            # read it; in a pipeline that is a later call (an ``executemany`` that has prepared
+            # its INSERT anew meanwhile), so the server forgot a statement the cache still names
+            # and the next batch failed: ``prepared statement "_pg3_2" does not exist``. The
+            # store's DDL inside a transaction toggles triggers, which changes no statement's
+            # result type, and PostgreSQL replans a prepared statement whose tables changed.
+            threshold, self.raw.prepare_threshold = self.raw.prepare_threshold, None
+            try:
+                cur.execute(text, list(params))
+            finally:
+                self.raw.prepare_threshold = threshold
+        else:
+            cur.execute(text, list(params))
         return PgCursor(cur, wants_id, self._sync)
 
     def executemany(self, sql: str, rows: Sequence[Sequence[Any]]) -> PgCursor:
@@ -132,14 +150,7 @@ class PgConnection:
         cur = self.raw.cursor()
         rows = [list(r) for r in rows]
         if rows:
-            # Unprepared: inside our pipelined transaction a statement executemany prepared for
-            # one batch was gone by the next ("prepared statement _pg3_2 does not exist", a
-            # bulk load of 45,000 images); the pipeline already sends the rows without waits.
-            threshold, self.raw.prepare_threshold = self.raw.prepare_threshold, None
-            try:
-                cur.executemany(text, rows)
-            finally:
-                self.raw.prepare_threshold = threshold
+            cur.executemany(text, rows)  # prepared once, the rows pipelined
         return PgCursor(cur, False, self._sync if rows else None)
 
 
