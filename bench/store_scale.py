@@ -38,6 +38,13 @@ from bench.timing import repeat_ms
 
 ROOT = Path(__file__).resolve().parent.parent
 PER_FOLDER = 1000
+_T0 = time.perf_counter()
+
+
+def say(msg: str) -> None:
+    """A progress line with the time since the bench started (a 1,000,000-image run takes ~20 min)."""
+    t = int(time.perf_counter() - _T0)
+    print(f"[{t // 60:3d}:{t % 60:02d}] {msg}", flush=True)
 
 
 def _rel(i: int) -> str:
@@ -87,11 +94,50 @@ def generate(root: Path, n: int, db: str | None) -> dict[str, float]:
 
     p.bulk_load(images, labels())
     t_load = time.perf_counter() - t0
+    say(f"  bulk_load of {n:,} images: {t_load:.0f} s")
     with p.db.write():
         for k in range(1, n, 100):
             p.open_dispute(k + 1, "iou", {}, p.head(k + 1, "alice").id, None, k % 3)  # ids are 1-based
     out = {"load_s": t_load, "disputes_s": time.perf_counter() - t0 - t_load, "total_s": time.perf_counter() - t0}
     p.close()
+    return out
+
+
+def round_trips(root: Path) -> dict[str, int]:
+    """Round trips to PostgreSQL per interactive call, counted from libpq's protocol trace
+    (as ``tests/test_store_round_trips.py`` counts them): exact, unlike a timing."""
+    from dfpe.store import Project
+    from dfpe.store import pg as pgmod
+    from tests.test_store_round_trips import Trace
+
+    trace = Trace(Path(tempfile.mkdtemp(prefix="dfpe-trace-")))
+    configure = pgmod._configure
+
+    def traced(conn) -> None:
+        configure(conn)
+        trace.attach(conn)
+
+    pgmod._configure = traced
+    try:
+        trace.reset()
+        p = Project.open(root)
+        p.image_count()
+        p.neighbour(None, +1, "unlabelled")
+        _ = p.settings
+        out = {"open (s)": trace.round_trips(), "status counts": trace.count(p.status_counts),
+               "one round trip (`SELECT 1`)": trace.count(lambda: p.db.conn.execute("SELECT 1").fetchone())}
+        total = p.image_count()
+        out["next image"] = max(trace.count(lambda: p.neighbour(total // 2, 1, flt, who)) for flt, who in FILTERS)
+        out["keyset page of 50"] = max(trace.count(lambda: p.page(flt, who, limit=50, after_id=total // 2))
+                                       for flt, who in FILTERS)
+        p.close()
+    finally:
+        pgmod._configure = configure
+        for conn, fh in trace.conns:
+            if not conn.closed:
+                conn.pgconn.untrace()
+            fh.close()
+        shutil.rmtree(trace.folder, ignore_errors=True)
     return out
 
 
@@ -109,6 +155,7 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
         opens.append(time.perf_counter() - t)
         p.close()
     out["open (s)"] = [statistics.median(opens), max(opens)]
+    say(f"  open: {out['open (s)']}")
     exe = Path(sys.executable).parent / "dfpe"
     runs = []
     for _ in range(3):
@@ -121,7 +168,12 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
     p = Project.open(root)
     rng = random.Random(1)
     total = p.image_count()
-    out["status counts"] = list(repeat_ms(p.status_counts, 20)[:2])
+    # the floor under every interactive figure: one statement that does nothing, through the store's connection
+    select1 = lambda: p.db.conn.execute("SELECT 1").fetchone()  # noqa: E731
+    repeat_ms(select1, 50)  # warm (every pooled connection prepares it after a few uses)
+    out["one round trip (`SELECT 1`)"] = list(repeat_ms(select1, 1000)[:2])
+    out["status counts"] = list(repeat_ms(p.status_counts, 200)[:2])
+    say(f"  status counts, SELECT 1: {out['status counts']}, {out['one round trip (`SELECT 1`)']}")
     worst_next, worst_page = [0.0, 0.0], [0.0, 0.0]
     which_next = which_page = ""
     for flt, who in FILTERS:
@@ -134,12 +186,14 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
             worst_page, which_page = page, name
     out[f"next image (worst filter: {which_next})"] = worst_next
     out[f"keyset page of 50 (worst filter: {which_page})"] = worst_page
+    say(f"  next image {worst_next} ({which_next}), page {worst_page} ({which_page}); importing {files:,} files")
     t = time.perf_counter()
     rep = p.import_labelme(work / "labelme", "carol", progress=False)
     dt = time.perf_counter() - t
     if rep.imported != files or rep.rejected:
         raise SystemExit(f"import_labelme: {rep}")
     out[f"import {files:,} LabelMe files (s)"] = [dt]
+    say(f"  import: {dt:.0f} s")
     dst = work / "yolo"
     t = time.perf_counter()
     ex = p.export("yolo", dst, which="carol", progress=False)
@@ -148,6 +202,7 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
     if ex.exported != files:
         raise SystemExit(f"export: {ex.exported} exported, expected {files}")
     out[f"YOLO export of {files:,} images (s)"] = [dt]
+    say(f"  export: {dt:.0f} s")
     counts = p.status_counts()
     if counts != p.status_counts(exact=True):
         raise SystemExit("stats disagree with a scan")
@@ -158,7 +213,7 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
 def _cell(v: list[float], key: str) -> str:
     if key.endswith("(s)"):
         return f"{v[0]:.2f}" if len(v) == 1 else f"{v[0]:.2f} (max {v[1]:.2f})"
-    return f"{v[0]:.2f} / {v[1]:.2f}"
+    return " / ".join(f"{x:.3f}" if x < 0.1 else f"{x:.2f}" for x in v[:2])
 
 
 def _goal(key: str, sq: list[float], pg: list[float]) -> str:
@@ -171,6 +226,8 @@ def _goal(key: str, sq: list[float], pg: list[float]) -> str:
         ok, goal = pg[0] <= 1.0 and within, "≤ 1 s and ≤ 2× SQLite"
     elif key.startswith(("status counts", "keyset")):
         ok, goal = within, "≤ 2× SQLite (p95)"
+    elif key.startswith("one round trip"):
+        return "— (the floor under every PostgreSQL figure)"
     else:
         return "— (bulk, not interactive)"
     return f"{goal}: {'met' if ok else '**not met**'}"
@@ -198,28 +255,39 @@ def main() -> None:
         t = time.perf_counter()
         make_files(work, files)
         t_files = time.perf_counter() - t
-        print(f"files: {files:,} images + LabelMe files in {t_files:.0f} s", flush=True)
+        say(f"files: {files:,} images + LabelMe files in {t_files:.0f} s")
         gen, res = {}, {}
+        trips: dict[str, int] = {}
         for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
+            say(f"{name}: generating {args.images:,} images")
             gen[name] = generate(work / name, args.images, db)
             loads.append(os.getloadavg()[0])
-            print(name, "generated", gen[name], flush=True)
+            say(f"{name} generated {gen[name]}")
             res[name] = measure(work / name, work, files)
             loads.append(os.getloadavg()[0])
-            print(name, res[name], flush=True)
+            say(f"{name} {res[name]}")
+        trips = round_trips(work / "PostgreSQL")
+        say(f"PostgreSQL round trips {trips}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
         if cluster is not None:
             cluster.stop()
-    md = _markdown(args, files, gen, res, loads)
+    md = _markdown(args, files, gen, res, loads, trips)
     print(md)
     if not args.no_report:
         from bench.report import update_section
 
-        update_section("store_scale", md)
+        update_section(f"store_scale_{args.images}", md)  # a section per size: the 200,000 run's stays
 
 
-def _markdown(args, files: int, gen: dict, res: dict, loads: list[float]) -> str:
+def _trips(key: str, trips: dict[str, int]) -> str:
+    for k, v in trips.items():
+        if key.startswith(k.replace(" (s)", "")):
+            return str(v)
+    return "—"
+
+
+def _markdown(args, files: int, gen: dict, res: dict, loads: list[float], trips: dict[str, int]) -> str:
     n = args.images
     n_fruits = 2 * (n - n // 10) + 2 * len(range(0, n, 10))
     lines = [
@@ -232,20 +300,31 @@ def _markdown(args, files: int, gen: dict, res: dict, loads: list[float]) -> str
         "images have files (hard links of a 64×48 JPEG); the import and export use those. Interactive figures: "
         "median / p95 ms.",
         "",
-        "| | SQLite | PostgreSQL | PostgreSQL ÷ SQLite | goal |",
-        "| --- | ---: | ---: | ---: | --- |",
+        "| | SQLite | PostgreSQL | PostgreSQL ÷ SQLite | PostgreSQL round trips | goal |",
+        "| --- | ---: | ---: | ---: | ---: | --- |",
         f"| load (bulk_load, s) | {gen['SQLite']['load_s']:.0f} | {gen['PostgreSQL']['load_s']:.0f} | "
-        f"{gen['PostgreSQL']['load_s'] / gen['SQLite']['load_s']:.1f}× | — |",
+        f"{gen['PostgreSQL']['load_s'] / gen['SQLite']['load_s']:.1f}× | — | — |",
         f"| {len(range(1, n, 100)):,} × open_dispute in one transaction (s) | {gen['SQLite']['disputes_s']:.1f} | "
-        f"{gen['PostgreSQL']['disputes_s']:.1f} | {gen['PostgreSQL']['disputes_s'] / gen['SQLite']['disputes_s']:.1f}× | — |",
+        f"{gen['PostgreSQL']['disputes_s']:.1f} | {gen['PostgreSQL']['disputes_s'] / gen['SQLite']['disputes_s']:.1f}× | — | — |",
     ]
     sq_keys, pg_keys = list(res["SQLite"]), list(res["PostgreSQL"])
     for ks, kp in zip(sq_keys, pg_keys):
         a, b = res["SQLite"][ks], res["PostgreSQL"][kp]
-        label = ks if ks == kp else f"{ks} / PostgreSQL: {kp.split('worst filter: ')[-1].rstrip(')')}"
+        label = ks if ks == kp else f"{ks} / PostgreSQL: {kp.split('worst filter: ')[-1][:-1]}"
         ratio = b[-1] / a[-1] if a[-1] else float("nan")
-        lines.append(f"| {label} | {_cell(a, ks)} | {_cell(b, kp)} | {ratio:.1f}× | {_goal(ks, a, b)} |")
+        lines.append(f"| {label} | {_cell(a, ks)} | {_cell(b, kp)} | {ratio:.1f}× | {_trips(ks, trips)} | {_goal(ks, a, b)} |")
+    floor = res["PostgreSQL"]["one round trip (`SELECT 1`)"]
+    below = [ks for ks in sq_keys if not ks.endswith("(s)") and not ks.startswith("one round trip")
+             and floor[1] > 2 * res["SQLite"][ks][1]]
     lines += [
+        "",
+        f"The floor: one round trip to the loopback PostgreSQL through the store's pooled connection (`SELECT 1`) "
+        f"takes {floor[0]:.2f} ms median, {floor[1]:.2f} ms p95; every interactive call above is the number of round "
+        "trips in its row (counted from libpq's protocol trace) times that, plus the server's own work. "
+        + (f"For {', '.join(k.split(' (')[0] for k in below)} one round trip alone is over 2× SQLite's in-process "
+           "p95, so no query plan can meet \"within 2× of SQLite\" there; only not asking the server at all "
+           "(a cache in the process) could." if below else
+           "One round trip is within 2× of every SQLite interactive p95, so the goal is reachable in principle."),
         "",
         f"Machine load (1-minute load average, {os.cpu_count()} cores) at start, after each backend's load and "
         f"after its measurements: {', '.join(f'{x:.1f}' for x in loads)}" + (
