@@ -188,3 +188,18 @@ def test_a_trigger_toggle_then_prepared_batches_in_one_pipelined_transaction(tmp
     assert p.db.conn.execute("SELECT count(*) FROM images").fetchone()[0] == n + batch
     assert p.db.conn.execute("SELECT n FROM stats WHERE key = 'images'").fetchone()[0] == batch  # trigger off, then on
     p.close()
+
+
+def test_bulk_load_leaves_planner_statistics_and_a_vacuumed_heap(tmp_path: Path, pg_cluster) -> None:
+    """Right after a bulk load the next-image and page queries are index-only scans that do
+    not visit the table (the visibility map is set) and the planner knows the row counts."""
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    p.bulk_load([NewImage(f"{i}.jpg", 200, 100, f"{i:064d}") for i in range(500)],
+                [(i, "alice", [fruit(5)]) for i in range(0, 500, 2)])
+    conn = p.db.conn
+    for table in ("images", "revisions", "heads", "audit", "stats"):
+        vac, ana = conn.execute("SELECT last_vacuum IS NOT NULL, last_analyze IS NOT NULL FROM pg_stat_user_tables "
+                                "WHERE relname = ? AND schemaname = current_schema()", (table,)).fetchone()
+        assert vac and ana, table
+    assert conn.execute("SELECT reltuples FROM pg_class WHERE oid = 'images'::regclass").fetchone()[0] == 500
+    p.close()

@@ -28,6 +28,8 @@ from dfpe.store.state import _REFRESH, _STATE, second_pass_selected
 if TYPE_CHECKING:
     from dfpe.schema import Fruit
 
+#: The tables a bulk load fills.
+BULK_TABLES = ("images", "revisions", "heads", "audit", "stats")
 #: The row-level triggers that keep ``stats``; recomputed set-wise after a bulk load instead.
 STATS_TRIGGERS = (("images", "images_stats_insert"), ("images", "images_stats_update"),
                   ("heads", "heads_stats_insert"), ("heads", "heads_stats_update"))
@@ -88,6 +90,9 @@ class BulkMixin(StoreBase):
             conn.execute("DELETE FROM stats")
             conn.executemany("INSERT INTO stats (key, n) VALUES (?, ?)", sorted(_scan_stats(conn).items()))
             audit(conn, "bulk_load", actor=actor, detail={"images": len(images), "revisions": written})
+        if pg:  # as PostgreSQL's manual advises after a bulk load: planner statistics and the
+            # visibility map now, not whenever autovacuum gets to it (index-only scans read the heap until then)
+            self.db.vacuum_analyze(BULK_TABLES)
         return written
 
 

@@ -379,6 +379,11 @@ class PgDatabase:
                 raise
             raw.execute("COMMIT")
 
+    def vacuum_analyze(self, tables: Sequence[str]) -> None:
+        """``VACUUM (ANALYZE)`` of ``tables`` (outside any transaction, as VACUUM must be)."""
+        with self._pool.connection() as raw:
+            raw.execute(f"VACUUM (ANALYZE) {', '.join(tables)}")
+
     def integrity_check(self) -> str:
         """PostgreSQL checks its own pages; here: the schema is current and the counts table is sane."""
         if self.schema_version() != SCHEMA_VERSION:
