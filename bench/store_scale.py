@@ -1,6 +1,6 @@
 """The store at the issue's scale on SQLite and on PostgreSQL, side by side in one run.
 
-Run: nice -n 19 python -m bench.store_scale [--images 1000000] [--files 100000] [--dsn postgresql://…]
+Run: nice -n 19 python -m bench.store_scale [--images 1000000] [--files 100000] [--dsn postgresql://…] [--files-dir DIR]
 
 The same project on each backend: ``--images`` images (1,000 a folder), alice labels 90 % of
 them with two fruits, bob a second pass on 10 % (two fruits): 2 fruits an image in heads; 1 %
@@ -239,13 +239,17 @@ def main() -> None:
     ap.add_argument("--files", type=int, default=100_000, help="images with real files, imported and exported")
     ap.add_argument("--dsn", help="an empty PostgreSQL database or schema (default: a throwaway cluster)")
     ap.add_argument("--no-report", action="store_true", help="do not write BENCHMARKS.md")
+    ap.add_argument("--files-dir", type=Path, help="keep the image and LabelMe files here and reuse them on the "
+                    "next run (their making is not measured; at 100,000 files it takes minutes)")
     args = ap.parse_args()
     files = min(args.files, args.images)
     sys.path.insert(0, str(ROOT))
     loads = [os.getloadavg()[0]]
     cluster = None
     dsn = args.dsn
-    work = Path(tempfile.mkdtemp(prefix="dfpe-bench-scale-"))
+    keep = args.files_dir is not None
+    work = args.files_dir.resolve() if keep else Path(tempfile.mkdtemp(prefix="dfpe-bench-scale-"))
+    made = work / ".files"  # how many files a kept folder holds
     try:
         if dsn is None:
             from tests.pg import Cluster
@@ -253,9 +257,16 @@ def main() -> None:
             cluster = Cluster()
             dsn = cluster.new_schema()
         t = time.perf_counter()
-        make_files(work, files)
+        for name in ("SQLite", "PostgreSQL", "yolo"):  # a kept folder's projects from an interrupted run
+            shutil.rmtree(work / name, ignore_errors=True)
+        if not (keep and made.exists() and made.read_text().strip() == str(files)):
+            shutil.rmtree(work / "images", ignore_errors=True)
+            shutil.rmtree(work / "labelme", ignore_errors=True)
+            work.mkdir(parents=True, exist_ok=True)
+            make_files(work, files)
+            made.write_text(f"{files}\n")
         t_files = time.perf_counter() - t
-        say(f"files: {files:,} images + LabelMe files in {t_files:.0f} s")
+        say(f"files: {files:,} images + LabelMe files in {t_files:.0f} s" + (f" (kept in {work})" if keep else ""))
         gen, res = {}, {}
         trips: dict[str, int] = {}
         for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
@@ -269,7 +280,10 @@ def main() -> None:
         trips = round_trips(work / "PostgreSQL")
         say(f"PostgreSQL round trips {trips}")
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        for name in (("SQLite", "PostgreSQL", "yolo") if keep else ()):
+            shutil.rmtree(work / name, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(work, ignore_errors=True)
         if cluster is not None:
             cluster.stop()
     md = _markdown(args, files, gen, res, loads, trips)
