@@ -162,3 +162,44 @@ def test_a_later_sqlite_migration_translates_as_written(tmp_path: Path, pg_clust
         row = c.execute(to_pg("SELECT count(*) FROM later_flags WHERE flag LIKE ? AND weight IS NOT ?")[0],
                         ["BLUR%", 1.0]).fetchone()
         assert row == (1,)  # LIKE ignores case and IS NOT is null-safe (NULL differs from 1.0), as in SQLite
+
+
+_INSERT_IMAGE = ("INSERT INTO images (path, sha256, width, height, grp, file_size, file_mtime, added_at, second_pass) "
+                 "VALUES (?, ?, ?, ?, ?, NULL, NULL, 'now', 0)")
+
+
+def test_a_trigger_toggle_then_prepared_batches_in_one_pipelined_transaction(tmp_path: Path, pg_cluster) -> None:
+    """psycopg drops its prepared-statement cache when an ``ALTER``'s result comes in and then
+    sends ``DEALLOCATE ALL``; in pipeline mode that result is read late, after the next
+    ``executemany`` prepared its INSERT, so the server forgot a statement the cache still
+    named and the next batch failed (``prepared statement "_pg3_4" does not exist``, a bulk
+    load of 45,000 images). The batches must run and run prepared (the fast path)."""
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    n, batch = 3000, 1000
+    with p.db.write() as conn:
+        conn.execute("ALTER TABLE images DISABLE TRIGGER images_stats_insert")
+        for k in range(0, n, batch):
+            conn.executemany(_INSERT_IMAGE, [(f"{i}.jpg", f"{i:064d}", 200, 100, "g") for i in range(k, k + batch)])
+        prepared = conn.execute("SELECT count(*) FROM pg_prepared_statements "
+                                "WHERE statement LIKE 'INSERT INTO images%'").fetchone()[0]
+        conn.execute("ALTER TABLE images ENABLE TRIGGER images_stats_insert")
+        conn.executemany(_INSERT_IMAGE, [(f"{i}.jpg", f"{i:064d}", 200, 100, "g") for i in range(n, n + batch)])
+    assert prepared >= 1
+    assert p.db.conn.execute("SELECT count(*) FROM images").fetchone()[0] == n + batch
+    assert p.db.conn.execute("SELECT n FROM stats WHERE key = 'images'").fetchone()[0] == batch  # trigger off, then on
+    p.close()
+
+
+def test_bulk_load_leaves_planner_statistics_and_a_vacuumed_heap(tmp_path: Path, pg_cluster) -> None:
+    """Right after a bulk load the next-image and page queries are index-only scans that do
+    not visit the table (the visibility map is set) and the planner knows the row counts."""
+    p = Project.init(tmp_path / "p", [], progress=False, db=pg_cluster.new_schema())
+    p.bulk_load([NewImage(f"{i}.jpg", 200, 100, f"{i:064d}") for i in range(500)],
+                [(i, "alice", [fruit(5)]) for i in range(0, 500, 2)])
+    conn = p.db.conn
+    for table in ("images", "revisions", "heads", "audit", "stats"):
+        vac, ana = conn.execute("SELECT last_vacuum IS NOT NULL, last_analyze IS NOT NULL FROM pg_stat_user_tables "
+                                "WHERE relname = ? AND schemaname = current_schema()", (table,)).fetchone()
+        assert vac and ana, table
+    assert conn.execute("SELECT reltuples FROM pg_class WHERE oid = 'images'::regclass").fetchone()[0] == 500
+    p.close()
