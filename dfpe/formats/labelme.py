@@ -239,7 +239,7 @@ def _outside_points(result: Any, boxes: np.ndarray, points: dict[str, np.ndarray
 
 def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotator: str = "imported",
                  check_image: bool = True, *, path_cache: dict[str, str] | None = None,
-                 outside_box: Literal["refuse", "nearest"] = "refuse") -> LabelmeResult:
+                 outside_box: Literal["refuse", "nearest"] = "refuse", roots_resolved: bool = False) -> LabelmeResult:
     """Read one LabelMe JSON into an :class:`Annotation` (see the module docstring).
 
     ``check_image=False`` trusts imageWidth/imageHeight and never opens the image (faster on
@@ -250,10 +250,15 @@ def read_labelme(path: str | Path, roots: Sequence[Path] | None = None, annotato
     ("nearest": for inspecting the pose, which then says ``keypoint_outside_box``).
 
     ``path_cache``: pass one dict to a batch of calls to memoise folder resolution.
+    ``roots_resolved``: the caller resolved ``roots`` (absolute, symlinks followed) once for
+    the batch, so they are not resolved again for each file.
     """
     path = Path(path).absolute()
-    root_list = [_realpath(os.path.abspath(r), path_cache) for r in roots] if roots \
-        else [_realpath(str(path.parent), path_cache)]
+    if roots and roots_resolved:
+        root_list = [str(r) for r in roots]
+    else:
+        root_list = [_realpath(os.path.abspath(r), path_cache) for r in roots] if roots \
+            else [_realpath(str(path.parent), path_cache)]
     doc = _load_json(path)
     if not isinstance(doc, dict):
         raise FormatError(path, f"top level is a JSON {type(doc).__name__}, not an object")

@@ -21,7 +21,7 @@ an empty label file would teach a detector that the image holds no fruit.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -206,12 +206,13 @@ class ImportExportMixin(StoreBase):
         # As dfpe convert: the labels' own folder, the project it lies in (labels/alice/ →
         # the folder holding images/ and labels/), this project and its image folders.
         around = project_root(folder.resolve())
-        roots = [self.root, folder.resolve(), *([around] if around is not None else []), *self._image_dirs()]
+        roots = _outermost([self.root, folder.resolve(), *([around] if around is not None else []), *self._image_dirs()])
+        cache: dict[str, str] = {}  # folder resolution, once per folder for the batch
         accepted: list[_Accepted] = []
         with self.db.read():  # one connection and snapshot for the look-ups (no pool round trip each)
             for f in _progress(files, progress, f"reading {folder.name}"):
                 try:
-                    res = read_labelme(f, roots=roots, annotator=annotator)
+                    res = read_labelme(f, roots=roots, annotator=annotator, path_cache=cache, roots_resolved=True)
                     image_id = self._match_image(res.image_path, (res.annotation.image.width,
                                                                   res.annotation.image.height, f))
                 except FormatError as exc:
@@ -385,6 +386,18 @@ def _export_labelme(items, out: Path, report: ExportReport, embed: bool) -> None
             report.skipped.append((it.path, exc.reason))
             continue
         report.exported += 1
+
+
+def _outermost(roots: Sequence[Path]) -> list[Path]:
+    """The resolved roots that lie inside no other: a path inside a nested root is inside its
+    parent too. A label file was resolved and checked against each image folder of the project
+    (500 at 500,000 images: the import slowed with the project's size)."""
+    real = sorted({Path(os.path.realpath(r)) for r in roots}, key=lambda p: (len(p.parts), str(p)))
+    out: list[Path] = []
+    for r in real:
+        if not any(r == o or o in r.parents for o in out):
+            out.append(r)
+    return out
 
 
 def _within_rule(it: ExportItem, report: ExportReport):
