@@ -160,15 +160,20 @@ def test_a_blind_pass_sees_only_how_many_labelled_and_an_annotator_cannot_view(e
     page.context.close()
 
 
-def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
-    page, s = env["page"], env["s"]
-    project = env["app"].app.project
-    clear_notifications(page)
+def cross_verify_alice(page, s, project):
+    """Press "Cross-verify alice" and wait for it: the review panel and alice's fruits."""
     page.get_by_role("button", name="Cross-verify alice").click()
     rp = panel(s, "ReviewPanel")
     wait_for(lambda: rp.mode == "cross-verify" and rp.rev is not None and rp.rev.annotator == "alice",
              what="cross-verifying alice")
-    fruits = project.head(s.image.id, "alice").fruits
+    return rp, project.head(s.image.id, "alice").fruits
+
+
+def test_cross_verify_draws_stem_and_navel_apart_visible_and_occluded(env):
+    page, s = env["page"], env["s"]
+    project = env["app"].app.project
+    clear_notifications(page)
+    rp, fruits = cross_verify_alice(page, s, project)
     r = 6.0  # MARKER_PX: the marker's half-size on screen
 
     def look_at(j: int, name: str) -> np.ndarray:
@@ -232,11 +237,7 @@ def test_review_markers_are_marker_px_on_screen_once_the_camera_lands(env):
     project = env["app"].app.project
     go_to(page, s, BOTH)
     clear_notifications(page)
-    page.get_by_role("button", name="Cross-verify alice").click()
-    rp = panel(s, "ReviewPanel")
-    wait_for(lambda: rp.mode == "cross-verify" and rp.rev is not None and rp.rev.annotator == "alice",
-             what="cross-verifying alice")
-    fruits = project.head(s.image.id, "alice").fruits
+    rp, fruits = cross_verify_alice(page, s, project)
     j = min((j for j, f in enumerate(fruits) if f.stem is not None and f.stem.visible),
             key=lambda j: fruits[j].box.x2 - fruits[j].box.x1)  # the smallest: framing zooms in most
     b = fruits[j].box
