@@ -248,3 +248,33 @@ def test_a_hidden_pole_is_the_visible_one_mirrored_about_the_body_centre() -> No
     assert np.allclose(out[2:], kps[2:])  # both seen or both hidden: left alone
     assert np.allclose(kps[0, 1], [90.0, 40.0])  # the input is not written to
 
+
+
+def test_fine_tuning_on_labels_without_body_boxes_drops_the_body_head(standin: list[Sample], tmp_path: Path) -> None:
+    """A project's labels carry no body box: the head that reads one would go on reading the
+    starting weights' domain, so the fine-tuned refiner leaves it out and the pose is read
+    from the box. Data that know the body box keep it."""
+    from dataclasses import replace
+
+    from dfpe.model.refiner import without_body_head
+
+    start = _seeded(replace(TINY, body=True))
+    bank = build_bank(standin, progress=False)
+    assert not bank.has_body.any()
+    cut = without_body_head(start)
+    assert cut.body_edges is None and not cut.config.body and start.body_edges is not None
+    kept = start.state_dict()
+    for k, v in cut.state_dict().items():
+        assert torch.equal(v, kept[k]), k
+    cfg = RefinerTrainConfig(batch=8, max_steps=2, time_limit_s=600)
+    tuned, _ = train_refiner(bank, None, cfg, init=_seeded(replace(TINY, body=True)), progress=False)
+    assert tuned.body_edges is None and not tuned.config.body
+    bank.has_body[:] = True  # the same crops, now as if their body boxes were known
+    tuned_body, _ = train_refiner(bank, None, cfg, init=_seeded(replace(TINY, body=True)), progress=False)
+    assert tuned_body.body_edges is not None
+    # Saved and reloaded, the refiner without the head predicts body boxes equal to its boxes.
+    det_path, both = tmp_path / "det.pt", tmp_path / "both.pt"
+    save_checkpoint(det_path, FruitNet(TINY_NET), {})
+    save_with_refiner(det_path, tuned, both, {})
+    loaded = load_refiner(both)
+    assert loaded is not None and loaded[0].body_edges is None

@@ -27,7 +27,7 @@ from torch import Tensor
 from . import crops
 from .data import Sample, load_rgb
 from .precision import Precision
-from .refiner import PoleRefiner, RefinerConfig
+from .refiner import PoleRefiner, RefinerConfig, without_body_head
 from .train import ModelEMA, optimise
 
 #: Detector-like errors drawn for the prior keypoints (per coordinate, fraction of the box
@@ -260,8 +260,17 @@ def train_refiner(
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    # A body head where the data know the body box (renders of v2).
-    model = init if init is not None else PoleRefiner(RefinerConfig(body=bool(train_bank.has_body.any())))
+    # A body head only where the data know the body box (renders of v2). Fine-tuned on labels
+    # without one (a project's, renders of v1), the starting weights' head would go on reading
+    # the body of the domain it learnt, never corrected: on 50 labelled v1 renders (diagnostic
+    # seed 20261821) it took the yaw median from 2.9° to 10.3° and, through the hidden pole
+    # mirrored about its centre, tight keypoint mAP50 from 0.805 to 0.750. Without it the
+    # pose is read from the box, the labels' own convention.
+    knows_body = bool(train_bank.has_body.any())
+    if init is None:
+        model = PoleRefiner(RefinerConfig(body=knows_body))
+    else:
+        model = init if knows_body else without_body_head(init)
     model.train()
     ema = ModelEMA(model, cfg.ema_decay, ramp=200.0)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -24,7 +24,7 @@ README "validate-pose"); the pose is computed on the body box instead.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -81,6 +81,16 @@ class PoleRefiner(nn.Module):
         if self.body_edges is not None:
             out["body"] = _sides(self.body_edges(p).float(), gx, gy)
         return out
+
+
+def without_body_head(model: PoleRefiner) -> PoleRefiner:
+    """``model`` without its body box head (a new module: ``model`` is left as it was), so
+    that predictions read the pose from the box."""
+    if model.body_edges is None:
+        return model
+    out = PoleRefiner(replace(model.config, body=False))
+    out.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("body_edges.")})
+    return out.train(model.training)
 
 
 def _sides(e: Tensor, gx: Tensor, gy: Tensor) -> Tensor:
