@@ -57,7 +57,9 @@ def render(out: Path, count: int, seed: int, hue: float, renderer: str = "v1") -
 
 
 def project_of(pool: Path, names: list[str], dst: Path) -> Path:
-    """A plain project folder (images/, labels/truth/) holding just these pool images."""
+    """A plain project folder (images/, labels/truth/) holding just these pool images (made
+    afresh when ``--work`` is reused)."""
+    shutil.rmtree(dst, ignore_errors=True)
     (dst / "images").mkdir(parents=True)
     (dst / "labels" / "truth").mkdir(parents=True)
     for n in names:
@@ -144,6 +146,7 @@ def main() -> None:
             cfg = FinetuneConfig(init=args.init, time_limit_s=args.minutes * 60, heldout_fraction=0.0, min_heldout=0,
                                  threads=args.threads)
             t0 = time.perf_counter()
+            shutil.rmtree(work / f"run_{seed}_{order}_{k}", ignore_errors=True)
             summary = finetune_project(project, work / f"run_{seed}_{order}_{k}", cfg)
             wall = time.perf_counter() - t0
             project.close()
@@ -204,8 +207,8 @@ def main() -> None:
               f"{' '.join(map(str, args.seeds))}`"]
     text = "\n".join(lines)
     print(text)
-    plot(grid_runs, befores[0], ROOT / "bench" / "plots" / "model_loop.png")
     if not args.no_report:
+        plot(grid_runs, befores[0], ROOT / "bench" / "plots" / "model_loop.png")
         update_section("model_loop", "## model_loop\n\n" + text)
 
 
