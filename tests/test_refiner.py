@@ -249,7 +249,6 @@ def test_a_hidden_pole_is_the_visible_one_mirrored_about_the_body_centre() -> No
     assert np.allclose(kps[0, 1], [90.0, 40.0])  # the input is not written to
 
 
-
 def test_fine_tuning_on_labels_without_body_boxes_drops_the_body_head(standin: list[Sample], tmp_path: Path) -> None:
     """A project's labels carry no body box: the head that reads one would go on reading the
     starting weights' domain, so the fine-tuned refiner leaves it out and the pose is read
@@ -272,9 +271,18 @@ def test_fine_tuning_on_labels_without_body_boxes_drops_the_body_head(standin: l
     bank.has_body[:] = True  # the same crops, now as if their body boxes were known
     tuned_body, _ = train_refiner(bank, None, cfg, init=_seeded(replace(TINY, body=True)), progress=False)
     assert tuned_body.body_edges is not None
-    # Saved and reloaded, the refiner without the head predicts body boxes equal to its boxes.
+    # Saved and reloaded, the refiner without the head gives the refined box as the body box
+    # (the one the pose is read from); with the head, a box of its own.
+    from dfpe.imageio import read_image
+
     det_path, both = tmp_path / "det.pt", tmp_path / "both.pt"
     save_checkpoint(det_path, FruitNet(TINY_NET), {})
     save_with_refiner(det_path, tuned, both, {})
     loaded = load_refiner(both)
     assert loaded is not None and loaded[0].body_edges is None
+    img = read_image(standin[0].image)
+    det = _detections(standin[0], np.random.default_rng(0))
+    plain = refine(loaded[0], img, det, RefineSettings(min_score=0.0))
+    np.testing.assert_array_equal(plain.body_boxes, plain.boxes)
+    with_head = refine(tuned_body, img, det, RefineSettings(min_score=0.0))
+    assert not np.allclose(with_head.body_boxes, with_head.boxes)
