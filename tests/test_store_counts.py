@@ -1,11 +1,14 @@
 """``image_count`` reads the trigger-kept counts where they hold a filter: it must still say
-what the list holds, for every filter, after every kind of change, on both backends."""
+what the list holds, for every filter, after every kind of change, on both backends. The
+open disputes are kept the same way (schema version 8) and must agree with a scan."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from dfpe.store import Project
+import pytest
+
+from dfpe.store import NewImage, Project
 from dfpe.store.images import FILTERS
 
 from .store_fixtures import fruit, write_image
@@ -44,3 +47,84 @@ def test_image_count_agrees_with_the_list_for_every_filter(tmp_path: Path, new_p
     _agree(p)
     assert p.image_count("problems") == 1 and p.image_count("done") == 1
     assert p.image_count("mine", "consensus") == 1  # consensus has a head, though the counts leave it out
+
+
+def _open_disputes_agree(p: Project, expected: int) -> None:
+    """The kept count, a scan of the table and the queue itself all say ``expected``."""
+    kept = p.status_counts()
+    assert kept["open_disputes"] == expected
+    assert kept == p.status_counts(exact=True)
+    assert p.dispute_count("open") == expected == len(p.disputes("open", limit=10_000))
+
+
+def test_open_disputes_count_follows_open_resolve_reopen_delete(tmp_path: Path, new_project) -> None:
+    p = new_project(tmp_path / "p", progress=False)
+    p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(3)])
+    ids = [r.id for r in p.page()]
+    revs = [p.save(i, "alice", [fruit(10)], None).id for i in ids]
+    _open_disputes_agree(p, 0)
+    d = [p.open_dispute(ids[0], "iou", {}, revs[0], None, 1), p.open_dispute(ids[0], "orientation", {}, revs[0], None),
+         p.open_dispute(ids[1], "iou", {}, revs[1], None), p.open_dispute(ids[2], "iou", {}, revs[2], None)]
+    _open_disputes_agree(p, 4)
+    p.resolve_dispute(d[2], "carol", [fruit(11)], "settled")
+    _open_disputes_agree(p, 3)
+    p.resolve_dispute(d[0], "carol", [fruit(12)], "both", close_image_disputes=True)  # closes d[1] too
+    _open_disputes_agree(p, 1)
+    with pytest.raises(RuntimeError):  # a rolled-back transaction leaves the count as it was
+        with p.db.write():
+            p.open_dispute(ids[1], "iou", {}, revs[1], None)
+            raise RuntimeError("abandoned")
+    _open_disputes_agree(p, 1)
+    with p.db.write() as conn:  # reopened (no API does it; a maintenance script could)
+        conn.execute("UPDATE disputes SET status = 'open', resolved_at = NULL WHERE id IN (?, ?)", (d[0], d[2]))
+        conn.execute("UPDATE disputes SET priority = 9 WHERE id = ?", (d[3],))  # not a status change
+        conn.execute("UPDATE disputes SET status = 'open' WHERE id = ?", (d[3],))  # open already
+    _open_disputes_agree(p, 3)
+    with p.db.write() as conn:
+        conn.execute("DELETE FROM disputes WHERE id IN (?, ?)", (d[3], d[1]))  # one open, one resolved
+    _open_disputes_agree(p, 2)
+
+
+def _v7_project(root: Path, dsn: str | None) -> tuple[int, int]:
+    """A project made by the store at schema version 7, before the open disputes were kept
+    (the real migrations up to 7, then work through the API); returns (open, resolved)."""
+    from dfpe.store import db as dbmod
+    from dfpe.store import pg as pgmod
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dbmod, "SCHEMA_VERSION", 7)
+        mp.setattr(pgmod, "SCHEMA_VERSION", 7)
+        p = Project.init(root, [], progress=False, db=dsn)
+        p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(4)])
+        ids = [r.id for r in p.page()]
+        for k, iid in enumerate(ids):
+            rev = p.save(iid, "alice", [fruit(10)], None).id
+            for cause in ("iou", "orientation")[: 1 + k % 2]:
+                p.open_dispute(iid, cause, {}, rev, None)
+        p.resolve_dispute(p.disputes(image_id=ids[1])[0].id, "carol", [fruit(11)], "settled", close_image_disputes=True)
+        p.resolve_dispute(p.disputes(image_id=ids[2])[0].id, "carol", [fruit(12)], "settled")
+        conn = p.db.conn
+        version = (conn.execute("PRAGMA user_version") if dsn is None
+                   else conn.execute(f"SELECT version FROM {pgmod.VERSION_TABLE}")).fetchone()[0]
+        assert version == 7
+        assert conn.execute("SELECT count(*) FROM stats WHERE key = 'open_disputes'").fetchone()[0] == 0
+        p.close()
+    return 3, 3  # 6 opened on images 0-3 (1, 2, 1, 2); image 1's two and one of image 2's resolved
+
+
+def test_opening_a_v7_project_counts_its_open_disputes(tmp_path: Path, backend: str, pg_dsn: str | None) -> None:
+    from dfpe.store.db import SCHEMA_VERSION
+
+    assert SCHEMA_VERSION == 8
+    n_open, n_resolved = _v7_project(tmp_path / "p", pg_dsn)
+    with Project.open(tmp_path / "p") as p:  # migrates to the current version
+        assert p.integrity_check() == "ok"
+        assert p.db.conn.execute("SELECT n FROM stats WHERE key = 'open_disputes'").fetchone()[0] == n_open
+        _open_disputes_agree(p, n_open)
+        assert p.dispute_count("resolved") == n_resolved
+        last = p.disputes("open")[-1]
+        p.resolve_dispute(last.id, "carol", [fruit(13)], "settled")  # the new triggers keep it from here
+        _open_disputes_agree(p, n_open - 1)
+        iid = p.page()[1].id
+        p.open_dispute(iid, "iou", {}, p.head(iid, "alice").id, None)
+        _open_disputes_agree(p, n_open)

@@ -31,7 +31,7 @@ from .dialect import split_sql
 #: How long (ms) a connection waits for another writer before giving up.
 BUSY_TIMEOUT_MS = 60_000
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 
 # Version 1. Revisions and the audit log are append-only (triggers refuse UPDATE/DELETE).
 _V1 = """
@@ -296,8 +296,26 @@ CREATE TABLE image_flags (
 CREATE INDEX image_flags_kind ON image_flags(kind, owner, image_id);
 """
 
+# Version 8: the open disputes counted by triggers too (``status_counts``, which ``dfpe status``
+# and the app read, counted them on every call: an index walk that grew with the queue),
+# initialised from the disputes already there. The store never deletes a dispute; the delete
+# trigger keeps the count right should a maintenance script do so.
+_V8 = "\n".join([
+    "CREATE TRIGGER disputes_stats_insert AFTER INSERT ON disputes WHEN NEW.status = 'open' BEGIN",
+    _bump("'open_disputes'", "1"),
+    "END;",
+    "CREATE TRIGGER disputes_stats_update AFTER UPDATE OF status ON disputes "
+    "WHEN OLD.status IS NOT NEW.status BEGIN",
+    _flag_change("open_disputes", "{r}.status = 'open'"),
+    "END;",
+    "CREATE TRIGGER disputes_stats_delete AFTER DELETE ON disputes WHEN OLD.status = 'open' BEGIN",
+    _bump("'open_disputes'", "-1"),
+    "END;",
+    "INSERT INTO stats (key, n) SELECT 'open_disputes', count(*) FROM disputes WHERE status = 'open';",
+])
+
 #: MIGRATIONS[v] takes a database from version v to v + 1 (a callable builds its script).
-MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5, 5: _V6, 6: _V7}
+MIGRATIONS: dict[int, Any] = {0: _V1, 1: _V2, 2: _v3, 3: _V4, 4: _V5, 5: _V6, 6: _V7, 7: _V8}
 
 
 class StoreError(DfpeError):

@@ -366,14 +366,12 @@ class ImagesMixin(StoreBase):
         if exact:
             with self.db.read() as conn:
                 stats = _scan_stats(conn)
-                open_disputes = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
                 revisions = conn.execute("SELECT max(id) FROM revisions").fetchone()[0] or 0
-        else:  # one statement, so one snapshot without a transaction: one round trip on PostgreSQL, not five
+        else:  # one statement, so one snapshot without a transaction: one round trip on PostgreSQL
             stats = dict(self.db.conn.execute(
                 "SELECT key, n FROM stats UNION ALL "
-                "SELECT ' open_disputes', count(*) FROM disputes WHERE status = 'open' UNION ALL "
                 "SELECT ' revisions', coalesce(max(id), 0) FROM revisions").fetchall())
-            open_disputes, revisions = stats.pop(" open_disputes"), stats.pop(" revisions")
+            revisions = stats.pop(" revisions")
         states = {s: stats.get(f"state:{s}", 0) for s in ("unlabelled", "labelled", "second_pass", "disputed", "done")}
         labelled_by = {k.split(":", 1)[1]: n for k, n in sorted(stats.items()) if k.startswith("labelled_by:") and n}
         images = stats.get("images", 0)
@@ -384,7 +382,7 @@ class ImagesMixin(StoreBase):
             "labelled_by": labelled_by,
             "double_annotated": stats.get("double", 0),
             "disputed": states["disputed"],
-            "open_disputes": open_disputes,
+            "open_disputes": stats.get("open_disputes", 0),
             "consensus": stats.get("consensus", 0),
             "second_pass_selected": stats.get("second_pass", 0),
             "missing": stats.get("integrity:missing", 0),
@@ -480,6 +478,7 @@ def _scan_stats(conn: sqlite3.Connection) -> dict[str, int]:
     out.update((f"labelled_by:{a}", n) for a, n in conn.execute(
         f"SELECT annotator, count(*) FROM heads WHERE revision_id IS NOT NULL AND annotator != '{CONSENSUS}' "
         "GROUP BY annotator"))
+    out["open_disputes"] = conn.execute("SELECT count(*) FROM disputes WHERE status = 'open'").fetchone()[0]
     return out
 
 

@@ -147,6 +147,10 @@ class ReviewMixin(StoreBase):
         return [Dispute.from_row(r) for r in rows]
 
     def dispute_count(self, status: str | None = "open") -> int:
+        """How many disputes have ``status`` (None: all); the open ones from the trigger-kept counts."""
+        if status == "open":
+            row = self.db.conn.execute("SELECT n FROM stats WHERE key = 'open_disputes'").fetchone()
+            return 0 if row is None else row[0]
         if status is None:
             return self.db.conn.execute("SELECT count(*) FROM disputes").fetchone()[0]
         return self.db.conn.execute("SELECT count(*) FROM disputes WHERE status = ?", (status,)).fetchone()[0]
