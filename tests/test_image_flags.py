@@ -41,20 +41,20 @@ def proj(tmp_path: Path, new_project) -> Project:
 
 
 def test_schema_v7_notes_are_append_only(proj: Project) -> None:
-    assert dbmod.SCHEMA_VERSION == 7
+    assert dbmod.SCHEMA_VERSION >= 7
     img = proj.page()[0].id
     proj.add_comment(img, "alice", "two fruits hide behind the leaf")
     statements = ("UPDATE image_notes SET text = 'x'", "DELETE FROM image_notes")
     if getattr(proj.db, "dsn", None):  # PostgreSQL: the same triggers, raised by the server
         import psycopg
 
-        assert proj.db.schema_version() == 7
+        assert proj.db.schema_version() == dbmod.SCHEMA_VERSION
         with psycopg.connect(proj.db.dsn, autocommit=True) as conn:
             for sql in statements:
                 with pytest.raises(psycopg.errors.RaiseException, match="append-only"):
                     conn.execute(sql)
         return
-    assert proj.db.conn.execute("PRAGMA user_version").fetchone()[0] == 7
+    assert proj.db.conn.execute("PRAGMA user_version").fetchone()[0] == dbmod.SCHEMA_VERSION
     for sql in statements:
         with pytest.raises(sqlite3.IntegrityError, match="append-only"):
             proj.db.conn.execute(sql)
@@ -70,11 +70,14 @@ def test_a_v6_project_migrates_to_v7_keeping_its_work(tmp_path: Path) -> None:
     for t in ("image_notes_no_update", "image_notes_no_delete"):
         conn.execute(f"DROP TRIGGER {t}")
     conn.execute("DROP TABLE image_notes")
+    for t in ("disputes_stats_insert", "disputes_stats_update", "disputes_stats_delete"):  # version 8's
+        conn.execute(f"DROP TRIGGER {t}")
+    conn.execute("DELETE FROM stats WHERE key = 'open_disputes'")
     conn.execute("PRAGMA user_version = 6")
     conn.commit()
     conn.close()
     with Project.open(tmp_path / "p") as p:
-        assert p.db.conn.execute("PRAGMA user_version").fetchone()[0] == 7
+        assert p.db.conn.execute("PRAGMA user_version").fetchone()[0] == dbmod.SCHEMA_VERSION
         img = p.page()[0].id
         assert len(p.head(img, "alice").fruits) == 1
         p.flag_image(img, "blurry", "bob")

@@ -128,3 +128,32 @@ def test_opening_a_v7_project_counts_its_open_disputes(tmp_path: Path, backend: 
         iid = p.page()[1].id
         p.open_dispute(iid, "iou", {}, p.head(iid, "alice").id, None)
         _open_disputes_agree(p, n_open)
+
+
+def test_status_scans_no_table_that_grows_with_the_project(tmp_path: Path) -> None:
+    """What ``dfpe status`` asks the store (``status_counts``, ``flag_counts``) is two statements
+    that SQLite plans as index searches and a walk of the small ``stats`` table: never a scan of
+    images, heads, disputes or notes. (Before: "done with no fruit" walked every head, 0.8 s
+    at 200,000 images; the open disputes were counted on every call.)"""
+    p = Project.init(tmp_path / "p", [], progress=False)
+    p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(4)])
+    ids = [r.id for r in p.page()]
+    rev = p.save(ids[0], "alice", [fruit(10)], None)
+    p.open_dispute(ids[0], "iou", {}, rev.id, None)
+    p.mark_no_fruit(ids[1], "alice", base_revision_id=None)
+    p.mark_no_fruit(ids[1], "bob", base_revision_id=None)  # one image, however many say so
+    p.flag_image(ids[2], "blurry", "bob")
+    p.skip_image(ids[3], "alice", "too dark")
+    p.add_comment(ids[3], "bob", "ask carol")
+    conn = p.db.conn
+    asked: list[str] = []
+    conn.set_trace_callback(asked.append)
+    counts = {**p.status_counts(), **p.flag_counts()}
+    conn.set_trace_callback(None)
+    assert len(asked) == 2, asked
+    assert {k: counts[k] for k in ("open_disputes", "no_fruit", "flagged", "skipped", "comments")} == \
+        {"open_disputes": 1, "no_fruit": 1, "flagged": 1, "skipped": 1, "comments": 1}
+    scans = [(sql, row[3]) for sql in asked for row in conn.execute("EXPLAIN QUERY PLAN " + sql)
+             if row[3].startswith("SCAN") and row[3] not in ("SCAN stats", "SCAN CONSTANT ROW")]
+    assert scans == []
+    p.close()

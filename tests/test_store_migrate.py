@@ -54,6 +54,7 @@ def test_sqlite_to_postgres_and_back_loses_nothing(tmp_path: Path, pg_cluster) -
     proj = tmp_path / "proj"
     p = _rich_project(proj)
     before = (p.status_counts(), p.audit_log(), p.disputes(status=None), p.users(), p.models())
+    assert before[0]["open_disputes"] == 1  # a kept count (schema 8), copied as it is
     p.close()
     dsn = pg_cluster.new_schema()
     r = _dfpe("migrate-store", str(proj), dsn)
@@ -78,6 +79,8 @@ def test_sqlite_to_postgres_and_back_loses_nothing(tmp_path: Path, pg_cluster) -
         head = q.head(iid, "alice")
         new = q.save(iid, "alice", [fruit(60)], head.id)
         assert new.id == before[0]["revisions"] + 1 and new.parent_id == head.id  # ids go on after the copied ones
+        q.open_dispute(iid, "iou", {}, new.id, None)  # the copy's count triggers are on: it goes on from 1
+        assert q.status_counts()["open_disputes"] == 2 and q.status_counts() == q.status_counts(exact=True)
         assert q.verify_password("carol", "correct horse battery") is not None
         assert q.settings.m == 1.5
     import psycopg

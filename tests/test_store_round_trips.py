@@ -148,6 +148,7 @@ def test_next_image_and_a_page_are_one_round_trip(traced) -> None:
     assert trace.count(lambda: got.append(p.page("unlabelled", limit=2, after_id=ids[0]))) == 1
     assert got[0].id == ids[1] and [r.id for r in got[1]] == ids[1:]
     assert trace.count(lambda: p.status_counts()) == 1
+    assert trace.count(lambda: p.flag_counts()) == 1  # with the status counts, all that `dfpe status` asks
 
 
 def test_a_write_whose_result_nobody_read_still_fails_the_whole_transaction(traced) -> None:

@@ -299,8 +299,11 @@ CREATE INDEX image_flags_kind ON image_flags(kind, owner, image_id);
 # Version 8: the open disputes counted by triggers too (``status_counts``, which ``dfpe status``
 # and the app read, counted them on every call: an index walk that grew with the queue),
 # initialised from the disputes already there. The store never deletes a dispute; the delete
-# trigger keeps the count right should a maintenance script do so.
+# trigger keeps the count right should a maintenance script do so. And an index of the notes by
+# kind, so that the note counts of ``dfpe status`` ("done with no fruit", comments) walk the
+# notes of that kind instead of every head of the project (0.8 s at 200,000 images).
 _V8 = "\n".join([
+    "CREATE INDEX image_notes_kind ON image_notes(kind, image_id, revision_id);",
     "CREATE TRIGGER disputes_stats_insert AFTER INSERT ON disputes WHEN NEW.status = 'open' BEGIN",
     _bump("'open_disputes'", "1"),
     "END;",

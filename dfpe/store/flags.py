@@ -206,15 +206,18 @@ class FlagsMixin(StoreBase):
     # -- counts and the labeller's next image ------------------------------------------
     def flag_counts(self) -> dict[str, int]:
         """Images flagged, images somebody skipped, images a human head calls "no fruit",
-        and comments (``dfpe status``)."""
-        conn = self.db.conn
-        flagged = conn.execute("SELECT count(*) FROM image_flags WHERE kind = 'flag'").fetchone()[0]
-        skipped = conn.execute("SELECT count(DISTINCT image_id) FROM image_flags WHERE kind = 'skip'").fetchone()[0]
-        no_fruit = conn.execute(
-            "SELECT count(DISTINCT h.image_id) FROM heads h JOIN image_notes n ON n.revision_id = h.revision_id "
-            f"WHERE n.kind = 'no_fruit' AND h.annotator != '{CONSENSUS}'").fetchone()[0]
-        comments = conn.execute("SELECT count(*) FROM image_notes WHERE kind = 'comment'").fetchone()[0]
-        return {"flagged": flagged, "skipped": skipped, "no_fruit": no_fruit, "comments": comments}
+        and comments (``dfpe status``).
+
+        Each walks only the rows of its kind (``image_flags_kind``, ``image_notes_kind``): "no
+        fruit" goes from the no-fruit notes to their image's heads, never over every head of
+        the project (``tests/test_store_counts.py`` checks the plans)."""
+        row = self.db.conn.execute(  # one statement: one snapshot, one round trip on PostgreSQL
+            "SELECT (SELECT count(*) FROM image_flags WHERE kind = 'flag'), "
+            "(SELECT count(DISTINCT image_id) FROM image_flags WHERE kind = 'skip'), "
+            "(SELECT count(DISTINCT n.image_id) FROM image_notes n JOIN heads h ON h.image_id = n.image_id "
+            f"AND h.revision_id = n.revision_id WHERE n.kind = 'no_fruit' AND h.annotator != '{CONSENSUS}'), "
+            "(SELECT count(*) FROM image_notes WHERE kind = 'comment')").fetchone()
+        return dict(zip(("flagged", "skipped", "no_fruit", "comments"), row))
 
     def flagged_images(self, kind: str = "flag", limit: int = 100) -> list[tuple[ImageRow, ImageFlag]]:
         """Images with a flag (or skip) in force, in project order, with it."""
