@@ -9,7 +9,8 @@ writes what ``register_images`` + ``save`` write, set-wise) and the disputes thr
 ``open_dispute``. Image files exist only for the first ``--files`` images (hard links of one
 tiny 64×48 JPEG per folder, in a temp folder shared by both projects as ``../images/…``): the
 measured reads never open the others. Measured per backend: open (``Project.open`` + count +
-first unlabelled + settings), ``status_counts`` and ``dfpe status`` as a subprocess, next image
+first unlabelled + settings), ``status_counts``, ``status_counts`` + ``flag_counts`` (what ``dfpe status``
+asks) and ``dfpe status`` as a subprocess, next image
 and keyset page of the image list under every filter (the worst filter is reported),
 ``import_labelme`` of ``--files`` real LabelMe files (written once by the bench, as carol's
 work on the images that have files) and ``export('yolo', which='carol')`` of those images.
@@ -38,6 +39,8 @@ from bench.timing import repeat_ms
 
 ROOT = Path(__file__).resolve().parent.parent
 PER_FOLDER = 1000
+#: What ``dfpe status`` asks the store besides opening it: the kept counts and the note counts.
+STATUS_QUERIES = "status and note counts (`dfpe status`'s queries)"
 _T0 = time.perf_counter()
 
 
@@ -125,6 +128,7 @@ def round_trips(root: Path) -> dict[str, int]:
         p.neighbour(None, +1, "unlabelled")
         _ = p.settings
         out = {"open (s)": trace.round_trips(), "status counts": trace.count(p.status_counts),
+               STATUS_QUERIES: trace.count(lambda: (p.status_counts(), p.flag_counts())),
                "one round trip (`SELECT 1`)": trace.count(lambda: p.db.conn.execute("SELECT 1").fetchone())}
         total = p.image_count()
         out["next image"] = max(trace.count(lambda: p.neighbour(total // 2, 1, flt, who)) for flt, who in FILTERS)
@@ -173,6 +177,7 @@ def measure(root: Path, work: Path, files: int) -> dict[str, list[float]]:
     repeat_ms(select1, 50)  # warm (every pooled connection prepares it after a few uses)
     out["one round trip (`SELECT 1`)"] = list(repeat_ms(select1, 1000)[:2])
     out["status counts"] = list(repeat_ms(p.status_counts, 200)[:2])
+    out[STATUS_QUERIES] = list(repeat_ms(lambda: (p.status_counts(), p.flag_counts()), 200)[:2])
     say(f"  status counts, SELECT 1: {out['status counts']}, {out['one round trip (`SELECT 1`)']}")
     worst_next, worst_page = [0.0, 0.0], [0.0, 0.0]
     which_next = which_page = ""
@@ -224,7 +229,7 @@ def _goal(key: str, sq: list[float], pg: list[float]) -> str:
         ok, goal = pg[1] <= 20 and within, "≤ 20 ms p95 and ≤ 2× SQLite"
     elif key.startswith("`dfpe status`"):
         ok, goal = pg[0] <= 1.0 and within, "≤ 1 s and ≤ 2× SQLite"
-    elif key.startswith(("status counts", "keyset")):
+    elif key.startswith(("status counts", STATUS_QUERIES, "keyset")):
         ok, goal = within, "≤ 2× SQLite (p95)"
     elif key.startswith("one round trip"):
         return "— (the floor under every PostgreSQL figure)"
