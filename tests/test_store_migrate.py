@@ -115,3 +115,21 @@ def test_refuses_a_destination_that_holds_a_project(tmp_path: Path, pg_cluster) 
     db = open_store(tmp_path / "a")
     assert checksum(db).digest == first.digest
     db.close()
+
+
+def test_a_v7_project_is_upgraded_then_copied_with_its_open_disputes_count(tmp_path: Path, pg_cluster) -> None:
+    """The copy reads the source at the current schema (opening it migrates it), so the kept
+    open-disputes count the upgrade derived travels, and the checksums of both sides agree."""
+    from .test_store_counts import _v7_project
+
+    n_open, _ = _v7_project(tmp_path / "old", None)
+    dsn = pg_cluster.new_schema()
+    there = migrate_store(tmp_path / "old", dsn)
+    back = migrate_store(dsn, tmp_path / "back.sqlite")
+    assert there.identical and back.identical and back.dest_sum.digest == there.source_sum.digest
+    for spec in (dsn, tmp_path / "back.sqlite"):
+        db = open_store(spec)
+        assert db.conn.execute("SELECT n FROM stats WHERE key = 'open_disputes'").fetchone()[0] == n_open
+        db.close()
+    with Project.open(tmp_path / "back.sqlite") as q:
+        assert q.status_counts()["open_disputes"] == n_open and q.status_counts() == q.status_counts(exact=True)
