@@ -133,8 +133,8 @@ def test_opening_a_v7_project_counts_its_open_disputes(tmp_path: Path, backend: 
 def test_status_scans_no_table_that_grows_with_the_project(tmp_path: Path) -> None:
     """What ``dfpe status`` asks the store (``status_counts``, ``flag_counts``) is two statements
     that SQLite plans as index searches and a walk of the small ``stats`` table: never a scan of
-    images, heads, disputes or notes. (Before: "done with no fruit" walked every head, 0.8 s
-    at 200,000 images; the open disputes were counted on every call.)"""
+    images, heads, disputes or notes. (Before: "done with no fruit" walked every head, 4 MB
+    read at 200,000 images; the open disputes were counted on every call.)"""
     p = Project.init(tmp_path / "p", [], progress=False)
     p.register_images([NewImage(f"i/{k}.jpg", 200, 200, f"{k:064x}") for k in range(4)])
     ids = [r.id for r in p.page()]

@@ -301,7 +301,7 @@ CREATE INDEX image_flags_kind ON image_flags(kind, owner, image_id);
 # initialised from the disputes already there. The store never deletes a dispute; the delete
 # trigger keeps the count right should a maintenance script do so. And an index of the notes by
 # kind, so that the note counts of ``dfpe status`` ("done with no fruit", comments) walk the
-# notes of that kind instead of every head of the project (0.8 s at 200,000 images).
+# notes of that kind instead of every head of the project (4 MB read at 200,000 images).
 _V8 = "\n".join([
     "CREATE INDEX image_notes_kind ON image_notes(kind, image_id, revision_id);",
     "CREATE TRIGGER disputes_stats_insert AFTER INSERT ON disputes WHEN NEW.status = 'open' BEGIN",
