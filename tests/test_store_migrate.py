@@ -54,6 +54,7 @@ def test_sqlite_to_postgres_and_back_loses_nothing(tmp_path: Path, pg_cluster) -
     proj = tmp_path / "proj"
     p = _rich_project(proj)
     before = (p.status_counts(), p.audit_log(), p.disputes(status=None), p.users(), p.models())
+    assert before[0]["open_disputes"] == 1  # a kept count (schema 8), copied as it is
     p.close()
     dsn = pg_cluster.new_schema()
     r = _dfpe("migrate-store", str(proj), dsn)
@@ -78,6 +79,8 @@ def test_sqlite_to_postgres_and_back_loses_nothing(tmp_path: Path, pg_cluster) -
         head = q.head(iid, "alice")
         new = q.save(iid, "alice", [fruit(60)], head.id)
         assert new.id == before[0]["revisions"] + 1 and new.parent_id == head.id  # ids go on after the copied ones
+        q.open_dispute(iid, "iou", {}, new.id, None)  # the copy's count triggers are on: it goes on from 1
+        assert q.status_counts()["open_disputes"] == 2 and q.status_counts() == q.status_counts(exact=True)
         assert q.verify_password("carol", "correct horse battery") is not None
         assert q.settings.m == 1.5
     import psycopg
@@ -112,3 +115,21 @@ def test_refuses_a_destination_that_holds_a_project(tmp_path: Path, pg_cluster) 
     db = open_store(tmp_path / "a")
     assert checksum(db).digest == first.digest
     db.close()
+
+
+def test_a_v7_project_is_upgraded_then_copied_with_its_open_disputes_count(tmp_path: Path, pg_cluster) -> None:
+    """The copy reads the source at the current schema (opening it migrates it), so the kept
+    open-disputes count the upgrade derived travels, and the checksums of both sides agree."""
+    from .test_store_counts import _v7_project
+
+    n_open, _ = _v7_project(tmp_path / "old", None)
+    dsn = pg_cluster.new_schema()
+    there = migrate_store(tmp_path / "old", dsn)
+    back = migrate_store(dsn, tmp_path / "back.sqlite")
+    assert there.identical and back.identical and back.dest_sum.digest == there.source_sum.digest
+    for spec in (dsn, tmp_path / "back.sqlite"):
+        db = open_store(spec)
+        assert db.conn.execute("SELECT n FROM stats WHERE key = 'open_disputes'").fetchone()[0] == n_open
+        db.close()
+    with Project.open(tmp_path / "back.sqlite") as q:
+        assert q.status_counts()["open_disputes"] == n_open and q.status_counts() == q.status_counts(exact=True)
