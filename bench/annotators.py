@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.postgres import postgres
+
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -273,28 +275,20 @@ def main() -> None:
     ap.add_argument("--dsn", help="an empty PostgreSQL database or schema (default: a throwaway cluster)")
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="dfpe-bench-annotators-"))
-    cluster = None
     results: dict[str, dict] = {}
-    try:
-        dsn = args.dsn
-        if dsn is None:
-            from tests.pg import Cluster
-
-            cluster = Cluster()
-            dsn = cluster.new_schema()
-        users = accounts(args.clients)
-        make_project(work / "sqlite", None, users)
-        make_project(work / "pg", dsn, users)
-        for label, proj, n in (("SQLite, one process", work / "sqlite", 1), ("PostgreSQL, one process", work / "pg", 1),
-                               ("PostgreSQL, two processes", work / "pg", 2)):
-            print(f"annotators: {label} …", file=sys.stderr, flush=True)
-            results[label] = run_setup(proj, n, args.clients, args.seconds, work, f"s{len(results)}")
-            print(label, json.dumps(results[label]), flush=True)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-        if cluster is not None:
-            cluster.stop()
+    with postgres(args.dsn) as dsn:
+        work = Path(tempfile.mkdtemp(prefix="dfpe-bench-annotators-"))
+        try:
+            users = accounts(args.clients)
+            make_project(work / "sqlite", None, users)
+            make_project(work / "pg", dsn, users)
+            for label, proj, n in (("SQLite, one process", work / "sqlite", 1), ("PostgreSQL, one process", work / "pg", 1),
+                                   ("PostgreSQL, two processes", work / "pg", 2)):
+                print(f"annotators: {label} …", file=sys.stderr, flush=True)
+                results[label] = run_setup(proj, n, args.clients, args.seconds, work, f"s{len(results)}")
+                print(label, json.dumps(results[label]), flush=True)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     md = _markdown(args, results)
     print(md)
     if not args.no_report:

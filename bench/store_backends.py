@@ -24,6 +24,7 @@ import threading
 import time
 from pathlib import Path
 
+from bench.postgres import postgres
 from bench.store import fruits
 from bench.timing import repeat_ms
 
@@ -117,24 +118,16 @@ def main() -> None:
     ap.add_argument("--no-report", action="store_true", help="do not write BENCHMARKS.md")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
-    cluster = None
-    dsn = args.dsn
-    if dsn is None:
-        from tests.pg import Cluster
-
-        cluster = Cluster()
-        dsn = cluster.new_schema()
-    work = Path(tempfile.mkdtemp(prefix="dfpe-bench-backends-"))
-    try:
-        gen, res = {}, {}
-        for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
-            gen[name] = generate(work / name, args.images, db)
-            res[name] = measure(work / name)
-            print(name, f"generated in {gen[name]:.1f} s", res[name], flush=True)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-        if cluster is not None:
-            cluster.stop()
+    with postgres(args.dsn) as dsn:
+        work = Path(tempfile.mkdtemp(prefix="dfpe-bench-backends-"))
+        try:
+            gen, res = {}, {}
+            for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
+                gen[name] = generate(work / name, args.images, db)
+                res[name] = measure(work / name)
+                print(name, f"generated in {gen[name]:.1f} s", res[name], flush=True)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     keys = list(res["SQLite"])
     lines = [
         "## Store: SQLite and PostgreSQL side by side",

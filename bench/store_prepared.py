@@ -25,6 +25,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from bench.postgres import postgres
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -90,38 +92,29 @@ def main() -> None:
 
     import psycopg
 
-    cluster = None
-    work = Path(tempfile.mkdtemp(prefix="dfpe-bench-prepared-"))
     times: dict[str, dict[str, list[float]]] = {m: {"load": [], "import": []} for m in ("prepared", "unprepared")}
-    try:
-        if args.dsn is None:
-            from tests.pg import Cluster
-
-            cluster = Cluster()
-            server = cluster.dsn
-        else:
-            server = args.dsn
-        make_files(work, args.images)
-        modes = {"prepared": prepared, "unprepared": unprepared}
-        for r in range(-1, args.rounds):  # round -1 warms the server and the caches, not counted
-            order = list(modes) if r % 2 == 0 else list(modes)[::-1]  # alternate which goes first
-            for mode in order:
-                schema = f"bench_{mode}_{r + 1}"
-                with psycopg.connect(server, autocommit=True) as c:
-                    c.execute(f"CREATE SCHEMA {schema}")
-                dsn = f"{server}{'&' if '?' in server else '?'}options=-csearch_path%3D{schema}"
-                with modes[mode]():
-                    load, imp = one_round(work, args.images, dsn, f"{mode}{r + 1}")
-                with psycopg.connect(server, autocommit=True) as c:
-                    c.execute(f"DROP SCHEMA {schema} CASCADE")
-                print(f"round {r} {mode}: bulk_load {load:.2f} s, import {imp:.2f} s", flush=True)
-                if r >= 0:
-                    times[mode]["load"].append(load)
-                    times[mode]["import"].append(imp)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-        if cluster is not None:
-            cluster.stop()
+    with postgres(args.dsn, schema=False) as server:
+        work = Path(tempfile.mkdtemp(prefix="dfpe-bench-prepared-"))
+        try:
+            make_files(work, args.images)
+            modes = {"prepared": prepared, "unprepared": unprepared}
+            for r in range(-1, args.rounds):  # round -1 warms the server and the caches, not counted
+                order = list(modes) if r % 2 == 0 else list(modes)[::-1]  # alternate which goes first
+                for mode in order:
+                    schema = f"bench_{mode}_{r + 1}"
+                    with psycopg.connect(server, autocommit=True) as c:
+                        c.execute(f"CREATE SCHEMA {schema}")
+                    dsn = f"{server}{'&' if '?' in server else '?'}options=-csearch_path%3D{schema}"
+                    with modes[mode]():
+                        load, imp = one_round(work, args.images, dsn, f"{mode}{r + 1}")
+                    with psycopg.connect(server, autocommit=True) as c:
+                        c.execute(f"DROP SCHEMA {schema} CASCADE")
+                    print(f"round {r} {mode}: bulk_load {load:.2f} s, import {imp:.2f} s", flush=True)
+                    if r >= 0:
+                        times[mode]["load"].append(load)
+                        times[mode]["import"].append(imp)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     n = args.images
 
     def cell(v: list[float]) -> str:

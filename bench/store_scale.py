@@ -33,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.postgres import postgres
 from bench.store import fruits
 from bench.store_backends import FILTERS
 from bench.timing import repeat_ms
@@ -250,47 +251,39 @@ def main() -> None:
     files = min(args.files, args.images)
     sys.path.insert(0, str(ROOT))
     loads = [os.getloadavg()[0]]
-    cluster = None
-    dsn = args.dsn
     keep = args.files_dir is not None
-    work = args.files_dir.resolve() if keep else Path(tempfile.mkdtemp(prefix="dfpe-bench-scale-"))
-    made = work / ".files"  # how many files a kept folder holds
-    try:
-        if dsn is None:
-            from tests.pg import Cluster
-
-            cluster = Cluster()
-            dsn = cluster.new_schema()
-        t = time.perf_counter()
-        for name in ("SQLite", "PostgreSQL", "yolo"):  # a kept folder's projects from an interrupted run
-            shutil.rmtree(work / name, ignore_errors=True)
-        if not (keep and made.exists() and made.read_text().strip() == str(files)):
-            shutil.rmtree(work / "images", ignore_errors=True)
-            shutil.rmtree(work / "labelme", ignore_errors=True)
-            work.mkdir(parents=True, exist_ok=True)
-            make_files(work, files)
-            made.write_text(f"{files}\n")
-        t_files = time.perf_counter() - t
-        say(f"files: {files:,} images + LabelMe files in {t_files:.0f} s" + (f" (kept in {work})" if keep else ""))
-        gen, res = {}, {}
-        trips: dict[str, int] = {}
-        for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
-            say(f"{name}: generating {args.images:,} images")
-            gen[name] = generate(work / name, args.images, db)
-            loads.append(os.getloadavg()[0])
-            say(f"{name} generated {gen[name]}")
-            res[name] = measure(work / name, work, files)
-            loads.append(os.getloadavg()[0])
-            say(f"{name} {res[name]}")
-        trips = round_trips(work / "PostgreSQL")
-        say(f"PostgreSQL round trips {trips}")
-    finally:
-        for name in (("SQLite", "PostgreSQL", "yolo") if keep else ()):
-            shutil.rmtree(work / name, ignore_errors=True)
-        if not keep:
-            shutil.rmtree(work, ignore_errors=True)
-        if cluster is not None:
-            cluster.stop()
+    with postgres(args.dsn) as dsn:
+        work = args.files_dir.resolve() if keep else Path(tempfile.mkdtemp(prefix="dfpe-bench-scale-"))
+        made = work / ".files"  # how many files a kept folder holds
+        try:
+            t = time.perf_counter()
+            for name in ("SQLite", "PostgreSQL", "yolo"):  # a kept folder's projects from an interrupted run
+                shutil.rmtree(work / name, ignore_errors=True)
+            if not (keep and made.exists() and made.read_text().strip() == str(files)):
+                shutil.rmtree(work / "images", ignore_errors=True)
+                shutil.rmtree(work / "labelme", ignore_errors=True)
+                work.mkdir(parents=True, exist_ok=True)
+                make_files(work, files)
+                made.write_text(f"{files}\n")
+            t_files = time.perf_counter() - t
+            say(f"files: {files:,} images + LabelMe files in {t_files:.0f} s" + (f" (kept in {work})" if keep else ""))
+            gen, res = {}, {}
+            trips: dict[str, int] = {}
+            for name, db in (("SQLite", None), ("PostgreSQL", dsn)):
+                say(f"{name}: generating {args.images:,} images")
+                gen[name] = generate(work / name, args.images, db)
+                loads.append(os.getloadavg()[0])
+                say(f"{name} generated {gen[name]}")
+                res[name] = measure(work / name, work, files)
+                loads.append(os.getloadavg()[0])
+                say(f"{name} {res[name]}")
+            trips = round_trips(work / "PostgreSQL")
+            say(f"PostgreSQL round trips {trips}")
+        finally:
+            for name in (("SQLite", "PostgreSQL", "yolo") if keep else ()):
+                shutil.rmtree(work / name, ignore_errors=True)
+            if not keep:
+                shutil.rmtree(work, ignore_errors=True)
     md = _markdown(args, files, gen, res, loads, trips)
     print(md)
     if not args.no_report:
