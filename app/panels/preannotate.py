@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 
 from app.model_runner import ModelUnavailable
-from app.panels.base import Panel
+from app.panels.base import Panel, set_options
 
 log = logging.getLogger("dfpe.app")
 
@@ -94,7 +94,7 @@ class PreannotatePanel(Panel):
 
     def on_model(self) -> None:
         runner = self.s.app.model
-        self.picker.options = tuple(runner.choices())
+        set_options(self.picker, runner.choices())
         self.picker.value = runner.model
         self.notice.content = self._notice_text()
 
@@ -118,6 +118,7 @@ class PreannotatePanel(Panel):
         try:
             desc = runner.ensure_loaded()
             note.title, note.body = "Model loaded", desc
+            self.s.app.broadcast("on_model")  # every tab's notice said "loaded on first use"
         except ModelUnavailable:
             note.title, note.body, note.color = "No model", runner.status() or "", "red"
             raise
@@ -151,8 +152,9 @@ class PreannotatePanel(Panel):
         self.cancel.visible = True
         self.bar.visible = True
         self.bar.value = 0.0
-        self._thread = threading.Thread(target=target, name=name, daemon=True)
-        self._thread.start()
+        thread = threading.Thread(target=target, name=name, daemon=True)
+        thread.start()
+        self._thread = thread  # published once started: a created, unstarted thread reads as finished
 
     def _start_batch(self) -> None:
         self._start_run(self._batch, "dfpe-preannotate")
@@ -251,7 +253,7 @@ class PreannotatePanel(Panel):
         s = self.s
         opts = ["none"] + [f"#{j + 1} {s.proposals[j].confidence or 0:.2f} {s.proposals[j].orientation.value}"
                            for j in s.visible_proposals()]
-        self.pick.options = tuple(opts)
+        set_options(self.pick, opts)
         sel = s.selected_proposal
         match = [o for o in opts[1:] if sel is not None and o.startswith(f"#{sel + 1} ")]
         self.pick.value = match[0] if match else "none"
