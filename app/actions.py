@@ -37,10 +37,23 @@ def _select_next(s: "Session") -> None:
 
 
 def _accept_selected(s: "Session") -> None:
-    if s.selected_proposal is None:
-        s.notify("No proposal selected", "Click a proposal's box (or pick it in Pre-annotate) first.")
+    """The selected proposal, else the most confident one shown: after a model run, Enter,
+    Enter, … takes the proposals best first (each named as it goes; Ctrl+Z undoes one)."""
+    if s.selected_proposal is not None:
+        s.accept_proposals([s.selected_proposal])
         return
-    s.accept_proposals([s.selected_proposal])
+    shown = s.visible_proposals()
+    if not shown:
+        s.notify("No proposal", "No proposal above the confidence threshold on this image "
+                                "(Run model on this image, or lower the threshold in Pre-annotate).")
+        return
+    j = max(shown, key=lambda k: edits.confidence(s.proposals[k]))
+    p = s.proposals[j]
+    if s.accept_proposals([j]):
+        conf = f" {p.confidence:.2f}" if p.confidence is not None else ""
+        left = len(shown) - 1
+        s.notify("Accepted", f"proposal {j + 1}{conf} {p.orientation.value}, the most confident; "
+                 + (f"Enter takes the next ({left} left)." if left else "none left above the threshold."))
 
 
 def _toggle_pose_all(s: "Session") -> None:
@@ -100,7 +113,7 @@ ACTIONS: dict[str, Action] = {
     "frame": Action("Frame fruit", lambda s: s.frame_selected(), (("C", None),),
                     "zoom onto the selected fruit (or proposal)"),
     "one_to_one": Action("1:1 view", lambda s: s.reset_view(scale=1.0), (("0", None),), "top-down, one image pixel per screen pixel"),
-    "accept": Action("Accept proposal", _accept_selected, (("enter", None),), "accept the selected proposal as yours"),
+    "accept": Action("Accept proposal", _accept_selected, (("enter", None),), "accept the selected proposal as yours (none selected: the most confident)"),
     "accept_all": Action("Accept all ≥ threshold", lambda s: s.accept_proposals(s.visible_proposals()), (("K", None),),
                          "accept every proposal at or above the threshold"),
     "reject_all": Action("Reject proposals", lambda s: s.set_proposals([]), (("X", None),), "discard this image's proposals"),

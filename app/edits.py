@@ -20,6 +20,11 @@ KeypointName = Literal["stem", "navel"]
 MIN_BOX_PX = 3.0
 
 
+def confidence(fruit: Fruit) -> float:
+    """A proposal's confidence; 1 for one that carries none (it passes any threshold)."""
+    return fruit.confidence if fruit.confidence is not None else 1.0
+
+
 def _finite(*values: float) -> None:
     for v in values:
         if not isinstance(v, (int, float)) or not math.isfinite(v):

@@ -22,6 +22,13 @@ log = logging.getLogger("dfpe.app")
 
 #: Longest texture side sent to the browser (WebGL guarantees 4096 on every GPU we care about).
 MAX_TEXTURE_SIDE = 4096
+#: A next photo goes first at this long side (and JPEG quality), its full texture right after:
+#: the fitted view of a 1920-px photo beside the panel shows about 970 screen px of it, so
+#: the preview shows what the labeller sees there, at a quarter of the decode and upload.
+PREVIEW_SIDE = 960
+PREVIEW_QUALITY = 80
+#: Photos whose long side is at most this many times PREVIEW_SIDE get no preview.
+PREVIEW_ABOVE = 1.25
 
 
 def display_factor(width: int, height: int) -> float:
@@ -37,6 +44,18 @@ def display_note(width: int, height: int) -> str:
         return ""
     return (f"shown downscaled to {max(1, round(width * f))}×{max(1, round(height * f))} (×{f:.2f}); "
             f"zoomed in past {1 / f:.1f}:1 the full-resolution pixels of the view are shown")
+
+
+def preview_of(rgb: np.ndarray) -> np.ndarray | None:
+    """The photo at :data:`PREVIEW_SIDE` (area-averaged), or None when it is not much larger."""
+    h, w = rgb.shape[:2]
+    side = max(h, w)
+    if side <= PREVIEW_ABOVE * PREVIEW_SIDE:
+        return None
+    import cv2
+
+    f = PREVIEW_SIDE / side
+    return cv2.resize(rgb, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
 
 
 def _decode(path: Path) -> np.ndarray:

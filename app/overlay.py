@@ -17,6 +17,8 @@ import numpy as np
 from dfpe.geometry import PoseResult, ellipse_polylines
 from dfpe.schema import Fruit, Orientation
 
+from .edits import confidence
+from .images import PREVIEW_QUALITY, preview_of
 from .labels import pose_line
 from .markers import RING_SCALE, ring_segments
 from .view import OVERLAY_Z, image_node_position
@@ -36,6 +38,16 @@ ARROW_GAP_PX = 6.0
 #: Swap the texture of the mounted image node when the size is unchanged (bench.app measured
 #: no latency difference either way under SwiftShader; it is less work for the browser).
 UPDATE_IN_PLACE = True
+#: Redraw the fruits by updating the nodes of the same names in place (boxes, keypoints,
+#: handles, labels, pose) and removing only those left over: in viser each removed and
+#: re-added node is a React unmount and mount and a new three.js object in every browser.
+IN_PLACE = True
+#: A next photo of another size (a portrait phone photo after a landscape one) goes the same
+#: way, the mounted node given the new plane, instead of a new node on viser's own path.
+RESIZE_IN_PLACE = True
+#: A next photo of the size already shown goes in two stages: app.images' preview at once,
+#: the full texture after the rest of the switch (:meth:`Overlay.finish_image`).
+TWO_STAGE = True
 
 #: A drag target: ("kp", fruit, "stem"|"navel"), ("corner", fruit, 0..3) or ("centre", fruit, 0).
 Target = tuple[str, int, Any]
@@ -81,17 +93,32 @@ class Overlay:
         self.scene = client.scene
         self.on_drag = on_drag
         self._image_handle: Any = None
+        self.two_stage = TWO_STAGE  # bench.app turns it off to time the path before
+        self.resize_in_place = RESIZE_IN_PLACE  # likewise
+        self._full: np.ndarray | None = None  # the full texture still to send after a preview
         #: Live handles by scene name, so a drag preview updates nodes in place: creating a viser
         #: handle costs milliseconds, assigning a prop a few microseconds.
         self._live: dict[str, Any] = {}
+        self.in_place = IN_PLACE  # bench.app turns it off to time the path before
+        self._touched: set[str] | None = None  # the live names drawn by the in-place pass under way
+        self._fruit_count = 0  # fruits the last in-place pass drew
+        self._proposals_drawn: set[int] = set()  # the proposals it drew (those above the threshold)
 
     # -- the image -------------------------------------------------------------------------
-    def show_image(self, rgb: np.ndarray, width: int, height: int, jpeg_quality: int = 88) -> None:
-        """The photo spans ``width × height`` scene units whatever the texture's own size."""
+    def show_image(self, rgb: np.ndarray, width: int, height: int, jpeg_quality: int = 88,
+                   preview: bool = False) -> None:
+        """The photo spans ``width × height`` scene units whatever the texture's own size.
+        ``preview``: a next photo; when it swaps in place, its small copy goes now and the full
+        texture at :meth:`finish_image` (the browser shows the copy until it has the full one)."""
         w, h = width, height
+        self._full = None
         old = self._image_handle
-        if UPDATE_IN_PLACE and old is not None and (old.render_width, old.render_height) == (float(w), float(h)):
-            old.image = rgb  # same size: swap the texture, keep the mounted node (much cheaper to draw)
+        resize = old is not None and (old.render_width, old.render_height) != (float(w), float(h))
+        if UPDATE_IN_PLACE and old is not None and (self.resize_in_place or not resize):
+            if not (preview and self.two_stage and self._preview_first(old, rgb)):
+                old.image = rgb  # swap the texture, keep the mounted node (much cheaper to draw)
+            if resize:
+                self._resize(old, w, h)
             return
         self._image_handle = self.scene.add_image(
             "/image",
@@ -105,20 +132,72 @@ class Overlay:
             receive_shadow=False,
         )
 
+    @staticmethod
+    def _resize(handle: Any, w: int, h: int) -> None:
+        """The mounted photo node spans a photo of another size. Sent after the photo's bytes,
+        so the page, which holds viser's queue from those bytes on until they are decoded,
+        applies the new plane with the new photo, never the old photo stretched."""
+        handle.render_width, handle.render_height = float(w), float(h)
+        handle.position = image_node_position(w, h)
+
+    def _preview_first(self, handle: Any, rgb: np.ndarray) -> bool:
+        """Send the photo's preview now and keep ``rgb`` for :meth:`finish_image`; False when
+        the photo is too small for a preview (or will not encode): then it goes whole."""
+        small = preview_of(rgb)
+        if small is None:
+            return False
+        import cv2
+
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR),
+                                [int(cv2.IMWRITE_JPEG_QUALITY), PREVIEW_QUALITY])
+        if not ok:
+            return False
+        self._send_preview(handle, jpeg.tobytes())
+        self._full = rgb
+        return True
+
+    def _send_preview(self, handle: Any, jpeg: bytes) -> None:
+        """The node's bytes, the preview's, stretched over the same plane. One update of
+        ``_data`` and ``_format`` together: viser's buffer keeps the newest update per set of
+        props, so the full texture's ``_data`` update that follows cannot replace this one
+        before it has gone out."""
+        from viser import _messages
+
+        self.scene._queue_scene_message(_messages.SceneNodeUpdateMessage(handle.name, {"_data": jpeg, "_format": "jpeg"}))
+
+    def finish_image(self) -> bool:
+        """After a preview: what was queued goes out now, then the full texture (True if sent)."""
+        rgb, self._full = self._full, None
+        if rgb is None or self._image_handle is None:
+            return False
+        self.client.flush()
+        self._image_handle.image = rgb
+        return True
+
     def clear_image(self) -> None:
         self.scene.remove_by_name("/image")
         self._image_handle = None
+        self._full = None
 
     def clear(self) -> None:
         self.scene.remove_by_name("/fruits")
         self.scene.remove_by_name("/proposals")
         self._live.clear()
+        self._fruit_count = 0
+        self._proposals_drawn = set()
+
+    def _keep(self, name: str) -> None:
+        if self._touched is not None:
+            self._touched.add(name)
 
     def _lines(self, name: str, points: np.ndarray, colour: tuple[int, int, int], thickness: float) -> Any:
         h = self._live.get(name)
+        self._keep(name)
         if h is not None and h.points.shape == points.shape:
             h.points = points
-            h.colors = np.broadcast_to(np.asarray(colour, np.uint8), points.shape).copy()
+            # one colour, as add_line_segments sent it: viser's browser side draws per-vertex
+            # uint8 colours as white (the drag preview's yellow box was white)
+            h.colors = np.asarray(colour, np.uint8)
             h.thickness = thickness
             return h
         h = self.scene.add_line_segments(name, points, colour, thickness=thickness, thickness_units="screen")
@@ -127,6 +206,7 @@ class Overlay:
 
     def _label(self, name: str, text: str, position: tuple[float, float, float], anchor: str) -> Any:
         h = self._live.get(name)
+        self._keep(name)
         if h is not None:
             h.text = text
             h.position = position
@@ -151,16 +231,57 @@ class Overlay:
         selected_proposal: int | None = None,
     ) -> None:
         """Redraw everything (one batch, so the browser never shows half an update)."""
+        shown = [(j, p) for j, p in enumerate(proposals) if confidence(p) >= threshold]
         with self.client.atomic():
-            self.clear()
-            if not opts.visible:
-                return
+            if not opts.visible or not self.in_place:
+                self.clear()
+                if not opts.visible:
+                    return
+                for i, fruit in enumerate(fruits):
+                    self._draw_fruit(i, fruit, pose, opts)
+                for j, prop in shown:
+                    self._draw_proposal(j, prop, j == selected_proposal)
+                self._fruit_count, self._proposals_drawn = len(fruits), {j for j, _ in shown}
+            else:
+                self._redraw(fruits, pose, opts, shown, selected_proposal)
+
+    def _redraw(self, fruits: Sequence[Fruit], pose: PoseResult | None, opts: DrawOptions,
+                shown: Sequence[tuple[int, Fruit]], selected_proposal: int | None) -> None:
+        """Fruits and proposals drawn over the nodes already there: those drawn again are
+        updated in place, those of fruits (proposals) gone are removed with their node, the
+        rest one by one."""
+        self._touched = set()
+        try:
             for i, fruit in enumerate(fruits):
                 self._draw_fruit(i, fruit, pose, opts)
-            for j, prop in enumerate(proposals):
-                conf = prop.confidence if prop.confidence is not None else 1.0
-                if conf >= threshold:
-                    self._draw_proposal(j, prop, j == selected_proposal)
+            for j, prop in shown:
+                self._draw_proposal(j, prop, j == selected_proposal)
+        finally:
+            touched, self._touched = self._touched, None
+        for i in range(len(fruits), self._fruit_count):
+            self._drop(f"/fruits/{i}")
+        drawn = {j for j, _ in shown}
+        for j in self._proposals_drawn - drawn:
+            self._drop(f"/proposals/{j}")
+        self._fruit_count, self._proposals_drawn = len(fruits), drawn
+        for name in [n for n in self._live if n not in touched]:
+            self._live.pop(name).remove()
+
+    def _node(self, name: str, add: Callable[[], Any], target: Target | None, **props: Any) -> Any:
+        """The live node of that name with ``props`` (and its position) assigned (viser sends
+        only what changed), else ``add()``'s, a handle bound to ``target`` unless it is None."""
+        h = self._live.get(name)
+        if h is None:
+            h = add()
+            if target is None:
+                self._live[name] = h
+            else:
+                self._bind_drag(h, target)
+        else:
+            for k, v in props.items():
+                setattr(h, k, v)
+        self._keep(name)
+        return h
 
     def _radius(self, opts: DrawOptions, px: float = 6.0) -> float:
         return px / max(opts.screen_scale, 1e-3)
@@ -178,30 +299,27 @@ class Overlay:
             r = self._radius(opts, 7.0 if sel else 5.0)
             # visible: a filled disc; occluded: a hollow dashed ring (the faint fill is only
             # there so the point can still be grabbed and dragged)
-            h = self.scene.add_icosphere(
-                f"{base}/{which}", radius=r, color=col, subdivisions=2,
-                opacity=None if kp.visible else OCCLUDED_FILL_OPACITY,
-                position=(kp.x, kp.y, 2 * OVERLAY_Z), cast_shadow=False, receive_shadow=False,
-            )
-            self._bind_drag(h, ("kp", i, which))
+            name, opacity, at = f"{base}/{which}", None if kp.visible else OCCLUDED_FILL_OPACITY, (kp.x, kp.y, 2 * OVERLAY_Z)
+            self._node(name, lambda: self.scene.add_icosphere(
+                name, radius=r, color=col, subdivisions=2, opacity=opacity, position=at,
+                cast_shadow=False, receive_shadow=False,
+            ), ("kp", i, which), radius=r, color=col, opacity=opacity, position=at)
             if not kp.visible:
                 self._lines(f"{base}/{which}_ring", ring_segments(kp.x, kp.y, RING_SCALE * r, 2 * OVERLAY_Z), col, 2.5)
         if sel:
             corners = [(b.x1, b.y1), (b.x2, b.y1), (b.x2, b.y2), (b.x1, b.y2)]
             for k, (x, y) in enumerate(corners):
-                h = self.scene.add_box(
-                    f"{base}/corner{k}", color=HANDLE, dimensions=(1.0, 1.0, 1.0),
-                    scale=self._radius(opts, 9.0), position=(x, y, 2 * OVERLAY_Z),
+                name, scale, at = f"{base}/corner{k}", self._radius(opts, 9.0), (x, y, 2 * OVERLAY_Z)
+                self._node(name, lambda: self.scene.add_box(
+                    name, color=HANDLE, dimensions=(1.0, 1.0, 1.0), scale=scale, position=at,
                     cast_shadow=False, receive_shadow=False,
-                )
-                self._bind_drag(h, ("corner", i, k))
-            cx, cy = (b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2
-            h = self.scene.add_box(
-                f"{base}/centre", color=HANDLE, dimensions=(1.0, 1.0, 0.2), wireframe=True,
-                scale=self._radius(opts, 14.0), position=(cx, cy, 2 * OVERLAY_Z),
+                ), ("corner", i, k), scale=scale, position=at)
+            name, scale = f"{base}/centre", self._radius(opts, 14.0)
+            at = ((b.x1 + b.x2) / 2, (b.y1 + b.y2) / 2, 2 * OVERLAY_Z)
+            self._node(name, lambda: self.scene.add_box(
+                name, color=HANDLE, dimensions=(1.0, 1.0, 0.2), wireframe=True, scale=scale, position=at,
                 cast_shadow=False, receive_shadow=False,
-            )
-            self._bind_drag(h, ("centre", i, 0))
+            ), ("centre", i, 0), scale=scale, position=at)
         if pose is not None and i < len(pose) and (sel or opts.pose_all):
             self._draw_pose(base, i, fruit, pose, opts)
         elif pose is not None and i < len(pose) and pose.status_names[i] not in ("ok", "missing_keypoint"):
@@ -241,6 +359,7 @@ class Overlay:
                      head_length=max(6.0, 0.2 * semi_minor))
         name = f"{base}/pose/axis"
         h = self._live.get(name)
+        self._keep(name)
         if ends is not None:  # a short stretch gets a short head
             radii["head_length"] = min(radii["head_length"], 0.5 * float(np.linalg.norm(ends[0, 1] - ends[0, 0])))
         if ends is None:
@@ -253,6 +372,7 @@ class Overlay:
             self._live[name] = self.scene.add_arrows(name, ends, (255, 255, 255), **radii)
         name = f"{base}/pose/spheroid"
         h = self._live.get(name)
+        self._keep(name)
         scale = (semi_major, semi_minor, semi_minor)
         if h is not None:
             h.scale, h.wxyz, h.position, h.color = scale, _rotation_x_to(d), tuple(centre), colour
@@ -265,17 +385,16 @@ class Overlay:
     def _draw_proposal(self, j: int, fruit: Fruit, selected: bool) -> None:
         b = fruit.box
         base = f"/proposals/{j}"
-        self.scene.add_line_segments(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2, 1.5 * OVERLAY_Z),
-                                     PROPOSAL, thickness=3.0 if selected else 1.5, thickness_units="screen")
+        self._lines(f"{base}/box", _rect_segments(b.x1, b.y1, b.x2, b.y2, 1.5 * OVERLAY_Z), PROPOSAL, 3.0 if selected else 1.5)
         conf = "" if fruit.confidence is None else f" {fruit.confidence:.2f}"
-        self.scene.add_label(f"{base}/label", f"proposal {j + 1}{conf} {fruit.orientation.value}",
-                             position=(b.x1, b.y2, OVERLAY_Z), anchor="top-left")
+        self._label(f"{base}/label", f"proposal {j + 1}{conf} {fruit.orientation.value}", (b.x1, b.y2, OVERLAY_Z), "top-left")
         for which in ("stem", "navel"):
             kp = getattr(fruit, which)
             if kp is not None:
-                self.scene.add_icosphere(f"{base}/{which}", radius=3.0, color=PROPOSAL, subdivisions=1,
-                                         position=(kp.x, kp.y, 1.5 * OVERLAY_Z), cast_shadow=False,
-                                         receive_shadow=False)
+                name, at = f"{base}/{which}", (kp.x, kp.y, 1.5 * OVERLAY_Z)
+                self._node(name, lambda: self.scene.add_icosphere(
+                    name, radius=3.0, color=PROPOSAL, subdivisions=1, position=at, cast_shadow=False, receive_shadow=False,
+                ), None, position=at)
 
     # -- live drag feedback (no rebuild: the dragged node must survive the gesture) -------------
     def preview(self, i: int, fruit: Fruit, pose: PoseResult | None, opts: DrawOptions) -> None:

@@ -56,6 +56,7 @@ class AnnotateApp:
         self.sessions: dict[int, Any] = {}
         self._lock = threading.Lock()
         self._counts: tuple[float, dict[str, Any]] | None = None
+        self._disputes: tuple[float, tuple[int, int], Any] | None = None
         self._settings: tuple[float, Any] | None = None
         self.server: Any = None
 
@@ -205,6 +206,17 @@ class AnnotateApp:
                 log.exception("status counts failed")
                 return {} if cached is None else cached[1]
         return cached[1]
+
+    def open_disputes(self, limit: int, tier: int, max_age: float = 1.0, fresh: bool = False) -> tuple[list[Any], dict[str, int]]:
+        """The open dispute queue (its first ``limit``) and its breakdown by cause, shared by
+        every tab for ``max_age`` s: each image switch redrew it, three statements (three round
+        trips on PostgreSQL) per switch per tab. ``fresh``: read now (after a change, on request)."""
+        now = time.monotonic()
+        cached = self._disputes
+        if fresh or cached is None or cached[1] != (limit, tier) or now - cached[0] > max_age:
+            got = (self.project.disputes("open", limit=limit), self.project.dispute_breakdown("open", tier))
+            self._disputes = cached = (now, (limit, tier), got)
+        return cached[2]
 
     def settings(self, max_age: float = 5.0) -> Any:
         now = time.monotonic()

@@ -303,8 +303,8 @@ class Session:
             rgb = self.app.images.get(row.abs_path)
             if rgb.shape[0] <= 0:
                 raise ImageError(row.abs_path, "empty image")
-            self._fit_view(row.width, row.height)
-            self.overlay.show_image(self.view_adjust.apply(rgb), row.width, row.height)
+            self.overlay.show_image(self.view_adjust.apply(rgb), row.width, row.height, preview=True)
+            self._fit_view(row.width, row.height)  # after the photo's bytes: the page applies both at once
         except ImageError as exc:
             self.image_error = f"{row.path}: {exc.reason}"
             log.warning("client %s: %s", self.client.client_id, self.image_error)
@@ -315,6 +315,9 @@ class Session:
         self.refresh_fruits(redraw_panels=False)
         self.emit("on_image")
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        if self.overlay.finish_image():  # a preview's full texture, after everything the switch shows
+            self.timings.setdefault("show_full", []).append(time.perf_counter() - t1)
         if not getattr(self, "_resuming", False):
             goto.remember(self.client, self.project, self.annotator, row)
         nxt = walk.neighbour(row.id, 1)
@@ -626,16 +629,18 @@ class Session:
 
     # -- proposals (pre-annotation) ------------------------------------------------------------
     def visible_proposals(self) -> list[int]:
-        return [j for j, p in enumerate(self.proposals)
-                if (p.confidence if p.confidence is not None else 1.0) >= self.threshold]
+        return [j for j, p in enumerate(self.proposals) if edits.confidence(p) >= self.threshold]
 
-    def accept_proposals(self, indices: Sequence[int]) -> None:
+    def accept_proposals(self, indices: Sequence[int]) -> bool:
+        """Proposals ``indices`` made this annotator's fruits; False when nothing was saved."""
         if not self.require_annotator() or self.image is None or not indices:
-            return
+            return False
         take = [edits.adopt(self.proposals[j], self.annotator) for j in indices if 0 <= j < len(self.proposals)]
         rest = [p for j, p in enumerate(self.proposals) if j not in set(indices)]
-        if self.commit([*self.fruits, *take], provenance="model"):
-            self.set_proposals(rest)
+        if not self.commit([*self.fruits, *take], provenance="model"):
+            return False
+        self.set_proposals(rest)
+        return True
 
     def set_proposals(self, fruits: Sequence[Fruit], model_name: str | None = None) -> None:
         """Replace this image's pending proposals (in the store, so every client sees the same)."""

@@ -1,16 +1,18 @@
 """The annotation app in the browser harness: image switch latency, drag feedback, memory.
 
-Run: python -m bench.app [--reps 30] [--images 100000] [--no-report]
+Run: python -m bench.app [--reps 30] [--images 100000] [--skip-memory] [--no-report]
 
-1. **next image → rendered** (1920×1080 JPEGs, goal p95 ≤ 150 ms): in headless chromium
+1. **next image → shown** (1920×1080 JPEGs, goal p95 ≤ 150 ms): in headless chromium
    (SwiftShader, no GPU), the page itself presses ``D`` and watches the WebGL canvas
-   (sampled through a 32×18 2D copy each animation frame); the time is from the key press
-   to the first frame that shows the new image (the frame whose sample the canvas then
-   keeps). The server's own share (decode, JPEG encode, store reads, overlay) is reported
-   beside it. Steps alternate between three page-side paths (app/client_js.py), side by side
-   in one run: the app's (D no longer also drives viser's keyboard camera, the photo decoded
-   as its bytes arrive, an opaque texture without mipmaps), the cheaper texture alone, and
-   viser's own (the path before).
+   (sampled through a 32×18 2D copy each animation frame) until it has kept one sample for
+   400 ms. Two times from the key press: the first frame that shows the new image (the first
+   sample within a few grey levels of the kept one: on the app's path the photo's 960×540
+   preview) and the kept frame (the full-resolution texture). The server's own share is
+   reported beside it. Steps alternate between four paths (:data:`TEXTURE_MODES`), side by
+   side in one run: the app's (a preview, then the full texture; viser's queue held while
+   each decodes; viser's empty background pass left out), the same without the preview, the
+   app's path before (decoded as it arrives, same-size swaps) and viser's own. The floor (a
+   sphere moved by the server, no image) alternates the app's page-side path with the one before.
 2. **keypoint drag → overlay sent** (goal p95 ≤ 30 ms): real mouse drags of a stem in the
    browser; server time from the drag event's arrival on the client's worker to the updated
    overlay (handles, box, pose ellipse, axis, spheroid, label) queued to the websocket.
@@ -32,32 +34,49 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from app.client_js import HOLD_MS
+
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "app"
-#: window.__dfpe.setPhotoTextures modes, alternated step by step: the app's path, the cheaper
-#: texture alone, viser's own.
-TEXTURE_MODES = ("auto", "texture", "viser")
+#: The paths alternated step by step, as (page-side mode of window.__dfpe.setPhotoTextures,
+#: the server's two-stage photo, the overlay redrawn in place): the app's (a preview first, the full texture after it, viser's
+#: queue held while each decodes); the same without the preview; the app's path before both
+#: (the photo decoded as it arrives, same-size swaps); viser's own.
+TEXTURE_MODES = {"auto": ("auto", True, True), "hold": ("auto", False, True), "early": ("early", False, False),
+                 "viser": ("viser", False, False)}
 
 _JS_NEXT = """
 async (key) => {
   const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width * b.height - a.width * a.height)[0];
   const probe = document.createElement('canvas'); probe.width = 32; probe.height = 18;
   const ctx = probe.getContext('2d', {willReadFrequently: true});
-  const sig = () => { ctx.drawImage(c, 0, 0, 32, 18); const d = ctx.getImageData(0, 0, 32, 18).data;
-    let h = 0; for (let i = 0; i < d.length; i += 4) { h = (Math.imul(h, 31) + d[i] + 3 * d[i + 1] + 7 * d[i + 2]) | 0; }
+  const sample = () => { ctx.drawImage(c, 0, 0, 32, 18); return ctx.getImageData(0, 0, 32, 18).data; };
+  const hash = (d) => { let h = 0; for (let i = 0; i < d.length; i += 4) { h = (Math.imul(h, 31) + d[i] + 3 * d[i + 1] + 7 * d[i + 2]) | 0; }
     return h; };
-  const before = sig();
+  const dist = (a, b) => { let s = 0; for (let i = 0; i < a.length; i += 4) { s += Math.abs(a[i] - b[i]) + Math.abs(a[i + 1] - b[i + 1]) + Math.abs(a[i + 2] - b[i + 2]); }
+    return s / (3 * a.length / 4); };
+  const first = sample(), before = hash(first);
   const t0 = performance.now();
   const opts = {key: key, code: 'Key' + key.toUpperCase(), bubbles: true};
   document.body.dispatchEvent(new KeyboardEvent('keydown', opts));
   document.body.dispatchEvent(new KeyboardEvent('keyup', opts));
   return await new Promise((resolve) => {
     let cur = before, since = t0;
+    const changes = [];
     const tick = () => {
-      const t = performance.now(), s = sig();
-      if (s !== cur) { cur = s; since = t; }
-      if (cur !== before && t - since > 400) { resolve(since - t0); return; }
-      if (t - t0 > 15000) { resolve(-1); return; }
+      const t = performance.now(), d = sample(), s = hash(d);
+      if (s !== cur) { cur = s; since = t; changes.push({t, d}); }
+      if (cur !== before && t - since > 400) {
+        // the first frame that shows the new image: within a few grey levels (at 32×18) of
+        // the frame the canvas keeps, as a preview of the same photo is and the old photo is not
+        const last = changes[changes.length - 1].d, d0 = dist(first, last);
+        const shown = changes.find((f) => dist(f.d, last) <= Math.max(2, 0.1 * d0));
+        resolve({first: shown.t - t0, settled: since - t0, changes: changes.length, d0});
+        return;
+      }
+      if (t - t0 > 15000) { resolve(null); return; }
       requestAnimationFrame(tick);
     };
     requestAnimationFrame(tick);
@@ -80,7 +99,30 @@ def _stats(values: list[float]) -> dict:
             "p95": _pct(values, 0.95), "max": max(values) if values else float("nan")}
 
 
-def bench_browser(reps: int) -> dict:
+#: Paths alternated on the images with labelled fruits (their overlay redrawn at each switch).
+FRUIT_MODES = ("auto", "early")
+#: Paths alternated on photos that change size at each step (portrait, landscape, …): the
+#: mounted photo node resized in place ("auto") or a new node, viser's own path ("node").
+RESIZE_MODES = ("auto", "node")
+
+
+def _fruits(w: int, h: int, n: int, seed: int) -> list:
+    """``n`` labelled fruits (box, stem, navel) side by side across a ``w × h`` photo."""
+    from dfpe.schema import Box, Fruit, Keypoint, Orientation
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        x1 = (k + 0.15) * w / n
+        x2 = x1 + 0.6 * w / n
+        y1, y2 = float(rng.uniform(0.1, 0.3)) * h, float(rng.uniform(0.6, 0.9)) * h
+        cx = (x1 + x2) / 2
+        out.append(Fruit(box=Box(x1=x1, y1=y1, x2=x2, y2=y2), orientation=Orientation.front,
+                         stem=Keypoint(x=cx, y=y1 + 0.1 * (y2 - y1)), navel=Keypoint(x=cx + 5, y=y2 - 0.1 * (y2 - y1))))
+    return out
+
+
+def bench_browser(reps: int, fruits: int = 6) -> dict:
     from bench.browsed import browsed_app
     from dfpe.schema import Box, Fruit, Keypoint, Orientation
     from tests.app_harness import write_jpeg
@@ -88,26 +130,90 @@ def bench_browser(reps: int) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="dfpe-bench-app-"))
     try:
-        for i in range(len(TEXTURE_MODES) * reps + 2):
+        n_fruit_steps = len(FRUIT_MODES) * reps if fruits else 0
+        for i in range(len(TEXTURE_MODES) * reps + 2 * n_fruit_steps + 3):
             write_jpeg(tmp / "proj" / "images" / f"frame_{i:03d}.jpg", 1920, 1080, 1000 + i)
+        for i in range(len(RESIZE_MODES) * reps + 2):  # after the frames: portrait and landscape in turn
+            write_jpeg(tmp / "proj" / "images" / f"mixed_{i:03d}.jpg", *((1080, 1920) if i % 2 == 0 else (1920, 1080)), 3000 + i)
         # token mode: the app's user is "bench"
         with browsed_app(tmp / "proj", user="bench") as (app, browser, page, s):
             time.sleep(1.0)
             page.mouse.move(5, 5)
             page.wait_for_function("() => !!(window.__dfpe && window.__dfpe.photoHook)", timeout=20000)
             s.timings.clear()
-            by_mode: dict[str, list[float]] = {mode: [] for mode in TEXTURE_MODES}
+            by_mode: dict[str, list[dict]] = {mode: [] for mode in TEXTURE_MODES}
+            with_fruits: dict[str, list[dict]] = {mode: [] for mode in FRUIT_MODES}
+            server: dict[str, list[float]] = {mode: [] for mode in TEXTURE_MODES}
+            server_fruits: dict[str, list[float]] = {mode: [] for mode in FRUIT_MODES}
+            with_props: dict[str, list[dict]] = {mode: [] for mode in FRUIT_MODES}
+            server_props: dict[str, list[float]] = {mode: [] for mode in FRUIT_MODES}
+            server_full: list[float] = []
+            full_after = 0
+
+            with_sizes: dict[str, list[dict]] = {mode: [] for mode in RESIZE_MODES}
+            server_sizes: dict[str, list[float]] = {mode: [] for mode in RESIZE_MODES}
+
+            def step(mode: str, times: dict[str, list[dict]], server_ms: dict[str, list[float]]) -> None:
+                nonlocal full_after
+                page_mode, two_stage, in_place = TEXTURE_MODES["auto" if times is with_sizes else mode]
+                page.evaluate("(m) => window.__dfpe.setPhotoTextures(m)", page_mode)
+                s.overlay.two_stage, s.overlay.in_place = two_stage, in_place
+                s.overlay.resize_in_place = mode != "node"
+                time.sleep(0.7)  # the shown photo redrawn in this mode before the probe's "before"
+                n_show, n_full = len(s.timings.get("show", [])), len(s.timings.get("show_full", []))
+                r = page.evaluate(_JS_NEXT, "d")
+                s.worker.idle()
+                server_ms[mode] += [1000 * t for t in s.timings.get("show", [])[n_show:]]
+                if mode == "auto" and times is by_mode:
+                    server_full.extend(1000 * t for t in s.timings.get("show_full", [])[n_full:])
+                    tex = page.evaluate("() => window.__dfpe.photos['/image'] || null")
+                    full_after += bool(tex and (tex["width"], tex["height"]) == (s.image.width, s.image.height))
+                if r is not None:
+                    times[mode].append(r)
+
             for _ in range(reps):
                 for mode in TEXTURE_MODES:
-                    page.evaluate("(m) => window.__dfpe.setPhotoTextures(m)", mode)
-                    time.sleep(0.7)  # the shown photo redrawn in this mode before the probe's "before"
-                    ms = page.evaluate(_JS_NEXT, "d")
-                    s.worker.idle()
-                    if ms >= 0:
-                        by_mode[mode].append(ms)
+                    step(mode, by_mode, server)
+            if fruits:
+                def label() -> None:  # the images still ahead get `fruits` labelled fruits each
+                    row = s.image
+                    for k in range(n_fruit_steps + 1):
+                        row = s.project.neighbour(row.id, 1)
+                        if row is None:
+                            break
+                        s.project.save(row.id, s.annotator, _fruits(row.width, row.height, fruits, k), base_revision_id=None)
+
+                s.run(label)
+                s.worker.idle()
+                for _ in range(reps):
+                    for mode in FRUIT_MODES:
+                        step(mode, with_fruits, server_fruits)
+
+                def propose() -> None:  # pre-annotation: the images still ahead get `fruits` proposals each
+                    row = s.image
+                    for k in range(n_fruit_steps + 1):
+                        row = s.project.neighbour(row.id, 1)
+                        if row is None:
+                            break
+                        props = [f.model_copy(update={"confidence": 0.9 - 0.05 * j})
+                                 for j, f in enumerate(_fruits(row.width, row.height, fruits, 500 + k))]
+                        s.project.put_proposals(row.id, "bench", props)
+
+                s.run(propose)
+                s.worker.idle()
+                for _ in range(reps):
+                    for mode in FRUIT_MODES:
+                        step(mode, with_props, server_props)
+            while s.image is not None and not s.image.name.startswith("mixed_"):  # on to the photos of two sizes
+                s.run(lambda: s.step(1))
+                s.worker.idle()
+            for _ in range(reps):
+                for mode in RESIZE_MODES:
+                    step(mode, with_sizes, server_sizes)
             page.evaluate("() => window.__dfpe.setPhotoTextures('auto')")
-            browser_ms = by_mode["auto"]
-            server_ms = [1000 * t for t in s.timings.get("show", [])]
+            s.overlay.two_stage, s.overlay.in_place, s.overlay.resize_in_place = True, True, True
+            hold = page.evaluate("() => ({held: window.__dfpe.hold.held, timeouts: window.__dfpe.hold.timeouts,"
+                                 " linked: window.__dfpe.early.linked, skipped: window.__dfpe.early.skipped})")
             floor_ms = _floor(page, s, reps)
             # drag: one fruit with stem and navel, selected, dragged by real mouse moves
             w, h = s.image.width, s.image.height
@@ -124,14 +230,25 @@ def bench_browser(reps: int) -> dict:
             drag_ms = [1000 * t for t in s.timings.get("drag_update", [])]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"next_browser_ms": _stats(browser_ms), "next_texture_only_ms": _stats(by_mode["texture"]),
-            "next_viser_ms": _stats(by_mode["viser"]),
-            "next_server_ms": _stats(server_ms), "drag_server_ms": _stats(drag_ms),
-            "floor_ms": _stats(floor_ms), "reps": reps, "load": os.getloadavg()}
+    return {"modes": {mode: {"first_ms": _stats([r["first"] for r in rs]), "settled_ms": _stats([r["settled"] for r in rs]),
+                             "server_ms": _stats(server[mode])} for mode, rs in by_mode.items()},
+            "server_full_ms": _stats(server_full), "full_after": [full_after, reps], "fruits": fruits, "hold": hold,
+            "preview_first": sum(r["first"] < r["settled"] - 1 for r in by_mode["auto"]),
+            "with_fruits": {mode: {"first_ms": _stats([r["first"] for r in rs]),
+                                   "settled_ms": _stats([r["settled"] for r in rs]),
+                                   "server_ms": _stats(server_fruits[mode])} for mode, rs in with_fruits.items()},
+            "with_sizes": {mode: {"first_ms": _stats([r["first"] for r in rs]), "settled_ms": _stats([r["settled"] for r in rs]),
+                                  "server_ms": _stats(server_sizes[mode])} for mode, rs in with_sizes.items()},
+            "with_proposals": {mode: {"first_ms": _stats([r["first"] for r in rs]),
+                                      "server_ms": _stats(server_props[mode])} for mode, rs in with_props.items()},
+            "drag_server_ms": _stats(drag_ms), "floor_ms": _stats(floor_ms["auto"]),
+            "floor_before_ms": _stats(floor_ms["early"]), "reps": reps, "load": os.getloadavg()}
 
 
-def _floor(page, s, reps: int) -> list[float]:
-    """The harness's floor: a sphere moved by the server → that frame rendered (no image involved)."""
+def _floor(page, s, reps: int) -> dict[str, list[float]]:
+    """The harness's floor: a sphere moved by the server → that frame rendered (no image
+    involved), alternated between the app's page-side path and the one before it (which
+    draws viser's empty background pass)."""
     import threading
 
     js = _JS_NEXT.replace(
@@ -140,18 +257,25 @@ def _floor(page, s, reps: int) -> list[float]:
     js = js.replace("const t0 = performance.now();", "const t0 = performance.now() + 50;")
     assert "dispatchEvent" not in js
     h = s.client.scene.add_icosphere("/bench_probe", radius=150, color=(255, 0, 0), position=(300, 300, -5))
-    out = []
-    for k in range(reps):
-        def move(k: int = k) -> None:
-            time.sleep(0.05)  # the page starts watching first; its clock starts at +50 ms
-            h.position = (300 + 400 * (k % 2 + 1), 300, -5)
+    out: dict[str, list[float]] = {"auto": [], "early": []}
+    k = 0
+    for _ in range(reps):
+        for mode in out:
+            page.evaluate("(m) => window.__dfpe.setPhotoTextures(m)", mode)
+            time.sleep(0.5)
+            k += 1
 
-        th = threading.Thread(target=move)
-        th.start()
-        ms = page.evaluate(js, "x")
-        th.join()
-        if ms >= 0:
-            out.append(ms)
+            def move(k: int = k) -> None:
+                time.sleep(0.05)  # the page starts watching first; its clock starts at +50 ms
+                h.position = (300 + 400 * (k % 2 + 1), 300, -5)
+
+            th = threading.Thread(target=move)
+            th.start()
+            r = page.evaluate(js, "x")
+            th.join()
+            if r is not None:
+                out[mode].append(r["settled"])
+    page.evaluate("() => window.__dfpe.setPhotoTextures('auto')")
     h.remove()
     return out
 
@@ -219,12 +343,14 @@ def bench_memory(n: int) -> dict:
 
 
 def _markdown(b: dict, m: dict | None) -> str:
-    nb, ns, dr = b["next_browser_ms"], b["next_server_ms"], b["drag_server_ms"]
+    md, dr = b["modes"], b["drag_server_ms"]
 
     def row(name: str, s: dict, goal: str, limit: float | None) -> str:
         verdict = "" if limit is None else ("met" if s["p95"] <= limit else "**missed**")
         return f"| {name} | {s['n']} | {s['median']:.0f} | {s['p95']:.0f} | {s['max']:.0f} | {goal} {verdict} |"
 
+    full_n, reps = b["full_after"]
+    auto = md["auto"]
     lines = [
         "## app (`dfpe annotate`)",
         "",
@@ -233,15 +359,56 @@ def _markdown(b: dict, m: dict | None) -> str:
         "",
         "| measure | n | median ms | p95 ms | max ms | goal |",
         "| --- | --- | --- | --- | --- | --- |",
-        row("next image → new image rendered (1920×1080 JPEG, in the browser; the app's path)", nb, "p95 ≤ 150 ms", 150),
-        row("  alternated: the cheaper texture only (opaque, no mipmaps; the JPEG decoded by viser's <img>)",
-            b["next_texture_only_ms"], "p95 ≤ 150 ms", 150),
-        row("  alternated: viser's own path (D also drives its camera; blended, mipmapped texture from an <img>: before)",
-            b["next_viser_ms"],
-            "p95 ≤ 150 ms", 150),
-        row("  of which server: decode + JPEG encode + store + overlay", ns, "", None),
-        row("  harness floor: a sphere moved by the server → rendered (no image)", b["floor_ms"], "", None),
+        row("next image → first frame showing it (1920×1080 JPEG, in the browser; the app's path: its "
+            "960×540 preview)", md["auto"]["first_ms"], "p95 ≤ 150 ms", 150),
+        row("  the app's path → the full-resolution texture on screen (the frame the canvas keeps)",
+            md["auto"]["settled_ms"], "", None),
+        row("  alternated: the same without the preview (one stage; viser's queue held while the photo decodes)",
+            md["hold"]["first_ms"], "p95 ≤ 150 ms", 150),
+        row("  alternated: the app's path before (decoded as it arrives, same-size swap, no hold, viser's empty background pass drawn)",
+            md["early"]["first_ms"], "p95 ≤ 150 ms", 150),
+        row("  alternated: viser's own path (D also drives its camera; blended, mipmapped texture from an <img>)",
+            md["viser"]["first_ms"], "p95 ≤ 150 ms", 150),
+        row("  of which server, the app's path: decode + preview + store + overlay (the full texture's encode after)",
+            md["auto"]["server_ms"], "", None),
+        row("  of which server, one stage: decode + JPEG encode + store + overlay", md["early"]["server_ms"], "", None),
+        row("  server, after the switch: the full texture's JPEG encode", b["server_full_ms"], "", None),
+        row("  harness floor: a sphere moved by the server → rendered (no image; the app's path)", b["floor_ms"], "", None),
+        row("  alternated: the same floor with viser's empty background pass drawn (the path before)",
+            b["floor_before_ms"], "", None),
+        *([row(f"next image with {b['fruits']} labelled fruits (boxes and keypoints drawn) → first frame showing it; "
+               "the app's path (their nodes updated in place)", b["with_fruits"]["auto"]["first_ms"], "p95 ≤ 150 ms", 150),
+           row("  alternated: the app's path before (every fruit node removed and added again)",
+               b["with_fruits"]["early"]["first_ms"], "p95 ≤ 150 ms", 150),
+           row("  of which server, the app's path", b["with_fruits"]["auto"]["server_ms"], "", None),
+           row("  of which server, the path before", b["with_fruits"]["early"]["server_ms"], "", None),
+           row(f"next image with {b['fruits']} proposals (pre-annotation: boxes, keypoints, labels drawn) → first frame "
+               "showing it; the app's path (their nodes updated in place)", b["with_proposals"]["auto"]["first_ms"],
+               "p95 ≤ 150 ms", 150),
+           row("  alternated: the app's path before (every proposal node removed and added again)",
+               b["with_proposals"]["early"]["first_ms"], "p95 ≤ 150 ms", 150),
+           row("  of which server, the app's path", b["with_proposals"]["auto"]["server_ms"], "", None),
+           row("  of which server, the path before", b["with_proposals"]["early"]["server_ms"], "", None)]
+          if b.get("fruits") else []),
+        *([row("next image of another size (1080×1920 and 1920×1080 in turn) → first frame showing it; the app's path "
+               "(the mounted photo node resized, two stages)", b["with_sizes"]["auto"]["first_ms"], "p95 ≤ 150 ms", 150),
+           row("  the app's path → the full-resolution texture on screen", b["with_sizes"]["auto"]["settled_ms"], "", None),
+           row("  alternated: the path before (a new photo node: viser's own path)", b["with_sizes"]["node"]["first_ms"],
+               "p95 ≤ 150 ms", 150),
+           row("  of which server, the app's path", b["with_sizes"]["auto"]["server_ms"], "", None),
+           row("  of which server, the path before", b["with_sizes"]["node"]["server_ms"], "", None)]
+          if b.get("with_sizes") else []),
         row("keypoint drag event → updated overlay sent (server)", dr, "p95 ≤ 30 ms", 30),
+        "",
+        "The first frame showing the new image is the first whose 32×18 sample of the canvas is within "
+        "a few grey levels of the frame the canvas then keeps (the full-resolution photo); on the app's "
+        "path that frame shows the photo's 960×540 preview (at the fitted view beside the panel, a "
+        "1920-px photo is drawn about 970 screen px wide, so the preview shows what is there to see), and "
+        f"the full texture replaces it in place ({b['preview_first']} of {auto['first_ms']['n']} of the app's "
+        f"steps had a first frame before the kept one); after {full_n} of {reps} of them the texture on "
+        "screen was the full-resolution one. For the other paths the first and the kept frame are one. "
+        f"viser's queue was held for {b['hold']['held']} messages in the run and let go by the "
+        f"{HOLD_MS} ms limit {b['hold']['timeouts']} times (else each time its photo was on screen).",
         "",
         f"Load average during the browser runs: {b['load'][0]:.1f} on {os.cpu_count()} cores (the machine is "
         "shared); the browser's software renderer, the server and the load share those cores, so the "
@@ -284,11 +451,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--images", type=int, default=100_000)
+    ap.add_argument("--fruits", type=int, default=6, help="labelled fruits on each image of the second loop (0: none)")
     ap.add_argument("--skip-memory", action="store_true")
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    b = bench_browser(args.reps)
+    b = bench_browser(args.reps, args.fruits)
     m = None if args.skip_memory else bench_memory(args.images)
     print(json.dumps({"browser": b, "memory": m}, indent=1))
     if not args.no_report:

@@ -52,7 +52,8 @@ def run_trace(steps: int, path: Path) -> list[float]:
             times = []
             for k in range(steps):
                 page.evaluate(f"() => performance.mark('dfpe-step-{k}')")
-                times.append(page.evaluate(_JS_NEXT, "d"))
+                r = page.evaluate(_JS_NEXT, "d")
+                times.append(r["settled"] if r is not None else -1.0)  # the window: key press → the kept frame
                 s.worker.idle()
             browser.stop_tracing()
     finally:

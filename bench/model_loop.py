@@ -11,10 +11,14 @@ weights trained on v2 (the issue's "v1 renders for a v2 model"), and/or the hue 
 ``--hue`` degrees. For each order and size, a fresh project holds that many labelled pool
 images; the starting weights are fine-tuned on them (both stages, the whole budget, nothing
 held out of the pool) and measured on the held-out set against the rendered truth. Orders:
-``random`` (a seeded shuffle of the pool) and ``uncertainty`` (the pool ranked once by the
+``random`` (a seeded shuffle of the pool), ``uncertainty`` (the pool ranked once by the
 starting weights' doubt, :func:`dfpe.model.uncertainty.image_doubt`, as the app's Rank
-images does). The full grid runs on the first seed (pool seed S, held-out S + 1); further
-seeds rerun the goal cell (random order, 50 images) for the spread. Writes the section
+images does) and ``rerank`` (the loop as the app runs it: the smallest size's images are
+uncertainty's, and each larger size adds the images that the model fine-tuned at the size
+before doubts most: label, train, rank again, label; each cell's own fine-tune still starts
+from ``--init``, so only the choice of images differs). The full grid runs on the first seed
+(pool seed S, held-out S + 1); further seeds rerun the goal cell (random order, 50 images)
+for the spread. Writes the section
 "model_loop" of BENCHMARKS.md and bench/plots/model_loop.png.
 """
 
@@ -34,6 +38,7 @@ from bench.report import ROOT, update_section
 
 GOAL_IMAGES = 50
 GOAL = {"box_recall": 0.95, "kp_mAP50_tight": 0.8}
+ORDER_NAMES = {"uncertainty": "uncertainty first", "rerank": "uncertainty first, ranked again after each size"}
 
 
 def shift_hue(folder: Path, degrees: float) -> None:
@@ -70,12 +75,13 @@ def project_of(pool: Path, names: list[str], dst: Path) -> Path:
     return dst
 
 
-def doubt_order(pool: Path, init: str = "default") -> list[str]:
+def doubt_order(pool: Path, init: str | Path = "default", among: set[str] | None = None) -> list[str]:
+    """The pool's images (those in ``among``, when given), most doubtful to ``init`` first."""
     from dfpe.model.predict import Predictor
     from dfpe.model.uncertainty import image_doubt
 
     pred = Predictor(init, score_threshold=0.01, precision="fp32")
-    paths = sorted((pool / "images").glob("*.jpg"))
+    paths = [p for p in sorted((pool / "images").glob("*.jpg")) if among is None or p.stem in among]
     doubts = [image_doubt(d)[0] for _, _, d in pred.predict_paths(paths)]
     return [paths[i].stem for i in np.argsort(-np.array(doubts), kind="stable")]
 
@@ -99,7 +105,7 @@ def main() -> None:
     ap.add_argument("--init", default="default", help="the starting weights (a MODEL reference)")
     ap.add_argument("--renderer", default="v1", choices=("v1", "v2"), help="the domain's renderer")
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 50, 100])
-    ap.add_argument("--orders", nargs="+", default=["random", "uncertainty"], choices=("random", "uncertainty"))
+    ap.add_argument("--orders", nargs="+", default=["random", "uncertainty"], choices=("random", "uncertainty", "rerank"))
     ap.add_argument("--minutes", type=float, default=10.0, help="fine-tuning budget per run (CPU minutes, wall clock)")
     ap.add_argument("--hue", type=float, default=40.0)
     ap.add_argument("--pool", type=int, default=120)
@@ -136,12 +142,20 @@ def main() -> None:
         orders = {"random": [names[i] for i in np.random.default_rng(0).permutation(len(names))]}
         grid = si == 0
         cells = [(o, k) for o in args.orders for k in sorted(args.sizes)] if grid else [("random", GOAL_IMAGES)]
-        if any(o == "uncertainty" for o, _ in cells):
+        if any(o in ("uncertainty", "rerank") for o, _ in cells):
             orders["uncertainty"] = doubt_order(pool, args.init)
+        last: tuple[list[str], Path] | None = None  # rerank: the images and model of the size before
         befores.append({**measure(args.init, heldout), "seed": seed})
         print(f"{args.init} on the held-out set of seed {seed}:", befores[-1], flush=True)
         for order, k in cells:
-            proj_dir = project_of(pool, orders[order][:k], work / f"proj_{seed}_{order}_{k}")
+            if order != "rerank":
+                chosen = orders[order][:k]
+            elif last is None:
+                chosen = orders["uncertainty"][:k]
+            else:
+                rest = doubt_order(pool, last[1], among=set(names) - set(last[0]))
+                chosen = last[0] + rest[: k - len(last[0])]
+            proj_dir = project_of(pool, chosen, work / f"proj_{seed}_{order}_{k}")
             project = Project.open(proj_dir)
             cfg = FinetuneConfig(init=args.init, time_limit_s=args.minutes * 60, heldout_fraction=0.0, min_heldout=0,
                                  threads=args.threads)
@@ -151,6 +165,8 @@ def main() -> None:
             wall = time.perf_counter() - t0
             project.close()
             after = measure(summary["model_path"], heldout)
+            if order == "rerank":
+                last = (chosen, Path(summary["model_path"]))
             runs.append({"seed": seed, "order": order, "labelled": k, "wall_s": wall, "epochs": summary["detector_epochs"],
                          "refiner_steps": summary["refiner_steps"], **after})
             print(runs[-1], flush=True)
@@ -196,11 +212,11 @@ def main() -> None:
         verdict = "not measured in this run."
     lines += ["", f"Goal: with {GOAL_IMAGES} labelled images and ≤ 10 CPU minutes, box recall ≥ {GOAL['box_recall']} and tight "
               f"keypoint mAP50 ≥ {GOAL['kp_mAP50_tight']}: " + verdict]
-    if len(needed) == 2:
-        r, u = needed["random"], needed["uncertainty"]
+    for other in [o for o in args.orders if o != "random" and "random" in needed]:
+        r, u = needed["random"], needed[other]
         ratio = f"{u / r:.2f}×" if r and u else "not computable on this grid"
         lines.append(f"Labelled images needed to reach that on seed {first} (smallest size on the grid {sorted(args.sizes)}): random "
-                     f"{r or 'not reached'}, uncertainty first {u or 'not reached'}: {ratio} (goal ≤ 0.7×).")
+                     f"{r or 'not reached'}, {ORDER_NAMES[other]} {u or 'not reached'}: {ratio} (goal ≤ 0.7×).")
     lines += ["", "![recall and keypoint mAP against labelled images](bench/plots/model_loop.png)", "",
               f"Command: `python -m bench.model_loop --init {args.init} --renderer {args.renderer} --hue {args.hue:g} --sizes "
               f"{' '.join(map(str, args.sizes))} --minutes {args.minutes:g} --orders {' '.join(args.orders)} --seeds "

@@ -50,10 +50,10 @@ def main() -> None:
                 time.sleep(1.0)
                 s.timings.clear()
                 for _ in range(args.reps):
-                    ms = page.evaluate(_JS_NEXT, "d")
+                    r = page.evaluate(_JS_NEXT, "d")
                     s.worker.idle()
-                    if ms >= 0:
-                        results[mode]["browser"].append(ms)
+                    if r is not None:  # the first frame showing the new image (bench.app's goal row)
+                        results[mode]["browser"].append(r["first"])
                 results[mode]["server"] += [1000 * t for t in s.timings.get("show", [])]
                 loads[mode].append(os.getloadavg()[0])
                 if mode == "training":

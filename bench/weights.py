@@ -15,11 +15,11 @@ def add_weight_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--names", nargs="+", default=None, help="a name per weight for the tables")
     ap.add_argument("--options", nargs="+", default=None,
                     help="per weight, how it predicts: '-' (the defaults) or KEY=VALUE,… with keys "
-                         f"{', '.join(sorted(OPTION_KEYS))} (e.g. min_side=96,mirror_hidden=0,condition=0: the prediction path before issue 14's fixes)")
+                         f"{', '.join(sorted(OPTION_KEYS))} (e.g. flip_orientation=0,symmetric_unseen=0: the prediction path before the mirror-image orientation and the symmetric hidden pair)")
 
 
 #: Prediction options a bench can set per weight: Predictor arguments and refiner settings.
-OPTION_KEYS = {"min_side": int, "mirror_hidden": bool, "condition": bool}
+OPTION_KEYS = {"min_side": int, "mirror_hidden": bool, "condition": bool, "flip_orientation": bool, "symmetric_unseen": bool}
 
 
 def _parse(text: str) -> dict[str, Any]:
@@ -44,12 +44,12 @@ def make_predictors(ap: argparse.ArgumentParser, args: argparse.Namespace, **kw:
     out = []
     for w, o in zip(args.weights, opts):
         o = _parse(o)
-        extra: dict[str, Any] = {"min_side": o["min_side"]} if "min_side" in o else {}
+        extra: dict[str, Any] = {k: o[k] for k in ("min_side", "flip_orientation") if k in o}
         if o.get("condition", True) is False:
             extra["condition"] = None
         p = Predictor(w, **kw, **extra)
-        if "mirror_hidden" in o:
-            p.refine_settings = replace(p.refine_settings, mirror_hidden=o["mirror_hidden"])
+        if refined := {k: o[k] for k in ("mirror_hidden", "symmetric_unseen") if k in o}:
+            p.refine_settings = replace(p.refine_settings, **refined)
         out.append(p)
     return out
 

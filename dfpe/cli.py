@@ -16,7 +16,6 @@ from __future__ import annotations
 import importlib
 import logging
 import sys
-from importlib.metadata import entry_points
 from typing import Any
 
 import typer
@@ -64,6 +63,8 @@ def build_app(command: str | None = None) -> typer.Typer:
         return app
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(app)
+    from importlib.metadata import entry_points  # a fifth of a library command's start-up
+
     for ep in entry_points(group="dfpe.commands"):
         try:
             ep.load()(app)

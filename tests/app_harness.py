@@ -106,6 +106,39 @@ def wait_for(pred: Callable[[], Any], timeout: float = 20.0, what: str = "condit
         time.sleep(0.03)
 
 
+def settled(session, quiet: float = 0.35, timeout: float = 10.0):
+    """The camera once the browser has stopped moving it (wheel dolly is smoothed over ~50 ms)."""
+    deadline = time.monotonic() + timeout
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        cam = session.camera()
+        key = (tuple(np.round(cam.position, 4)), cam.width, cam.height)
+        if key != last:
+            last, since = key, time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            return cam
+        time.sleep(0.02)
+    return session.camera()
+
+
+def settles_where(session, ok, what: str, timeout: float = 30.0):
+    """The settled camera once ``ok(cam)`` holds for it. Under load the browser can pause a
+    camera transition for longer than :func:`settled`'s quiet window (SwiftShader frames on
+    two busy cores), so one settled reading may be a state on the way; this reads again
+    until the camera rests where it should, and fails with the last reading if it never does."""
+    last = []
+
+    def rests_there():
+        cam = settled(session, quiet=0.5, timeout=5.0)
+        last[:] = [cam]
+        return ok(cam) and cam
+
+    try:
+        return wait_for(rests_there, timeout=timeout, what=what)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; last camera: position {last[0].position if last else None}") from None
+
+
 def login(page: Any, app: "AppUnderTest", name: str, password: str | None = None) -> None:
     """Log ``page`` in as ``name`` through the login page, as a person would."""
     page.goto(app.app.base_url)

@@ -89,6 +89,19 @@ def drag(page, a: tuple[float, float], b: tuple[float, float], steps: int = 12) 
     page.mouse.up()
 
 
+def select(session, i: int) -> None:
+    """Select fruit ``i`` on the session's worker (a session's state is the worker's alone:
+    selecting from the test thread raced a redraw the worker was still doing)."""
+    session.run(lambda: session.select(i))
+    assert session.worker.idle(20)
+
+
+def tool(session, name: str) -> None:
+    """Pick a tool on the session's worker (it announces the change to the panels)."""
+    session.run(lambda: session.interaction.set_tool(name))
+    assert session.worker.idle(20)
+
+
 def head(env, session, name: str):
     return env["app"].app.project.head(session.image.id, name)
 
@@ -99,8 +112,9 @@ def wait_head(env, session, name: str, pred, what: str):
 
 def test_draw_box_and_keypoints_land_in_store_within_a_pixel(env):
     page, s = open_as(env, "tester")
-    s.reset_view(scale=1.0) if s.image.width <= 700 else None
-    s.worker.idle()
+    if s.image.width <= 700:
+        s.run(lambda: s.reset_view(scale=1.0))
+    assert s.worker.idle(20)
     shot(page, "01_opened")
     w, h = s.image.width, s.image.height
     box = (0.30 * w, 0.30 * h, 0.55 * w, 0.70 * h)
@@ -129,8 +143,7 @@ def test_draw_box_and_keypoints_land_in_store_within_a_pixel(env):
 
 def test_drag_keypoint_moves_it(env):
     page, s = env["page1"], env["s1"]
-    s.select(len(s.fruits) - 1)
-    s.worker.idle()
+    select(s, len(s.fruits) - 1)
     f = s.fruits[-1]
     start = to_page(page, s, f.stem.x, f.stem.y)
     scale = 1.0 / (to_page(page, s, f.stem.x + 100, f.stem.y)[0] - start[0]) * 100
@@ -148,8 +161,7 @@ def test_drag_keypoint_moves_it(env):
 def test_toggle_orientation_and_visibility(env):
     page, s = env["page1"], env["s1"]
     i = len(s.fruits) - 1
-    s.select(i)
-    s.worker.idle()
+    select(s, i)
     page.mouse.move(5, 5)
     page.keyboard.press("f")  # hotkey
     wait_head(env, s, "tester", lambda r: r.fruits[i].orientation.value == "back", "orientation back (F)")
@@ -167,8 +179,7 @@ def test_toggle_orientation_and_visibility(env):
 def test_pose_text_matches_library(env):
     page, s = env["page1"], env["s1"]
     i = len(s.fruits) - 1
-    s.select(i)
-    s.worker.idle()
+    select(s, i)
     rev = head(env, s, "tester")
     pose = pose_of_fruits(rev.fruits, m=s.settings().m, pixel_sigma=s.settings().pixel_sigma)
     loc = page.locator(f".dfpe-pose[data-fruit='{i + 1}']")
@@ -191,8 +202,7 @@ def test_pose_text_matches_library(env):
 def test_undo_redo_deeper_than_ten(env):
     page, s = env["page1"], env["s1"]
     i = len(s.fruits) - 1
-    s.select(i)
-    s.worker.idle()
+    select(s, i)
     before = head(env, s, "tester").fruits
     for _ in range(12):
         page.keyboard.press("f")
@@ -232,8 +242,8 @@ def test_two_annotators_on_one_image_both_kept(env):
     page_b, b = open_as(env, "tester2")
     b.run(lambda: b.show(app.app.project.image(a.image.id)))
     b.worker.idle()
-    a.interaction.set_tool("box")
-    b.interaction.set_tool("box")
+    tool(a, "box")
+    tool(b, "box")
     w, h = a.image.width, a.image.height
     n_a = len(a.fruits)
     drag(page_b, to_page(page_b, b, 0.70 * w, 0.10 * h), to_page(page_b, b, 0.85 * w, 0.30 * h))
@@ -327,26 +337,32 @@ def test_export_writes_files_inside_exports_only(env, tmp_path):
     shot(page, "11_export")
 
 
+def proposal(s, x: float, conf: float, top: float = 0.1, keypoints: bool = True):
+    """A model's proposal on ``s``'s image: a box 0.1 wide and 0.2 tall from (x, top) (shares
+    of the image), back-facing with both keypoints, or front-facing with none."""
+    from dfpe.schema import Box, Fruit, Keypoint, Orientation, Provenance
+
+    w, h = s.image.width, s.image.height
+    x *= w
+    kp = {"stem": Keypoint(x=x + 0.05 * w, y=(top + 0.02) * h, confidence=0.9),
+          "navel": Keypoint(x=x + 0.05 * w, y=(top + 0.18) * h, confidence=0.9)} if keypoints else {}
+    return Fruit(box=Box(x1=x, y1=top * h, x2=x + 0.1 * w, y2=(top + 0.2) * h),
+                 orientation=Orientation.back if keypoints else Orientation.front,
+                 provenance=Provenance.model, confidence=conf, **kp)
+
+
 def test_proposals_accept_one_all_above_threshold_and_reject(env):
     page, s = env["page1"], env["s1"]
     project = env["app"].app.project
     w, h = s.image.width, s.image.height
-    from dfpe.schema import Box, Fruit, Keypoint, Orientation, Provenance
-
-    def prop(x: float, conf: float) -> Fruit:
-        return Fruit(box=Box(x1=x, y1=0.1 * h, x2=x + 0.1 * w, y2=0.3 * h), orientation=Orientation.back,
-                     stem=Keypoint(x=x + 0.05 * w, y=0.12 * h, confidence=0.9),
-                     navel=Keypoint(x=x + 0.05 * w, y=0.28 * h, confidence=0.9),
-                     provenance=Provenance.model, confidence=conf)
-
-    project.put_proposals(s.image.id, "default", [prop(0.05 * w, 0.9), prop(0.25 * w, 0.6), prop(0.45 * w, 0.1)])
+    project.put_proposals(s.image.id, "default", [proposal(s, x, conf) for x, conf in ((0.05, 0.9), (0.25, 0.6), (0.45, 0.1))])
     s.run(lambda: s.show(project.image(s.image.id)))
     s.worker.idle()
     n0 = len(s.fruits)
     assert len(s.proposals) == 3 and s.visible_proposals() == [0, 1]  # threshold 0.3 hides the 0.1 one
     assert s.client.scene.get_handle_by_name("/proposals/2/box") is None
     # click inside the first proposal's box selects it; Enter accepts it
-    s.interaction.set_tool("edit")
+    tool(s, "edit")
     s.worker.idle()
     click(page, to_page(page, s, 0.07 * w, 0.2 * h))
     wait_for(lambda: s.selected_proposal == 0,
@@ -368,6 +384,31 @@ def test_proposals_accept_one_all_above_threshold_and_reject(env):
     shot(page, "13_accepted")
 
 
+def test_enter_with_no_proposal_selected_takes_them_best_first(env):
+    page, s = env["page1"], env["s1"]
+    project = env["app"].app.project
+    project.put_proposals(s.image.id, "default", [proposal(s, x, conf, top=0.5, keypoints=False)
+                                                  for x, conf in ((0.05, 0.5), (0.25, 0.9), (0.45, 0.2))])
+    s.run(lambda: (s.show(project.image(s.image.id)), s.select(None)))
+    s.worker.idle()
+    n0 = len(head(env, s, "tester").fruits) if head(env, s, "tester") else 0
+    assert s.selected_proposal is None and s.visible_proposals() == [0, 1]
+    clear_notifications(page)
+    page.mouse.move(5, 5)
+    for conf in (0.9, 0.5):  # the most confident first, then the next
+        page.keyboard.press("Enter")
+        rev = wait_head(env, s, "tester", lambda r: len(r.fruits) == n0 + 1, f"the {conf} proposal accepted")
+        assert rev.fruits[-1].confidence == conf, [f.confidence for f in rev.fruits]
+        n0 += 1
+        s.worker.idle()
+    assert [p.confidence for p in s.proposals] == [0.2]  # under the threshold: Enter leaves it
+    page.keyboard.press("Enter")
+    wait_for(lambda: "No proposal" in page.locator("body").inner_text(), what="the nothing-to-accept notice")
+    assert len(head(env, s, "tester").fruits) == n0
+    s.run(lambda: s.run_action("reject_all"))
+    s.worker.idle()
+
+
 def test_preannotate_runs_the_model_or_says_why_not(env):
     page, s = env["page1"], env["s1"]
     panel = next(p for p in s.panels if type(p).__name__ == "PreannotatePanel")
@@ -379,6 +420,13 @@ def test_preannotate_runs_the_model_or_says_why_not(env):
 
     if DEFAULT_WEIGHTS.exists():
         wait_for(lambda: env["app"].app.project.proposals(s.image.id), timeout=120, what="model proposals stored")
+        # the notice names the loaded model, in this tab and in the others
+        tabs = [x for x in env["app"].sessions() if not x.closed]
+        assert s in tabs
+        for tab in tabs:
+            notice = next(p for p in tab.panels if type(p).__name__ == "PreannotatePanel").notice
+            wait_for(lambda: "loaded on first use" not in notice.content and s.app.model.describe() in notice.content,
+                     what="the loaded model named in the Pre-annotate notice")
     else:
         wait_for(lambda: "no pre-annotation model" in panel.notice.content, what="the no-model notice")
         assert s.app.model.status() is not None
@@ -417,15 +465,14 @@ def test_bad_values_floods_and_a_vanishing_client_leave_the_store_sound(env):
     flooder.start()
     # meanwhile the other annotator works normally, in the browser
     w, h = b.image.width, b.image.height
-    b.interaction.set_tool("box")
+    tool(b, "box")
     drag(page_b, to_page(page_b, b, 0.6 * w, 0.6 * h), to_page(page_b, b, 0.7 * w, 0.75 * h))
     wait_head(env, b, "tester3", lambda r: len(r.fruits) == 1, "tester3's box during the flood")
     flooder.join(60)
     assert a.worker.idle(60)
     assert len(app.project.history(a.image.id, "tester")) == revisions_before  # nothing bad was saved
     # a client that goes away in the middle of a drag
-    b.select(0)
-    b.worker.idle()
+    select(b, 0)
     f = b.fruits[0]
     start = to_page(page_b, b, f.box.x2, f.box.y2)
     page_b.mouse.move(*start)
@@ -506,7 +553,7 @@ def test_preannotate_all_unlabelled_with_a_real_network(env, tmp_path):
 
 def test_box_corner_and_centre_handles(env):
     page, s = env["page1"], env["s1"]
-    s.interaction.set_tool("edit")
+    tool(s, "edit")
     w, h = s.image.width, s.image.height
     from dfpe.schema import Box, Fruit, Orientation
 
@@ -528,7 +575,7 @@ def test_box_corner_and_centre_handles(env):
     drag(page, c, (c[0] - 30, c[1] - 10))
     rev = wait_head(env, s, "tester", lambda r: abs(r.fruits[i].box.x1 - b1.x1) > 2, "the moved box")
     b2 = rev.fruits[i].box
-    assert abs((b2.x1 - b1.x1) + 30 / scale) <= 1 and abs((b2.y1 - b1.y1) + 10 / scale) <= 1, (b1, b2)
+    assert abs((b2.x1 - b1.x1) + 30 / scale) <= tol and abs((b2.y1 - b1.y1) + 10 / scale) <= tol, (b1, b2, scale)
     assert abs(b2.width - b1.width) < 1e-6 and abs(b2.height - b1.height) < 1e-6
     s.worker.idle()
     shot(page, "16_box_handles")

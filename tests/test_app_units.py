@@ -205,3 +205,42 @@ def test_every_hotkey_does_one_thing_and_help_lists_it():
     for key, mod in keys:
         if mod is None and len(key) == 1:
             assert any(key.upper() == r.split(" ")[0].upper() for r in help_rows), f"{key} is not in static/help.md"
+
+
+def test_a_preview_is_the_photo_at_960_px_averaged_and_only_for_larger_photos():
+    from app.images import PREVIEW_ABOVE, PREVIEW_SIDE, preview_of
+
+    rgb = np.zeros((1080, 1920, 3), np.uint8)
+    rgb[:, ::2] = 255  # 1-px columns: an area average makes them the mid grey
+    small = preview_of(rgb)
+    assert small is not None and small.shape == (540, 960, 3) and small.dtype == np.uint8
+    assert np.abs(small.astype(int) - 128).max() <= 1
+    tall = preview_of(np.zeros((3000, 1000, 3), np.uint8))
+    assert tall is not None and tall.shape == (PREVIEW_SIDE, 320, 3)
+    assert preview_of(np.zeros((640, 640, 3), np.uint8)) is None
+    assert preview_of(np.zeros((int(PREVIEW_ABOVE * PREVIEW_SIDE), 800, 3), np.uint8)) is None
+
+
+def test_the_open_dispute_queue_is_read_once_a_second_for_every_tab(tmp_path):
+    """Every image switch redrew the disputes panel's queue: three statements per switch per
+    tab (three round trips on PostgreSQL). The app shares one read for a second; a change
+    the tab made itself (or its Refresh button) reads afresh."""
+    from tests.app_harness import AppUnderTest
+
+    a = AppUnderTest(make_project(tmp_path / "proj"))
+    try:
+        app = a.app
+        reads = []
+        real = app.project.disputes
+        app.project.disputes = lambda *args, **kw: reads.append(1) or real(*args, **kw)
+        first = app.open_disputes(100, 100)
+        assert app.open_disputes(100, 100) is first and len(reads) == 1  # a second tab, an image later
+        assert app.open_disputes(100, 100, fresh=True) is not first and len(reads) == 2
+        assert app.open_disputes(50, 100) and len(reads) == 3  # another question is no cached answer
+        time.sleep(0.25)
+        app.open_disputes(50, 100, max_age=0.2)
+        assert len(reads) == 4  # older than max_age: read again
+        rows, breakdown = app.open_disputes(100, 100)
+        assert rows == app.project.disputes("open", limit=100) and breakdown == app.project.dispute_breakdown("open", 100)
+    finally:
+        a.stop()

@@ -15,8 +15,8 @@ import pytest
 
 from app.view import image_to_screen, screen_scale, screen_to_image
 
-from .app_harness import ARTIFACTS, harness, wait_for
-from .test_app_browser import VIEWPORT, canvas_box, clear_notifications, field, open_as, to_page
+from .app_harness import ARTIFACTS, harness, settled, settles_where, wait_for
+from .test_app_browser import canvas_box, clear_notifications, field, open_as, to_page
 
 pytestmark = pytest.mark.browser
 
@@ -35,25 +35,31 @@ def shot(page, name: str) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
-def settled(session, quiet: float = 0.35, timeout: float = 10.0):
-    """The camera once the browser has stopped moving it (wheel dolly is smoothed over ~50 ms)."""
-    deadline = time.monotonic() + timeout
-    last, since = None, time.monotonic()
-    while time.monotonic() < deadline:
-        cam = session.camera()
-        key = (tuple(np.round(cam.position, 4)), cam.width, cam.height)
-        if key != last:
-            last, since = key, time.monotonic()
-        elif time.monotonic() - since >= quiet:
-            return cam
-        time.sleep(0.02)
-    return session.camera()
+def reset_and_settle(session, then=None):
+    """``reset_view`` on the session's worker (and ``then()`` after it there), and the camera
+    once it rests at the fitted view the server set."""
+    target = {}
+
+    def work():
+        session.reset_view()
+        target["position"] = session.camera().position.copy()
+        if then is not None:
+            then()
+
+    session.run(work)
+    session.worker.idle()
+    return settles_where(session, lambda cam: np.allclose(cam.position, target["position"], rtol=2e-3, atol=0.5),
+                         f"the camera at the fitted view {target['position']}")
 
 
-def under(page, session, xy: tuple[float, float]) -> tuple[float, float]:
-    """The image pixel under page pixel ``xy`` in the server's view of the camera."""
+def under_in(page, cam, xy: tuple[float, float]) -> tuple[float, float]:
+    """The image pixel under page pixel ``xy`` for camera ``cam``."""
     box = canvas_box(page)
-    return screen_to_image(((xy[0] - box["x"]) / box["width"], (xy[1] - box["y"]) / box["height"]), session.camera())
+    return screen_to_image(((xy[0] - box["x"]) / box["width"], (xy[1] - box["y"]) / box["height"]), cam)
+
+
+def _near(a: tuple[float, float], b: tuple[float, float], tol: float) -> bool:
+    return abs(a[0] - b[0]) <= tol and abs(a[1] - b[1]) <= tol
 
 
 def tab(env):
@@ -69,8 +75,7 @@ def tab(env):
 
 def test_wheel_zooms_toward_the_cursor(env):
     page, s = tab(env)
-    s.run(lambda: s.reset_view())
-    settled(s)
+    reset_and_settle(s)
     w, h = s.image.width, s.image.height
     target = (0.18 * w, 0.22 * h)  # far from the view centre
     xy = to_page(page, s, *target)
@@ -83,10 +88,9 @@ def test_wheel_zooms_toward_the_cursor(env):
         page.mouse.wheel(0, step)
         wait_for(lambda: np.abs(s.camera().position - before).max() > 1e-6, what="the camera to move")
         times.append(time.perf_counter() - t0)
-        cam = settled(s)
-        u, v = under(page, s, xy)
         # the image point under the pointer stays under it (1 image px here is < 1 screen px)
-        assert abs(u - target[0]) <= 2.0 and abs(v - target[1]) <= 2.0, (step, (u, v), target)
+        cam = settles_where(s, lambda c: _near(under_in(page, c, xy), target, 2.0),
+                            f"wheel step {step}: the camera at rest with {target} under the pointer")
     scale1 = screen_scale(cam)
     assert scale1 > 1.3 * scale0, (scale0, scale1)  # it did zoom in
     shot(page, "zoomed_at_cursor")
@@ -96,8 +100,7 @@ def test_wheel_zooms_toward_the_cursor(env):
 
 def test_v_frames_like_the_initial_view(env):
     page, s = tab(env)
-    s.run(lambda: s.reset_view())
-    first = settled(s)
+    first = reset_and_settle(s)
     img0 = shot(page, "fit_first")
     # zoom and pan about, then V
     page.mouse.move(300, 300)
@@ -109,8 +112,8 @@ def test_v_frames_like_the_initial_view(env):
     clear_notifications(page)
     page.mouse.move(5, 5)
     page.keyboard.press("v")
-    again = settled(s)
-    assert np.allclose(again.position, first.position, rtol=2e-3, atol=0.5), (first.position, again.position)
+    settles_where(s, lambda cam: np.allclose(cam.position, first.position, rtol=2e-3, atol=0.5),
+                  f"the camera back at the first view {first.position}")
     img1 = shot(page, "fit_after_v")
     box = canvas_box(page)
     x0, x1 = int(box["x"] + 20), int(box["x"] + box["width"] - 460)  # left of the control panel
@@ -126,15 +129,26 @@ def test_g_frames_the_selected_fruit(env):
     box = Box(x1=0.05 * w, y1=0.65 * h, x2=0.20 * w, y2=0.80 * h)
     s.run(lambda: s.commit([*s.fruits, Fruit(box=box, orientation=Orientation.front)], select=len(s.fruits)))
     s.worker.idle()
+    try:
+        _frames_the_fruit(page, s, box)
+    finally:  # the added fruit has no keypoints: left there, it would hold the next test's Jump
+        s.run(lambda: s.commit(s.fruits[:-1]))
+        s.worker.idle()
+
+
+def _frames_the_fruit(page, s, box) -> None:
+    assert s.selected == len(s.fruits) - 1
     clear_notifications(page)
     page.mouse.move(5, 5)
     page.keyboard.press("c")
-    cam = wait_for(lambda: screen_scale(s.camera()) > 2.0 and s.camera(), what="the camera framing the fruit")
-    cam = settled(s)
     cbox = canvas_box(page)
     free_w = cbox["width"] - 430  # the canvas left of the control panel
-    cx, cy = image_to_screen((box.x1 + box.x2) / 2, (box.y1 + box.y2) / 2, cam)
-    assert abs(cx * cbox["width"] - free_w / 2) <= 4 and abs(cy * cbox["height"] - cbox["height"] / 2) <= 4, (cx, cy)
+
+    def centred(cam) -> bool:
+        cx, cy = image_to_screen((box.x1 + box.x2) / 2, (box.y1 + box.y2) / 2, cam)
+        return abs(cx * cbox["width"] - free_w / 2) <= 4 and abs(cy * cbox["height"] - cbox["height"] / 2) <= 4
+
+    cam = settles_where(s, centred, "the camera at rest with the selected fruit centred left of the panel")
     left, _ = image_to_screen(box.x1, box.y1, cam)
     right, _ = image_to_screen(box.x2, box.y2, cam)
     fill = (right - left) * cbox["width"] / free_w
@@ -150,8 +164,6 @@ def test_g_frames_the_selected_fruit(env):
     patch = img[ey - 20: ey + 20, ex - 3: ex + 4].reshape(-1, 3).astype(int)
     yellow = (patch[:, 0] > 200) & (patch[:, 1] > 190) & (patch[:, 2] < 140)
     assert yellow.sum() >= 10, patch[:10]
-    s.run(lambda: s.commit(s.fruits[:-1]))
-    s.worker.idle()
 
 
 def test_jump_by_part_of_a_name_with_enter_and_reload_returns_there(env):
@@ -227,10 +239,8 @@ def test_pose_overlay_keeps_markers_clear_and_the_spheroid_on_the_photo(env):
     f = Fruit(box=Box(x1=(cu - 0.095) * w, y1=0.37 * h, x2=(cu + 0.095) * w, y2=0.62 * h), orientation=Orientation.front,
               stem=Keypoint(x=(cu - 0.025) * w, y=0.39 * h), navel=Keypoint(x=(cu + 0.02) * w, y=0.59 * h))
     keep = list(s.fruits)
-    s.run(lambda: (s.reset_view(), s.commit([*keep, f], select=len(keep))))
-    s.worker.idle()
+    reset_and_settle(s, lambda: s.commit([*keep, f], select=len(keep)))
     i = len(keep)
-    cam = settled(s)
     s.run(lambda: s.refresh_fruits())  # markers sized for the settled camera
     s.worker.idle()
     time.sleep(0.5)

@@ -57,6 +57,23 @@ def test_convert_starts_without_the_other_commands() -> None:
     assert done.stdout.splitlines()[-1] == "['dfpe.commands.convert']"
 
 
+def test_convert_parses_its_arguments_without_pydantic(tmp_path: Path) -> None:
+    """typer 0.29 builds a pydantic TypeAdapter per parameter: a tenth of a second of every
+    command's start-up (pyproject.toml keeps typer below it; this fails on one that does)."""
+    probe = ("import sys, runpy; sys.argv = ['dfpe', 'convert', sys.argv[1], sys.argv[2], '--to', 'yolo']\n"
+             "try:\n    runpy.run_module('dfpe.cli', run_name='__main__')\nexcept SystemExit as e:\n"
+             "    print('exit', e.code)\n"
+             "print(sorted(m for m in sys.modules if m == 'pydantic' or m.startswith('pydantic.')))")
+    src = tmp_path / "labels"
+    src.mkdir()
+    done = subprocess.run([sys.executable, "-c", probe, str(src), str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=120,
+                          env={"PYTHONPATH": str(Path(__file__).parents[1]), "PATH": "/usr/bin:/bin"})
+    lines = done.stdout.splitlines()
+    assert lines[-2].startswith("exit") and "nothing to convert" in done.stderr.lower(), (done.stdout, done.stderr)
+    assert lines[-1] == "[]", lines[-1]
+
+
 def test_warning_kinds_group_as_the_patterns_say() -> None:
     """The memo on zeroed digits groups exactly as the two substitutions on every warning."""
     import random

@@ -247,6 +247,11 @@ def test_a_hidden_pole_is_the_visible_one_mirrored_about_the_body_centre() -> No
     assert np.allclose(out[1], [[10.0, 60.0], [90.0, 40.0]])  # stem hidden: the navel mirrored
     assert np.allclose(out[2:], kps[2:])  # both seen or both hidden: left alone
     assert np.allclose(kps[0, 1], [90.0, 40.0])  # the input is not written to
+    both = mirror_hidden(kps, body, visible, symmetric_unseen=True)
+    assert np.allclose(both[:3], out[:3])  # only the pair with both hidden changes
+    # (10, 50), (90, 40) → each halfway to the other's mirror (10, 60), (90, 50)
+    assert np.allclose(both[3], [[10.0, 55.0], [90.0, 45.0]])
+    assert np.allclose(both[3].mean(axis=0), [50.0, 50.0])  # symmetric about the centre
 
 
 def test_fine_tuning_on_labels_without_body_boxes_drops_the_body_head(standin: list[Sample], tmp_path: Path) -> None:

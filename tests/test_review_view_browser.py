@@ -18,7 +18,7 @@ import pytest
 from app.overlay import NAVEL, STEM
 from app.view import image_to_screen, screen_scale
 
-from .app_harness import ARTIFACTS, harness, wait_for
+from .app_harness import ARTIFACTS, harness, settles_where, wait_for
 from .test_app_browser import canvas_box, clear_notifications, field, open_as, to_page
 from .test_review_browser import settle
 
@@ -55,6 +55,13 @@ def shot(page, name: str) -> np.ndarray:
 
     png = page.screenshot(path=str(ARTIFACTS / f"reviewview_{name}.png"))
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def centred(page, cam, box: tuple[float, float, float, float], tol_px: float) -> bool:
+    """Whether ``box``'s centre is at the centre of the canvas left of the control panel."""
+    cbox = canvas_box(page)
+    cx, cy = image_to_screen((box[0] + box[2]) / 2, (box[1] + box[3]) / 2, cam)
+    return abs(cx * cbox["width"] - (cbox["width"] - 430) / 2) <= tol_px and abs(cy - 0.5) * cbox["height"] <= tol_px
 
 
 def like(px: np.ndarray, colour) -> np.ndarray:
@@ -246,14 +253,15 @@ def test_review_markers_are_marker_px_on_screen_once_the_camera_lands(env):
     settle(s)
     s.run(lambda: s.frame_box((b.x1, b.y1, b.x2, b.y2)))  # the camera moves after the markers were drawn
     s.worker.idle()
-    settle(s)
+    # framed: zoomed well in from the whole-image view, the fruit centred left of the panel
+    settles_where(s, lambda cam: screen_scale(cam) > 2 and centred(page, cam, (b.x1, b.y1, b.x2, b.y2), 5),
+                  "the camera at rest on the framed fruit")
     s.worker.idle()
     time.sleep(0.4)
     clear_notifications(page)
     page.mouse.move(5, 5)
     img = shot(page, "markers_after_framing")
     stem = to_page(page, s, fruits[j].stem.x, fruits[j].stem.y)
-    assert screen_scale(s.camera()) > 2  # framed: zoomed well in from the whole-image view
     across, down = half_size(img, stem, STEM)
     assert abs(across - MARKER_PX) <= 1.5 and abs(down - MARKER_PX) <= 1.5, (across, down)
     s.run(lambda: rp.set_mode("off"))
@@ -282,19 +290,14 @@ def test_dispute_header_counts_and_the_dispute_is_framed_with_both_versions_apar
     s.run(lambda: dp.open(d.id))
     wait_for(lambda: dp.active and dp.current is not None and dp.current.id == d.id, what="the dispute open")
     s.worker.idle()
-    import time
-
-    time.sleep(0.6)
     from dfpe.schema import Fruit
 
     a, b = Fruit.model_validate(d.detail["a_fruit"]), Fruit.model_validate(d.detail["b_fruit"])
-    cam = s.camera()
-    assert screen_scale(cam) > 1.5  # zoomed onto the fruit, not the whole frame
-    cbox = canvas_box(page)
     x1, y1 = min(a.box.x1, b.box.x1), min(a.box.y1, b.box.y1)
     x2, y2 = max(a.box.x2, b.box.x2), max(a.box.y2, b.box.y2)
-    cx, cy = image_to_screen((x1 + x2) / 2, (y1 + y2) / 2, cam)
-    assert abs(cx * cbox["width"] - (cbox["width"] - 430) / 2) <= 5 and abs(cy - 0.5) * cbox["height"] <= 5
+    # zoomed onto the fruit (both annotators' boxes), not the whole frame, centred left of the panel
+    settles_where(s, lambda cam: screen_scale(cam) > 1.5 and centred(page, cam, (x1, y1, x2, y2), 5),
+                  "the camera at rest on the disputed fruit")
     clear_notifications(page)
     page.mouse.move(5, 5)
     img = shot(page, "dispute_framed")

@@ -282,3 +282,14 @@ def test_a_party_cannot_settle_its_own_dispute_when_reviewers_are_accounts(proje
     assert project.dispute_count("open") == len(out.dispute_ids)
     resolve_image(project, img, "carol", "b", "only one fruit is ripe enough to label")
     assert project.dispute_count("open") == 0
+
+
+def test_annotators_in_order_first_labeller_first_with_or_without_the_heads_read(project: Project) -> None:
+    from dfpe.review.workflow import annotators_in_order
+
+    img = _ids(project)[0]
+    for who in ("zed", "amy"):  # zed labels first: first, though "amy" sorts before it
+        project.save(img, who, _scene(), base_revision_id=None)
+    project.save(img, "zed", _scene()[:2], base_revision_id=project.head(img, "zed").id)  # a later head
+    assert annotators_in_order(project, img) == ["zed", "amy"]
+    assert annotators_in_order(project, img, project.heads(img)) == ["zed", "amy"]

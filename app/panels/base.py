@@ -9,6 +9,14 @@ if TYPE_CHECKING:
     from app.session import Session
 
 
+def set_options(dropdown: Any, options: Any) -> None:
+    """A dropdown's options, sent only when they change: viser sends every assignment, and
+    the browser re-renders the dropdown for it (three of them on every next image)."""
+    options = tuple(options)
+    if tuple(dropdown.options) != options:
+        dropdown.options = options
+
+
 class Panel:
     title: str = ""
     order: int = 100

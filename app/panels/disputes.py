@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import html
 
-from app.panels.base import Panel
+from app.panels.base import Panel, set_options
 from app.panels.review_edit import ProposalEditor
 from app.panels.review_overlay import COLOUR_A, COLOUR_B, COLOUR_EDIT, LEGEND, clear, draw_versions
 from dfpe.review.causes import OCCLUDED_TIER
@@ -79,20 +79,21 @@ class DisputesPanel(Panel):
             return "_Hidden during your blind second pass: submit it (or leave blind mode) first._"
         return None
 
-    def refresh_queue(self) -> None:
+    def refresh_queue(self, fresh: bool = True) -> None:
+        """The queue and its summary; ``fresh`` False (an image switch): as the app read it for
+        any tab in the last second."""
         locked = self._locked()
         if locked is not None:
             self._rows = []
             self.summary.content = locked
-            self.queue.options = ("—",)
+            set_options(self.queue, ("—",))
             self.queue.value = "—"
             return
-        p = self.s.project
-        rows = p.disputes("open", limit=QUEUE_LIMIT)
+        rows, breakdown = self.s.app.open_disputes(QUEUE_LIMIT, OCCLUDED_TIER, fresh=fresh)
         self._rows = rows
-        self.summary.content = summary_text(p.dispute_breakdown("open", OCCLUDED_TIER))
+        self.summary.content = summary_text(breakdown)
         labels = tuple(self._label(d) for d in rows) or ("—",)
-        self.queue.options = labels
+        set_options(self.queue, labels)
         self.queue.value = labels[0]
 
     def _label(self, d) -> str:
@@ -239,7 +240,7 @@ class DisputesPanel(Panel):
         if self.active and self.current is not None and (self.s.image is None or self.s.image.id != self.current.image_id):
             self.deactivate()  # the user navigated away
         if not self.active:
-            self.refresh_queue()
+            self.refresh_queue(fresh=False)
 
 
 PANEL = DisputesPanel

@@ -46,7 +46,7 @@ class OthersPanel(Panel):
             self.view_b.visible = self.cross_b.visible = False
             return
         heads = s.project.heads(s.image.id)
-        order = annotators_in_order(s.project, s.image.id)
+        order = annotators_in_order(s.project, s.image.id, heads)  # one read of the heads per switch
         self.others = [(a, heads[a].n_fruits) for a in order if a != s.annotator]
         if self.others and _blind_here(s):
             n = len(self.others)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import html
 
-from app.panels.base import Panel
+from app.panels.base import Panel, set_options
 from app.panels.review_edit import ProposalEditor
 from app.panels.review_overlay import COLOUR_A, COLOUR_EDIT, LEGEND, clear, draw_versions
 from dfpe.review.workflow import annotators_in_order, blind_compare, cross_verify
@@ -119,7 +119,7 @@ class ReviewPanel(Panel):
                 + ("  \nLabel it, then **Submit for comparison**." if mine is not None else "  \nLabel it first.")
             )
             return
-        self.whose.options = tuple(others) or ("—",)
+        set_options(self.whose, tuple(others) or ("—",))
         if others:
             self.whose.value = others[0] if self.whose.value not in others else self.whose.value
         self._load_target()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.panels.base import Panel
+from app.panels.base import Panel, set_options
 
 TOOL_LABELS = {"box": "Box", "stem": "Stem", "navel": "Navel", "edit": "Select"}
 
@@ -56,7 +56,7 @@ class ToolsPanel(Panel):
     def on_fruits(self) -> None:
         s = self.s
         options = ["none"] + [f"#{i + 1} {f.orientation.value}" for i, f in enumerate(s.fruits)]
-        self.fruit.options = tuple(options)
+        set_options(self.fruit, options)
         self.fruit.value = options[s.selected + 1] if s.selected is not None else "none"
         if self.pose_all.value != s.pose_all:
             self.pose_all.value = s.pose_all

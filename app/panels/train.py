@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from app.model_runner import ModelUnavailable
-from app.panels.base import Panel
+from app.panels.base import Panel, set_options
 
 FIGURES = (("box_recall", "box recall"), ("kp_mAP50_tight", "keypoint mAP50 (tight)"),
            ("orientation_accuracy", "front/back right"), ("roll_median_deg", "roll median °"),
@@ -91,7 +91,7 @@ class TrainPanel(Panel):
         s.app.broadcast("on_model")
 
     def on_model(self) -> None:
-        self.init.options = tuple(self._inits())
+        set_options(self.init, self._inits())
 
     def on_training(self) -> None:
         st = self.s.app.training.state

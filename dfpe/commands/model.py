@@ -25,6 +25,10 @@ INFER_PRECISION_HELP = (
     "auto: bf16 where the CPU or GPU computes it natively, else fp32; fp32; or bf16: both networks under bfloat16 "
     "autocast (1.3-1.5x faster here, within 0.002 tight mAP; BENCHMARKS.md)."
 )
+MIRROR_HELP = (
+    "Read front/back from the image and its mirror image, averaged (DFPE weights; --no-mirror: one "
+    "reading, about 1.5× faster on the CPU; README \"Front/back from the photo and its mirror image\")."
+)
 CONDITION_HELP = (
     "Smooth a noisy image before the model reads it (DFPE weights; the image itself is never changed; "
     "BENCHMARKS.md \"robustness\")."
@@ -347,6 +351,7 @@ def predict(
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
     condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
+    mirror: Annotated[bool, typer.Option(help=MIRROR_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
     commit_every: Annotated[int, typer.Option(help="With --into: images per write transaction (each a few ms; annotators' saves go in between).")] = 64,
     redo: Annotated[bool, typer.Option(help="With --into: predict again the images that already have proposals from this model.")] = False,
@@ -375,7 +380,7 @@ def predict(
             _fail(str(exc))
     try:
         loaded = load(model, project, size=size, device=device, score_threshold=conf, refine=refine, condition=condition,
-                      precision=_inference_precision(precision))
+                      mirror=mirror, precision=_inference_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     predictor = loaded.detector
@@ -523,6 +528,7 @@ def evaluate(
     device: Annotated[str | None, typer.Option()] = None,
     refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
     condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
+    mirror: Annotated[bool, typer.Option(help=MIRROR_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
 ) -> None:
     """P, R, mAP50, mAP50-95 for boxes (B) and keypoints (P), keypoint errors, orientation, roll/yaw errors."""
@@ -540,7 +546,7 @@ def evaluate(
 
             project = Project.open(data)
         predictor = load(model, project, size=size, device=device, score_threshold=0.001, refine=refine, condition=condition,
-                         precision=_inference_precision(precision)).detector
+                         mirror=mirror, precision=_inference_precision(precision)).detector
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]

@@ -48,6 +48,14 @@ LEVEL_RATIO = 2.0
 #: renders (seed 7, 120 images) the trained band itself did best: tight keypoint mAP50 0.79
 #: at 1.0 against 0.75 at 1.4; levels √2 apart (slack 0.8) gave 0.80 for 1.5× the time.
 BAND_SLACK = 1.0
+#: Front/back is read from the image and from its mirror image, as test-time augmentation
+#: (a mirror leaves which pole is nearer the camera unchanged); only the orientation map is
+#: averaged: the near-pole maps with it did worse (orientation 0.895 against 0.907). Chosen
+#: on the model loop's diagnostic seed (fine-tuned `default`, 60 held-out v1 renders of seed
+#: 20261822): orientation 0.889 → 0.907, yaw p95 50.9° → 32.9°, tight keypoint mAP50 0.764 →
+#: 0.765; on 120 v2 renders (seed 20261901) with `default`: orientation 0.888 → 0.899, yaw
+#: p95 38.9° → 37.2°, tight keypoint mAP50 0.625 → 0.623. It costs a second detector pass.
+FLIP_ORIENTATION = True
 
 
 class Predictor:
@@ -68,6 +76,7 @@ class Predictor:
         precision: InferencePrecision = "auto",
         suppress: SuppressSettings | None = SuppressSettings(),
         condition: ConditionSettings | None = ConditionSettings(),
+        flip_orientation: bool = FLIP_ORIENTATION,
     ) -> None:
         """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
         ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32);
@@ -75,7 +84,9 @@ class Predictor:
         ``suppress``: how boxes inside boxes are rescored and dropped (:mod:`suppress`;
         None: every box NMS kept is returned with its own score).
         ``condition``: when a noisy image is smoothed (a flat one stretched) before both stages
-        look (:mod:`condition`; None: images are read as they are)."""
+        look (:mod:`condition`; None: images are read as they are).
+        ``flip_orientation``: front/back read from the image and its mirror image, averaged
+        (:data:`FLIP_ORIENTATION`)."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -109,6 +120,8 @@ class Predictor:
         self.suppress = suppress
         #: Contrast and noise conditioning of the input, or None (off).
         self.condition = condition
+        #: Whether the orientation map is averaged with the mirror image's.
+        self.flip_orientation = flip_orientation
 
     def levels(self, shape: tuple[int, int]) -> list[tuple[float, float, float]]:
         """(scale, smallest, largest diagonal kept there) per pyramid level of an image."""
@@ -136,9 +149,7 @@ class Predictor:
             c = np.full((ph, pw, 3), 114, np.uint8)
             c[: img.shape[0], : img.shape[1]] = img
             canvases.append(c)
-        with autocast(self.precision, self.device):
-            out = self.model(to_tensor(canvases).to(self.device))
-        out = {k: v.float().cpu() for k, v in out.items()}
+        out = self.head_maps(to_tensor(canvases).to(self.device))
         return decode_batch(
             out,
             self.model.config.stride,
@@ -147,6 +158,20 @@ class Predictor:
             scales=[b[1] for b in boxed],
             sizes=[im.shape[:2] for im in images],
         )
+
+    @torch.no_grad()
+    def head_maps(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The detector's raw maps (float32, on the CPU) for a batch of letterboxed canvases."""
+        with autocast(self.precision, self.device):
+            if self.flip_orientation:  # one batch: the canvases and their mirror images
+                both = self.model(torch.cat([x, x.flip(-1)]))
+                out = {k: v[: len(x)] for k, v in both.items()}
+                # A mirror keeps which pole is nearer the camera; the canvas is a multiple of
+                # the stride wide, so the flipped map's cells fall back onto the same centres.
+                out["orient"] = (out["orient"] + both["orient"][len(x) :].flip(-1)) / 2
+            else:
+                out = self.model(x)
+        return {k: v.float().cpu() for k, v in out.items()}
 
     @torch.no_grad()
     def predict(self, images: Sequence[NDArray[np.uint8]]) -> list[Detections]:

@@ -45,6 +45,13 @@ class RefineSettings:
     #: tight keypoint mAP50 0.578 → 0.632; default-v1 on 80 v1 renders (seed 20261903):
     #: 0.915 either way.
     mirror_hidden: bool = True
+    #: Both poles called hidden: each is moved halfway to the other mirrored about the body
+    #: box's centre, so that the pair keeps the spheroid's symmetry. The refiner guesses both
+    #: from the outline and its two guesses drift apart. Chosen on the model loop's diagnostic
+    #: seed (50 labelled v1 renders of seed 20261821, fine-tuned `default`, its held-out seed
+    #: + 1): tight keypoint mAP50 0.764 → 0.779, the fruits with both poles hidden being 14 %
+    #: of those matched; on 120 v2 renders (seed 20261901) with `default`: 0.625 either way.
+    symmetric_unseen: bool = True
 
 
 def _mirror_x(p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -141,19 +148,25 @@ def refine(model: PoleRefiner, image: NDArray[np.uint8], det: Detections, settin
         res.pose_scores[sel] = det.scores[sel] * np.clip(conf.mean(1), 1e-6, 1.0) ** st.rescore
     if st.mirror_hidden:
         body = res.body_boxes[sel] if "body" in out else res.boxes[sel]
-        res.kps[sel] = mirror_hidden(res.kps[sel], body, det.kp_visible[sel] >= 0.5)
+        res.kps[sel] = mirror_hidden(res.kps[sel], body, det.kp_visible[sel] >= 0.5, st.symmetric_unseen)
     res = clip_to_image(res, image.shape[:2])
     if "body" not in out:  # no body head: the geometry gets the (refined) box, as before
         res.body_boxes = res.boxes.copy()
     return res
 
 
-def mirror_hidden(kps: NDArray[np.float64], body: NDArray[np.float64], visible: NDArray[np.bool_]) -> NDArray[np.float64]:
+def mirror_hidden(kps: NDArray[np.float64], body: NDArray[np.float64], visible: NDArray[np.bool_],
+                  symmetric_unseen: bool = False) -> NDArray[np.float64]:
     """``kps`` (N×2×2, stem and navel) with each pole that is hidden while the other is
-    visible moved to the visible one mirrored about the centre of ``body`` (N×4)."""
+    visible moved to the visible one mirrored about the centre of ``body`` (N×4);
+    ``symmetric_unseen``: a pair with both poles hidden made symmetric about that centre
+    (each pole the mean of itself and the other's mirror image)."""
     centre = np.stack([(body[:, 0] + body[:, 2]) / 2, (body[:, 1] + body[:, 3]) / 2], axis=1)
     out = kps.copy()
     for hidden, seen in ((1, 0), (0, 1)):
         sel = visible[:, seen] & ~visible[:, hidden]
         out[sel, hidden] = 2 * centre[sel] - kps[sel, seen]
+    if symmetric_unseen:
+        sel = ~visible.any(axis=1)
+        out[sel] = (kps[sel] + 2 * centre[sel, None] - kps[sel, ::-1]) / 2
     return out

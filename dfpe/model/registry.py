@@ -104,16 +104,18 @@ def open_detector(
     refine: bool = True,
     precision: str = "auto",
     condition: bool = True,
+    mirror: bool = True,
 ) -> Detector:
-    """The backend for a resolved reference. ``refine``, ``precision`` and ``condition`` (noisy
-    images smoothed first) apply to DFPE weights; a YOLO model runs
-    as Ultralytics runs it (float32)."""
+    """The backend for a resolved reference. ``refine``, ``precision``, ``condition`` (noisy
+    images smoothed first) and ``mirror`` (front/back also read from the mirror image) apply to
+    DFPE weights; a YOLO model runs as Ultralytics runs it (float32)."""
     if ref.kind == "dfpe":
         from .condition import ConditionSettings
         from .predict import Predictor
 
         return Predictor(ref.path, size=size, device=device, score_threshold=score_threshold, refine=refine,
-                         precision=precision, condition=ConditionSettings() if condition else None)  # type: ignore[arg-type]
+                         precision=precision, condition=ConditionSettings() if condition else None,  # type: ignore[arg-type]
+                         flip_orientation=mirror)
     from .yolo import YoloPose
 
     return YoloPose(ref.path, device=device, score_threshold=score_threshold, size=size)

@@ -53,9 +53,11 @@ class BlindOutcome:
     already_compared: bool = False
 
 
-def annotators_in_order(project: Project, image_id: int) -> list[str]:
-    """Human annotators of the image with a current head, first labeller first."""
-    heads = project.heads(image_id)
+def annotators_in_order(project: Project, image_id: int, heads: dict[str, Any] | None = None) -> list[str]:
+    """Human annotators of the image with a current head, first labeller first. ``heads``:
+    the image's :meth:`~dfpe.store.Project.heads` when the caller has just read them."""
+    if heads is None:
+        heads = project.heads(image_id)
     first = rq.first_revision_ids(project, image_id)
     humans = [a for a in heads if a != CONSENSUS]
     return sorted(humans, key=lambda a: first.get(a, heads[a].id))
