@@ -196,14 +196,18 @@ def test_train_refiner_then_eval_with_and_without_it(setup: tuple[Path, Path], t
         res = runner.invoke(app, ["eval", str(out / "model.pt"), str(synth), "--json", flag])
         assert res.exit_code == 0, res.output
         reports[flag] = json.loads(res.stdout)
-    # The refiner moves poles and boxes, never the detections themselves or their orientation.
-    assert reports["--refine"]["matched"]["detections"] == reports["--no-refine"]["matched"]["detections"]
+    assert reports["--refine"]["refined"] is True and reports["--no-refine"]["refined"] is False
+    assert reports["--refine"]["fruits"] == reports["--no-refine"]["fruits"] > 0
     from dfpe.imageio import read_image
     from dfpe.model.predict import Predictor
 
+    # The refiner moves poles and boxes, never the detections themselves or their orientation
+    # (the boxes-inside-boxes suppression after it may then drop a different few: off here).
     img = read_image(sorted((synth / "images").iterdir())[0])
-    with_it, alone = (Predictor(out / "model.pt", refine=r, device="cpu").predict([img])[0] for r in (True, False))
-    assert len(with_it) == len(alone) > 0 and not (with_it.kps == alone.kps).all()
+    with_it, alone = (Predictor(out / "model.pt", refine=r, device="cpu", suppress=None).predict([img])[0]
+                      for r in (True, False))
+    assert len(with_it) == len(alone) > 0 and (with_it.back == alone.back).all()
+    assert not (with_it.kps == alone.kps).all()
     res = runner.invoke(app, ["model-info", str(out / "model.pt"), "--json", "--runs", "1", "--size", "256"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["refiner"]["params"] > 0

@@ -556,11 +556,14 @@ def evaluate(
     report["model"] = model
     report["data"] = str(data)
     report["precision"] = predictor.precision
+    #: Whether the pole refiner ran (the weights have one and --refine): reports compare apart.
+    report["refined"] = getattr(predictor, "refiner", None) is not None
     if as_json:
         json.dump(report, sys.stdout, indent=1, default=float)
         sys.stdout.write("\n")
     else:
-        print(f"precision: {predictor.precision} (--precision {precision})")
+        print(f"precision: {predictor.precision} (--precision {precision}); "
+              f"pole refiner: {'used' if report['refined'] else 'not used'}")
         print(format_report(report))
 
 
