@@ -22,6 +22,7 @@ from dfpe.errors import ConflictError, DfpeError, ImageError
 from dfpe.geometry import PoseResult, pose_of_fruits
 from dfpe.schema import Fruit
 from dfpe.store.models import QC_ABOVE
+from dfpe.store.snapshot import ImageSnapshot
 
 from . import actions, edits, framing, goto
 from .image_list import QC_FILTER, image_list
@@ -59,6 +60,8 @@ class Session:
         self.filter = "all"
         self.image: Any = None  # dfpe.store.ImageRow
         self._shows = 0
+        #: The shown image's store state while a switch to it is being drawn (see image_snapshot).
+        self._snapshot: ImageSnapshot | None = None
         self.image_error: str | None = None
         self.index: int | None = None
         self.count = 0
@@ -310,10 +313,14 @@ class Session:
             log.warning("client %s: %s", self.client.client_id, self.image_error)
             self.overlay.clear_image()
             self._fit_view(row.width, row.height)
-        self._load_head()
-        self._load_proposals()
-        self.refresh_fruits(redraw_panels=False)
-        self.emit("on_image")
+        self._snapshot = self.project.image_snapshot(row.id)  # one read that the panels share
+        try:
+            self._load_head()
+            self._load_proposals()
+            self.refresh_fruits(redraw_panels=False)
+            self.emit("on_image")
+        finally:
+            self._snapshot = None
         self.timings.setdefault("show", []).append(time.perf_counter() - t0)
         t1 = time.perf_counter()
         if self.overlay.finish_image():  # a preview's full texture, after everything the switch shows
@@ -495,7 +502,8 @@ class Session:
         if self.image is None or not self.annotator:
             self.fruits, self.head_id = [], None
             return
-        rev = self.project.head(self.image.id, self.annotator)
+        snap = self._snapshot
+        rev = snap.head(self.annotator) if snap is not None else self.project.head(self.image.id, self.annotator)
         self.fruits = list(rev.fruits) if rev is not None else []
         self.head_id = rev.id if rev is not None else None
         if self.selected is not None and self.selected >= len(self.fruits):
@@ -505,9 +513,19 @@ class Session:
         self.proposals = []
         if self.image is None:
             return
-        props = self.project.proposals(self.image.id)
+        snap = self._snapshot
+        props = snap.proposals if snap is not None else self.project.proposals(self.image.id)
         if props:  # the newest set, whichever model made it
             self.proposals = list(max(props, key=lambda p: p.id).fruits)
+
+    def image_snapshot(self) -> ImageSnapshot:
+        """The shown image's heads, proposals and notes: read once per image switch and shared
+        by every panel drawing it (one round trip on PostgreSQL), read afresh at any other time
+        (after an edit, a note, a review step)."""
+        snap = self._snapshot
+        if snap is not None and snap.image_id == self.image.id:
+            return snap
+        return self.project.image_snapshot(self.image.id)
 
     def settings(self) -> Any:
         return self.app.settings()

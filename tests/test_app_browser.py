@@ -604,3 +604,36 @@ def test_same_name_in_two_windows_conflict_reloads_instead_of_overwriting(env):
     assert b.fruits == rev.fruits  # B reloaded the latest version and said so
     page_a.context.close()
     page_b.context.close()
+
+
+def test_an_image_switch_reads_the_image_once_for_every_panel(env):
+    """Heads, first labellers, proposals and notes are read in one snapshot that the session
+    and the panels share (one round trip on PostgreSQL); nothing of the image is read again."""
+    from app.image_actions import hold_before_leaving
+
+    s = env["s1"]
+    project = env["app"].app.project
+    s.run(lambda: (s.set_filter("all") if s.filter != "all" else None, s.show(project.neighbour(None, 1))))
+    assert s.worker.idle(20)
+    statements: list[str] = []
+    s.run(lambda: s.project.db.conn.set_trace_callback(statements.append))  # the worker's own connection
+    try:
+        for _ in range(3):
+            before = s.image.id
+            s.run(lambda: hold_before_leaving(s))  # an earlier test's box-only fruit: said once, then it goes on
+            assert s.worker.idle(20)
+            statements.clear()
+            s.run(lambda: s.step(1))
+            assert s.worker.idle(20)
+            assert s.image.id != before, "the switch did not happen"
+            text = [" ".join(q.split()) for q in statements]
+            assert "BEGIN" in text, text
+            begin, commit = text.index("BEGIN"), text.index("COMMIT")
+            assert commit - begin - 1 == 6, text[begin:commit]
+            again = [q for q in text[:begin] + text[commit + 1:]
+                     if any(t in q for t in ("FROM heads", "FROM proposals", "FROM image_notes", "FROM image_flags"))]
+            assert again == [], again
+            assert len(text) <= 16, text  # the walk (next, position, count, the one after), the account, the snapshot
+    finally:
+        s.run(lambda: s.project.db.conn.set_trace_callback(None))
+        s.worker.idle()

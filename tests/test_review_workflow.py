@@ -284,7 +284,7 @@ def test_a_party_cannot_settle_its_own_dispute_when_reviewers_are_accounts(proje
     assert project.dispute_count("open") == 0
 
 
-def test_annotators_in_order_first_labeller_first_with_or_without_the_heads_read(project: Project) -> None:
+def test_annotators_in_order_first_labeller_first_with_or_without_a_snapshot(project: Project) -> None:
     from dfpe.review.workflow import annotators_in_order
 
     img = _ids(project)[0]
@@ -292,4 +292,6 @@ def test_annotators_in_order_first_labeller_first_with_or_without_the_heads_read
         project.save(img, who, _scene(), base_revision_id=None)
     project.save(img, "zed", _scene()[:2], base_revision_id=project.head(img, "zed").id)  # a later head
     assert annotators_in_order(project, img) == ["zed", "amy"]
-    assert annotators_in_order(project, img, project.heads(img)) == ["zed", "amy"]
+    assert annotators_in_order(project, img, project.image_snapshot(img)) == ["zed", "amy"]
+    other = project.image_snapshot(_ids(project)[1])  # another image's snapshot is not used for this one
+    assert annotators_in_order(project, img, other) == ["zed", "amy"]

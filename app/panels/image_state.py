@@ -46,14 +46,14 @@ class ImageStatePanel(Panel):
             self.clear.visible = False
             self.on_fruits()
             return
-        p, img = s.project, s.image.id
+        img, snap = s.image.id, s.image_snapshot()
         lines = []
         me = ia.author(s)
         hide = ia.blind(s, img)  # a blind pass sees only its own notes
-        empty_by = [a for a in p.no_fruit_annotators(img) if not hide or a == s.annotator]
+        empty_by = [a for a in snap.no_fruit if not hide or a == s.annotator]
         if empty_by:
             lines.append("✓ **done, no fruit** — " + ", ".join(html.escape(a) for a in empty_by))
-        flags = [f for f in p.image_flags(img) if not hide or f.author == me or f.owner == s.annotator]
+        flags = [f for f in snap.flags if not hide or f.author == me or f.owner == s.annotator]
         for f in flags:
             if f.kind == "flag":
                 lines.append(f"⚑ **flagged** by {html.escape(f.author)}: {html.escape(f.reason)}")
@@ -61,7 +61,7 @@ class ImageStatePanel(Panel):
                 lines.append(f"↷ **skipped** by {html.escape(f.owner)}: {html.escape(f.reason)}")
         self.state.content = "  \n".join(lines) if lines else "_No notes on this image._"
         self.clear.visible = any(f.kind == "flag" or f.owner == s.annotator for f in flags)
-        notes = [n for n in p.image_notes(img, "comment") if not hide or n.author == me][-SHOWN_COMMENTS:]
+        notes = [n for n in snap.comments if not hide or n.author == me][-SHOWN_COMMENTS:]
         if hide:
             lines.append("_Others' notes are hidden until your blind pass is submitted._")
             self.state.content = "  \n".join(lines)

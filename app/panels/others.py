@@ -45,8 +45,9 @@ class OthersPanel(Panel):
             self.text.content = ""
             self.view_b.visible = self.cross_b.visible = False
             return
-        heads = s.project.heads(s.image.id)
-        order = annotators_in_order(s.project, s.image.id, heads)  # one read of the heads per switch
+        snap = s.image_snapshot()
+        heads = snap.heads
+        order = annotators_in_order(s.project, s.image.id, snap)
         self.others = [(a, heads[a].n_fruits) for a in order if a != s.annotator]
         if self.others and _blind_here(s):
             n = len(self.others)

@@ -107,11 +107,12 @@ class ReviewPanel(Panel):
         if s.image is None:
             self.info.content = "_No image._"
             return
-        others = [a for a in annotators_in_order(s.project, s.image.id) if a not in (s.annotator, CONSENSUS)]
+        snap = s.image_snapshot()
+        others = [a for a in annotators_in_order(s.project, s.image.id, snap) if a not in (s.annotator, CONSENSUS)]
         if self.mode == "blind":
             clear(s, ROOT)
             self.blind_images.add(s.image.id)
-            mine = s.project.head(s.image.id, s.annotator) if s.annotator else None
+            mine = snap.head(s.annotator)
             self.info.content = (
                 "**Blind second pass.** You see only your own labels"
                 + (f"; {len(others)} other annotator(s) labelled this image (hidden)." if others else

@@ -18,7 +18,7 @@ import numpy as np
 
 from dfpe.metrics import iou_matrix
 from dfpe.schema import Fruit, Provenance
-from dfpe.store import CONSENSUS, Dispute, Project, Revision, Verdict
+from dfpe.store import CONSENSUS, Dispute, ImageSnapshot, Project, Revision, Verdict
 from dfpe.store import review_queries as rq
 
 from .causes import Cause, cause_names, primary_cause, priorities
@@ -53,12 +53,13 @@ class BlindOutcome:
     already_compared: bool = False
 
 
-def annotators_in_order(project: Project, image_id: int, heads: dict[str, Any] | None = None) -> list[str]:
-    """Human annotators of the image with a current head, first labeller first. ``heads``:
-    the image's :meth:`~dfpe.store.Project.heads` when the caller has just read them."""
-    if heads is None:
-        heads = project.heads(image_id)
-    first = rq.first_revision_ids(project, image_id)
+def annotators_in_order(project: Project, image_id: int, snapshot: ImageSnapshot | None = None) -> list[str]:
+    """Human annotators of the image with a current head, first labeller first. ``snapshot``:
+    the image's :meth:`~dfpe.store.Project.image_snapshot` when the caller holds one."""
+    if snapshot is not None and snapshot.image_id == int(image_id):
+        heads, first = snapshot.heads, snapshot.first_revision_ids
+    else:
+        heads, first = project.heads(image_id), rq.first_revision_ids(project, image_id)
     humans = [a for a in heads if a != CONSENSUS]
     return sorted(humans, key=lambda a: first.get(a, heads[a].id))
 

@@ -15,9 +15,11 @@ from dfpe.store.models import CONSENSUS, STATES, Dispute, ImageRow, ImageScore, 
 from dfpe.store.modelstore import ModelNameError
 from dfpe.store.project import Project, db_path_of
 from dfpe.store.revisions import AnnotationError
+from dfpe.store.snapshot import ImageSnapshot
 
 __all__ = [
     "Project", "ImageRow", "Revision", "Proposal", "Verdict", "Dispute", "ConflictError", "NotFoundError",
     "StoreError", "AddSummary", "IntegrityReport", "NewImage", "ImportReport", "ExportReport", "ExportItem",
     "FILTERS", "STATES", "CONSENSUS", "db_path_of", "AnnotationError", "ModelRow", "ImageScore", "ModelNameError",
+    "ImageSnapshot",
 ]

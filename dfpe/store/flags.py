@@ -34,6 +34,21 @@ MAX_TEXT = 2000
 _NOTE_COLS = "id, image_id, kind, author, owner, created_at, text, revision_id"
 
 
+def _notes_sql(of_kind: bool) -> str:
+    return f"SELECT {_NOTE_COLS} FROM image_notes WHERE image_id = ?{' AND kind = ?' if of_kind else ''} ORDER BY id"
+
+
+# One image's notes (``?``: the image id), shared with :mod:`dfpe.store.snapshot`.
+#: Annotators whose head on the image is a "done, no fruit" revision.
+NO_FRUIT_HEADS = ("SELECT DISTINCT h.annotator FROM heads h JOIN image_notes n ON n.revision_id = h.revision_id "
+                  "WHERE h.image_id = ? AND n.kind = 'no_fruit' ORDER BY h.annotator")
+#: The flag and skips in force, rows of :class:`ImageFlag`.
+FLAGS_IN_FORCE = ("SELECT f.image_id, f.kind, f.owner, n.text, n.author, n.created_at FROM image_flags f "
+                  "JOIN image_notes n ON n.id = f.note_id WHERE f.image_id = ? ORDER BY f.kind, f.owner")
+#: The comments, oldest first, rows of :class:`ImageNote`.
+COMMENTS = f"SELECT {_NOTE_COLS} FROM image_notes WHERE image_id = ? AND kind = 'comment' ORDER BY id"
+
+
 @dataclass(frozen=True)
 class ImageNote:
     """One entry of an image's note history (oldest first)."""
@@ -105,11 +120,7 @@ class FlagsMixin(StoreBase):
 
     def no_fruit_annotators(self, image_id: int) -> list[str]:
         """Annotators whose current head on the image is a "done, no fruit" revision."""
-        rows = self.db.conn.execute(
-            "SELECT DISTINCT h.annotator FROM heads h JOIN image_notes n ON n.revision_id = h.revision_id "
-            "WHERE h.image_id = ? AND n.kind = 'no_fruit' ORDER BY h.annotator",
-            (int(image_id),),
-        ).fetchall()
+        rows = self.db.conn.execute(NO_FRUIT_HEADS, (int(image_id),)).fetchall()
         return [r[0] for r in rows]
 
     def is_no_fruit(self, image_id: int, annotator: str) -> bool:
@@ -169,12 +180,7 @@ class FlagsMixin(StoreBase):
 
     def image_flags(self, image_id: int) -> list[ImageFlag]:
         """The flag and skips in force on the image."""
-        rows = self.db.conn.execute(
-            "SELECT f.image_id, f.kind, f.owner, n.text, n.author, n.created_at FROM image_flags f "
-            "JOIN image_notes n ON n.id = f.note_id WHERE f.image_id = ? ORDER BY f.kind, f.owner",
-            (int(image_id),),
-        ).fetchall()
-        return [ImageFlag(*r) for r in rows]
+        return [ImageFlag(*r) for r in self.db.conn.execute(FLAGS_IN_FORCE, (int(image_id),)).fetchall()]
 
     # -- comments ----------------------------------------------------------------------
     def add_comment(self, image_id: int, author: str, text: str) -> ImageNote:
@@ -197,11 +203,10 @@ class FlagsMixin(StoreBase):
         """The image's note history (or one kind of it), oldest first."""
         if kind is not None and kind not in NOTE_KINDS:
             raise DfpeError(f"note kind {kind!r} is not one of {', '.join(NOTE_KINDS)}")
-        sql = f"SELECT {_NOTE_COLS} FROM image_notes WHERE image_id = ?"
-        args: list[Any] = [int(image_id)]
+        sql, args = _notes_sql(kind is not None), [int(image_id)]
         if kind is not None:
-            sql, args = sql + " AND kind = ?", [*args, kind]
-        return [ImageNote(*r) for r in self.db.conn.execute(sql + " ORDER BY id", args).fetchall()]
+            args.append(kind)
+        return [ImageNote(*r) for r in self.db.conn.execute(sql, args).fetchall()]
 
     # -- counts and the labeller's next image ------------------------------------------
     def flag_counts(self) -> dict[str, int]:

@@ -31,6 +31,7 @@ from dfpe.store.modelstore import ModelsMixin
 from dfpe.store.proposals import ProposalsMixin
 from dfpe.store.review import ReviewMixin
 from dfpe.store.revisions import RevisionsMixin
+from dfpe.store.snapshot import SnapshotMixin
 from dfpe.store.state import refresh_all_states, second_pass_selected
 from dfpe.store.users import UsersMixin
 
@@ -86,7 +87,7 @@ def db_path_of(root: Path) -> Path:
 
 
 class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportExportMixin, ModelsMixin, UsersMixin,
-              FlagsMixin, ListingMixin, BulkMixin, StoreBase):
+              FlagsMixin, ListingMixin, BulkMixin, SnapshotMixin, StoreBase):
     """An open project. Use :meth:`open` or :meth:`init`; close with :meth:`close` or ``with``."""
 
     def __init__(self, root: Path, db: Database) -> None:

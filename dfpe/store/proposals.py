@@ -19,6 +19,15 @@ if TYPE_CHECKING:
 _COLS = "id, image_id, model_name, created_at, payload"
 
 
+def _newest_sets(extra: str = "") -> str:
+    return (f"SELECT {_COLS} FROM proposals WHERE id IN (SELECT max(id) FROM proposals WHERE image_id = ?{extra} "
+            "GROUP BY model_name) ORDER BY model_name")
+
+
+#: The newest proposal set of each model for one image (``?``: the image id).
+NEWEST_PROPOSALS = _newest_sets()
+
+
 class ProposalsMixin(StoreBase):
     def put_proposals(self, image_id: int, model_name: str, fruits: Sequence[Fruit | dict]) -> Proposal:
         """Store a model's predictions for an image (an empty list clears them)."""
@@ -56,11 +65,7 @@ class ProposalsMixin(StoreBase):
         if model_name is not None:
             extra = " AND model_name = ?"
             args.append(model_name)
-        rows = self.db.conn.execute(
-            f"SELECT {_COLS} FROM proposals WHERE id IN (SELECT max(id) FROM proposals WHERE image_id = ?{extra} "
-            "GROUP BY model_name) ORDER BY model_name",
-            args,
-        ).fetchall()
+        rows = self.db.conn.execute(_newest_sets(extra), args).fetchall()
         return [Proposal(*r) for r in rows]
 
     def images_with_proposals(self, model_name: str | None = None) -> int:

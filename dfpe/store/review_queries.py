@@ -16,6 +16,7 @@ from typing import Any
 from dfpe.store.base import audit
 from dfpe.store.models import CONSENSUS
 from dfpe.store.project import Project
+from dfpe.store.revisions import FIRST_REVISIONS
 from dfpe.store.state import COMPARE_ACTION  # the store's state rule watches for this action
 
 
@@ -140,9 +141,7 @@ def image_ids_to_compare(project: Project) -> list[int]:
 
 def first_revision_ids(project: Project, image_id: int) -> dict[str, int]:
     """Each human annotator's first revision id on the image (who labelled it first)."""
-    return dict(project.db.conn.execute(
-        f"SELECT annotator, min(id) FROM revisions WHERE image_id = ? AND annotator != '{CONSENSUS}' "
-        "GROUP BY annotator", (int(image_id),)).fetchall())
+    return dict(project.db.conn.execute(FIRST_REVISIONS, (int(image_id),)).fetchall())
 
 
 def compared_revision_pairs(project: Project) -> set[tuple[int, int]]:

@@ -64,12 +64,7 @@ class RevisionsMixin(StoreBase):
 
     def heads(self, image_id: int) -> dict[str, Revision]:
         """Every annotator's current revision for the image (consensus included)."""
-        rows = self.db.conn.execute(
-            f"SELECT {_prefixed('r')} FROM heads h JOIN revisions r ON r.id = h.revision_id "
-            "WHERE h.image_id = ? ORDER BY h.annotator",
-            (int(image_id),),
-        ).fetchall()
-        return {r[2]: Revision(*r) for r in rows}
+        return heads_of(self.db.conn.execute(HEADS_OF_IMAGE, (int(image_id),)).fetchall())
 
     def revision(self, revision_id: int) -> Revision:
         row = self.db.conn.execute(f"SELECT {REVISION_COLS} FROM revisions WHERE id = ?", (int(revision_id),)).fetchone()
@@ -188,6 +183,20 @@ _HEAD_ID = "SELECT (SELECT revision_id FROM heads WHERE image_id = ? AND annotat
 
 def _prefixed(alias: str) -> str:
     return ", ".join(f"{alias}.{c.strip()}" for c in REVISION_COLS.split(","))
+
+
+#: Every annotator's head revision on one image (``?``: the image id); rows for :func:`heads_of`.
+HEADS_OF_IMAGE = (f"SELECT {_prefixed('r')} FROM heads h JOIN revisions r ON r.id = h.revision_id "
+                  "WHERE h.image_id = ? ORDER BY h.annotator")
+
+
+#: (annotator, first revision id) of each human on one image (``?``: the image id): who labelled it first.
+FIRST_REVISIONS = (f"SELECT annotator, min(id) FROM revisions WHERE image_id = ? AND annotator != '{CONSENSUS}' "
+                   "GROUP BY annotator")
+
+
+def heads_of(rows: Sequence[tuple]) -> dict[str, Revision]:
+    return {r[2]: Revision(*r) for r in rows}
 
 
 def _fetch(conn: sqlite3.Connection, revision_id: int | None) -> tuple | None:
