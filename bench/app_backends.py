@@ -1,7 +1,7 @@
 """What a labeller feels of the store's backend: the app on a SQLite project and on a
 PostgreSQL one, side by side in one run, in the same browser.
 
-Run: python -m bench.app_backends [--reps 30] [--fruits 6] [--dsn postgresql://…] [--no-report]
+Run: python -m bench.app_backends [--reps 30] [--fruits 6] [--runs 1] [--dsn postgresql://…] [--no-report]
 
 Two ``dfpe annotate`` apps in this process, one per backend, on the same 1920×1080 JPEGs with
 ``--fruits`` labelled fruits each; one headless chromium with a tab on each, the one not being
@@ -114,9 +114,24 @@ def bench(reps: int, fruits: int, dsn: str | None) -> dict[str, Any]:
                     app.stop()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"first_ms": {n: _stats(v) for n, v in first.items()}, "server_ms": {n: _stats(v) for n, v in server.items()},
-            "save_ms": {n: _stats(v) for n, v in save.items()}, "reps": reps, "fruits": fruits,
-            "load": os.getloadavg(), "dsn_given": dsn is not None}
+    samples = {"first_ms": first, "server_ms": server, "save_ms": save}
+    return {**_summary(samples), "samples": samples, "reps": reps, "fruits": fruits, "load": os.getloadavg(),
+            "dsn_given": dsn is not None}
+
+
+KEYS = ("first_ms", "server_ms", "save_ms")
+
+
+def _summary(samples: dict[str, dict[str, list[float]]]) -> dict[str, Any]:
+    return {k: {n: _stats(v) for n, v in samples[k].items()} for k in KEYS}
+
+
+def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The runs' samples together (the table), each run's own p95 ratios beside (the spread)."""
+    samples = {k: {n: [x for r in runs for x in r["samples"][k][n]] for n in BACKENDS} for k in KEYS}
+    per_run = {k: [r[k]["PostgreSQL"]["p95"] / r[k]["SQLite"]["p95"] for r in runs] for k in KEYS}
+    return {**_summary(samples), "per_run_p95_ratio": per_run, "runs": len(runs), "reps": runs[0]["reps"],
+            "fruits": runs[0]["fruits"], "load": os.getloadavg(), "dsn_given": runs[0]["dsn_given"]}
 
 
 def _markdown(r: dict[str, Any], command: str) -> str:
@@ -131,6 +146,7 @@ def _markdown(r: dict[str, Any], command: str) -> str:
             ("  of which server: store reads, decode, preview, overlay", "server_ms"),
             ("save of an edit (the app's autosave: the store's revision write, server)", "save_ms")]
     n = r["first_ms"]["SQLite"]["n"]
+    runs = r.get("runs", 1)
     lines = [
         "## app on SQLite and on PostgreSQL: what a labeller feels",
         "",
@@ -138,7 +154,7 @@ def _markdown(r: dict[str, Any], command: str) -> str:
         f"1920×1080 JPEGs with {r['fruits']} labelled fruits each; one headless chromium (SwiftShader) with a tab on "
         "each, frozen (Chrome's page lifecycle) while the other is measured; every step presses `D` in one tab then "
         "in the other (the order swaps each step) and saves an edit of the image reached. PostgreSQL: a throwaway cluster on loopback (fsync on, default settings)"
-        + (" (the server given with --dsn)" if r["dsn_given"] else "") + f". Median / p95 ms over {n} steps per backend.",
+        + (" (the server given with --dsn)" if r["dsn_given"] else "") + f". Median / p95 ms over {n} steps per backend" + (f" ({runs} runs of {r['reps']}, one after the other)" if runs > 1 else "") + ".",
         "",
         "| | SQLite | PostgreSQL | PostgreSQL ÷ SQLite (p95) | goal |",
         "| --- | ---: | ---: | ---: | --- |",
@@ -148,12 +164,17 @@ def _markdown(r: dict[str, Any], command: str) -> str:
         goal = f"≤ 2× SQLite: {'met' if b['p95'] <= 2 * a['p95'] else '**not met**'}"
         lines.append(f"| {label} | {cell(a)} | {cell(b)} | {ratio(key)} | {goal} |")
     load = ", ".join(f"{x:.1f}" for x in r["load"])
+    if runs > 1:
+        lines += ["", "Each run's own PostgreSQL ÷ SQLite at p95: " + "; ".join(
+            f"{label.strip()}: " + ", ".join(f"{x:.2f}×" for x in r["per_run_p95_ratio"][key]) for label, key in rows) + "."]
     lines += ["", "The store's own calls, measured alone, are slower on PostgreSQL by far more than 2× (section "
               "\"Store at scale\": one loopback round trip is already more than SQLite's in-process p95); here they "
-              "sit inside what the labeller waits for. The server's share of an image switch is the app's store reads "
-              "(the walk's neighbour, position and count, the head, the others' heads, proposals, the image's notes), "
-              "each its own round trip "
-              "on PostgreSQL. The 150 ms goal of the next image is `bench.app`'s (one tab, its own protocol); two apps "
+              "sit inside what the labeller waits for. The server's share of an image switch is the app's store reads: "
+              "the walk's neighbour, position and count and the image after (for the prefetch), each a round trip on "
+              "PostgreSQL, then one snapshot of the image (`Project.image_snapshot`: every head, who labelled first, "
+              "the proposals, the notes; six statements pipelined, two round trips with its `BEGIN` and `COMMIT`) "
+              "that the session and every panel share. The autosave is two round trips (the image and the head; "
+              "then the writes with the `COMMIT`, fsync on in both stores). The 150 ms goal of the next image is `bench.app`'s (one tab, its own protocol); two apps "
               "and two tabs on the same two cores make every figure here higher. Load average (1, 5, 15 min) at the "
               "end: " + load + "."]
     return "\n".join(lines)
@@ -164,15 +185,17 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--fruits", type=int, default=6)
     ap.add_argument("--dsn", default=None, help="a PostgreSQL server to use (default: a throwaway cluster)")
+    ap.add_argument("--runs", type=int, default=1, help="whole runs one after the other, pooled, each one's ratios shown")
     ap.add_argument("--no-report", action="store_true")
     args = ap.parse_args()
-    r = bench(args.reps, args.fruits, args.dsn)
-    print(json.dumps(r, indent=1))
+    runs = [bench(args.reps, args.fruits, args.dsn) for _ in range(args.runs)]
+    r = pooled(runs) if len(runs) > 1 else runs[0]
+    print(json.dumps({k: v for k, v in r.items() if k != "samples"}, indent=1))
     if not args.no_report:
         from bench.report import update_section
 
         cmd = "python -m bench.app_backends" + (f" --reps {args.reps}" if args.reps != 30 else "") \
-            + (f" --fruits {args.fruits}" if args.fruits != 6 else "")
+            + (f" --fruits {args.fruits}" if args.fruits != 6 else "") + (f" --runs {args.runs}" if args.runs != 1 else "")
         update_section("app_backends", _markdown(r, cmd))
 
 
