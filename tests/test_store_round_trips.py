@@ -4,8 +4,9 @@ A round trip is a wait for the server: a simple ``Query``, a ``Flush`` request, 
 ``Sync`` not sent together with a ``Flush``. The messages the client sends are in the order
 the code sends them, so the count is exact and the same on every run (unlike timings).
 Before: a save was eleven round trips, opening a dispute (one revision named) eight and
-next image four. An annotator's save is now two (BEGIN, the lock and the read of the image and its head;
-then the writes with the COMMIT).
+next image four. An annotator's save was then two (BEGIN, the lock and the read of the image and its
+head; then the writes with the COMMIT); of an image this process has read, it is now one (the writes
+queued behind the server's own check of the head, the size and that something changed).
 """
 
 from __future__ import annotations
@@ -87,14 +88,15 @@ def traced(pg_cluster, monkeypatch, tmp_path: Path) -> Iterator[tuple[Project, T
         fh.close()
 
 
-def test_an_annotators_save_is_two_round_trips(traced) -> None:
+def test_an_annotators_save_is_one_round_trip(traced) -> None:
     p, trace = traced
-    iid = p.page()[0].id
+    iid = p.page()[0].id  # the image read: its size is known to this process
     first = p.save(iid, "alice", [fruit(10)], None)
     revs = [first]
     for k in range(3):  # later saves too (psycopg prepares a statement run five times: same count)
-        assert trace.count(lambda: revs.append(p.save(iid, "alice", [fruit(11 + k)], revs[-1].id))) == 2
-    assert trace.count(lambda: p.save(iid, "alice", [fruit(13)], revs[-1].id)) == 2  # unchanged: nothing written
+        assert trace.count(lambda: revs.append(p.save(iid, "alice", [fruit(11 + k)], revs[-1].id))) == 1
+    # unchanged: the one-trip try writes nothing, then the careful path (two) returns the head
+    assert trace.count(lambda: p.save(iid, "alice", [fruit(13)], revs[-1].id)) == 3
     assert p.save(iid, "alice", [fruit(13)], revs[-1].id) == revs[-1]
     # what the save returned is what the database holds, and the audit and state followed
     assert [p.revision(r.id) for r in revs] == revs

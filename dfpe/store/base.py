@@ -6,6 +6,7 @@ import contextvars
 import json
 import os
 import sqlite3
+from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -95,14 +96,31 @@ def on_postgres(conn: Any) -> bool:
     return getattr(conn, "dialect", "sqlite") == "postgres"
 
 
+#: How many image sizes a project remembers (the most recently read).
+KNOWN_SIZES = 4096
+
+
 class StoreBase:
     """State shared by the mixins that make up :class:`dfpe.store.Project`."""
 
     db: Database
     root: Path
+    #: Image sizes this process has read, by id: a save on PostgreSQL validates against them
+    #: and has the server check they still hold (``revisions._save_guarded``).
+    known_sizes: OrderedDict[int, tuple[int, int]]
+
+    def remember_size(self, image_id: int, width: int, height: int) -> None:
+        sizes = self.known_sizes
+        sizes[image_id] = (width, height)
+        if len(sizes) > KNOWN_SIZES:
+            try:
+                sizes.popitem(last=False)
+            except KeyError:  # another thread emptied it meanwhile
+                pass
 
     def _image_row(self, row: tuple) -> ImageRow:
         id_, path, w, h, sha, grp, state, integrity, second_pass = row
+        self.remember_size(id_, w, h)
         return ImageRow(
             id=id_,
             path=path,

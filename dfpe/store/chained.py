@@ -55,6 +55,14 @@ def insert_audited(
     return lambda: cur.fetchone()[0]
 
 
+#: ``revisions.INSERT_REVISION`` as a SELECT from ``ok`` (one row when the condition holds, else none).
+_INSERT_REVISION_IF = (
+    "INSERT INTO revisions (image_id, annotator, author, created_at, provenance, parent_id, n_fruits, payload, comment) "
+    "SELECT CAST(? AS INTEGER), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS INTEGER), "
+    "CAST(? AS INTEGER), CAST(? AS TEXT), CAST(? AS TEXT) FROM ok"
+)
+
+
 def append_revision_pg(
     conn: Any,
     values: Sequence[Any],
@@ -63,17 +71,30 @@ def append_revision_pg(
     action: str,
     actor: str,
     detail: dict[str, Any],
-) -> Callable[[], int]:
+    condition: tuple[str, Sequence[Any]] | None = None,
+) -> Callable[[], int | None]:
     """PostgreSQL: a revision (``values`` in ``revisions.INSERT_REVISION``'s order), the head
-    moved onto it and its audit entry, in one statement; returns how to read the new id."""
+    moved onto it and its audit entry, in one statement; returns how to read the new id.
+    ``condition`` (SQL and its values): all three only when it holds when the statement runs
+    (the id read is then None), so that the save need not read anything first."""
     from dfpe.store.revisions import INSERT_REVISION
 
     at, who, act, img, _, text, session, peer = audit_row(action, actor=actor, image_id=image_id, detail=detail)
+    if condition is not None:
+        head, extra = f"WITH ok AS (SELECT 1 AS one WHERE {condition[0]}), n AS ({_INSERT_REVISION_IF} RETURNING id), ", \
+            tuple(condition[1])
+    else:
+        head, extra = f"WITH n AS ({INSERT_REVISION} RETURNING id), ", ()
     cur = conn.execute(
-        f"WITH n AS ({INSERT_REVISION} RETURNING id), "
+        head + 
         "h AS (INSERT INTO heads (image_id, annotator, revision_id) SELECT CAST(? AS INTEGER), CAST(? AS TEXT), id FROM n "
         "ON CONFLICT (image_id, annotator) DO UPDATE SET revision_id = excluded.revision_id) "
         f"{AUDIT_INSERT}SELECT CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS INTEGER), id, "
         "CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT) FROM n RETURNING revision_id",
-        (*values, image_id, annotator, at, who, act, img, text, session, peer))
-    return lambda: cur.fetchone()[0]
+        (*extra, *values, image_id, annotator, at, who, act, img, text, session, peer))
+
+    def new_id() -> int | None:
+        row = cur.fetchone()
+        return None if row is None else row[0]
+
+    return new_id

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -93,6 +94,7 @@ class Project(RevisionsMixin, ImagesMixin, ProposalsMixin, ReviewMixin, ImportEx
     def __init__(self, root: Path, db: Database) -> None:
         self.root = Path(root).resolve()
         self.db = db
+        self.known_sizes = OrderedDict()
 
     # -- opening -----------------------------------------------------------------------
     @classmethod

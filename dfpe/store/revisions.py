@@ -131,8 +131,23 @@ class RevisionsMixin(StoreBase):
         prov = getattr(provenance, "value", provenance)
         if prov not in PROVENANCES:
             raise DfpeError(f"provenance = {provenance!r} is not one of {', '.join(PROVENANCES)}")
+        image_id = int(image_id)
+        size = self.known_sizes.get(image_id) if getattr(self.db, "dialect", "sqlite") == "postgres" else None
+        if size is not None:  # PostgreSQL, and this process has read the image: one round trip
+            try:
+                valid = validate_fruits(fruits, *size, annotator)  # before anything is sent
+            except AnnotationError:
+                valid = None  # perhaps on a size that has changed: the careful path reads it
+            if valid is not None:
+                with self.db.write() as conn:
+                    saved = _save_guarded(conn, image_id, annotator, valid, size, base_revision_id, prov, comment,
+                                          author)
+                rev = saved()
+                if rev is not None:
+                    return rev
+                # the head moved, the image changed, or nothing did: the careful path says which
         with self.db.write() as conn:
-            saved = _save_pending(conn, self, int(image_id), annotator, fruits, base_revision_id, prov, comment, author)
+            saved = _save_pending(conn, self, image_id, annotator, fruits, base_revision_id, prov, comment, author)
         return saved()  # after the commit: on PostgreSQL the new id travelled with it
 
     def undo(self, image_id: int, annotator: str, base_revision_id: int | None = _UNSET) -> Revision | None:
@@ -280,6 +295,7 @@ def _save_pending(
     if row is None:
         raise NotFoundError(f"{store.root}: no image with id {image_id}")
     width, height, head = row[0], row[1], None if row[2] is None else Revision(*row[2:])
+    store.remember_size(image_id, width, height)
     valid = validate_fruits(fruits, width, height, annotator)
     head_id = None if head is None else head.id
     _check_base(image_id, annotator, base, head_id)
@@ -293,6 +309,52 @@ def _save_pending(
         refresh(conn, [image_id])
     return lambda: Revision(new_id(), image_id, annotator, stamp, provenance, payload, head_id, comment,
                             author or annotator, len(valid))
+
+
+#: What a save on PostgreSQL takes for granted and the server checks, in the same round trip
+#: as the writes: the head is the caller's base, the image still has the size the fruits were
+#: validated against, and the save changes something (else the careful path says which).
+_SAVE_HOLDS = (
+    "(SELECT revision_id FROM heads WHERE image_id = ? AND annotator = ?) IS NOT DISTINCT FROM CAST(? AS INTEGER) "
+    "AND EXISTS (SELECT 1 FROM images WHERE id = ? AND width = ? AND height = ?) "
+    "AND NOT EXISTS (SELECT 1 FROM revisions WHERE id = CAST(? AS INTEGER) AND payload = ? AND provenance = ? "
+    "AND CAST(? AS TEXT) IS NULL)"
+)
+
+
+def _save_guarded(
+    conn: Any,
+    image_id: int,
+    annotator: str,
+    valid: list[Fruit],
+    size: tuple[int, int],
+    base: int | None,
+    provenance: str,
+    comment: str | None,
+    author: str | None,
+) -> Callable[[], Revision | None]:
+    """PostgreSQL: the save with nothing read first, one round trip with the commit. The
+    revision, the head and the audit entry are written only where :data:`_SAVE_HOLDS` holds
+    when the server runs them; the revision read after the commit is then None (nothing
+    written: the state refresh alone ran, and it recomputes the same state)."""
+    from dfpe.store.chained import append_revision_pg
+
+    base_id = None if base is None else int(base)
+    payload = fruits_to_json(valid)
+    holds = (_SAVE_HOLDS, (image_id, annotator, base_id, image_id, *size, base_id, payload, provenance, comment))
+    stamp = now()
+    who = author or annotator
+    values = (image_id, annotator, who, stamp, provenance, base_id, len(valid), payload, comment)
+    detail = {"annotator": annotator, "parent": base_id, "provenance": provenance, "n_fruits": len(valid)}
+    new_id = append_revision_pg(conn, values, image_id, annotator, "save", who, detail, condition=holds)
+    refresh(conn, [image_id])
+
+    def saved() -> Revision | None:
+        rid = new_id()
+        return None if rid is None else Revision(rid, image_id, annotator, stamp, provenance, payload, base_id,
+                                                 comment, who, len(valid))
+
+    return saved
 
 
 def _unchanged(head_payload: str, head_provenance: str, payload: str, provenance: str, comment: str | None) -> bool:
