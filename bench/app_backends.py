@@ -173,8 +173,8 @@ def _markdown(r: dict[str, Any], command: str) -> str:
               "the walk's neighbour, position and count and the image after (for the prefetch), each a round trip on "
               "PostgreSQL, then one snapshot of the image (`Project.image_snapshot`: every head, who labelled first, "
               "the proposals, the notes; six statements pipelined, two round trips with its `BEGIN` and `COMMIT`) "
-              "that the session and every panel share. The autosave is two round trips (the image and the head; "
-              "then the writes with the `COMMIT`, fsync on in both stores). The 150 ms goal of the next image is `bench.app`'s (one tab, its own protocol); two apps "
+              "that the session and every panel share. The autosave is one round trip (the writes queued behind the "
+              "server's own check of the head and the image's size; fsync on in both stores). The 150 ms goal of the next image is `bench.app`'s (one tab, its own protocol); two apps "
               "and two tabs on the same two cores make every figure here higher. Load average (1, 5, 15 min) at the "
               "end: " + load + "."]
     return "\n".join(lines)
