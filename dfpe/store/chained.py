@@ -86,7 +86,7 @@ def append_revision_pg(
     else:
         head, extra = f"WITH n AS ({INSERT_REVISION} RETURNING id), ", ()
     cur = conn.execute(
-        head + 
+        head +
         "h AS (INSERT INTO heads (image_id, annotator, revision_id) SELECT CAST(? AS INTEGER), CAST(? AS TEXT), id FROM n "
         "ON CONFLICT (image_id, annotator) DO UPDATE SET revision_id = excluded.revision_id) "
         f"{AUDIT_INSERT}SELECT CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS INTEGER), id, "

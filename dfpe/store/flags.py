@@ -17,7 +17,6 @@ Plain SQL that PostgreSQL accepts too (no SQLite-only functions).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 from dfpe.errors import DfpeError
 from dfpe.store.base import IMAGE_COLS, StoreBase, audit, now

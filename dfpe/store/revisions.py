@@ -132,7 +132,7 @@ class RevisionsMixin(StoreBase):
         if prov not in PROVENANCES:
             raise DfpeError(f"provenance = {provenance!r} is not one of {', '.join(PROVENANCES)}")
         image_id = int(image_id)
-        size = self.known_sizes.get(image_id) if getattr(self.db, "dialect", "sqlite") == "postgres" else None
+        size = self.known_sizes.get(image_id) if on_postgres(self.db) else None
         if size is not None:  # PostgreSQL, and this process has read the image: one round trip
             try:
                 valid = validate_fruits(fruits, *size, annotator)  # before anything is sent
