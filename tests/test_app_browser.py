@@ -322,7 +322,11 @@ def test_export_writes_files_inside_exports_only(env, tmp_path):
     for bad, says in ((str(tmp_path / "abs_out"), "not an absolute path"), ("../escape", "'..' is not allowed")):
         panel.out.value = bad
         button.click()
-        page.get_by_text(says).first.wait_for(timeout=20000)
+        try:
+            page.get_by_text(says).first.wait_for(timeout=20000)
+        except Exception as exc:  # say what the page and the server showed instead
+            raise AssertionError(f"no {says!r} after Export with {bad!r} ({type(exc).__name__}); page: "
+                                 f"{page.locator('body').inner_text()[-600:]!r}; worker idle: {s.worker.idle(1)}") from None
         clear_notifications(page)
     assert not (tmp_path / "abs_out").exists() and not (project.root / "escape").exists()
     panel.out.value = "run1"

@@ -16,7 +16,11 @@ Round trips: a transaction runs in psycopg's pipeline mode, so a statement whose
 nobody reads yet costs no wait: ``BEGIN``, the lock and the first SELECT travel together,
 and the writes after the last SELECT travel with the ``COMMIT``. A statement's error is then
 raised when its result is read or at the commit, inside the transaction either way, so the
-transaction still commits whole or not at all. (A save is two round trips, not eleven.)
+transaction still commits whole or not at all. (A save is two round trips, not eleven; one
+when the process has read the image, its writes conditional on the server's own check:
+``revisions._save_guarded``. Conditional rather than failing on purpose: an error inside a
+pipeline can leave psycopg's prepared-statement cache naming a statement the server never
+prepared, and the connection's next use then fails.)
 
 The SQL is the store's own (SQLite's dialect) rewritten by :mod:`dfpe.store.dialect`.
 """
