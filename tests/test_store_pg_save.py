@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import psycopg
 import pytest
 
 from dfpe.errors import ConflictError
@@ -34,6 +33,8 @@ def two(tmp_path: Path, pg_cluster):
 @pytest.fixture()
 def waits(monkeypatch) -> list[int]:
     """Each time a save waited for a result before its commit (psycopg's pipeline sync)."""
+    import psycopg  # here: without it the pg_cluster fixture skips (or, under DFPE_REQUIRE_PG, fails)
+
     out: list[int] = []
     real = psycopg.Pipeline.sync
 
