@@ -637,7 +637,10 @@ def test_an_image_switch_reads_the_image_once_for_every_panel(env):
             again = [q for q in text[:begin] + text[commit + 1:]
                      if any(t in q for t in ("FROM heads", "FROM proposals", "FROM image_notes", "FROM image_flags"))]
             assert again == [], again
-            assert len(text) <= 16, text  # the walk (next, position, count, the one after), the account, the snapshot
+            # besides: the walk (next, position, count, the one after); not counted, the account's check
+            # of each callback and the shared dispute queue's refresh (their number depends on timing)
+            rest = [q for q in text if "FROM users" not in q and "FROM disputes" not in q]
+            assert len(rest) <= 12, rest
     finally:
         s.run(lambda: s.project.db.conn.set_trace_callback(None))
         s.worker.idle()
