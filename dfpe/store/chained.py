@@ -55,12 +55,8 @@ def insert_audited(
     return lambda: cur.fetchone()[0]
 
 
-#: ``revisions.INSERT_REVISION`` as a SELECT from ``ok`` (one row when the condition holds, else none).
-_INSERT_REVISION_IF = (
-    "INSERT INTO revisions (image_id, annotator, author, created_at, provenance, parent_id, n_fruits, payload, comment) "
-    "SELECT CAST(? AS INTEGER), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS TEXT), CAST(? AS INTEGER), "
-    "CAST(? AS INTEGER), CAST(? AS TEXT), CAST(? AS TEXT) FROM ok"
-)
+#: The types of ``revisions.INSERT_REVISION``'s values, in its order (a SELECT's values need casts).
+_REVISION_TYPES = ("INTEGER", "TEXT", "TEXT", "TEXT", "TEXT", "INTEGER", "INTEGER", "TEXT", "TEXT")
 
 
 def append_revision_pg(
@@ -80,8 +76,10 @@ def append_revision_pg(
     from dfpe.store.revisions import INSERT_REVISION
 
     at, who, act, img, _, text, session, peer = audit_row(action, actor=actor, image_id=image_id, detail=detail)
-    if condition is not None:
-        head, extra = f"WITH ok AS (SELECT 1 AS one WHERE {condition[0]}), n AS ({_INSERT_REVISION_IF} RETURNING id), ", \
+    if condition is not None:  # the same row, selected from ``ok``: one row when the condition holds, else none
+        insert = INSERT_REVISION[: INSERT_REVISION.index(" VALUES")] + " SELECT " + ", ".join(
+            f"CAST(? AS {t})" for t in _REVISION_TYPES) + " FROM ok"
+        head, extra = f"WITH ok AS (SELECT 1 AS one WHERE {condition[0]}), n AS ({insert} RETURNING id), ", \
             tuple(condition[1])
     else:
         head, extra = f"WITH n AS ({INSERT_REVISION} RETURNING id), ", ()

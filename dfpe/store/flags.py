@@ -33,10 +33,6 @@ MAX_TEXT = 2000
 _NOTE_COLS = "id, image_id, kind, author, owner, created_at, text, revision_id"
 
 
-def _notes_sql(of_kind: bool) -> str:
-    return f"SELECT {_NOTE_COLS} FROM image_notes WHERE image_id = ?{' AND kind = ?' if of_kind else ''} ORDER BY id"
-
-
 # One image's notes (``?``: the image id), shared with :mod:`dfpe.store.snapshot`.
 #: Annotators whose head on the image is a "done, no fruit" revision.
 NO_FRUIT_HEADS = ("SELECT DISTINCT h.annotator FROM heads h JOIN image_notes n ON n.revision_id = h.revision_id "
@@ -202,10 +198,11 @@ class FlagsMixin(StoreBase):
         """The image's note history (or one kind of it), oldest first."""
         if kind is not None and kind not in NOTE_KINDS:
             raise DfpeError(f"note kind {kind!r} is not one of {', '.join(NOTE_KINDS)}")
-        sql, args = _notes_sql(kind is not None), [int(image_id)]
+        sql = f"SELECT {_NOTE_COLS} FROM image_notes WHERE image_id = ?"
+        args: list = [int(image_id)]
         if kind is not None:
-            args.append(kind)
-        return [ImageNote(*r) for r in self.db.conn.execute(sql, args).fetchall()]
+            sql, args = sql + " AND kind = ?", [*args, kind]
+        return [ImageNote(*r) for r in self.db.conn.execute(sql + " ORDER BY id", args).fetchall()]
 
     # -- counts and the labeller's next image ------------------------------------------
     def flag_counts(self) -> dict[str, int]:

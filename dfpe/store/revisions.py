@@ -337,22 +337,18 @@ def _save_guarded(
     revision, the head and the audit entry are written only where :data:`_SAVE_HOLDS` holds
     when the server runs them; the revision read after the commit is then None (nothing
     written: the state refresh alone ran, and it recomputes the same state)."""
-    from dfpe.store.chained import append_revision_pg
-
     base_id = None if base is None else int(base)
     payload = fruits_to_json(valid)
     holds = (_SAVE_HOLDS, (image_id, annotator, base_id, image_id, *size, base_id, payload, provenance, comment))
     stamp = now()
-    who = author or annotator
-    values = (image_id, annotator, who, stamp, provenance, base_id, len(valid), payload, comment)
-    detail = {"annotator": annotator, "parent": base_id, "provenance": provenance, "n_fruits": len(valid)}
-    new_id = append_revision_pg(conn, values, image_id, annotator, "save", who, detail, condition=holds)
+    new_id = append_revision(conn, image_id, annotator, payload, len(valid), base_id, provenance, comment, author,
+                             "save", stamp, condition=holds)
     refresh(conn, [image_id])
 
     def saved() -> Revision | None:
         rid = new_id()
         return None if rid is None else Revision(rid, image_id, annotator, stamp, provenance, payload, base_id,
-                                                 comment, who, len(valid))
+                                                 comment, author or annotator, len(valid))
 
     return saved
 
@@ -401,15 +397,19 @@ def append_revision(
     author: str | None,
     action: str,
     stamp: str,
-) -> Callable[[], int]:
+    condition: tuple[str, Sequence[Any]] | None = None,
+) -> Callable[[], int | None]:
     """The new revision, the head moved onto it and the audit entry; returns how to read its id
-    (on PostgreSQL one statement, whose id is waited for only when asked)."""
+    (on PostgreSQL one statement, whose id is waited for only when asked). ``condition``
+    (PostgreSQL only): all three written only where it holds, else the id read is None."""
     values = (image_id, annotator, author or annotator, stamp, provenance, head_id, n_fruits, payload, comment)
     detail = {"annotator": annotator, "parent": head_id, "provenance": provenance, "n_fruits": n_fruits}
     if on_postgres(conn):
         from dfpe.store.chained import append_revision_pg
 
-        return append_revision_pg(conn, values, image_id, annotator, action, author or annotator, detail)
+        return append_revision_pg(conn, values, image_id, annotator, action, author or annotator, detail, condition)
+    if condition is not None:
+        raise DfpeError("append_revision(condition=…) is for PostgreSQL's one-round-trip save only")
     rev_id = conn.execute(INSERT_REVISION, values).lastrowid
     _set_head(conn, image_id, annotator, rev_id)
     audit(conn, action, actor=author or annotator, image_id=image_id, revision_id=rev_id, detail=detail)
