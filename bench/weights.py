@@ -19,7 +19,7 @@ def add_weight_args(ap: argparse.ArgumentParser) -> None:
 
 
 #: Prediction options a bench can set per weight: Predictor arguments and refiner settings.
-OPTION_KEYS = {"min_side": int, "mirror_hidden": bool, "condition": bool, "flip_orientation": bool, "symmetric_unseen": bool}
+OPTION_KEYS = {"min_side": int, "mirror_hidden": bool, "condition": bool, "flip_orientation": bool, "symmetric_unseen": bool, "verify": bool}
 
 
 def _parse(text: str) -> dict[str, Any]:
@@ -44,7 +44,7 @@ def make_predictors(ap: argparse.ArgumentParser, args: argparse.Namespace, **kw:
     out = []
     for w, o in zip(args.weights, opts):
         o = _parse(o)
-        extra: dict[str, Any] = {k: o[k] for k in ("min_side", "flip_orientation") if k in o}
+        extra: dict[str, Any] = {k: o[k] for k in ("min_side", "flip_orientation", "verify") if k in o}
         if o.get("condition", True) is False:
             extra["condition"] = None
         p = Predictor(w, **kw, **extra)

@@ -37,7 +37,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "dfpe.commands.synth": ("synth", "synth-sample"),
     "dfpe.commands.validate_pose": ("validate-pose",),
     "dfpe.commands.review": ("review-settings", "review-compare", "disputes", "resolve", "review-report"),
-    "dfpe.commands.model": ("model-info", "train", "train-refiner", "predict", "eval"),
+    "dfpe.commands.model": ("model-info", "train", "train-refiner", "train-verifier", "predict", "eval"),
     "dfpe.commands.models": ("models", "rank"),
     "dfpe.commands.users": ("users",),
     "dfpe.commands.store": ("migrate-store",),

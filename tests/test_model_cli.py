@@ -230,3 +230,40 @@ def test_an_unknown_precision_is_refused_before_any_work(setup: tuple[Path, Path
     res = runner.invoke(app, ["predict", str(model), str(synth), "--precision", "fp16", "--out", str(tmp_path / "o")])
     assert res.exit_code == 1 and "--precision must be one of auto, fp32, bf16, got 'fp16'" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_train_verifier_then_eval_with_and_without_it(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """``dfpe train-verifier`` mines the weights' detections, adds a third stage to the file
+    (the refiner kept), and eval, predict and model-info see it; ``--no-verify`` leaves it out."""
+    from dfpe.model.io import load_refiner, load_verifier
+
+    model, synth = setup
+    refined = tmp_path / "ref"
+    res = runner.invoke(app, ["train-refiner", str(synth), "--out", str(refined), "--detector", str(model), "--steps", "2",
+                              "--batch", "8", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "ver"
+    res = runner.invoke(app, ["train-verifier", str(synth), "--weights", str(refined / "model.pt"), "--out", str(out),
+                              "--steps", "3", "--batch", "8", "--threads", "1", "--images", "3"])
+    assert res.exit_code == 0, res.output
+    found = load_verifier(out / "model.pt")
+    assert found is not None and found[1]["history"][-1]["step"] == 3
+    pos, neg = found[1]["train_crops"]
+    assert pos > 0 and pos + neg > 0 and found[1]["trained_on"] == [str(synth)]
+    assert load_refiner(out / "model.pt") is not None
+    reports = {}
+    for flag in ("--verify", "--no-verify"):
+        res = runner.invoke(app, ["eval", str(out / "model.pt"), str(synth), "--json", flag])
+        assert res.exit_code == 0, res.output
+        reports[flag] = json.loads(res.stdout)
+    assert reports["--verify"]["verified"] is True and reports["--no-verify"]["verified"] is False
+    res = runner.invoke(app, ["model-info", str(out / "model.pt"), "--json", "--runs", "1", "--size", "256"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["verifier"]["params"] > 0
+
+
+def test_train_verifier_names_missing_weights(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    _, synth = setup
+    res = runner.invoke(app, ["train-verifier", str(synth), "--weights", str(tmp_path / "nope.pt"), "--steps", "1", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1 and "nope.pt" in res.output
+    assert not (tmp_path / "o").exists()

@@ -29,6 +29,10 @@ MIRROR_HELP = (
     "Read front/back from the image and its mirror image, averaged (DFPE weights; --no-mirror: one "
     "reading, about 1.5× faster on the CPU; README \"Front/back from the photo and its mirror image\")."
 )
+VERIFY_HELP = (
+    "Judge each detection's crop with the weights' fruit verifier, when they have one, and combine its "
+    "judgement with the detector's score (--no-verify: the detector's scores; README \"The fruit verifier\")."
+)
 CONDITION_HELP = (
     "Smooth a noisy image before the model reads it (DFPE weights; the image itself is never changed; "
     "BENCHMARKS.md \"robustness\")."
@@ -86,6 +90,12 @@ def model_info(
         print(
             f"refiner:     {r['params']:,} parameters (with the detector {out['params'] + r['params']:,}), "
             f"{r['gflops_per_fruit']:.3f} GFLOPs per fruit per reading (it reads each crop and its mirror: twice)"
+        )
+    if "verifier" in out:
+        v = out["verifier"]
+        print(
+            f"verifier:    {v['params']:,} parameters, {v['gflops_per_fruit']:.3f} GFLOPs per candidate per reading "
+            "(each candidate's crop and its mirror: twice)"
         )
     if latency:
         lat = out["latency_ms"]
@@ -329,6 +339,63 @@ def train_refiner(
     print(f"done in {history[-1]['elapsed_s'] / 60:.1f} min: {out / 'model.pt'} (the detector with this refiner)", file=sys.stderr)
 
 
+def train_verifier(
+    data: Annotated[list[Path], typer.Argument(help="Projects, YOLO datasets (data.yaml) or LabelMe/synth folders; several are merged.")],
+    weights: Annotated[str, typer.Option(help="The weights (detector and refiner) whose detections are mined and to which the verifier is added.")] = "default",
+    out: Annotated[Path, typer.Option(help="Run folder: model.pt (the weights with this verifier), history.json.")] = Path("runs/verifier"),
+    time_limit: Annotated[float, typer.Option(help="Minutes of training (mining the detections comes before).")] = 8.0,
+    steps: Annotated[int | None, typer.Option(help="Stop after this many steps (default: the time limit alone).")] = None,
+    images: Annotated[int | None, typer.Option(help="Mine at most this many training images (spread over DATA).")] = None,
+    batch: Annotated[int, typer.Option()] = 64,
+    lr: Annotated[float, typer.Option()] = 3e-3,
+    seed: Annotated[int, typer.Option(help="Everything random derives from it.")] = 0,
+    val_data: Annotated[list[Path] | None, typer.Option(help="Validation data (default: the val split of DATA).")] = None,
+    val_every: Annotated[float, typer.Option(help="Validate every this many minutes.")] = 1.0,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
+) -> None:
+    """Train the fruit verifier, the third stage that judges each detection's crop (a labelled
+    fruit or not) on the weights' own detections of labelled images."""
+    from dfpe.errors import DfpeError
+    from dfpe.model.predict import Predictor
+    from dfpe.model.sources import load_samples, split
+    from dfpe.model.verify_train import VerifierTrainConfig, mine, save_with_verifier
+    from dfpe.model.verify_train import train_verifier as run
+
+    prec = _precision(precision)
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    try:
+        # The verifier judges the candidates before suppression, so it is mined on them.
+        predictor = Predictor(weights, verify=False, suppress=None, precision=prec)
+        items = [it for d in data for it in load_samples(d)]
+        tr, va = split(items)
+        if val_data:
+            tr = [s for s, _ in items]
+            va = [s for d in val_data for s, _ in load_samples(d)]
+        if images is not None and len(tr) > images:
+            tr = [tr[round(i * (len(tr) - 1) / max(images - 1, 1))] for i in range(images)]
+        train_bank = mine(predictor.predict, tr)
+        val_bank = mine(predictor.predict, va) if va else None
+    except (DfpeError, ValueError) as exc:
+        _fail(str(exc))
+    pos, neg = train_bank.counts()
+    print(f"verifier: {pos} positive and {neg} negative training crops, {len(val_bank) if val_bank else 0} validation crops", file=sys.stderr)
+    cfg = VerifierTrainConfig(batch=batch, lr=lr, seed=seed, time_limit_s=time_limit * 60, max_steps=steps, val_every_s=val_every * 60,
+                              threads=threads, precision=prec)
+    model, history = run(train_bank, val_bank, cfg)
+    meta = {"trained_on": [str(d) for d in data], "train_crops": [pos, neg], "command": " ".join(["dfpe", *sys.argv[1:]]),
+            "train_config": cfg.to_dict(), "history": history}
+    try:
+        save_with_verifier(weights, model, out / "model.pt", meta)
+    except DfpeError as exc:
+        _fail(str(exc))
+    (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
+    print(f"done in {history[-1]['elapsed_s'] / 60:.1f} min: {out / 'model.pt'} (the weights with this verifier)", file=sys.stderr)
+
+
 def _expand(images: list[Path]) -> list[Path]:
     out: list[Path] = []
     for p in images:
@@ -350,6 +417,7 @@ def predict(
     device: Annotated[str | None, typer.Option()] = None,
     name: Annotated[str | None, typer.Option(help="Model name recorded with proposals (default: the file name).")] = None,
     refine: Annotated[bool, typer.Option(help="Re-read each fruit with the weights' pole refiner, when they have one.")] = True,
+    verify: Annotated[bool, typer.Option(help=VERIFY_HELP)] = True,
     condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
     mirror: Annotated[bool, typer.Option(help=MIRROR_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
@@ -380,7 +448,7 @@ def predict(
             _fail(str(exc))
     try:
         loaded = load(model, project, size=size, device=device, score_threshold=conf, refine=refine, condition=condition,
-                      mirror=mirror, precision=_inference_precision(precision))
+                      mirror=mirror, verify=verify, precision=_inference_precision(precision))
     except DfpeError as exc:
         _fail(str(exc))
     predictor = loaded.detector
@@ -527,6 +595,7 @@ def evaluate(
     batch: Annotated[int, typer.Option()] = 4,
     device: Annotated[str | None, typer.Option()] = None,
     refine: Annotated[bool, typer.Option(help="Use the weights' pole refiner, when they have one (--no-refine: the detector alone).")] = True,
+    verify: Annotated[bool, typer.Option(help=VERIFY_HELP)] = True,
     condition: Annotated[bool, typer.Option(help=CONDITION_HELP)] = True,
     mirror: Annotated[bool, typer.Option(help=MIRROR_HELP)] = True,
     precision: Annotated[str, typer.Option(help=INFER_PRECISION_HELP)] = "auto",
@@ -546,7 +615,7 @@ def evaluate(
 
             project = Project.open(data)
         predictor = load(model, project, size=size, device=device, score_threshold=0.001, refine=refine, condition=condition,
-                         mirror=mirror, precision=_inference_precision(precision)).detector
+                         mirror=mirror, verify=verify, precision=_inference_precision(precision)).detector
     except DfpeError as exc:
         _fail(str(exc))
     samples = [s for s, sp in items if split_name == "all" or sp == split_name]
@@ -558,12 +627,14 @@ def evaluate(
     report["precision"] = predictor.precision
     #: Whether the pole refiner ran (the weights have one and --refine): reports compare apart.
     report["refined"] = getattr(predictor, "refiner", None) is not None
+    report["verified"] = getattr(predictor, "verifier", None) is not None
     if as_json:
         json.dump(report, sys.stdout, indent=1, default=float)
         sys.stdout.write("\n")
     else:
         print(f"precision: {predictor.precision} (--precision {precision}); "
-              f"pole refiner: {'used' if report['refined'] else 'not used'}")
+              f"pole refiner: {'used' if report['refined'] else 'not used'}; "
+              f"fruit verifier: {'used' if report['verified'] else 'not used'}")
         print(format_report(report))
 
 
@@ -571,5 +642,6 @@ def register(app: typer.Typer) -> None:
     app.command("model-info")(model_info)
     app.command("train")(train)
     app.command("train-refiner")(train_refiner)
+    app.command("train-verifier")(train_verifier)
     app.command("predict")(predict)
     app.command("eval")(evaluate)

@@ -12,21 +12,28 @@ from numpy.typing import NDArray
 from .network import FruitNet, count_flops, count_params
 from .precision import InferencePrecision
 from .refiner import PoleRefiner
+from .verifier import FruitVerifier
 
 
-def refiner_flops(refiner: PoleRefiner) -> int:
-    """FLOPs of the refiner on one fruit (2 × MACs, as for the detector)."""
+def crop_stage_flops(stage: torch.nn.Module, channels: int) -> int:
+    """FLOPs of a crop stage (the refiner, the verifier) on one fruit (2 × MACs, as for the detector)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from . import crops
+
+    was_training = stage.training
+    stage.eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        stage(torch.zeros(1, channels, crops.SIZE, crops.SIZE))
+    stage.train(was_training)
+    return int(fc.get_total_flops())
+
+
+def refiner_flops(refiner: PoleRefiner) -> int:
+    """FLOPs of the refiner on one fruit."""
     from .refiner import IN_CHANNELS
 
-    was_training = refiner.training
-    refiner.eval()
-    with torch.no_grad(), FlopCounterMode(display=False) as fc:
-        refiner(torch.zeros(1, IN_CHANNELS, crops.SIZE, crops.SIZE))
-    refiner.train(was_training)
-    return int(fc.get_total_flops())
+    return crop_stage_flops(refiner, IN_CHANNELS)
 
 
 def latency_ms(model: FruitNet, size: int = 640, runs: int = 30, warmup: int = 5) -> dict[str, float]:
@@ -62,13 +69,14 @@ def probe_image(shape: tuple[int, int] = (640, 640), index: int = BUSY_IMAGE) ->
 def predict_latency_ms(
     model: FruitNet, meta: dict[str, Any], shape: tuple[int, int] = (640, 640), runs: int = 30, warmup: int = 3,
     refiner: PoleRefiner | None = None, image_index: int = BUSY_IMAGE, precision: InferencePrecision = "auto",
+    verifier: FruitVerifier | None = None,
 ) -> dict[str, Any]:
     """Median and p95 wall time of a whole ``Predictor.predict`` of one rendered image
     (letterbox, every pyramid level the weights use, decoding, NMS, the refiner on every
-    fruit it finds): what a user waits for."""
+    fruit it finds, the verifier on every candidate): what a user waits for."""
     from .predict import Predictor
 
-    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision=precision)
+    pred = Predictor(model.cpu(), device="cpu", fruit_px=meta.get("fruit_px"), refiner=refiner, precision=precision, verifier=verifier)
     img = probe_image(shape, image_index)
     fruits = int((pred.predict([img])[0].scores >= 0.3).sum())
     times = []
@@ -84,15 +92,18 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
     if threads:
         torch.set_num_threads(threads)
     refiner: PoleRefiner | None = None
+    verifier: FruitVerifier | None = None
     shipped: str | None = None
     if model == "new":
         net, meta = FruitNet(), {}
     else:
-        from .io import BUILTIN_NOTES, BUILTIN_WEIGHTS, load_model, load_refiner, resolve
+        from .io import BUILTIN_NOTES, BUILTIN_WEIGHTS, load_model, load_refiner, load_verifier, resolve
 
         net, meta = load_model(model)
         found = load_refiner(model)
         refiner = found[0] if found else None
+        judge = load_verifier(model)
+        verifier = judge[0] if judge else None
         shipped = BUILTIN_NOTES.get(resolve(model).name) if model in BUILTIN_WEIGHTS else None
         model = str(resolve(model))
     flops = count_flops(net, (size, size))
@@ -113,12 +124,18 @@ def model_info(model: str = "default", size: int = 640, latency_runs: int = 30, 
             "gflops_per_fruit": refiner_flops(refiner) / 1e9,
             "config": refiner.config.to_dict(),
         }
+    if verifier is not None:
+        out["verifier"] = {
+            "params": count_params(verifier),
+            "gflops_per_fruit": crop_stage_flops(verifier, 3) / 1e9,
+            "config": verifier.config.to_dict(),
+        }
     if latency_runs:
         out["latency_ms"] = latency_ms(net, size, latency_runs)
     if meta.get("fruit_px"):
         out["fruit_px"] = [float(v) for v in meta["fruit_px"]]
         if latency_runs:
-            out["predict_latency_ms"] = predict_latency_ms(net, meta, (size, size), latency_runs, refiner=refiner)
+            out["predict_latency_ms"] = predict_latency_ms(net, meta, (size, size), latency_runs, refiner=refiner, verifier=verifier)
     infer = meta.get("infer_size")
     if infer:
         out["infer_size"] = int(infer)

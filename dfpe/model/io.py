@@ -15,10 +15,11 @@ from .network import FruitNet, NetConfig
 
 if TYPE_CHECKING:
     from .refiner import PoleRefiner
+    from .verifier import FruitVerifier
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: Trained on renderer v2 (bracts, ripeness stages, camera effects; its refiner reads the
-#: body box) by scripts/train_orchard.
+#: body box, its verifier judges each candidate) by scripts/train_orchard.
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.pt"
 #: The earlier default, trained on renderer v1's bract-less spheroids.
 V1_WEIGHTS = WEIGHTS_DIR / "default-v1.pt"
@@ -31,7 +32,7 @@ BUILTIN_ALIASES = frozenset({"orchard"})
 #: What each shipped file is, for ``dfpe model-info``.
 BUILTIN_NOTES = {
     DEFAULT_WEIGHTS.name: "the shipped default: trained on renderer v2 (bracts, every ripeness stage, mature ones "
-    "labelled, camera effects) by scripts/train_orchard; also known as 'orchard'",
+    "labelled, camera effects) by scripts/train_orchard, with a fruit verifier; also known as 'orchard'",
     V1_WEIGHTS.name: "the shipped 'default-v1': trained on renderer v1 (the default until sample_data moved to v2); "
     "best on v1's bract-less renders",
 }
@@ -98,6 +99,16 @@ def load_refiner(path: str | Path) -> tuple["PoleRefiner", dict[str, Any]] | Non
     if blob is None:
         return None
     return _build(blob, lambda c: PoleRefiner(RefinerConfig.from_dict(c)), path, "refiner weights do not fit the refiner")
+
+
+def load_verifier(path: str | Path) -> tuple["FruitVerifier", dict[str, Any]] | None:
+    """The checkpoint's fruit verifier (eval mode) and its metadata, or None if it has none."""
+    from .verifier import FruitVerifier, VerifierConfig
+
+    blob = load_checkpoint(path).get("verifier")
+    if blob is None:
+        return None
+    return _build(blob, lambda c: FruitVerifier(VerifierConfig.from_dict(c)), path, "verifier weights do not fit the verifier")
 
 
 def load_model(path: str | Path) -> tuple[FruitNet, dict[str, Any]]:

@@ -65,6 +65,8 @@ def autocast(precision: Precision, device: torch.device | str) -> AbstractContex
     return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
-def as_float(out: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Head outputs in float32, so that the losses never run in bfloat16."""
+def as_float(out: dict[str, Tensor] | Tensor) -> dict[str, Tensor] | Tensor:
+    """Head outputs (a dict of them, or one) in float32, so that the losses never run in bfloat16."""
+    if isinstance(out, Tensor):
+        return out.float()
     return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}

@@ -7,7 +7,9 @@ whose size there lies in the band, so every fruit is judged at the size the netw
 merged by NMS. Other weights predict at one letterbox size.
 
 Weights with a pole refiner (a second stage, :mod:`refiner`) then re-read every confident
-fruit from its own crop: its poles and its box. Last, boxes on parts of a bigger confident
+fruit from its own crop: its poles and its box. Weights with a fruit verifier (a third
+stage, :mod:`verifier`) have every candidate's crop judged, and its score combined with
+that judgement. Last, boxes on parts of a bigger confident
 box are rescored and a box mostly inside one that outranks it (a bract or a part of a
 fruit that a finer level took for a fruit) is dropped (:mod:`suppress`).
 """
@@ -27,13 +29,14 @@ from .condition import ConditionSettings
 from .condition import condition as condition_image
 from .data import letterbox, to_tensor
 from .decode import Detections, decode_batch, nms
-from .io import load_model, load_refiner
+from .io import load_model, load_refiner, load_verifier
 from .network import FruitNet
 from .precision import InferencePrecision, Precision, autocast, resolve_precision
 from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
 from .suppress import SuppressSettings
 from .suppress import apply as apply_suppression
+from .verifier import FruitVerifier, VerifySettings, verify
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
@@ -77,6 +80,9 @@ class Predictor:
         suppress: SuppressSettings | None = SuppressSettings(),
         condition: ConditionSettings | None = ConditionSettings(),
         flip_orientation: bool = FLIP_ORIENTATION,
+        verifier: FruitVerifier | None = None,
+        verify: bool = True,
+        verify_settings: VerifySettings | None = None,
     ) -> None:
         """``refine``: use the refiner stored with the weights (or ``refiner``) when there is one.
         ``precision`` "bf16": both networks under bfloat16 autocast (decoding stays float32);
@@ -86,7 +92,9 @@ class Predictor:
         ``condition``: when a noisy image is smoothed (a flat one stretched) before both stages
         look (:mod:`condition`; None: images are read as they are).
         ``flip_orientation``: front/back read from the image and its mirror image, averaged
-        (:data:`FLIP_ORIENTATION`)."""
+        (:data:`FLIP_ORIENTATION`).
+        ``verify``: use the fruit verifier stored with the weights (or ``verifier``) when
+        there is one."""
         ref_meta: dict[str, object] = {}
         if isinstance(model, FruitNet):
             self.model, self.meta = model, {}
@@ -94,10 +102,15 @@ class Predictor:
             self.model, self.meta = load_model(model)
             if refiner is None and refine and (found := load_refiner(model)) is not None:
                 refiner, ref_meta = found
+            if verifier is None and verify and (judge := load_verifier(model)) is not None:
+                verifier = judge[0]
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model.to(self.device).eval()
         #: The second stage, or None (detector readings only).
         self.refiner = refiner.to(self.device).eval() if refine and refiner is not None else None
+        #: The third stage, or None (the detector's scores only).
+        self.verifier = verifier.to(self.device).eval() if verify and verifier is not None else None
+        self.verify_settings = verify_settings or VerifySettings()
         stored = ref_meta.get("settings")
         try:
             self.refine_settings = refine_settings or (RefineSettings(**stored) if isinstance(stored, dict) else RefineSettings())
@@ -190,6 +203,9 @@ class Predictor:
             if self.refiner is not None:
                 with autocast(self.precision, self.device):
                     dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
+            if self.verifier is not None:  # on the refined boxes, before suppression ranks them
+                with autocast(self.precision, self.device):
+                    dets = [verify(self.verifier, im, d, self.verify_settings) for im, d in zip(images, dets)]
             if self.suppress is not None:  # after the refiner: it moves the boxes
                 dets = [apply_suppression(d, self.suppress) for d in dets]
             return dets

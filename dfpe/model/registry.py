@@ -105,17 +105,18 @@ def open_detector(
     precision: str = "auto",
     condition: bool = True,
     mirror: bool = True,
+    verify: bool = True,
 ) -> Detector:
     """The backend for a resolved reference. ``refine``, ``precision``, ``condition`` (noisy
-    images smoothed first) and ``mirror`` (front/back also read from the mirror image) apply to
-    DFPE weights; a YOLO model runs as Ultralytics runs it (float32)."""
+    images smoothed first), ``mirror`` (front/back also read from the mirror image) and
+    ``verify`` (the fruit verifier, where the weights have one) apply to DFPE weights; a YOLO model runs as Ultralytics runs it (float32)."""
     if ref.kind == "dfpe":
         from .condition import ConditionSettings
         from .predict import Predictor
 
         return Predictor(ref.path, size=size, device=device, score_threshold=score_threshold, refine=refine,
                          precision=precision, condition=ConditionSettings() if condition else None,  # type: ignore[arg-type]
-                         flip_orientation=mirror)
+                         flip_orientation=mirror, verify=verify)
     from .yolo import YoloPose
 
     return YoloPose(ref.path, device=device, score_threshold=score_threshold, size=size)

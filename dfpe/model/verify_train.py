@@ -1,0 +1,243 @@
+"""Training the fruit verifier on the detector's own detections of labelled images.
+
+Mining: the detector (with its refiner) predicts every training image; a detection on a
+labelled fruit (IoU ≥ 0.5, the most confident one per fruit) is a positive, one on no
+labelled fruit a negative (an unripe fruit, a bract, a patch of background), a second box
+on an already matched fruit neither (NMS and suppression decide those, not appearance).
+Every labelled box is a positive too, so fruits the detector misses still teach. The crops
+are cut once (:mod:`crops`) and held in memory as uint8; batches are jittered views of
+them, as for the refiner. Deterministic under a seed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+from torch.nn import functional as F
+
+from . import crops
+from .data import Sample, load_rgb
+from .refine_train import RefinerTrainConfig
+from .train import ModelEMA, optimise
+from .verifier import FruitVerifier, VerifierConfig
+
+#: A detection is on a labelled fruit at this IoU (the box mAP's first threshold).
+MATCH_IOU = 0.5
+#: Detections below this score are not mined (the verifier never sees them at prediction).
+MINE_SCORE = 0.1
+#: View jitter: centre shift (fraction of the longer side, normal) and log-size (normal);
+#: a little wider than the refiner's, the detector's boxes being the verifier's input.
+BOX_SHIFT = 0.04
+BOX_LOG_SCALE = 0.08
+
+
+@dataclass
+class VerifierBank:
+    images: Tensor  #: N×3×STORED×STORED uint8
+    boxes: Tensor  #: N×4 in stored-crop pixels
+    positive: Tensor  #: N bool
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    def counts(self) -> tuple[int, int]:
+        pos = int(self.positive.sum())
+        return pos, len(self) - pos
+
+
+def box_iou(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """IoU of every box of ``a`` (N×4) with every box of ``b`` (M×4)."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.clip(rb - lt, 0, None).prod(-1)
+    area = lambda x: np.clip(x[:, 2:] - x[:, :2], 0, None).prod(-1)  # noqa: E731
+    return inter / np.clip(area(a)[:, None] + area(b)[None, :] - inter, 1e-9, None)
+
+
+def label_detections(det_boxes: NDArray[np.float64], scores: NDArray[np.float64], labels: NDArray[np.float64]) -> NDArray[np.int8]:
+    """Per detection: 1 on a labelled fruit (the most confident box of each), 0 on none,
+    -1 a further box on a matched fruit."""
+    out = np.zeros(len(det_boxes), np.int8)
+    if len(det_boxes) == 0 or len(labels) == 0:
+        return out
+    m = box_iou(det_boxes, labels)
+    taken = np.zeros(len(labels), bool)
+    for j in np.argsort(-scores, kind="stable"):
+        hits = np.flatnonzero(m[j] >= MATCH_IOU)
+        free = hits[~taken[hits]]
+        if len(free):
+            taken[free[np.argmax(m[j, free])]] = True
+            out[j] = 1
+        elif len(hits):
+            out[j] = -1
+    return out
+
+
+def mine(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequence[Sample], progress: bool = True) -> VerifierBank:
+    """Cut the crops of every mined detection and labelled box of ``samples``."""
+    from tqdm import tqdm
+
+    imgs, boxes, pos = [], [], []
+    for s in tqdm(samples, desc="mining detections", unit="img", disable=not progress):
+        img = load_rgb(s.image)
+        det = predict([img])[0]
+        keep = det.scores >= MINE_SCORE
+        flags = label_detections(det.boxes[keep], det.scores[keep], s.boxes)
+        use = flags >= 0
+        cand = np.concatenate([det.boxes[keep][use], s.boxes])
+        if len(cand) == 0:
+            continue
+        st, origin, scale = crops.stored_crops(img, cand)
+        imgs.append(st)
+        boxes.append((cand - np.tile(origin, 2)) * scale[:, None])
+        pos.append(np.concatenate([flags[use] == 1, np.ones(len(s.boxes), bool)]))
+    if not imgs:
+        raise ValueError("no detections or labelled fruits to train the verifier on")
+    return VerifierBank(
+        torch.from_numpy(np.concatenate(imgs)).permute(0, 3, 1, 2).contiguous(),
+        torch.from_numpy(np.concatenate(boxes)).float(),
+        torch.from_numpy(np.concatenate(pos)),
+    )
+
+
+def make_batch(bank: VerifierBank, idx: Tensor, gen: torch.Generator, augment: bool = True) -> tuple[Tensor, Tensor]:
+    """Views of the crops ``idx`` (jittered, mirrored, colour-shifted where ``augment``) and
+    their targets."""
+    n = len(idx)
+    box = bank.boxes[idx]
+    wh = box[:, 2:] - box[:, :2]
+    centre = (box[:, :2] + box[:, 2:]) / 2
+    if augment:
+        centre = centre + torch.randn(n, 2, generator=gen) * BOX_SHIFT * wh.max(1, keepdim=True).values
+        wh = wh * torch.exp(torch.randn(n, 2, generator=gen) * BOX_LOG_SCALE)
+    flip = torch.rand(n, generator=gen) < 0.5 if augment else torch.zeros(n, dtype=torch.bool)
+    img = crops.views(bank.images[idx].float().div_(255.0), centre, crops.CONTEXT * wh.max(1).values, flip)
+    if augment:
+        gray = img.mean(1, keepdim=True)
+        img = gray + (img - gray) * (0.6 + 0.8 * torch.rand(n, 1, 1, 1, generator=gen))
+        mean = img.mean((1, 2, 3), keepdim=True)
+        img = mean + (img - mean) * (0.6 + 0.7 * torch.rand(n, 1, 1, 1, generator=gen))
+        img = (img * (0.7 + 0.6 * torch.rand(n, 1, 1, 1, generator=gen))).clamp_(0, 1)
+    return img, bank.positive[idx].float()
+
+
+def _balanced_bce(logits: Tensor, target: Tensor) -> Tensor:
+    """Positives and negatives weigh the same whatever their numbers in the batch."""
+    w = torch.where(target > 0, 0.5 / target.sum().clamp(min=1), 0.5 / (1 - target).sum().clamp(min=1))
+    return (F.binary_cross_entropy_with_logits(logits, target, reduction="none") * w).sum()
+
+
+@torch.no_grad()
+def evaluate_bank(model: FruitVerifier, bank: VerifierBank, batch: int = 256) -> dict[str, float]:
+    """Balanced accuracy, balanced loss and the share of negatives left at 98 % of the
+    positives (what matters: fewer false boxes for nearly every fruit kept)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(0)
+    logits, targets = [], []
+    for i in range(0, len(bank), batch):
+        x, t = make_batch(bank, torch.arange(i, min(i + batch, len(bank))), gen, augment=False)
+        logits.append(model(x))
+        targets.append(t)
+    z, t = torch.cat(logits), torch.cat(targets)
+    pos, neg = z[t > 0], z[t == 0]
+    rec: dict[str, float] = {"val_loss": float(_balanced_bce(z, t))}
+    if len(pos) and len(neg):
+        rec["balanced_acc"] = float(((pos > 0).float().mean() + (neg <= 0).float().mean()) / 2)
+        cut = torch.quantile(pos, 0.02)
+        rec["neg_left_at_98"] = float((neg >= cut).float().mean())
+    return rec
+
+
+@dataclass(frozen=True)
+class VerifierTrainConfig(RefinerTrainConfig):
+    """The refiner's training settings (both are crop stages), with the verifier's budget."""
+
+    time_limit_s: float = 480.0
+    val_every_s: float = 60.0
+
+
+def train_verifier(
+    train_bank: VerifierBank, val_bank: VerifierBank | None, cfg: VerifierTrainConfig, *,
+    init: FruitVerifier | None = None, progress: bool = True,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+) -> tuple[FruitVerifier, list[dict[str, float]]]:
+    """AdamW, warm-up and a cosine over the time limit; the EMA weights with the fewest
+    negatives left at 98 % of the positives on ``val_bank`` (else the last)."""
+    from tqdm import tqdm
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    model = init if init is not None else FruitVerifier(VerifierConfig())
+    model.train()
+    ema = ModelEMA(model, cfg.ema_decay, ramp=200.0)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    history: list[dict[str, float]] = []
+    best, best_state = math.inf, copy.deepcopy(ema.ema.state_dict())
+    t0 = last_val = time.perf_counter()
+    step, loss_sum, count = 0, 0.0, 0
+    bar = tqdm(desc="verifier", unit="step", disable=not progress, total=cfg.max_steps)
+    while True:
+        elapsed = time.perf_counter() - t0
+        done = elapsed >= cfg.time_limit_s or (cfg.max_steps is not None and step >= cfg.max_steps)
+        if done or (val_bank is not None and time.perf_counter() - last_val >= cfg.val_every_s):
+            rec: dict[str, float] = {"step": step, "elapsed_s": elapsed, "loss": loss_sum / max(count, 1)}
+            if val_bank is not None:
+                rec.update(evaluate_bank(ema.ema, val_bank))
+            history.append(rec)
+            key = rec.get("neg_left_at_98", rec.get("val_loss", rec["loss"]))
+            if key <= best:
+                best, best_state = key, copy.deepcopy(ema.ema.state_dict())
+            if progress:
+                tqdm.write("verifier " + ", ".join(f"{k} {v:.4g}" for k, v in rec.items()))
+            loss_sum, count, last_val = 0.0, 0, time.perf_counter()
+            if done:
+                break
+        p = max(step / cfg.max_steps if cfg.max_steps else 0.0, elapsed / cfg.time_limit_s)
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * min(1.0, (step + 1) / 100) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+        # Half positives, half negatives in every batch, whatever the bank's balance.
+        idx = _balanced_draw(train_bank, cfg.batch, gen)
+        x, t = make_batch(train_bank, idx, gen)
+        parts = optimise(model, opt, ema, x, lambda z, t=t: (_balanced_bce(z, t), {}), cfg.precision, "cpu")
+        step += 1
+        loss_sum += parts["loss"]
+        count += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss_sum / count:.3f}")
+        if on_step is not None:
+            on_step({"step": step, "loss": loss_sum / count})
+    bar.close()
+    ema.ema.load_state_dict(best_state)
+    return ema.ema, history
+
+
+def _balanced_draw(bank: VerifierBank, n: int, gen: torch.Generator) -> Tensor:
+    pos = torch.nonzero(bank.positive).flatten()
+    neg = torch.nonzero(~bank.positive).flatten()
+    if len(pos) == 0 or len(neg) == 0:
+        return torch.randint(len(bank), (n,), generator=gen)
+    half = n // 2
+    return torch.cat([pos[torch.randint(len(pos), (half,), generator=gen)], neg[torch.randint(len(neg), (n - half,), generator=gen)]])
+
+
+def save_with_verifier(weights: str | Path, verifier: FruitVerifier, path: Path, meta: dict[str, Any]) -> None:
+    """``weights`` (a detector, with its refiner if it has one) with the verifier added."""
+    from .io import load_checkpoint, save_checkpoint, load_model
+
+    blob = load_checkpoint(weights)
+    model, det_meta = load_model(weights)
+    extra = {k: v for k, v in blob.items() if k not in ("format", "config", "model", "meta")}
+    extra["verifier"] = {"config": verifier.config.to_dict(), "model": verifier.state_dict(), "meta": meta}
+    save_checkpoint(path, model, det_meta, extra=extra)

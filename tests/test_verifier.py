@@ -1,0 +1,130 @@
+"""The fruit verifier (issue 14, "one fruit, one box"): mining labels, the score it gives,
+training that learns, and the weights file that carries it."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dfpe.model import crops
+from dfpe.model.decode import Detections
+from dfpe.model.verifier import FruitVerifier, VerifySettings, combine, fruit_probability, verify
+from dfpe.model.verify_train import (
+    VerifierBank,
+    VerifierTrainConfig,
+    evaluate_bank,
+    label_detections,
+    save_with_verifier,
+    train_verifier,
+)
+
+
+def dets(boxes: list[list[float]], scores: list[float]) -> Detections:
+    n = len(boxes)
+    return Detections(
+        np.array(boxes, float).reshape(-1, 4), np.array(scores, float), np.zeros(n, bool), np.zeros(n),
+        np.zeros((n, 2, 2)), np.ones((n, 2)), np.ones((n, 2)), np.zeros((n, 2)),
+    )
+
+
+def constant(logit: float) -> FruitVerifier:
+    """A verifier that says the same of every crop."""
+    v = FruitVerifier()
+    with torch.no_grad():
+        v.logit.weight.zero_()
+        v.logit.bias.fill_(logit)
+    return v.eval()
+
+
+def test_mined_labels_one_positive_per_fruit() -> None:
+    labels = np.array([[0, 0, 100, 100], [200, 200, 260, 260]], float)
+    boxes = np.array([[2, 2, 100, 98], [5, 0, 98, 100], [400, 400, 450, 450], [200, 210, 262, 258], [0, 0, 40, 40]], float)
+    scores = np.array([0.6, 0.9, 0.8, 0.5, 0.95])
+    # the more confident of the two boxes on fruit 0 is its positive, the other neither;
+    # a box on nothing and a part of fruit 0 (IoU 0.16) are negatives
+    assert label_detections(boxes, scores, labels).tolist() == [-1, 1, 0, 1, 0]
+    assert label_detections(boxes, scores, np.zeros((0, 4))).tolist() == [0] * 5
+    assert label_detections(np.zeros((0, 4)), np.zeros(0), labels).tolist() == []
+
+
+def test_combined_score_is_a_weighted_geometric_mean() -> None:
+    s, p = np.array([0.81, 0.5, 0.2]), np.array([0.01, 0.5, 0.8])
+    assert np.allclose(combine(s, p, 0.5), np.sqrt(s * p))
+    assert np.allclose(combine(s, p, 0.0), s) and np.allclose(combine(s, p, 1.0), p)
+
+
+def test_verify_rescores_only_candidates() -> None:
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    d = dets([[10, 10, 60, 70], [80, 20, 150, 90], [5, 5, 15, 15]], [0.9, 0.4, 0.05])
+    d.pose_scores = np.array([0.45, 0.2, 0.05])
+    p_low = 1 / (1 + np.exp(2.0))  # logit -2
+    out = verify(constant(-2.0), image, d, VerifySettings(min_score=0.1))
+    assert np.allclose(out.scores[:2], np.sqrt(np.array([0.9, 0.4]) * p_low))
+    assert out.scores[2] == 0.05  # below min_score: not looked at
+    assert np.allclose(out.pose_scores[:2], np.array([0.45, 0.2]) * out.scores[:2] / np.array([0.9, 0.4]))
+    assert np.array_equal(d.scores, [0.9, 0.4, 0.05])  # the input is left alone
+    assert np.allclose(fruit_probability(constant(3.0), image, d.boxes), 1 / (1 + np.exp(-3.0)))
+    assert len(verify(constant(0.0), image, Detections.empty())) == 0
+
+
+def _toy_bank(n: int, seed: int) -> VerifierBank:
+    """Positives are reddish discs, negatives greenish ones: a difference a verifier must learn."""
+    rng = np.random.default_rng(seed)
+    s = crops.STORED
+    yy, xx = np.mgrid[:s, :s]
+    disc = (xx - s / 2) ** 2 + (yy - s / 2) ** 2 < (s / 4) ** 2
+    images = np.empty((n, s, s, 3), np.uint8)
+    positive = rng.random(n) < 0.5
+    for i in range(n):
+        img = rng.integers(60, 120, (s, s, 3))
+        colour = np.array([200, 60, 90]) if positive[i] else np.array([70, 170, 60])
+        img[disc] = colour + rng.integers(-25, 25, 3)
+        images[i] = img
+    h = s / (crops.MARGIN * crops.CONTEXT) / 2
+    boxes = torch.tensor([[s / 2 - h, s / 2 - h, s / 2 + h, s / 2 + h]], dtype=torch.float32).repeat(n, 1)
+    return VerifierBank(torch.from_numpy(images).permute(0, 3, 1, 2).contiguous(), boxes, torch.from_numpy(positive))
+
+
+def test_training_learns_and_is_deterministic() -> None:
+    train, val = _toy_bank(96, 1), _toy_bank(64, 2)
+    cfg = VerifierTrainConfig(batch=16, max_steps=60, time_limit_s=300, val_every_s=1e9, threads=1)
+    before = evaluate_bank(FruitVerifier(), val)
+    model, history = train_verifier(train, val, cfg, progress=False)
+    after = evaluate_bank(model, val)
+    assert before["balanced_acc"] < 0.9 <= after["balanced_acc"]
+    assert after["val_loss"] < before["val_loss"]
+    assert history[-1]["step"] == 60
+    again, _ = train_verifier(train, val, cfg, progress=False)
+    for a, b in zip(model.state_dict().values(), again.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_the_weights_file_carries_the_verifier(tmp_path) -> None:
+    from dfpe.model.io import load_refiner, load_verifier
+    from dfpe.model.predict import Predictor
+
+    v = constant(-4.0)
+    out = tmp_path / "with_verifier.pt"
+    save_with_verifier("default-v1", v, out, {"note": "test"})
+    loaded = load_verifier(out)
+    assert loaded is not None and loaded[1] == {"note": "test"}
+    assert torch.equal(loaded[0].logit.bias, v.logit.bias)
+    assert load_refiner(out) is not None  # the refiner travels with it
+    assert Predictor(out).verifier is not None
+    assert Predictor(out, verify=False).verifier is None
+    assert Predictor("default-v1").verifier is None  # shipped without one
+    assert Predictor("default").verifier is not None  # the default's third stage
+
+
+def test_a_verifier_that_rejects_everything_empties_the_proposals(tmp_path) -> None:
+    from dfpe.model.predict import Predictor
+    from dfpe.synth import render_sample
+
+    sample = render_sample(20261400, 3, (640, 640), "ortho", 60.0, "closeup")
+    out = tmp_path / "sceptic.pt"
+    save_with_verifier("default-v1", constant(-12.0), out, {})
+    plain = Predictor(out, verify=False).predict([sample.image])[0]
+    judged = Predictor(out).predict([sample.image])[0]
+    assert (plain.scores >= 0.3).sum() >= 1  # the test can fail: without it the fruit is proposed
+    assert (judged.scores >= 0.3).sum() == 0
