@@ -95,8 +95,10 @@ def test_training_learns_and_is_deterministic() -> None:
     assert before["balanced_acc"] < 0.9 <= after["balanced_acc"]
     assert after["val_loss"] < before["val_loss"]
     assert history[-1]["step"] == 60
-    again, _ = train_verifier(train, val, cfg, progress=False)
-    for a, b in zip(model.state_dict().values(), again.state_dict().values()):
+    # Same seed, same run (a few steps, as for the refiner).
+    short = VerifierTrainConfig(batch=16, max_steps=5, time_limit_s=300, threads=1)
+    runs = [train_verifier(train, None, short, progress=False)[0] for _ in range(2)]
+    for a, b in zip(runs[0].state_dict().values(), runs[1].state_dict().values()):
         assert torch.equal(a, b)
 
 

@@ -36,7 +36,8 @@ from .refine import RefineSettings, refine
 from .refiner import PoleRefiner
 from .suppress import SuppressSettings
 from .suppress import apply as apply_suppression
-from .verifier import FruitVerifier, VerifySettings, verify
+from .verifier import FruitVerifier, VerifySettings
+from .verifier import verify as verify_candidates
 
 DEFAULT_SIZE = 640
 #: The pyramid's finest level has at most this long side (pixels), its coarsest at least
@@ -205,7 +206,7 @@ class Predictor:
                     dets = [refine(self.refiner, im, d, self.refine_settings) for im, d in zip(images, dets)]
             if self.verifier is not None:  # on the refined boxes, before suppression ranks them
                 with autocast(self.precision, self.device):
-                    dets = [verify(self.verifier, im, d, self.verify_settings) for im, d in zip(images, dets)]
+                    dets = [verify_candidates(self.verifier, im, d, self.verify_settings) for im, d in zip(images, dets)]
             if self.suppress is not None:  # after the refiner: it moves the boxes
                 dets = [apply_suppression(d, self.suppress) for d in dets]
             return dets
