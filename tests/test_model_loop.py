@@ -199,7 +199,9 @@ def test_label_qc_finds_a_flipped_orientation_and_a_missing_fruit(project):
     from dfpe.model.uncertainty import score_project
     from dfpe.schema import Orientation
 
-    loaded = load("default", project, device="cpu", score_threshold=0.01)
+    # The detector and refiner's readings: the picks below (the image the model agrees with,
+    # the fruit to flip) were made on them; the verifier moves scores across QC's thresholds.
+    loaded = load("default", project, device="cpu", score_threshold=0.01, verify=False)
     items = {it.image_id: it for it in project.export_items()}
     rows = [project.image(i) for i in sorted(items)[:6]]
     score_project(project, "default", loaded.detector.predict, images=rows)
