@@ -170,11 +170,20 @@ def write_dataset(
     names: list[str] = []
     labelled = ignored = unlabelled = 0
     bar = tqdm(_run(job, count, workers), total=count, unit="img", desc="dfpe synth", disable=not progress)
-    for name, n_lab, n_ign, n_unl in bar:
-        names.append(name)
-        labelled += n_lab
-        ignored += n_ign
-        unlabelled += n_unl
+    try:
+        for name, n_lab, n_ign, n_unl in bar:
+            names.append(name)
+            labelled += n_lab
+            ignored += n_ign
+            unlabelled += n_unl
+    except BaseException:
+        # An interrupt can land inside an atomic write between the temporary file's creation
+        # and the handler that removes it (or kill a pool worker mid-write): sweep them, so
+        # that an interrupted folder holds only whole files.
+        for sub in ("images", "labels", "truth"):
+            for tmp in (out / sub).glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+        raise
     manifest = {
         "generator": "dfpe.synth",
         "seed": int(seed),
