@@ -28,7 +28,7 @@ from . import crops
 from .data import Sample, load_rgb
 from .precision import Precision
 from .refiner import PoleRefiner, RefinerConfig, without_body_head
-from .train import ModelEMA, optimise
+from .train import ModelEMA, optimise, warmup_cosine
 
 #: Detector-like errors drawn for the prior keypoints (per coordinate, fraction of the box
 #: diagonal): Laplace of scale ``PRIOR_NOISE``, for a share ``PRIOR_OUTLIER`` of points
@@ -299,7 +299,7 @@ def train_refiner(
             if done:
                 break
         p = max(step / cfg.max_steps if cfg.max_steps else 0.0, elapsed / cfg.time_limit_s)
-        lr = cfg.lr * min(1.0, (step + 1) / warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+        lr = warmup_cosine(cfg.lr, step, p, warmup)
         for g in opt.param_groups:
             g["lr"] = lr
         idx = torch.randint(len(train_bank), (cfg.batch,), generator=gen)

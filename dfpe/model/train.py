@@ -156,7 +156,17 @@ def _lr_at(it: int, total: int, cfg: TrainConfig, elapsed_s: float = 0.0) -> flo
     p = (it - cfg.warmup_iters) / max(total - cfg.warmup_iters, 1)
     if cfg.time_limit_s:
         p = max(p, elapsed_s / cfg.time_limit_s)
-    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+    return cfg.lr * cosine(p)
+
+
+def cosine(p: float) -> float:
+    """The schedule's factor at progress ``p`` (0 → 1): a half cosine from 1 down to 2 %."""
+    return 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
+
+
+def warmup_cosine(lr: float, step: int, p: float, warmup: int = 100) -> float:
+    """Linear warm-up over ``warmup`` steps, then :func:`cosine` (the crop stages' schedule)."""
+    return lr * min(1.0, (step + 1) / warmup) * cosine(p)
 
 
 def train(

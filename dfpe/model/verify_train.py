@@ -25,10 +25,12 @@ from numpy.typing import NDArray
 from torch import Tensor
 from torch.nn import functional as F
 
+from dfpe.metrics import iou_matrix
+
 from . import crops
 from .data import Sample, load_rgb
 from .refine_train import RefinerTrainConfig
-from .train import ModelEMA, optimise
+from .train import ModelEMA, optimise, warmup_cosine
 from .verifier import FruitVerifier, VerifierConfig
 
 #: A detection is on a labelled fruit at this IoU (the box mAP's first threshold).
@@ -55,22 +57,13 @@ class VerifierBank:
         return pos, len(self) - pos
 
 
-def box_iou(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """IoU of every box of ``a`` (N×4) with every box of ``b`` (M×4)."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(-1)
-    area = lambda x: np.clip(x[:, 2:] - x[:, :2], 0, None).prod(-1)  # noqa: E731
-    return inter / np.clip(area(a)[:, None] + area(b)[None, :] - inter, 1e-9, None)
-
-
 def label_detections(det_boxes: NDArray[np.float64], scores: NDArray[np.float64], labels: NDArray[np.float64]) -> NDArray[np.int8]:
     """Per detection: 1 on a labelled fruit (the most confident box of each), 0 on none,
     -1 a further box on a matched fruit."""
     out = np.zeros(len(det_boxes), np.int8)
     if len(det_boxes) == 0 or len(labels) == 0:
         return out
-    m = box_iou(det_boxes, labels)
+    m = iou_matrix(det_boxes, labels)
     taken = np.zeros(len(labels), bool)
     for j in np.argsort(-scores, kind="stable"):
         hits = np.flatnonzero(m[j] >= MATCH_IOU)
@@ -206,7 +199,7 @@ def train_verifier(
                 break
         p = max(step / cfg.max_steps if cfg.max_steps else 0.0, elapsed / cfg.time_limit_s)
         for g in opt.param_groups:
-            g["lr"] = cfg.lr * min(1.0, (step + 1) / 100) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+            g["lr"] = warmup_cosine(cfg.lr, step, p)
         # Half positives, half negatives in every batch, whatever the bank's balance.
         idx = _balanced_draw(train_bank, cfg.batch, gen)
         x, t = make_batch(train_bank, idx, gen)
