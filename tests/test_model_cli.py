@@ -243,9 +243,16 @@ def test_train_verifier_then_eval_with_and_without_it(setup: tuple[Path, Path], 
                               "--batch", "8", "--threads", "1"])
     assert res.exit_code == 0, res.output
     out = tmp_path / "ver"
-    res = runner.invoke(app, ["train-verifier", str(synth), "--weights", str(refined / "model.pt"), "--out", str(out),
-                              "--steps", "3", "--batch", "8", "--threads", "1", "--images", "3"])
+    kept = tmp_path / "mined"
+    args = ["train-verifier", str(synth), "--weights", str(refined / "model.pt"), "--out", str(out),
+            "--steps", "3", "--batch", "8", "--threads", "1", "--images", "3", "--keep-mined", str(kept)]
+    res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
+    assert (kept / "train.pt").is_file() and "reusing" not in res.output
+    res = runner.invoke(app, [*args, "--camera", "0.5", "0.5", "0.5"])  # the same crops, trained with camera faults
+    assert res.exit_code == 0, res.output
+    assert "reusing the crops mined before" in res.output
+    assert tuple(load_verifier(out / "model.pt")[1]["train_config"]["camera"]) == (0.5, 0.5, 0.5)
     found = load_verifier(out / "model.pt")
     assert found is not None and found[1]["history"][-1]["step"] == 3
     pos, neg = found[1]["train_crops"]

@@ -12,8 +12,11 @@ from dfpe.model.verifier import FruitVerifier, VerifySettings, combine, fruit_pr
 from dfpe.model.verify_train import (
     VerifierBank,
     VerifierTrainConfig,
+    camera_views,
     evaluate_bank,
     label_detections,
+    make_batch,
+    mined,
     save_with_verifier,
     train_verifier,
 )
@@ -130,3 +133,67 @@ def test_a_verifier_that_rejects_everything_empties_the_proposals(tmp_path) -> N
     judged = Predictor(out).predict([sample.image])[0]
     assert (plain.scores >= 0.3).sum() >= 1  # the test can fail: without it the fruit is proposed
     assert (judged.scores >= 0.3).sum() == 0
+
+
+def test_camera_faults_blur_flatten_and_add_noise() -> None:
+    """Each fault does what it says on a sharp edge, and p = 0 leaves every view alone."""
+    x = torch.zeros(64, 3, 64, 64)
+    x[..., 32:] = 1.0
+    assert torch.equal(camera_views(x, torch.Generator().manual_seed(0), (0.0, 0.0, 0.0)), x)
+    y = camera_views(x, torch.Generator().manual_seed(0), (1.0, 1.0, 1.0))
+    assert y.shape == x.shape and float(y.min()) >= 0 and float(y.max()) <= 1
+    edge = (y[:, 0, 32, 33] - y[:, 0, 32, 30]).abs()  # every view defocused: the step is softened
+    assert float(edge.max()) < 1.0
+    span = y.amax((1, 2, 3)) - y.amin((1, 2, 3))
+    assert float(span.median()) < 1.0  # flattened (noise alone would keep the full range)
+    flat_left = y[:, :, :, :20]
+    assert float(flat_left.std((1, 2, 3)).min()) > 0.005  # noise on a region that was uniform
+    # Some views, not all, at p = 0.3; the same draws under the same seed.
+    a = camera_views(x, torch.Generator().manual_seed(3), (0.3, 0.3, 0.3))
+    b = camera_views(x, torch.Generator().manual_seed(3), (0.3, 0.3, 0.3))
+    assert torch.equal(a, b)
+    untouched = (a == x).flatten(1).all(1)
+    assert 0 < int(untouched.sum()) < 64
+
+
+def test_training_views_with_camera_faults_differ_only_by_them() -> None:
+    bank = _toy_bank(16, 4)
+    idx = torch.arange(16)
+    plain, t0 = make_batch(bank, idx, torch.Generator().manual_seed(5))
+    faulty, t1 = make_batch(bank, idx, torch.Generator().manual_seed(5), camera=(1.0, 0.0, 0.0))
+    assert torch.equal(t0, t1) and not torch.allclose(plain, faulty)
+
+
+def test_mined_crops_are_kept_and_reused_only_for_the_same_inputs(tmp_path) -> None:
+    from dfpe.model.data import Sample
+    from dfpe.model.io import DEFAULT_WEIGHTS
+    from dfpe.model.predict import Predictor
+    from dfpe.model.sources import load_samples
+    from dfpe.synth import write_dataset
+
+    data = tmp_path / "renders"
+    write_dataset(data, 3, seed=20261401)
+    samples = [s for s, _ in load_samples(data)]
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    calls: list[int] = []
+    predictor = Predictor(weights, verify=False, suppress=None)
+
+    def predict(images: list[np.ndarray]) -> list[Detections]:
+        calls.append(len(images))
+        return predictor.predict(images)
+
+    keep = tmp_path / "kept" / "train.pt"
+    first, reused = mined(predict, samples, weights, keep, progress=False)
+    assert not reused and keep.is_file() and len(calls) == len(samples)
+    again, reused = mined(predict, samples, weights, keep, progress=False)
+    assert reused and len(calls) == len(samples)  # no prediction the second time
+    assert torch.equal(first.images, again.images) and torch.equal(first.positive, again.positive)
+    # Other labels, or other weights: mined afresh.
+    moved = [Sample(s.image, s.boxes + 1.0, s.kps, s.kp_state, s.back) for s in samples]
+    assert not mined(predict, moved, weights, keep, progress=False)[1]
+    weights.write_bytes(weights.read_bytes() + b"\0")
+    assert not mined(predict, moved, weights, keep, progress=False)[1]
+    keep.write_bytes(b"not a bank")  # a damaged file is mined over, not trusted
+    assert not mined(predict, moved, weights, keep, progress=False)[1] and mined(predict, moved, weights, keep, progress=False)[1]
+

@@ -353,13 +353,16 @@ def train_verifier(
     val_every: Annotated[float, typer.Option(help="Validate every this many minutes.")] = 1.0,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
     precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
+    camera: Annotated[tuple[float, float, float], typer.Option(help="Probabilities of the camera faults on a training view: defocus, a flat exposure, sensor noise (README: they lift blurred fruit and let in more false boxes).")] = (0.0, 0.0, 0.0),
+    keep_mined: Annotated[Path | None, typer.Option(help="Folder that keeps the mined crops (train.pt, val.pt); a rerun on the same weights and data reuses them instead of mining again.")] = None,
 ) -> None:
     """Train the fruit verifier, the third stage that judges each detection's crop (a labelled
     fruit or not) on the weights' own detections of labelled images."""
     from dfpe.errors import DfpeError
     from dfpe.model.predict import Predictor
     from dfpe.model.sources import load_samples, split
-    from dfpe.model.verify_train import VerifierTrainConfig, mine, save_with_verifier
+    from dfpe.model.io import resolve
+    from dfpe.model.verify_train import VerifierTrainConfig, mined, save_with_verifier
     from dfpe.model.verify_train import train_verifier as run
 
     prec = _precision(precision)
@@ -377,14 +380,17 @@ def train_verifier(
             va = [s for d in val_data for s, _ in load_samples(d)]
         if images is not None and len(tr) > images:
             tr = [tr[round(i * (len(tr) - 1) / max(images - 1, 1))] for i in range(images)]
-        train_bank = mine(predictor.predict, tr)
-        val_bank = mine(predictor.predict, va) if va else None
+        path = resolve(weights)
+        train_bank, reused = mined(predictor.predict, tr, path, keep_mined / "train.pt" if keep_mined else None)
+        val_bank = mined(predictor.predict, va, path, keep_mined / "val.pt" if keep_mined else None)[0] if va else None
+        if reused:
+            print(f"verifier: reusing the crops mined before ({keep_mined})", file=sys.stderr)
     except (DfpeError, ValueError) as exc:
         _fail(str(exc))
     pos, neg = train_bank.counts()
     print(f"verifier: {pos} positive and {neg} negative training crops, {len(val_bank) if val_bank else 0} validation crops", file=sys.stderr)
     cfg = VerifierTrainConfig(batch=batch, lr=lr, seed=seed, time_limit_s=time_limit * 60, max_steps=steps, val_every_s=val_every * 60,
-                              threads=threads, precision=prec)
+                              threads=threads, precision=prec, camera=camera)
     model, history = run(train_bank, val_bank, cfg)
     meta = {"trained_on": [str(d) for d in data], "train_crops": [pos, neg], "command": " ".join(["dfpe", *sys.argv[1:]]),
             "train_config": cfg.to_dict(), "history": history}

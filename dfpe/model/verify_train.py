@@ -5,14 +5,19 @@ labelled fruit (IoU ≥ 0.5, the most confident one per fruit) is a positive, on
 labelled fruit a negative (an unripe fruit, a bract, a patch of background), a second box
 on an already matched fruit neither (NMS and suppression decide those, not appearance).
 Every labelled box is a positive too, so fruits the detector misses still teach. The crops
-are cut once (:mod:`crops`) and held in memory as uint8; batches are jittered views of
-them, as for the refiner. Deterministic under a seed.
+are cut once (:mod:`crops`) and held in memory as uint8 (and may be kept on disk, so that
+a retrain skips the mining); batches are jittered views of them, as for the refiner, and
+may have the camera's faults drawn on some (:func:`camera_views`; the shipped verifier has
+none: they let blurred fruit through and smoothed grain too, README). Deterministic under a
+seed.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,6 +46,14 @@ MINE_SCORE = 0.1
 #: a little wider than the refiner's, the detector's boxes being the verifier's input.
 BOX_SHIFT = 0.04
 BOX_LOG_SCALE = 0.08
+#: Camera faults on views, as fractions of the fruit's longer side in the view (defocus σ)
+#: or of full scale: the ranges of the detector's own ``--camera`` draws (data.AugmentConfig),
+#: the defocus carried over from the detector's view to the fruit's size.
+DEFOCUS_FRAC = (0.01, 0.1)
+CONTRAST_SPAN = (0.15, 1.0)
+NOISE_SIGMA = (0.01, 0.08)
+#: Widest defocus kernel (taps): ±3 σ at the largest σ in the 64-px view.
+_KERNEL = 31
 
 
 @dataclass
@@ -103,9 +116,91 @@ def mine(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Seque
     )
 
 
-def make_batch(bank: VerifierBank, idx: Tensor, gen: torch.Generator, augment: bool = True) -> tuple[Tensor, Tensor]:
-    """Views of the crops ``idx`` (jittered, mirrored, colour-shifted where ``augment``) and
-    their targets."""
+Faults = tuple[float, float, float]  #: probabilities of defocus, a flat exposure, sensor noise
+
+
+def camera_views(img: Tensor, gen: torch.Generator, p: Faults) -> Tensor:
+    """Defocus, a flat exposure and sensor noise on N×3×S×S views in [0, 1], each drawn
+    with its probability in ``p`` per view (the draws are made whatever ``p``, so that the
+    rest of a batch does not depend on it)."""
+    n, _, side, _ = img.shape
+    u = torch.rand(n, 3, generator=gen)
+    fruit = side / crops.CONTEXT
+    sigma = torch.empty(n).uniform_(*DEFOCUS_FRAC, generator=gen) * fruit
+    span = torch.empty(n).uniform_(*CONTRAST_SPAN, generator=gen)
+    low = torch.rand(n, generator=gen) * (1 - span)
+    noise_sd = torch.empty(n).uniform_(*NOISE_SIGMA, generator=gen)
+    noise = torch.randn(img.shape, generator=gen)
+    blur = u[:, 0] < p[0]
+    if blur.any():
+        sel = img[blur]
+        taps = torch.arange(_KERNEL, dtype=torch.float32) - _KERNEL // 2
+        k = torch.exp(-0.5 * (taps[None] / sigma[blur, None]) ** 2)
+        k = (k / k.sum(1, keepdim=True)).repeat_interleave(3, 0)  # one kernel per channel
+        m = len(sel)
+        x = sel.reshape(1, 3 * m, side, side)
+        r = _KERNEL // 2
+        x = F.conv2d(F.pad(x, (r, r, r, r), mode="replicate"), k[:, None, None, :], groups=3 * m)
+        x = F.conv2d(x, k[:, None, :, None], groups=3 * m)
+        img = img.clone()
+        img[blur] = x.reshape(m, 3, side, side)
+    flat = (u[:, 1] < p[1]).float()[:, None, None, None]
+    img = img * (1 - flat + flat * span[:, None, None, None]) + flat * low[:, None, None, None]
+    noisy = (u[:, 2] < p[2]).float()[:, None, None, None]
+    return (img + noisy * noise_sd[:, None, None, None] * noise).clamp_(0, 1)
+
+
+def mining_key(weights: Path, samples: Sequence[Sample]) -> str:
+    """What a mined bank depends on: the weights' bytes, the images and their labelled boxes."""
+    h = hashlib.sha256()
+    with open(weights, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    h.update(repr(MINE_SCORE).encode())
+    for s in samples:
+        h.update(str(s.image).encode())
+        h.update(np.ascontiguousarray(s.boxes, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def save_bank(bank: VerifierBank, path: Path, key: str) -> None:
+    """Written whole or not at all (a temporary file renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"key": key, "images": bank.images, "boxes": bank.boxes, "positive": bank.positive}, tmp)
+    tmp.replace(path)
+
+
+def load_bank(path: Path, key: str) -> VerifierBank | None:
+    """The bank kept at ``path`` if it was mined from the same weights and labelled images
+    (None for another's, or for a file that cannot be read: it is mined again)."""
+    if not path.is_file():
+        return None
+    try:
+        blob = torch.load(path, weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError):
+        return None
+    if not isinstance(blob, dict) or blob.get("key") != key:
+        return None
+    return VerifierBank(blob["images"], blob["boxes"], blob["positive"])
+
+
+def mined(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequence[Sample], weights: Path,
+          keep: Path | None, progress: bool = True) -> tuple[VerifierBank, bool]:
+    """:func:`mine`, or the bank kept at ``keep`` from the same inputs; True when reused."""
+    key = mining_key(weights, samples) if keep is not None else ""
+    if keep is not None and (bank := load_bank(keep, key)) is not None:
+        return bank, True
+    bank = mine(predict, samples, progress)
+    if keep is not None:
+        save_bank(bank, keep, key)
+    return bank, False
+
+
+def make_batch(bank: VerifierBank, idx: Tensor, gen: torch.Generator, augment: bool = True,
+               camera: Faults = (0.0, 0.0, 0.0)) -> tuple[Tensor, Tensor]:
+    """Views of the crops ``idx`` (jittered, mirrored, colour-shifted and, with the
+    probabilities ``camera``, degraded where ``augment``) and their targets."""
     n = len(idx)
     box = bank.boxes[idx]
     wh = box[:, 2:] - box[:, :2]
@@ -121,6 +216,8 @@ def make_batch(bank: VerifierBank, idx: Tensor, gen: torch.Generator, augment: b
         mean = img.mean((1, 2, 3), keepdim=True)
         img = mean + (img - mean) * (0.6 + 0.7 * torch.rand(n, 1, 1, 1, generator=gen))
         img = (img * (0.7 + 0.6 * torch.rand(n, 1, 1, 1, generator=gen))).clamp_(0, 1)
+        if any(q > 0 for q in camera):
+            img = camera_views(img, gen, camera)
     return img, bank.positive[idx].float()
 
 
@@ -157,6 +254,9 @@ class VerifierTrainConfig(RefinerTrainConfig):
 
     time_limit_s: float = 480.0
     val_every_s: float = 60.0
+    #: Probabilities of the camera faults on a training view: defocus, a flat exposure,
+    #: sensor noise (see :func:`camera_views`).
+    camera: Faults = (0.0, 0.0, 0.0)
 
 
 def train_verifier(
@@ -202,7 +302,7 @@ def train_verifier(
             g["lr"] = warmup_cosine(cfg.lr, step, p)
         # Half positives, half negatives in every batch, whatever the bank's balance.
         idx = _balanced_draw(train_bank, cfg.batch, gen)
-        x, t = make_batch(train_bank, idx, gen)
+        x, t = make_batch(train_bank, idx, gen, camera=cfg.camera)
         parts = optimise(model, opt, ema, x, lambda z, t=t: (_balanced_bce(z, t), {}), cfg.precision, "cpu")
         step += 1
         loss_sum += parts["loss"]
