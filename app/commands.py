@@ -22,6 +22,8 @@ def register(app: typer.Typer) -> None:
         model: str = typer.Option("default", "--model", "-m", help="Pre-annotation model: 'default' (or 'default-v1': the shipped weights), a model registered in "
                                   "the project (dfpe models), a DFPE checkpoint, or an Ultralytics YOLO-pose .onnx/.pt."),
         device: str = typer.Option("cpu", "--device", help="Where the model runs: cpu or cuda."),
+        verify: bool = typer.Option(True, "--verify/--no-verify", help="Judge each proposal with the model's fruit verifier, where it has one "
+                                    "(off for blurred or washed-out photos; the Pre-annotate panel switches it too)."),
     ) -> None:
         """Open the annotation app in the browser (label, edit, pre-annotate, see the pose)."""
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -36,7 +38,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             server = AnnotateApp(project, host=host, port=port, user=user, certfile=certfile, keyfile=keyfile,
-                                 origins=origin, model=model, device=device)
+                                 origins=origin, model=model, device=device, verify=verify)
             if model != "default":  # a bad model file is named now, not at the first pre-annotation
                 try:
                     typer.echo(f"Pre-annotation model: {server.model.use(model)}")

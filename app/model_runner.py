@@ -3,7 +3,8 @@
 It is optional: without weights (or with a broken file) :meth:`ModelRunner.status` says why
 and every panel shows that notice instead of failing. Inference is serialised (one forward
 at a time) so that two clients pre-annotating do not double the memory. Switching models
-(:meth:`use`) loads the new one first and keeps the previous one when that fails.
+(:meth:`use`) loads the new one first and keeps the previous one when that fails; so does
+turning the fruit verifier on or off (:meth:`set_verify`: blurred or washed-out photos).
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ class ModelUnavailable(RuntimeError):
 
 
 class ModelRunner:
-    def __init__(self, model: str = MODEL_NAME, device: str | None = "cpu", project: Any = None) -> None:
+    def __init__(self, model: str = MODEL_NAME, device: str | None = "cpu", project: Any = None, verify: bool = True) -> None:
         #: The reference in use (what the user picked: 'default', a registered name, a file).
         self.model = model
         self.device = device
+        #: Whether a model's fruit verifier (where it has one) judges its candidates.
+        self.verify = verify
         self.project = project
         #: The reference given on the command line, offered in the picker beside the project's models.
         self.initial = model
@@ -68,10 +71,10 @@ class ModelRunner:
             out.append(self.model)
         return out
 
-    def _open(self, ref: str) -> LoadedModel:
+    def _open(self, ref: str, verify: bool | None = None) -> LoadedModel:
         from dfpe.model.registry import load
 
-        return load(ref, self.project, device=self.device, score_threshold=0.05)
+        return load(ref, self.project, device=self.device, score_threshold=0.05, verify=self.verify if verify is None else verify)
 
     def _load(self) -> LoadedModel:
         if self._loaded is not None:
@@ -105,6 +108,20 @@ class ModelRunner:
             raise ModelUnavailable(f"cannot use model {ref!r}: {exc}") from exc
         with self._lock:
             self.model, self._loaded, self._error = ref, loaded, None
+        log.info("pre-annotation model: %s", loaded.describe())
+        return loaded.describe()
+
+    def set_verify(self, on: bool) -> str:
+        """Turn the fruit verifier on or off for every client (the model is opened again with
+        it, and the previous one stays when that fails); returns the model's description."""
+        if on == self.verify and self._loaded is not None:
+            return self._loaded.describe()
+        try:
+            loaded = self._open(self.model, verify=on)
+        except Exception as exc:  # noqa: BLE001 - as in use(): say why, keep what runs
+            raise ModelUnavailable(f"cannot reopen model {self.model!r}: {exc}") from exc
+        with self._lock:
+            self.verify, self._loaded, self._error = on, loaded, None
         log.info("pre-annotation model: %s", loaded.describe())
         return loaded.describe()
 

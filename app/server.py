@@ -40,7 +40,7 @@ class AnnotateApp:
     def __init__(self, project_path: str | Path, host: str = "127.0.0.1", port: int = 8080, *,
                  token: str | None = None, user: str | None = None, certfile: str | Path | None = None,
                  keyfile: str | Path | None = None, origins: Sequence[str] = (), model: str = "default",
-                 device: str | None = "cpu") -> None:
+                 device: str | None = "cpu", verify: bool = True) -> None:
         from dfpe.store import Project
 
         self.project = Project.open(project_path, progress=True)
@@ -51,7 +51,7 @@ class AnnotateApp:
         self.origins = tuple(origins)
         self.gate: Any = None
         self.images = ImageCache()
-        self.model = ModelRunner(model, device=device, project=self.project)
+        self.model = ModelRunner(model, device=device, project=self.project, verify=verify)
         self.training = TrainingJob(self.project.root, on_change=lambda: self.broadcast("on_training"))
         self.sessions: dict[int, Any] = {}
         self._lock = threading.Lock()

@@ -72,6 +72,29 @@ def test_references_resolve_default_names_and_files_and_refuse_the_rest(project,
         kind_of_file(text)
 
 
+def test_the_runner_turns_the_fruit_verifier_off_and_on_for_everybody(project, tmp_path):
+    """Blurred photos want the verifier off (README): the runner reopens the model without it,
+    and a model file that has gone bad since leaves the one in use."""
+    from app.model_runner import ModelRunner, ModelUnavailable
+
+    runner = ModelRunner("default", project=project)
+    assert "fruit verifier" in runner.ensure_loaded()
+    assert runner._loaded.detector.verifier is not None
+    desc = runner.set_verify(False)
+    assert "fruit verifier" not in desc and runner.verify is False and runner._loaded.detector.verifier is None
+    assert runner.set_verify(True).endswith("fruit verifier)") and runner._loaded.detector.verifier is not None
+    assert "fruit verifier" not in ModelRunner("default-v1").ensure_loaded()  # shipped without one
+    assert ModelRunner("default", verify=False).ensure_loaded().count("verifier") == 0  # dfpe annotate --no-verify
+    gone = tmp_path / "gone.pt"
+    gone.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    runner = ModelRunner(str(gone))
+    runner.ensure_loaded()
+    gone.write_bytes(b"broken since")
+    with pytest.raises(ModelUnavailable, match="gone.pt"):
+        runner.set_verify(False)
+    assert runner.verify is True and runner._loaded.detector.verifier is not None
+
+
 def test_loaded_model_proposals_are_clipped_and_named(project):
     from dfpe.imageio import read_image
 

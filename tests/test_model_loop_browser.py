@@ -63,6 +63,33 @@ def test_pick_a_registered_model_and_a_broken_one_keeps_the_previous(env):
     page.screenshot(path=str(ARTIFACTS / "loop_01_picker.png"))
 
 
+def test_an_admin_turns_the_fruit_verifier_off_and_on(env):
+    """The checkbox reopens the model for everybody; with the verifier off the same image's
+    proposals keep the detector's own confidences."""
+    page, s = env["page"], env["s"]
+    app = env["app"].app
+    pre = panel(s, "PreannotatePanel")
+    open_folder(page, "Pre-annotate", "Run model on this image")
+    choose(page, pre.picker, "default")
+    wait_for(lambda: app.model.model == "default" and "fruit verifier" in pre.notice.content, timeout=60,
+             what="the default (with its verifier) in use")
+
+    def run_here() -> list:
+        before = {p.id for p in app.project.proposals(s.image.id)}
+        page.get_by_role("button", name="Run model on this image").click()
+        wait_for(lambda: {p.id for p in app.project.proposals(s.image.id)} - before, timeout=120, what="new proposals")
+        return max(app.project.proposals(s.image.id), key=lambda p: p.id).fruits
+
+    judged = run_here()
+    page.get_by_text("Fruit verifier", exact=True).first.click()
+    wait_for(lambda: app.model.verify is False and "fruit verifier" not in pre.notice.content, timeout=60,
+             what="the verifier off, said in the notice")
+    plain = run_here()
+    assert sorted(f.confidence for f in judged) != sorted(f.confidence for f in plain)
+    page.get_by_text("Fruit verifier", exact=True).first.click()
+    wait_for(lambda: app.model.verify is True and "fruit verifier" in pre.notice.content, timeout=60, what="back on")
+
+
 def test_a_users_yolo_onnx_model_pre_annotates_in_the_app(env):
     page, s = env["page"], env["s"]
     app = env["app"].app
@@ -156,6 +183,10 @@ def test_an_annotator_can_neither_switch_the_model_nor_train(env):
         page.get_by_text("needs the admin role").first.wait_for(timeout=15_000)
         wait_for(lambda: pre.picker.value == before, what="the picker put back")
         assert app.model.model == before
+        page.get_by_text("Fruit verifier", exact=True).first.click()
+        page.get_by_text("turning the fruit verifier on or off needs the admin role").first.wait_for(timeout=15_000)
+        wait_for(lambda: pre.verify.value is True, what="the checkbox put back")
+        assert app.model.verify is True
         open_folder(page, "Train", "Train on this project")
         page.get_by_role("button", name="Train on this project").click()
         wait_for(lambda: page.get_by_text("training a model needs the admin role").first.is_visible(), what="refusal")

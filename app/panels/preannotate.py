@@ -49,6 +49,10 @@ class PreannotatePanel(Panel):
         self.picker = self.gui.add_dropdown("Model", tuple(runner.choices()), initial_value=runner.model,
                                             hint="The pre-annotation model for everybody on this project.")
         self.picker.on_update(s.handler(self._pick_model))
+        self.verify = self.gui.add_checkbox("Fruit verifier", initial_value=runner.verify,
+                                            hint="Each proposal judged by the model's fruit verifier (where it has one): fewer boxes on "
+                                                 "things that are not fruit, but blurred or washed-out fruit turned down. For everybody.")
+        self.verify.on_update(s.handler(self._toggle_verify))
         self.button("Run model on this image", self._run_here)
         self.button("Run on all unlabelled", self._start_batch)
         self.button("Rank images (uncertainty, label QC)", self._start_rank,
@@ -92,10 +96,28 @@ class PreannotatePanel(Panel):
         s.notify("Model", f"Pre-annotation now uses {desc}.")
         s.app.broadcast("on_model")
 
+    def _toggle_verify(self, _e: object) -> None:
+        s, runner = self.s, self.s.app.model
+        on = bool(self.verify.value)
+        if on == runner.verify:
+            return
+        if not s.may("admin"):  # everybody's model, as for the picker
+            self.verify.value = runner.verify
+            s.require_role("admin", "turning the fruit verifier on or off")
+        try:
+            desc = runner.set_verify(on)
+        except ModelUnavailable as exc:
+            self.verify.value = runner.verify
+            s.notify("Verifier not changed", str(exc), error=True, seconds=8.0)
+            return
+        s.notify("Model", f"Pre-annotation now uses {desc}" + ("" if on else " (no fruit verifier)") + ".")
+        s.app.broadcast("on_model")
+
     def on_model(self) -> None:
         runner = self.s.app.model
         set_options(self.picker, runner.choices())
         self.picker.value = runner.model
+        self.verify.value = runner.verify
         self.notice.content = self._notice_text()
 
     def _threshold(self, _e: object) -> None:

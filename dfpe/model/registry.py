@@ -136,7 +136,8 @@ class LoadedModel:
     def describe(self) -> str:
         kind = {"dfpe": "DFPE", "yolo-onnx": "YOLO-pose ONNX", "yolo-pt": "YOLO-pose"}[self.ref.kind]
         device = getattr(self.detector, "device", "cpu")
-        return f"{self.name} ({kind}, {device}, {self.detector.precision})"
+        judged = ", fruit verifier" if getattr(self.detector, "verifier", None) is not None else ""
+        return f"{self.name} ({kind}, {device}, {self.detector.precision}{judged})"
 
     def fruits(self, det: Detections, size: tuple[int, int]) -> list[Fruit]:
         """Detections as proposals: clipped to the image, slivers dropped, provenance ``model``."""
