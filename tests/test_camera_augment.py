@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dfpe.model.data import AugmentConfig, Sample, _camera, augment
+from dfpe.model.data import AugmentConfig, Sample, augment, camera_faults
 
 
 def _scene() -> tuple[np.ndarray, Sample]:
@@ -42,11 +42,11 @@ def test_each_degradation_does_what_it_says() -> None:
     img, _ = _scene()
     flat = AugmentConfig(camera=1.0, defocus_frac=(0.0, 0.0), contrast_span=(0.2, 0.2), noise_sigma=(0.0, 0.0))
     for seed in range(6):
-        out = _camera(img, np.random.default_rng(seed), flat)
+        out = camera_faults(img, np.random.default_rng(seed), flat)
         assert int(out.max()) - int(out.min()) <= 0.2 * 255 + 1  # the tones squeezed into the span
         assert np.corrcoef(out.ravel(), img.ravel())[0, 1] > 0.99  # and their order kept
     blur = AugmentConfig(camera=1.0, defocus_frac=(0.03, 0.03), contrast_span=(1.0, 1.0), noise_sigma=(0.0, 0.0))
-    out = _camera(img, np.random.default_rng(1), blur)
+    out = camera_faults(img, np.random.default_rng(1), blur)
 
     def detail(x: np.ndarray) -> float:
         return float(np.abs(np.diff(x.astype(np.float64), axis=1)).mean())
@@ -55,5 +55,5 @@ def test_each_degradation_does_what_it_says() -> None:
     assert abs(float(out.mean()) - float(img.mean())) < 2.0  # and keeps the brightness
     noisy = AugmentConfig(camera=1.0, defocus_frac=(0.0, 0.0), contrast_span=(1.0, 1.0), noise_sigma=(0.05, 0.05))
     grey = np.full((100, 100, 3), 128, np.uint8)
-    out = _camera(grey, np.random.default_rng(2), noisy).astype(np.float64)
+    out = camera_faults(grey, np.random.default_rng(2), noisy).astype(np.float64)
     assert abs(out.std() - 0.05 * 255) < 1.0 and abs(out.mean() - 128) < 0.5

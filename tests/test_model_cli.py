@@ -253,6 +253,9 @@ def test_train_verifier_then_eval_with_and_without_it(setup: tuple[Path, Path], 
     assert res.exit_code == 0, res.output
     assert "reusing the crops mined before" in res.output
     assert tuple(load_verifier(out / "model.pt")[1]["train_config"]["camera"]) == (0.5, 0.5, 0.5)
+    res = runner.invoke(app, [*args, "--mine-camera", "1.0"])  # faulty images are other crops: mined again
+    assert res.exit_code == 0, res.output
+    assert "reusing" not in res.output
     found = load_verifier(out / "model.pt")
     assert found is not None and found[1]["history"][-1]["step"] == 3
     pos, neg = found[1]["train_crops"]

@@ -44,6 +44,17 @@ def choose(page, handle, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
+def using(env, model: str, shown: str):
+    """The admin's tab with ``model`` picked in the Pre-annotate panel, its notice showing ``shown``."""
+    page, s = env["page"], env["s"]
+    app = env["app"].app
+    pre = panel(s, "PreannotatePanel")
+    open_folder(page, "Pre-annotate", "Run model on this image")
+    choose(page, pre.picker, model)
+    wait_for(lambda: app.model.model == model and shown in pre.notice.content, timeout=60, what=f"model {model!r} in use")
+    return page, s, app, pre
+
+
 def test_pick_a_registered_model_and_a_broken_one_keeps_the_previous(env):
     page, s = env["page"], env["s"]
     app = env["app"].app
@@ -66,13 +77,7 @@ def test_pick_a_registered_model_and_a_broken_one_keeps_the_previous(env):
 def test_an_admin_turns_the_fruit_verifier_off_and_on(env):
     """The checkbox reopens the model for everybody; with the verifier off the same image's
     proposals keep the detector's own confidences."""
-    page, s = env["page"], env["s"]
-    app = env["app"].app
-    pre = panel(s, "PreannotatePanel")
-    open_folder(page, "Pre-annotate", "Run model on this image")
-    choose(page, pre.picker, "default")
-    wait_for(lambda: app.model.model == "default" and "fruit verifier" in pre.notice.content, timeout=60,
-             what="the default (with its verifier) in use")
+    page, s, app, pre = using(env, "default", "fruit verifier")
 
     def run_here() -> list:
         before = {p.id for p in app.project.proposals(s.image.id)}
@@ -91,13 +96,7 @@ def test_an_admin_turns_the_fruit_verifier_off_and_on(env):
 
 
 def test_a_users_yolo_onnx_model_pre_annotates_in_the_app(env):
-    page, s = env["page"], env["s"]
-    app = env["app"].app
-    pre = panel(s, "PreannotatePanel")
-    open_folder(page, "Pre-annotate", "Run model on this image")
-    choose(page, pre.picker, "yolo")
-    wait_for(lambda: app.model.model == "yolo" and "YOLO-pose ONNX" in pre.notice.content, timeout=60,
-             what="the YOLO model in use")
+    page, s, app, pre = using(env, "yolo", "YOLO-pose ONNX")
     s.run(lambda: s.step(1))
     s.worker.idle()
     page.get_by_role("button", name="Run model on this image").click()

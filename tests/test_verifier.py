@@ -197,3 +197,25 @@ def test_mined_crops_are_kept_and_reused_only_for_the_same_inputs(tmp_path) -> N
     keep.write_bytes(b"not a bank")  # a damaged file is mined over, not trusted
     assert not mined(predict, moved, weights, keep, progress=False)[1] and mined(predict, moved, weights, keep, progress=False)[1]
 
+
+
+def test_mining_on_degraded_images_is_reproducible_and_kept_apart() -> None:
+    """``--mine-camera``: image i gets the same faults every time (drawn from the seed and i),
+    none at probability 0, and a noisy one arrives smoothed as the Predictor would pass it on."""
+    from dfpe.model.condition import ConditionSettings, measure
+    from dfpe.model.verify_train import degraded_images, mining_key
+
+    rng = np.random.default_rng(0)
+    img = np.full((96, 128, 3), 120, np.uint8)
+    img[:, 64:] = 200
+    img[30:60, 20:50] = rng.integers(0, 255, (30, 30, 3))
+    assert np.array_equal(degraded_images(0.0, 1, 1920)(img, 3), img)
+    every = degraded_images(1.0, 1, 1920)
+    a, b = every(img, 3), every(img, 3)
+    assert np.array_equal(a, b) and not np.array_equal(a, img) and not np.array_equal(a, every(img, 4))
+    noisy = np.clip(img + rng.normal(0, 40, img.shape), 0, 255).astype(np.uint8)
+    smoothed = degraded_images(0.0, 1, 1920, ConditionSettings())(noisy, 0)
+    assert measure(smoothed).noise < measure(noisy).noise / 2
+    from dfpe.model.io import DEFAULT_WEIGHTS
+
+    assert mining_key(DEFAULT_WEIGHTS, [], "camera=0.3,seed=0") != mining_key(DEFAULT_WEIGHTS, [])

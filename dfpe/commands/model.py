@@ -355,6 +355,7 @@ def train_verifier(
     precision: Annotated[str, typer.Option(help=PRECISION_HELP)] = "fp32",
     camera: Annotated[tuple[float, float, float], typer.Option(help="Probabilities of the camera faults on a training view: defocus, a flat exposure, sensor noise (README: they lift blurred fruit and let in more false boxes).")] = (0.0, 0.0, 0.0),
     keep_mined: Annotated[Path | None, typer.Option(help="Folder that keeps the mined crops (train.pt, val.pt); a rerun on the same weights and data reuses them instead of mining again.")] = None,
+    mine_camera: Annotated[float, typer.Option(help="Mine the training images with the detector's camera faults drawn on them (each with this probability), as the detector then sees them.")] = 0.0,
 ) -> None:
     """Train the fruit verifier, the third stage that judges each detection's crop (a labelled
     fruit or not) on the weights' own detections of labelled images."""
@@ -362,7 +363,7 @@ def train_verifier(
     from dfpe.model.predict import Predictor
     from dfpe.model.sources import load_samples, split
     from dfpe.model.io import resolve
-    from dfpe.model.verify_train import VerifierTrainConfig, mined, save_with_verifier
+    from dfpe.model.verify_train import VerifierTrainConfig, degraded_images, mined, save_with_verifier
     from dfpe.model.verify_train import train_verifier as run
 
     prec = _precision(precision)
@@ -381,7 +382,9 @@ def train_verifier(
         if images is not None and len(tr) > images:
             tr = [tr[round(i * (len(tr) - 1) / max(images - 1, 1))] for i in range(images)]
         path = resolve(weights)
-        train_bank, reused = mined(predictor.predict, tr, path, keep_mined / "train.pt" if keep_mined else None)
+        degrade = degraded_images(mine_camera, seed, predictor.max_side, predictor.condition) if mine_camera > 0 else None
+        train_bank, reused = mined(predictor.predict, tr, path, keep_mined / "train.pt" if keep_mined else None,
+                                   degrade=degrade, degrade_key=f"camera={mine_camera},seed={seed}" if degrade else "")
         val_bank = mined(predictor.predict, va, path, keep_mined / "val.pt" if keep_mined else None)[0] if va else None
         if reused:
             print(f"verifier: reusing the crops mined before ({keep_mined})", file=sys.stderr)

@@ -271,7 +271,7 @@ def _disk(radius: float) -> NDArray[np.float32]:
     return k / k.sum()
 
 
-def _camera(img: NDArray[np.uint8], rng: np.random.Generator, cfg: AugmentConfig) -> NDArray[np.uint8]:
+def camera_faults(img: NDArray[np.uint8], rng: np.random.Generator, cfg: AugmentConfig) -> NDArray[np.uint8]:
     """Defocus, a flat exposure and sensor noise, each with probability ``cfg.camera``
     (four draws per view whatever happens, so a view's later draws do not depend on them)."""
     u = rng.random(4)
@@ -297,7 +297,7 @@ def _photometric(canvas: NDArray[np.uint8], rng: np.random.Generator, cfg: Augme
     if rng.random() < cfg.blur:
         canvas = cv2.GaussianBlur(canvas, (3, 3), 0)
     out = _hsv_jitter(np.ascontiguousarray(canvas), rng, cfg.hsv)
-    return _camera(out, rng, cfg) if cfg.camera > 0 else out
+    return camera_faults(out, rng, cfg) if cfg.camera > 0 else out
 
 
 Augmented = tuple[NDArray[np.uint8], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]

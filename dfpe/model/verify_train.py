@@ -89,13 +89,37 @@ def label_detections(det_boxes: NDArray[np.float64], scores: NDArray[np.float64]
     return out
 
 
-def mine(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequence[Sample], progress: bool = True) -> VerifierBank:
-    """Cut the crops of every mined detection and labelled box of ``samples``."""
+Degrade = Callable[[NDArray[np.uint8], int], NDArray[np.uint8]]
+
+
+def degraded_images(p: float, seed: int, max_side: int, condition: Any = None) -> Degrade:
+    """Image ``i`` with the detector's camera faults (:func:`data.camera_faults`, each with
+    probability ``p``, drawn from ``seed`` and ``i``) and then conditioned as the Predictor
+    conditions its input (``condition``: its ConditionSettings), which is what the verifier
+    sees at prediction: a noisy photo arrives smoothed."""
+    from .condition import condition as condition_image
+    from .data import AugmentConfig, camera_faults
+
+    cfg = AugmentConfig(camera=p)
+
+    def degrade(img: NDArray[np.uint8], i: int) -> NDArray[np.uint8]:
+        out = camera_faults(img, np.random.default_rng([seed, i]), cfg)
+        return condition_image(out, condition, max_side) if condition is not None else out
+
+    return degrade
+
+
+def mine(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequence[Sample], progress: bool = True,
+         degrade: Degrade | None = None) -> VerifierBank:
+    """Cut the crops of every mined detection and labelled box of ``samples`` (each image
+    first passed through ``degrade`` with its index, when given)."""
     from tqdm import tqdm
 
     imgs, boxes, pos = [], [], []
-    for s in tqdm(samples, desc="mining detections", unit="img", disable=not progress):
+    for i, s in enumerate(tqdm(samples, desc="mining detections", unit="img", disable=not progress)):
         img = load_rgb(s.image)
+        if degrade is not None:
+            img = degrade(img, i)
         det = predict([img])[0]
         keep = det.scores >= MINE_SCORE
         flags = label_detections(det.boxes[keep], det.scores[keep], s.boxes)
@@ -150,9 +174,10 @@ def camera_views(img: Tensor, gen: torch.Generator, p: Faults) -> Tensor:
     return (img + noisy * noise_sd[:, None, None, None] * noise).clamp_(0, 1)
 
 
-def mining_key(weights: Path, samples: Sequence[Sample]) -> str:
-    """What a mined bank depends on: the weights' bytes, the images and their labelled boxes."""
-    h = hashlib.sha256()
+def mining_key(weights: Path, samples: Sequence[Sample], extra: str = "") -> str:
+    """What a mined bank depends on: the weights' bytes, the images and their labelled boxes
+    (and ``extra``: how the images were degraded)."""
+    h = hashlib.sha256(extra.encode())
     with open(weights, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
@@ -186,12 +211,13 @@ def load_bank(path: Path, key: str) -> VerifierBank | None:
 
 
 def mined(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequence[Sample], weights: Path,
-          keep: Path | None, progress: bool = True) -> tuple[VerifierBank, bool]:
-    """:func:`mine`, or the bank kept at ``keep`` from the same inputs; True when reused."""
-    key = mining_key(weights, samples) if keep is not None else ""
+          keep: Path | None, progress: bool = True, degrade: Degrade | None = None, degrade_key: str = "") -> tuple[VerifierBank, bool]:
+    """:func:`mine`, or the bank kept at ``keep`` from the same inputs (``degrade_key`` names
+    ``degrade``); True when reused."""
+    key = mining_key(weights, samples, degrade_key) if keep is not None else ""
     if keep is not None and (bank := load_bank(keep, key)) is not None:
         return bank, True
-    bank = mine(predict, samples, progress)
+    bank = mine(predict, samples, progress, degrade)
     if keep is not None:
         save_bank(bank, keep, key)
     return bank, False
