@@ -7,9 +7,10 @@ on an already matched fruit neither (NMS and suppression decide those, not appea
 Every labelled box is a positive too, so fruits the detector misses still teach. The crops
 are cut once (:mod:`crops`) and held in memory as uint8 (and may be kept on disk, so that
 a retrain skips the mining); batches are jittered views of them, as for the refiner, and
-may have the camera's faults drawn on some (:func:`camera_views`; the shipped verifier has
-none: they let blurred fruit through and smoothed grain too, README). Deterministic under a
-seed.
+may have the camera's faults drawn on some (:func:`camera_views`), or the images may be mined
+with the detector's faults on them (:func:`degraded_images`); the shipped verifier has
+neither: each let blurred fruit through and smoothed grain too (BENCHMARKS.md). Deterministic
+under a seed.
 """
 
 from __future__ import annotations
