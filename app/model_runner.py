@@ -71,10 +71,10 @@ class ModelRunner:
             out.append(self.model)
         return out
 
-    def _open(self, ref: str, verify: bool | None = None) -> LoadedModel:
+    def _open(self, ref: str, verify: bool) -> LoadedModel:
         from dfpe.model.registry import load
 
-        return load(ref, self.project, device=self.device, score_threshold=0.05, verify=self.verify if verify is None else verify)
+        return load(ref, self.project, device=self.device, score_threshold=0.05, verify=verify)
 
     def _load(self) -> LoadedModel:
         if self._loaded is not None:
@@ -82,7 +82,7 @@ class ModelRunner:
         if self._error is not None:
             raise ModelUnavailable(self._error)
         try:
-            self._loaded = self._open(self.model)
+            self._loaded = self._open(self.model, self.verify)
         except Exception as exc:  # noqa: BLE001 - missing weights, missing torch, corrupt file
             self._error = f"no pre-annotation model available ({exc})"
             log.warning("pre-annotation disabled: %s", self._error)
@@ -99,31 +99,26 @@ class ModelRunner:
         with self._lock:
             return self._load().describe()
 
-    def use(self, ref: str) -> str:
-        """Make ``ref`` the pre-annotation model for every client; returns its description.
-        Raises ``ModelUnavailable`` (the previous model stays) when it cannot be loaded."""
+    def use(self, ref: str, verify: bool | None = None) -> str:
+        """Make ``ref`` the pre-annotation model for every client, with its fruit verifier on
+        or off (``verify``; default: as now); returns its description. Raises
+        ``ModelUnavailable`` (the previous model stays) when it cannot be loaded."""
+        on = self.verify if verify is None else verify
         try:
-            loaded = self._open(ref)
+            loaded = self._open(ref, on)
         except Exception as exc:  # noqa: BLE001 - any broken file: say why, keep the old one
             raise ModelUnavailable(f"cannot use model {ref!r}: {exc}") from exc
         with self._lock:
-            self.model, self._loaded, self._error = ref, loaded, None
+            self.model, self.verify, self._loaded, self._error = ref, on, loaded, None
         log.info("pre-annotation model: %s", loaded.describe())
         return loaded.describe()
 
     def set_verify(self, on: bool) -> str:
-        """Turn the fruit verifier on or off for every client (the model is opened again with
-        it, and the previous one stays when that fails); returns the model's description."""
+        """Turn the fruit verifier on or off for every client: the model opened again with or
+        without it (:meth:`use`)."""
         if on == self.verify and self._loaded is not None:
             return self._loaded.describe()
-        try:
-            loaded = self._open(self.model, verify=on)
-        except Exception as exc:  # noqa: BLE001 - as in use(): say why, keep what runs
-            raise ModelUnavailable(f"cannot reopen model {self.model!r}: {exc}") from exc
-        with self._lock:
-            self.verify, self._loaded, self._error = on, loaded, None
-        log.info("pre-annotation model: %s", loaded.describe())
-        return loaded.describe()
+        return self.use(self.model, verify=on)
 
     def rank(self, project: Any, **kw: Any) -> dict[str, int]:
         """A ranking pass (:func:`dfpe.model.uncertainty.score_project`) with the current model;
