@@ -245,3 +245,53 @@ def test_plain_rows_are_numpys_bytes() -> None:
                                     for k in (f.stem, f.navel)) for f in fruits],  # type: ignore[misc]
                              w, h, single)
             assert got == want
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from dfpe.formats.yolo_write import _all_valid, rows_and_proof  # noqa: E402
+
+_W, _H = 64, 48
+_coord = st.floats(min_value=-2.0, max_value=_W + 2.0, allow_nan=False)
+#: Boxes as the fast reader hands them over: finite, x1 < x2 and y1 < y2, within the 2 px
+#: edge tolerance, often on a shared corner or copied (the cases the proof must refuse).
+_box = st.tuples(_coord, _coord, st.floats(1e-12, 30.0), st.floats(1e-12, 30.0)).map(
+    lambda t: (t[0], min(t[1], _H + 2.0 - t[3]) if t[1] + t[3] > _H + 2.0 else t[1], min(t[0] + t[2], _W + 2.0),
+               min(t[1] + t[3], _H + 2.0)))
+_kp = st.one_of(st.none(), st.tuples(_coord, _coord, st.sampled_from([1.0, 2.0])))
+
+
+def _with_twins(fruits: list) -> list:
+    """Some lists get a copy of their first fruit, or one moved by 1e-7 px (a different
+    text, the same float32 row)."""
+    if len(fruits) == 4:
+        return fruits + fruits[:1]
+    if len(fruits) == 3:
+        (x1, y1, x2, y2), *rest = fruits[0]
+        return [*fruits, ((x1 + 1e-7, y1, x2 + 1e-7, y2), *rest)]
+    return fruits
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(_box, st.booleans(), _kp, _kp), min_size=1, max_size=5).map(_with_twins), st.booleans())
+def test_rows_proved_valid_pass_the_validator(fruits: list, single_class: bool) -> None:
+    fruits = [f for f in fruits if f[0][0] < f[0][2] and f[0][1] < f[0][3]]
+    rows, proved = rows_and_proof([f[0] for f in fruits], [f[1] for f in fruits], [(f[2], f[3]) for f in fruits],
+                                  _W, _H, single_class)
+    unique = list(dict.fromkeys(rows))
+    text = "\n".join(unique) + ("\n" if unique else "")
+    if proved:
+        assert _all_valid(text, 1 if single_class else 2), text
+
+
+def test_the_proof_holds_on_ordinary_rows_and_not_on_doubtful_ones() -> None:
+    kps = [((10.0, 10.0, 2.0), (20.0, 20.0, 1.0)), (None, (40.0, 30.0, 2.0))]
+    assert rows_and_proof([(5.0, 5.0, 25.0, 25.0), (30.0, 20.0, 50.0, 40.0)], [True, False], kps, _W, _H)[1]
+    # a box wholly past the right edge (within the tolerance): its width clips to zero
+    rows, proved = rows_and_proof([(float(_W), 5.0, _W + 1.5, 25.0)], [True], kps[:1], _W, _H)
+    assert not proved and not _all_valid(rows[0] + "\n", 2)
+    # two boxes 2e-7 px apart: two texts, but the same row once read back as float32
+    rows, proved = rows_and_proof([(5.0, 5.0, 25.0, 25.0), (5.0 + 2e-7, 5.0, 25.0, 25.0)], [True, True],
+                                  [kps[0], kps[0]], _W, _H)
+    assert rows[0] != rows[1] and not proved and not _all_valid("\n".join(rows) + "\n", 2)

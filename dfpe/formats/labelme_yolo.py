@@ -22,14 +22,14 @@ from __future__ import annotations
 import math
 import os
 import stat
-from typing import Any
+from typing import Annotated, Any
 
 import msgspec
 
 from dfpe.formats.assign_small import SMALL_PROBLEM, solve_small
 from dfpe.formats.labelme_base import (FRUIT_LABEL, KEYPOINT_LABELS, MAX_COORD, MAX_JSON_BYTES, MAX_PATH_CHARS,
                                        MAX_SHAPES, ORIENTATION_FRONT, _realpath, _within, assignment_warnings)
-from dfpe.formats.yolo_write import PreparedLabel, _all_valid, plain_rows, split_of
+from dfpe.formats.yolo_write import PreparedLabel, _all_valid, rows_and_proof, split_of
 from dfpe.jpeghead import read_size
 
 #: dfpe.schema's and dfpe.keypoints' numbers, not imported (that would load pydantic and
@@ -45,9 +45,14 @@ _ORIENT = ORIENTATION_FRONT
 _READ = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
 
 
+#: A coordinate within the hostile-input bound, checked by msgspec as it parses (an
+#: out-of-range number fails the decode, and the general reader words it).
+_Coord = Annotated[float, msgspec.Meta(ge=-MAX_COORD, le=MAX_COORD)]
+
+
 class _Shape(msgspec.Struct, forbid_unknown_fields=True, gc=False):  # no cycles: GC need not track them
     label: str
-    points: list[tuple[float, float]]
+    points: list[tuple[_Coord, _Coord]]
     shape_type: str
     group_id: int | None | _Unset = _UNSET
     description: str | None | _Unset = _UNSET
@@ -170,12 +175,8 @@ class FastReader:
         fronts: list[bool] = []
         box_shape: list[int] = []
         kps: dict[str, list[tuple[float, float, bool, int]]] = {"stem": [], "navel": []}
-        lo, hi = -MAX_COORD, MAX_COORD
-        for k, s in enumerate(shapes):
+        for k, s in enumerate(shapes):  # every coordinate is within ±MAX_COORD (_Coord)
             label, pts, gid = s.label, s.points, s.group_id
-            for x, y in pts:
-                if not (lo <= x <= hi and lo <= y <= hi):
-                    return None
             if s.shape_type == "rectangle" and (label == FRUIT_LABEL or label in _ORIENT):
                 if len(pts) == 2:
                     (ax, ay), (bx, by) = pts
@@ -242,10 +243,10 @@ class FastReader:
                     return None
                 pair.append((x, y, 2.0 if vis else 1.0))
             fruit_kps.append((pair[0], pair[1]))
-        rows = plain_rows(boxes, fronts, fruit_kps, w, h, self.single_class)
+        rows, proved = rows_and_proof(boxes, fronts, fruit_kps, w, h, self.single_class)
         unique = list(dict.fromkeys(rows))
         text = "\n".join(unique) + ("\n" if unique else "")
-        if not _all_valid(text, self.nc):
+        if not proved and not _all_valid(text, self.nc):
             return None
         return (PreparedLabel(w, h, None, text, len(rows) - len(unique), (), split_of(rel_path, self.val_fraction),
                               len(unique), True), resolved, warnings)

@@ -57,14 +57,41 @@ def plain_rows(boxes: list[tuple[float, float, float, float]], fronts: list[bool
     few fruits of one image where numpy's per-call cost is most of the work: the same
     operations in the same order, so the same bytes (tests/test_convert_fast.py). ``kps`` per
     fruit: (stem, navel), each (x, y, v) with v 2.0 visible / 1.0 occluded, or None."""
+    return rows_and_proof(boxes, fronts, kps, width, height, single_class)[0]
+
+
+#: A box side (normalised) at least this long is still above zero once written to 9 decimals.
+_MIN_SIDE = 1e-9
+#: Rows whose box centres differ by more than this stay apart once written and read back as
+#: float32, which is how Ultralytics compares rows (9 decimals: ±5e-10; float32 on [0, 1]: ±3e-8).
+_APART = 1e-6
+
+
+def rows_and_proof(boxes: list[tuple[float, float, float, float]], fronts: list[bool],
+                   kps: list[tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]],
+                   width: int, height: int, single_class: bool = False) -> tuple[list[str], bool]:
+    """:func:`plain_rows`, and whether the rows are proved to pass the label validator.
+
+    Every number is clipped into [0, 1] here, the class is 0 or 1 (0 when single-class) and
+    v is 0, 1 or 2, so of the validator's rules only two can fail on these rows: a box side
+    that rounds to zero, and two rows that read back as the same float32 row. Both are checked
+    on the floats, with margins past the rounding; False means only "not proved" (the caller
+    then runs the validator on the text). The inputs are finite and inside the image (the
+    fast reader's checks), which the proof takes for granted."""
     w, h = float(width), float(height)
     out = []
+    proved = True
+    centres = []
     for (x1, y1, x2, y2), front, pair in zip(boxes, fronts, kps):
         # np.clip(x, lo, hi) keeps x when it equals a bound, as min(max(x, lo), hi) does.
         b0, b1 = min(max(x1, 0.0), w) / w, min(max(y1, 0.0), h) / h
         b2, b3 = min(max(x2, 0.0), w) / w, min(max(y2, 0.0), h) / h
-        parts = ["%d" % (0.0 if front or single_class else 1.0), _f9((b0 + b2) / 2.0), _f9((b1 + b3) / 2.0),
-                 _f9(b2 - b0), _f9(b3 - b1)]
+        bw, bh = b2 - b0, b3 - b1
+        if bw < _MIN_SIDE or bh < _MIN_SIDE:
+            proved = False
+        cx = (b0 + b2) / 2.0
+        centres.append(cx)
+        parts = ["%d" % (0.0 if front or single_class else 1.0), _f9(cx), _f9((b1 + b3) / 2.0), _f9(bw), _f9(bh)]
         if not front:
             parts.append(_ZEROS6)
         for k in pair:
@@ -77,7 +104,10 @@ def plain_rows(boxes: list[tuple[float, float, float, float]], fronts: list[bool
         if front:
             parts.append(_ZEROS6)
         out.append(" ".join(parts))
-    return out
+    if proved and len(centres) > 1:
+        centres.sort()
+        proved = all(b - a > _APART for a, b in zip(centres, centres[1:]))
+    return out, proved
 
 
 #: Characters with which float() cannot spell NaN (the digits, signs, exponents, spaces):
