@@ -58,6 +58,39 @@ def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF)
     return n, matched, false, dup
 
 
+#: What a false box sits on, in the order it is asked (the first that holds).
+SITS_ON = ("unlabelled fruit", "part of an unlabelled fruit", "part of a labelled fruit", "background")
+
+
+def false_box_places(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF) -> dict[str, int]:
+    """The false boxes of :func:`false_boxes` by what they sit on: a fruit of a stage that
+    carries no label (IoU ≥ 0.5 with it; renderer v2's unripe and turning fruit), a part of
+    one (half inside it), a part of a labelled fruit (a duplicate), or neither."""
+    from dfpe.metrics import iou_matrix
+    from dfpe.model.evaluate import match
+    from dfpe.model.suppress import containment_matrix
+
+    out = dict.fromkeys(SITS_ON, 0)
+    for s, d in zip(samples, dets):
+        d = d.select(d.scores >= conf)
+        _, di = match(s.boxes.reshape(-1, 4), d.boxes)
+        b = d.boxes[np.setdiff1d(np.arange(len(d)), di)]
+        ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+        if len(ign) and len(b):
+            b = b[iou_matrix(b, ign).max(1) < 0.5]
+        if not len(b):
+            continue
+        unl = np.asarray(s.extra.get("unlabelled_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+        lab = s.boxes.reshape(-1, 4)
+        whole = iou_matrix(b, unl).max(1) >= 0.5 if len(unl) else np.zeros(len(b), bool)
+        part_u = ~whole & ((containment_matrix(unl, b).T >= 0.5).any(1) if len(unl) else False)
+        part_l = ~whole & ~part_u & ((containment_matrix(lab, b).T >= 0.5).any(1) | (iou_matrix(b, lab) >= 0.1).any(1)
+                                     if len(lab) else False)
+        for key, mask in zip(SITS_ON, (whole, part_u, part_l, ~(whole | part_u | part_l))):
+            out[key] += int(np.sum(mask))
+    return out
+
+
 def predict_all(predictor: Any, images: Sequence[np.ndarray], batch: int = 4) -> list[Any]:
     out: list[Any] = []
     for i in range(0, len(images), batch):
@@ -109,6 +142,8 @@ def main() -> None:
             for tag, dets in (("off", raw), ("on", [suppress.apply(d, settings) for d in raw])):
                 n, matched, false, dup = false_boxes(samples, dets)
                 one = sum(int((d.scores >= CONF).sum()) == len(s) for s, d in zip(samples, dets))
+                places = false_box_places(samples, dets)
+                row |= {f"sits_{tag}_{k}": v / len(samples) for k, v in places.items()}
                 row |= {f"false_{tag}": false / len(samples), f"per_fruit_{tag}": n / max(fruits, 1),
                         f"on_fruit_{tag}": (matched + dup) / max(matched, 1),
                         f"recall_{tag}": matched / max(fruits, 1), f"exact_{tag}": one / len(samples)}
@@ -208,6 +243,11 @@ def _markdown(args: argparse.Namespace, names: list[str], per_seed: dict[str, li
                             ("images with exactly one box per fruit", "exact", "{:.1%}"), ("box recall (IoU ≥ 0.5)", "recall", "{:.3f}")):
         cells = [f"{mean_sd([r[f'{key}_off'] for r in per_seed[n]], fmt)} | {mean_sd([r[f'{key}_on'] for r in per_seed[n]], fmt)}" for n in names]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        if key == "false":  # where they sit (renderer v2 records the unlabelled fruit)
+            for place in SITS_ON:
+                cells = [" | ".join(mean_sd([r.get(f"sits_{tag}_{place}", float("nan")) for r in per_seed[n]], fmt)
+                                    for tag in ("off", "on")) for n in names]
+                lines.append(f"| … on {place} | " + " | ".join(cells) + " |")
     lines += [
         "",
         f"### Corruptions ({len(samples)} held-out orchard renders of seed {args.seed} at 640×640, "

@@ -63,6 +63,11 @@ def _truth_for(json_path: Path, root: Path, sample: Sample) -> None:
             sample.extra["body_boxes"] = np.array([f.body_box for f in lab], np.float64)
     ign = [f.box for f in t.fruits if f.ignored]
     sample.extra["ignore_boxes"] = np.array(ign, np.float64).reshape(-1, 4)
+    # Renderer v2: fruits of stages that carry no label (background to the detector), kept
+    # so that a bench can say which false boxes sit on them.
+    unl = [f for f in t.fruits if f.label_index is None and not f.ignored and f.ripeness is not None]
+    sample.extra["unlabelled_boxes"] = np.array([f.box for f in unl], np.float64).reshape(-1, 4)
+    sample.extra["unlabelled_stages"] = [f.ripeness for f in unl]
 
 
 def load_labelme_folder(root: Path, progress: bool = True) -> list[tuple[Sample, str]]:
