@@ -323,7 +323,7 @@ time of the child, the fairer figure on this shared machine, where wall time als
 waiting for a core. labelme2yolo (Rust, threads) writes boxes only, copies the images and
 checks nothing; `dfpe convert` validates every file (hostile-input bounds, imagePath
 containment, each image header opened for its size after EXIF orientation, the keypoint
-rule and assignment, the label validator), writes 17-number pose labels and image links, and
+rule and assignment, the label validator's rules: proved on the numbers as they are written, the text read back where the proof does not hold), writes 17-number pose labels and image links, and
 moves the dataset into place only when every file passed. Its warnings: {int(h2h['warnings']):,}
 on this folder, printed as {int(h2h['stderr_lines'])} line(s) on stderr (one per kind, `--verbose` lists
 them all). Load average during the run: {h2h['load']}.
