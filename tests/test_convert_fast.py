@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from bench.convert import generate
@@ -16,6 +18,7 @@ from dfpe import imageio, jpeghead
 from dfpe.formats.labelme import read_labelme
 from dfpe.formats.labelme_yolo import FastReader
 from dfpe.formats.yolo import _row_text, fruits_to_array, plain_rows, prepare_label
+from dfpe.formats.yolo_write import _all_valid, rows_and_proof
 from dfpe.imageio import image_size
 from dfpe.schema import Box, Fruit, Keypoint
 
@@ -247,18 +250,12 @@ def test_plain_rows_are_numpys_bytes() -> None:
             assert got == want
 
 
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
-from dfpe.formats.yolo_write import _all_valid, rows_and_proof  # noqa: E402
-
 _W, _H = 64, 48
 _coord = st.floats(min_value=-2.0, max_value=_W + 2.0, allow_nan=False)
-#: Boxes as the fast reader hands them over: finite, x1 < x2 and y1 < y2, within the 2 px
-#: edge tolerance, often on a shared corner or copied (the cases the proof must refuse).
+#: Boxes as the fast reader hands them over: finite, within the 2 px edge tolerance, down to
+#: 1e-12 px wide (the test keeps those with x1 < x2 and y1 < y2).
 _box = st.tuples(_coord, _coord, st.floats(1e-12, 30.0), st.floats(1e-12, 30.0)).map(
-    lambda t: (t[0], min(t[1], _H + 2.0 - t[3]) if t[1] + t[3] > _H + 2.0 else t[1], min(t[0] + t[2], _W + 2.0),
-               min(t[1] + t[3], _H + 2.0)))
+    lambda t: (t[0], t[1], min(t[0] + t[2], _W + 2.0), min(t[1] + t[3], _H + 2.0)))
 _kp = st.one_of(st.none(), st.tuples(_coord, _coord, st.sampled_from([1.0, 2.0])))
 
 
