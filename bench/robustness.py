@@ -32,29 +32,41 @@ CONF = 0.3
 RECALL_GOAL = 0.9
 
 
+def _false_of(s: Any, d: Any, conf: float) -> tuple[int, int, np.ndarray]:
+    """One image's boxes at ``conf``, how many matched a labelled fruit one-to-one (IoU ≥ 0.5),
+    and the false boxes: the rest, less those on an ignored (> 50 % hidden) fruit."""
+    from dfpe.metrics import iou_matrix
+    from dfpe.model.evaluate import match
+
+    d = d.select(d.scores >= conf)
+    gi, di = match(s.boxes.reshape(-1, 4), d.boxes)
+    rest = d.boxes[np.setdiff1d(np.arange(len(d)), di)]
+    ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
+    if len(ign) and len(rest):
+        rest = rest[iou_matrix(rest, ign).max(1) < 0.5]
+    return len(d), len(gi), rest
+
+
+def _on_fruit(b: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Per box of ``b``: on one of the fruits ``g`` (IoU ≥ 0.1 with it or half inside it)."""
+    from dfpe.metrics import iou_matrix
+    from dfpe.model.suppress import containment_matrix
+
+    if not len(b) or not len(g):
+        return np.zeros(len(b), bool)
+    return ((iou_matrix(b, g) >= 0.1) | (containment_matrix(g, b).T >= 0.5)).any(1)
+
+
 def false_boxes(samples: Sequence[Any], dets: Sequence[Any], conf: float = CONF) -> tuple[int, int, int, int]:
     """(boxes at ``conf``, of which matched one-to-one to a labelled fruit at IoU ≥ 0.5, false
     boxes, of which duplicates: on a labelled fruit that has its own box already — IoU ≥ 0.1
     with it or half inside it): a box on an ignored (> 50 % hidden) fruit is neither matched
     nor false."""
-    from dfpe.metrics import iou_matrix
-    from dfpe.model.evaluate import match
-    from dfpe.model.suppress import containment_matrix
-
     n = matched = false = dup = 0
     for s, d in zip(samples, dets):
-        d = d.select(d.scores >= conf)
-        gi, di = match(s.boxes.reshape(-1, 4), d.boxes)
-        rest = np.setdiff1d(np.arange(len(d)), di)
-        ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
-        on_ignored = iou_matrix(d.boxes[rest], ign).max(1) >= 0.5 if len(ign) and len(rest) else np.zeros(len(rest), bool)
-        n += len(d)
-        matched += len(gi)
-        false += int((~on_ignored).sum())
-        if len(rest) and len(s):
-            b, g = d.boxes[rest][~on_ignored], s.boxes.reshape(-1, 4)
-            inside = containment_matrix(g, b).T  # each false box's share inside each fruit
-            dup += int(((iou_matrix(b, g) >= 0.1) | (inside >= 0.5)).any(1).sum())
+        k, m, b = _false_of(s, d, conf)
+        n, matched, false = n + k, matched + m, false + len(b)
+        dup += int(_on_fruit(b, s.boxes.reshape(-1, 4)).sum())
     return n, matched, false, dup
 
 
@@ -67,25 +79,17 @@ def false_box_places(samples: Sequence[Any], dets: Sequence[Any], conf: float = 
     carries no label (IoU ≥ 0.5 with it; renderer v2's unripe and turning fruit), a part of
     one (half inside it), a part of a labelled fruit (a duplicate), or neither."""
     from dfpe.metrics import iou_matrix
-    from dfpe.model.evaluate import match
     from dfpe.model.suppress import containment_matrix
 
     out = dict.fromkeys(SITS_ON, 0)
     for s, d in zip(samples, dets):
-        d = d.select(d.scores >= conf)
-        _, di = match(s.boxes.reshape(-1, 4), d.boxes)
-        b = d.boxes[np.setdiff1d(np.arange(len(d)), di)]
-        ign = np.asarray(s.extra.get("ignore_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
-        if len(ign) and len(b):
-            b = b[iou_matrix(b, ign).max(1) < 0.5]
+        b = _false_of(s, d, conf)[2]
         if not len(b):
             continue
         unl = np.asarray(s.extra.get("unlabelled_boxes", np.zeros((0, 4))), np.float64).reshape(-1, 4)
-        lab = s.boxes.reshape(-1, 4)
         whole = iou_matrix(b, unl).max(1) >= 0.5 if len(unl) else np.zeros(len(b), bool)
         part_u = ~whole & ((containment_matrix(unl, b).T >= 0.5).any(1) if len(unl) else False)
-        part_l = ~whole & ~part_u & ((containment_matrix(lab, b).T >= 0.5).any(1) | (iou_matrix(b, lab) >= 0.1).any(1)
-                                     if len(lab) else False)
+        part_l = ~whole & ~part_u & _on_fruit(b, s.boxes.reshape(-1, 4))
         for key, mask in zip(SITS_ON, (whole, part_u, part_l, ~(whole | part_u | part_l))):
             out[key] += int(np.sum(mask))
     return out

@@ -99,8 +99,8 @@ def rows_and_proof(boxes: list[tuple[float, float, float, float]], fronts: list[
                 parts.append(_ZEROS3)
                 continue
             x, y, v = k
-            cx, cy = min(max(x, x1), x2), min(max(y, y1), y2)  # clamp_xy
-            parts += (_f9(min(max(cx / w, 0.0), 1.0)), _f9(min(max(cy / h, 0.0), 1.0)), "%d" % v)
+            kx, ky = min(max(x, x1), x2), min(max(y, y1), y2)  # clamp_xy
+            parts += (_f9(min(max(kx / w, 0.0), 1.0)), _f9(min(max(ky / h, 0.0), 1.0)), "%d" % v)
         if front:
             parts.append(_ZEROS6)
         out.append(" ".join(parts))

@@ -215,12 +215,13 @@ def mined(predict: Callable[[list[NDArray[np.uint8]]], list[Any]], samples: Sequ
           keep: Path | None, progress: bool = True, degrade: Degrade | None = None, degrade_key: str = "") -> tuple[VerifierBank, bool]:
     """:func:`mine`, or the bank kept at ``keep`` from the same inputs (``degrade_key`` names
     ``degrade``); True when reused."""
-    key = mining_key(weights, samples, degrade_key) if keep is not None else ""
-    if keep is not None and (bank := load_bank(keep, key)) is not None:
+    if keep is None:
+        return mine(predict, samples, progress, degrade), False
+    key = mining_key(weights, samples, degrade_key)
+    if (bank := load_bank(keep, key)) is not None:
         return bank, True
     bank = mine(predict, samples, progress, degrade)
-    if keep is not None:
-        save_bank(bank, keep, key)
+    save_bank(bank, keep, key)
     return bank, False
 
 
